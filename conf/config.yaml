@@ -1,0 +1,36 @@
+# Primary config shared by every nbv step (prepare, render, label, summarize, train, evaluate).
+# Presets live in conf/experiment/ and override only what differs: `experiment=quick|paper`.
+defaults:
+  - _self_
+  - objects: ycb_paper
+  - sensor: kinect
+  - viewsphere: paper
+  - grid: default
+  - oracle: paper
+  - model: nbvnet
+  - train: paper
+  - experiment: null
+  - override hydra/job_logging: stdout
+  - override hydra/hydra_logging: default
+
+preset: paper          # name of the preset (results/<preset>/, MLflow experiment nbv-<preset>)
+seed: 0
+object: null           # the object a per-object job works on
+tracking: true         # log this job to MLflow
+
+paths:
+  results: ${oc.env:NBV_RESULTS,results}
+  out: ${paths.results}/${preset}
+
+# Inputs/outputs of the current job; the Snakemake rules pass them explicitly.
+io: {}
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,15 @@
+# Algorithm 1 (resolution-optimal NBV) settings.
+gap: 0.005              # metres: correspondence distance for coverage and overlap
+s_cov: 0.8              # stop coverage
+max_iter: 10
+thresh_overlap: 0.5     # overlap(z', P_acu) must exceed this
+min_keypoints: 3        # ISS keypoints of z' inside the overlap (the paper's NARF >= 3)
+reference: observable   # observable | whole: the W_obj that coverage is measured against
+leaf: 0.002             # metres: DownsizeFiltering lattice (each point snapped to its cell centre)
+surface_spacing: 0.0025 # metres: spacing of the dense W_obj surface sample (< voxel size)
+iss:                    # Open3D ISS keypoints (replace NARF); radii in metres
+  salient_radius: 0.012
+  non_max_radius: 0.012
+  gamma_21: 0.975
+  gamma_32: 0.975
+  min_neighbors: 5

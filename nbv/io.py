@@ -1,0 +1,103 @@
+"""Atomic file output, checksums and small JSON helpers (I/O at the edges)."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+
+class NBVError(Exception):
+    """A user-facing error: the message names the file or option and what is wrong."""
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary sibling path; rename it onto ``path`` only if the block succeeds.
+
+    Nothing half-written is ever visible under ``path``: on error the temporary file is removed.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_npz(path: str | os.PathLike, compress: bool = False, **arrays: np.ndarray) -> str:
+    """Write arrays atomically as ``.npz`` (no pickled objects); return the file's SHA-256."""
+    for k, a in arrays.items():
+        if np.asarray(a).dtype == object:
+            raise NBVError(f"{path}: array {k!r} has dtype object, which would need pickle")
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            (np.savez_compressed if compress else np.savez)(f, **arrays)
+    return sha256_file(path)
+
+
+def load_npz(path: str | os.PathLike, what: str = "file") -> dict[str, np.ndarray]:
+    """Read every array of an ``.npz`` without pickle; a clear error if it is missing or corrupt."""
+    path = Path(path)
+    if not path.is_file():
+        raise NBVError(f"{what} {path}: file not found")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile.BadZipFile, ValueError, EOFError, OSError ...
+        raise NBVError(f"{what} {path}: cannot be read as .npz ({type(e).__name__}: {e}); "
+                       "it is truncated or corrupt, delete it and rerun") from e
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write JSON atomically (sorted keys, so the same content gives the same bytes)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write a text file atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def read_json(path: str | os.PathLike, what: str = "file") -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise NBVError(f"{what} {path}: file not found")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise NBVError(f"{what} {path}: invalid JSON ({e})") from e
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")

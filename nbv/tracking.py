@@ -1,0 +1,246 @@
+"""MLflow tracking shared by every step: one run per job, grouped per workflow invocation.
+
+* Store: ``$MLFLOW_TRACKING_URI`` when set (e.g. an ``mlflow server`` on 127.0.0.1), else the
+  embedded SQLite store ``sqlite:///<results>/mlflow.db`` with artifacts under
+  ``<results>/mlartifacts``.
+* Grouping: the workflow's ``onstart`` creates the experiment and a parent run once, and exports
+  ``NBV_PARENT_RUN_ID`` / ``NBV_INVOCATION``; every job's run is a child of it (tag
+  ``mlflow.parentRunId``) and carries the tag ``nbv.invocation``.
+* SQLite locks: every call goes through :func:`retry` (exponential backoff on "database is locked").
+* Secrets: params whose key looks like a credential are redacted; URIs lose their user:password.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import random
+import re
+import subprocess
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+from typing import Any, Callable, Iterator, TypeVar
+
+from .io import NBVError, sha256_file
+
+T = TypeVar("T")
+REPO = Path(__file__).resolve().parent.parent
+SECRET_RE = re.compile(r"(password|passwd|secret|token|api[_-]?key|credential)", re.I)
+
+
+def results_root() -> Path:
+    return Path(os.environ.get("NBV_RESULTS", REPO / "results")).resolve()
+
+
+def tracking_uri() -> str:
+    uri = os.environ.get("MLFLOW_TRACKING_URI")
+    if uri:
+        return uri
+    root = results_root()
+    root.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{root / 'mlflow.db'}"
+
+
+def redact_uri(uri: str) -> str:
+    p = urllib.parse.urlsplit(uri)
+    if p.password or p.username:
+        netloc = p.hostname + (f":{p.port}" if p.port else "")
+        return urllib.parse.urlunsplit((p.scheme, netloc, p.path, p.query, p.fragment))
+    return uri
+
+
+def check_tracking(timeout: float = 5.0) -> str:
+    """Fail fast, with a clear message, if the tracking server cannot be reached."""
+    uri = tracking_uri()
+    if uri.startswith(("http://", "https://")):
+        url = uri.rstrip("/") + "/health"
+        try:
+            with urllib.request.urlopen(url, timeout=timeout) as r:  # noqa: S310 (http(s) only)
+                if r.status != 200:
+                    raise NBVError(f"MLFLOW_TRACKING_URI={redact_uri(uri)}: /health answered {r.status}")
+        except NBVError:
+            raise
+        except Exception as e:
+            raise NBVError(f"MLFLOW_TRACKING_URI={redact_uri(uri)}: tracking server unreachable "
+                           f"({type(e).__name__}: {e}); start it or unset the variable") from e
+    return uri
+
+
+def retry(fn: Callable[[], T], attempts: int = 12, base: float = 0.05) -> T:
+    """Call ``fn``, retrying with jittered exponential backoff on SQLite lock/busy errors."""
+    for i in range(attempts):
+        try:
+            return fn()
+        except Exception as e:  # MlflowException wraps sqlalchemy.exc.OperationalError
+            msg = str(e).lower()
+            transient = ("database is locked" in msg or "database is busy" in msg
+                         or "unique constraint failed" in msg and "experiments" in msg)
+            if not transient or i == attempts - 1:
+                raise
+            time.sleep(base * (2 ** i) * (0.5 + random.random()))
+    raise AssertionError("unreachable")
+
+
+def _mlflow():
+    import mlflow
+
+    mlflow.set_tracking_uri(tracking_uri())
+    return mlflow
+
+
+def experiment_name(preset: str) -> str:
+    return f"nbv-{preset}"
+
+
+def ensure_experiment(name: str) -> str:
+    """Get or create an experiment (artifacts under ``<results>/mlartifacts`` for SQLite)."""
+    mlflow = _mlflow()
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient()
+
+    def get_or_create() -> str:
+        exp = client.get_experiment_by_name(name)
+        if exp is not None:
+            return exp.experiment_id
+        art = None
+        if tracking_uri().startswith("sqlite:"):
+            art = (results_root() / "mlartifacts" / name).as_uri()
+        try:
+            return client.create_experiment(name, artifact_location=art)
+        except Exception:
+            exp = client.get_experiment_by_name(name)  # created concurrently
+            if exp is None:
+                raise
+            return exp.experiment_id
+
+    del mlflow
+    return retry(get_or_create)
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
+                              text=True, timeout=5).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested dict/list -> {'a.b.0': value}."""
+    out: dict[str, Any] = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            out.update(flatten(v, f"{prefix}{k}."))
+    elif isinstance(d, (list, tuple)) and len(d) <= 20:
+        for i, v in enumerate(d):
+            out.update(flatten(v, f"{prefix}{i}."))
+    else:
+        out[prefix[:-1]] = d
+    return out
+
+
+def safe_params(params: dict[str, Any]) -> dict[str, str]:
+    out = {}
+    for k, v in flatten(params).items():
+        s = str(v)
+        if SECRET_RE.search(k):
+            s = "***"
+        elif "://" in s:
+            s = redact_uri(s)
+        out[k[:250]] = s[:6000]
+    return out
+
+
+def start_parent(preset: str, targets: str) -> tuple[str, str]:
+    """Create the experiment and the invocation's parent run; return (run_id, invocation id)."""
+    check_tracking()
+    mlflow = _mlflow()
+    from mlflow.tracking import MlflowClient
+
+    exp = ensure_experiment(experiment_name(preset))
+    inv = os.environ.get("NBV_INVOCATION") or time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
+    client = MlflowClient()
+    run = retry(lambda: client.create_run(exp, run_name=f"workflow {targets} {inv}", tags={
+        "nbv.invocation": inv, "nbv.preset": preset, "nbv.rule": "workflow",
+        "nbv.git_commit": git_commit(), "nbv.targets": targets}))
+    del mlflow
+    return run.info.run_id, inv
+
+
+def end_parent(run_id: str, ok: bool) -> None:
+    from mlflow.tracking import MlflowClient
+
+    _mlflow()
+    retry(lambda: MlflowClient().set_terminated(run_id, "FINISHED" if ok else "FAILED"))
+
+
+class Run:
+    """Thin wrapper over an active MLflow run with retried logging calls."""
+
+    def __init__(self, mlflow, run):
+        self.mlflow, self.run = mlflow, run
+        self.run_id = run.info.run_id
+
+    def params(self, params: dict[str, Any]) -> None:
+        items = list(safe_params(params).items())
+        for i in range(0, len(items), 90):
+            chunk = dict(items[i:i + 90])
+            retry(lambda: self.mlflow.log_params(chunk))
+
+    def metrics(self, metrics: dict[str, float], step: int | None = None) -> None:
+        m = {k: float(v) for k, v in metrics.items() if v is not None}
+        retry(lambda: self.mlflow.log_metrics(m, step=step))
+
+    def tags(self, tags: dict[str, Any]) -> None:
+        t = {k: str(v) for k, v in tags.items()}
+        retry(lambda: self.mlflow.set_tags(t))
+
+    def artifact(self, path: str | os.PathLike, subdir: str | None = None) -> None:
+        retry(lambda: self.mlflow.log_artifact(str(path), artifact_path=subdir))
+
+    def file_ref(self, key: str, path: str | os.PathLike) -> None:
+        """Record a large output by path, size and checksum instead of copying it."""
+        p = Path(path)
+        self.tags({f"output.{key}.path": str(p.resolve()), f"output.{key}.bytes": p.stat().st_size,
+                   f"output.{key}.sha256": sha256_file(p)})
+
+
+@contextlib.contextmanager
+def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
+            wildcards: dict[str, str] | None = None, run_name: str | None = None,
+            enabled: bool = True) -> Iterator[Run | None]:
+    """Open the MLflow run of one job (child of the invocation's parent when there is one).
+
+    Disabled (``enabled=False`` or ``NBV_TRACKING=off``) it yields ``None`` and logs nothing.
+    """
+    if not enabled or os.environ.get("NBV_TRACKING", "on").lower() in ("off", "0", "false"):
+        yield None
+        return
+    check_tracking()
+    mlflow = _mlflow()
+    exp = ensure_experiment(experiment_name(preset))
+    tags = {"nbv.rule": stage, "nbv.preset": preset, "nbv.git_commit": git_commit(),
+            "nbv.invocation": os.environ.get("NBV_INVOCATION", "interactive")}
+    for k, v in (wildcards or {}).items():
+        tags[f"nbv.wildcard.{k}"] = v
+    parent = os.environ.get("NBV_PARENT_RUN_ID")
+    if parent:
+        tags["mlflow.parentRunId"] = parent
+    name = run_name or "/".join([stage, *(wildcards or {}).values()])
+    run = retry(lambda: mlflow.start_run(experiment_id=exp, run_name=name, tags=tags))
+    r = Run(mlflow, run)
+    t0 = time.perf_counter()
+    ok = False
+    try:
+        if cfg:
+            r.params(cfg)
+        yield r
+        ok = True
+    finally:
+        try:
+            r.metrics({"job_seconds": time.perf_counter() - t0})
+        finally:
+            retry(lambda: mlflow.end_run("FINISHED" if ok else "FAILED"))

@@ -23,7 +23,14 @@ paths:
   out: ${paths.results}/${preset}
 
 # Inputs/outputs of the current job; the Snakemake rules pass them explicitly.
-io: {}
+io:
+  out: null        # output file or folder of the job
+  mesh: null       # prepared mesh (render)
+  renders: null    # render cache (label, evaluate)
+  surface: null    # W_obj sample (label, evaluate)
+  index: null      # dataset index.json (train, summarize)
+  shards: null     # list of shard files (summarize)
+  checkpoint: null # trained model (evaluate)
 
 hydra:
   run:

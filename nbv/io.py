@@ -6,6 +6,7 @@ import contextlib
 import hashlib
 import json
 import os
+import zipfile
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -48,13 +49,21 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
 
 def save_npz(path: str | os.PathLike, compress: bool = False, **arrays: np.ndarray) -> str:
-    """Write arrays atomically as ``.npz`` (no pickled objects); return the file's SHA-256."""
+    """Write arrays atomically as a deterministic ``.npz`` (no pickled objects, fixed zip
+    timestamps, optional deflate); return the file's SHA-256. ``np.load`` reads it."""
     for k, a in arrays.items():
         if np.asarray(a).dtype == object:
             raise NBVError(f"{path}: array {k!r} has dtype object, which would need pickle")
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            (np.savez_compressed if compress else np.savez)(f, **arrays)
+        with zipfile.ZipFile(tmp, "w", compression=method, allowZip64=True) as zf:
+            for k, a in arrays.items():
+                # fixed timestamps: the same arrays always give the same bytes
+                info = zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = method
+                info.external_attr = 0o644 << 16
+                with zf.open(info, "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
     return sha256_file(path)
 
 

@@ -80,7 +80,7 @@ def write_shard(path: str | os.PathLike, grids: np.ndarray, fields: dict[str, np
         arrays[k] = a
     if n and (arrays["labels"].min() < 0 or arrays["labels"].max() >= NUM_CLASSES):
         raise NBVError(f"shard {path}: labels outside 0..{NUM_CLASSES - 1}")
-    digest = save_npz(path, **arrays)
+    digest = save_npz(path, compress=True, **arrays)
     side = {"schema": SCHEMA, "n_examples": int(n), "resolution": int(grids.shape[1]) if grids.ndim == 4 else 0,
             "grid_scale": GRID_SCALE, "num_classes": NUM_CLASSES, "sha256": digest, **meta}
     write_json(sidecar_path(path), side)

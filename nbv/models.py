@@ -94,24 +94,39 @@ def space_to_depth(x: torch.Tensor) -> torch.Tensor:
 
 
 class _S2DConvPool(torch.autograd.Function):
-    """max over the 8 sub-positions of conv3d(xs, w80); grads for w80 only (xs is data)."""
+    """max over the 8 sub-positions of conv3d(xs, w80); grads for w80 only (xs is data).
+
+    Works on the physical channels-last layout throughout: y is (B, d, h, w, C, 8) in memory, the
+    max is an ``amax`` over the innermost 8, and the argmax is kept as a one-hot byte mask (the
+    *first* maximal sub-position, as ``max_pool3d`` picks it: equal values are common on real grids,
+    whose large constant regions give bit-identical convolution outputs). The 8 bytes of a window's
+    equality mask read as one little-endian int64, ``v & -v`` keeps its lowest set byte.
+    """
 
     @staticmethod
     def forward(ctx, xs: torch.Tensor, w80: torch.Tensor):
-        y = F.conv3d(xs, w80)                   # (B, 8C, d, h, w)
-        b, c8 = y.shape[:2]
-        m, idx = y.unflatten(1, (c8 // 8, 8)).max(2)
-        ctx.save_for_backward(xs, w80, idx.to(torch.uint8))
-        ctx.y_shape, ctx.y_strides = y.shape, y.stride()
-        return m
+        y = F.conv3d(xs, w80)                   # (B, 8C, d, h, w), channels-last in memory
+        b, c8, d, h, w = y.shape
+        c = c8 // 8
+        yp = y.permute(0, 2, 3, 4, 1)
+        if not yp.is_contiguous():
+            yp = yp.contiguous()
+        yv = yp.view(b, d, h, w, c, 8)
+        m = yv.amax(-1)                         # (B, d, h, w, C) contiguous
+        if ctx.needs_input_grad[1]:
+            eq = (yv == m.unsqueeze(-1)).view(torch.int64)      # (B, d, h, w, C, 1)
+            first = eq & eq.neg()
+            ctx.save_for_backward(xs, w80, first)
+        return m.permute(0, 4, 1, 2, 3)         # logical (B, C, d, h, w), channels-last
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
-        xs, w80, idx = ctx.saved_tensors
-        gy = torch.empty_strided(ctx.y_shape, ctx.y_strides, dtype=g.dtype, device=g.device)
-        gy.zero_()
-        gy6 = gy.unflatten(1, (w80.shape[0] // 8, 8))
-        gy6.scatter_(2, idx.long().unsqueeze(2), g.unsqueeze(2))
+        xs, w80, first = ctx.saved_tensors
+        gp = g.permute(0, 2, 3, 4, 1)           # (B, d, h, w, C)
+        mask = first.view(torch.uint8)          # (B, d, h, w, C, 8), one 1 per window
+        gy = torch.mul(mask, gp.unsqueeze(-1))  # float32, first max gets the gradient
+        b, d, h, w, c, _ = gy.shape
+        gy = gy.view(b, d, h, w, c * 8).permute(0, 4, 1, 2, 3)
         _, gw, _ = torch.ops.aten.convolution_backward(
             gy, xs, w80, None, [1, 1, 1], [0, 0, 0], [1, 1, 1], False, [0, 0, 0], 1,
             [False, True, False])
@@ -119,7 +134,10 @@ class _S2DConvPool(torch.autograd.Function):
 
 
 def conv1_pool_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """relu(max_pool3d(conv3d(x, weight, bias, padding=1), 2)) for one input channel, fused."""
+    """relu(max_pool3d(conv3d(x, weight, bias, padding=1), 2)) for one input channel, fused.
+
+    Returns a channels-last (B, C, D/2, H/2, W/2) tensor.
+    """
     xs = space_to_depth(x)
     m = _S2DConvPool.apply(xs, expand_weight(weight))
     return torch.relu(m + bias.view(1, -1, 1, 1, 1))

@@ -1,0 +1,21 @@
+# The paper's training settings (section 5.2).
+optimizer: adam
+lr: 1.0e-3
+weight_decay: 0.0
+batch_size: 200
+epochs: 500
+split: example          # example: 80/20 of examples (the paper) | object: whole objects held out
+test_fraction: 0.2
+test_objects: null      # object split: explicit list of held-out objects, else ~test_fraction of them
+split_seed: 0           # fixed split, independent of the training seed
+early_stopping: null    # patience in epochs on test accuracy (null: off)
+precision: fp32         # fp32 | bf16 (autocast + oneDNN bf16 matmul/conv; check it stays equivalent)
+fused_adam: true        # fused Adam kernel (same update, one pass over the parameters)
+device: auto            # auto: CUDA when present, else CPU
+threads: null           # CPU threads (null: the cores this process may use, at most 16)
+checkpoint_every: 1     # write last.pt every N epochs
+progress: true          # tqdm bar per epoch
+eval_batch_size: 1000
+log_model: true         # mlflow.pytorch.log_model + registry at the end
+resume: true            # continue from io.out/last.pt when it exists
+stop_after: null        # stop (as if interrupted) after this epoch; for tests

@@ -177,6 +177,54 @@ def end_parent(run_id: str, ok: bool) -> None:
     retry(lambda: MlflowClient().set_terminated(run_id, "FINISHED" if ok else "FAILED"))
 
 
+def _invocation_parent(exp_id: str, invocation: str, preset: str) -> str:
+    """The parent run of (experiment, invocation), created once under a file lock."""
+    import fcntl
+
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient()
+    locks = results_root() / ".locks"
+    locks.mkdir(parents=True, exist_ok=True)
+    flt = f"tags.`nbv.invocation` = '{invocation}' and tags.`nbv.rule` = 'workflow'"
+    with open(locks / f"parent-{invocation}-{exp_id}.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        found = retry(lambda: client.search_runs([exp_id], filter_string=flt, max_results=1))
+        if found:
+            return found[0].info.run_id
+        run = retry(lambda: client.create_run(exp_id, run_name=f"workflow {invocation}", tags={
+            "nbv.invocation": invocation, "nbv.preset": preset, "nbv.rule": "workflow",
+            "nbv.git_commit": git_commit()}))
+        return run.info.run_id
+
+
+def workflow_start() -> str:
+    """Snakemake ``onstart``: fail fast on an unreachable store, create the store and the
+    experiments once (parallel jobs must not race on them); return the invocation id."""
+    check_tracking()
+    for p in ("quick", "paper"):
+        ensure_experiment(experiment_name(p))
+    return os.environ["NBV_INVOCATION"]
+
+
+def workflow_end(ok: bool) -> None:
+    """Snakemake ``onsuccess``/``onerror``: close the invocation's parent runs."""
+    inv = os.environ.get("NBV_INVOCATION")
+    if not inv or os.environ.get("NBV_TRACKING", "on").lower() in ("off", "0", "false"):
+        return
+    _mlflow()
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient()
+    exps = [e.experiment_id for e in retry(lambda: client.search_experiments())
+            if e.name.startswith("nbv-")]
+    if not exps:
+        return
+    flt = f"tags.`nbv.invocation` = '{inv}' and tags.`nbv.rule` = 'workflow'"
+    for r in retry(lambda: client.search_runs(exps, filter_string=flt)):
+        retry(lambda: client.set_terminated(r.info.run_id, "FINISHED" if ok else "FAILED"))
+
+
 class Run:
     """Thin wrapper over an active MLflow run with retried logging calls."""
 
@@ -227,6 +275,8 @@ def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
     for k, v in (wildcards or {}).items():
         tags[f"nbv.wildcard.{k}"] = v
     parent = os.environ.get("NBV_PARENT_RUN_ID")
+    if not parent and os.environ.get("NBV_INVOCATION"):
+        parent = _invocation_parent(exp, os.environ["NBV_INVOCATION"], preset)
     if parent:
         tags["mlflow.parentRunId"] = parent
     name = run_name or "/".join([stage, *(wildcards or {}).values()])

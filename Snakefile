@@ -1,0 +1,36 @@
+# nbv: meshes -> view-sphere renders -> oracle-labelled shards -> trained networks -> coverage
+# evaluation. Default target: the quick preset end to end. `reproduce_paper`: the paper preset.
+import os
+
+from snakemake.utils import min_version, validate
+
+min_version("9.0")
+
+
+configfile: os.path.join(workflow.basedir, "workflow", "config.yaml")
+
+
+validate(config, "workflow/schemas/config.schema.yaml")
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/data.smk"
+if os.path.exists("workflow/rules/train.smk"):  # TEMP until training lands
+
+    include: "workflow/rules/train.smk"
+
+else:
+
+    def train_targets():
+        return []
+
+
+rule all:
+    default_target: True
+    input:
+        targets(DEFAULT),
+
+
+rule reproduce_paper:
+    input:
+        targets("paper"),

@@ -1,0 +1,152 @@
+"""Models: output shapes, exact parameter counts, plain cross-entropy, fast path == reference."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from nbv.io import NBVError
+from nbv.models import (FCNet, NBVNet, VoxNet, build, conv1_pool_relu, count_parameters,
+                        loss_fn, nbvnet_stride2)
+
+# Hand-counted: weights + biases of every layer for a 1 x 32^3 input and 14 classes.
+EXPECTED_PARAMS = {
+    # conv 1*10*27+10, 10*12*27+12, 12*8*27+8; fc 512*1500+1500, 1500*500+500, 500*100+100,
+    # 100*50+50, 50*14+14
+    "nbvnet": 280 + 3252 + 2600 + 769_500 + 750_500 + 50_100 + 5_050 + 714,
+    # same convs; flatten 8 (1^3 map): fc1 8*1500+1500
+    "nbvnet_stride2": 280 + 3252 + 2600 + 13_500 + 750_500 + 50_100 + 5_050 + 714,
+    # conv 32*125+32, 32*32*27+32; fc 6912*128+128, 128*14+14
+    "voxnet": 4_032 + 27_680 + 884_864 + 1_806,
+    # 32768*1500+1500, 1500*750+750, 750*100+100, 100*50+50, 50*14+14
+    "fc": 49_153_500 + 1_125_750 + 75_100 + 5_050 + 714,
+}
+
+
+@pytest.mark.parametrize("name", list(EXPECTED_PARAMS))
+def test_shapes_and_parameter_counts(name):
+    torch.manual_seed(0)
+    m = build(name).eval()
+    assert count_parameters(m) == EXPECTED_PARAMS[name]
+    out = m(torch.rand(3, 1, 32, 32, 32))
+    assert out.shape == (3, 14) and out.dtype == torch.float32
+    assert torch.isfinite(out).all()
+
+
+def test_parameter_totals_are_the_expected_numbers():
+    assert EXPECTED_PARAMS == {"nbvnet": 1_581_996, "nbvnet_stride2": 825_996,
+                               "voxnet": 918_382, "fc": 50_360_114}
+    assert NBVNet().flat == 512 and nbvnet_stride2().flat == 8
+
+
+def test_outputs_are_logits_and_loss_is_plain_cross_entropy():
+    torch.manual_seed(0)
+    m = NBVNet().eval()
+    logits = m(torch.rand(4, 1, 32, 32, 32))
+    assert (logits < 0).any()            # no ReLU/softmax on the output
+    assert not torch.allclose(logits.sum(1), torch.ones(4))
+    y = torch.tensor([0, 3, 7, 13])
+    manual = -(logits.log_softmax(1)[torch.arange(4), y]).mean()
+    assert loss_fn(logits, y).item() == pytest.approx(manual.item(), rel=1e-6)
+    # uniform logits give log(14), well below the double-softmax floor of the authors' code
+    assert loss_fn(torch.zeros(2, 14), torch.tensor([1, 2])).item() == pytest.approx(math.log(14))
+    big = torch.full((1, 14), -20.0)
+    big[0, 5] = 20.0
+    assert loss_fn(big, torch.tensor([5])).item() < 1e-6
+
+
+def test_truncated_normal_init_and_default():
+    torch.manual_seed(0)
+    w = NBVNet(init="trunc_normal").conv2.weight
+    assert w.abs().max() <= 0.2 + 1e-6 and 0.07 < w.std().item() < 0.1
+    assert (NBVNet(init="trunc_normal").conv1.bias == 0).all()
+    torch.manual_seed(0)
+    wd = NBVNet(init="default").conv2.weight   # Kaiming-uniform bound 1/sqrt(270)
+    assert wd.abs().max() <= 1 / math.sqrt(270) + 1e-6
+    with pytest.raises(NBVError, match="init"):
+        NBVNet(init="xavier")
+
+
+def test_dropout_is_the_drop_probability():
+    m = NBVNet(dropout=0.3)
+    assert m.drop.p == pytest.approx(0.3) and m.conv_drop.p == pytest.approx(0.3)
+    assert NBVNet(conv_dropout=False).conv_drop.p == 0.0
+    v = VoxNet()
+    assert (v.drop1.p, v.drop2.p, v.drop3.p) == (0.2, 0.3, 0.4)
+
+
+def test_unknown_model_name():
+    with pytest.raises(NBVError, match="unknown model 'resnet'"):
+        build("resnet")
+
+
+def test_fused_first_layer_equals_conv_pool_relu():
+    torch.manual_seed(0)
+    x = torch.randint(0, 255, (6, 1, 32, 32, 32)).float() / 254
+    x[:3, :, :12] = 127 / 254                  # constant regions: ties inside pooling windows
+    conv = torch.nn.Conv3d(1, 10, 3, padding=1)
+    w = conv.weight.detach().double().requires_grad_()
+    b = conv.bias.detach().double().requires_grad_()
+    ref = F.relu(F.max_pool3d(F.conv3d(x.double(), w, b, padding=1), 2))
+    out = conv1_pool_relu(x.double(), w, b)
+    assert out.shape == ref.shape == (6, 10, 16, 16, 16)
+    assert torch.allclose(out, ref, atol=1e-12)
+    g = torch.randn_like(ref)
+    gr = torch.autograd.grad((ref * g).sum(), (w, b))
+    go = torch.autograd.grad((out * g).sum(), (w, b))
+    for a, c in zip(gr, go):
+        assert torch.allclose(a, c, rtol=1e-10, atol=1e-10)
+    # float32, the training dtype
+    out32 = conv1_pool_relu(x, conv.weight, conv.bias)
+    ref32 = F.relu(F.max_pool3d(conv(x), 2))
+    assert torch.allclose(out32, ref32, atol=1e-5)
+
+
+@pytest.mark.parametrize("cls,kw", [(NBVNet, {}), (NBVNet, {"stride": 2}), (VoxNet, {}),
+                                    (FCNet, {})])
+def test_fast_path_equals_reference(cls, kw):
+    """Same weights, same input: outputs, loss and every gradient agree (float64, dropout off)."""
+    torch.manual_seed(1)
+    fast = cls(fast=True, **kw).double()
+    ref = cls(fast=False, **kw).double()
+    ref.load_state_dict(fast.state_dict())
+    for m in (fast, ref):
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.Dropout):
+                mod.p = 0.0
+    x = (torch.randint(0, 255, (4, 1, 32, 32, 32)).double() / 254)
+    xf = x.contiguous(memory_format=torch.channels_last_3d)
+    y = torch.tensor([0, 5, 9, 13])
+    lf, lr = loss_fn(fast(xf), y), loss_fn(ref(x), y)
+    assert lf.item() == pytest.approx(lr.item(), abs=1e-10)
+    lf.backward()
+    lr.backward()
+    for (n, p), q in zip(fast.named_parameters(), ref.parameters()):
+        assert torch.allclose(p.grad, q.grad, rtol=1e-8, atol=1e-10), n
+
+
+def test_fast_path_float32_training_steps_match_reference():
+    """A few fp32 Adam steps of the fast NBV-Net follow the reference's losses."""
+    torch.manual_seed(2)
+    fast, ref = NBVNet(fast=True, conv_dropout=False), NBVNet(fast=False, conv_dropout=False)
+    ref.load_state_dict(fast.state_dict())
+    opts = [torch.optim.Adam(m.parameters(), 1e-3) for m in (fast, ref)]
+    x = torch.randint(0, 255, (16, 1, 32, 32, 32)).float() / 254
+    y = torch.randint(0, 14, (16,))
+    for step in range(4):
+        losses = []
+        for m, o in zip((fast, ref), opts):
+            torch.manual_seed(100 + step)       # same dropout masks
+            o.zero_grad(set_to_none=True)
+            loss = loss_fn(m(x), y)
+            loss.backward()
+            o.step()
+            losses.append(loss.item())
+        assert losses[0] == pytest.approx(losses[1], abs=1e-4)
+
+
+def test_stride2_last_pool_on_a_1_cube():
+    m = NBVNet(stride=2).eval()
+    assert m.pool.ceil_mode
+    assert m.features(torch.rand(2, 1, 32, 32, 32)).shape == (2, 8, 1, 1, 1)

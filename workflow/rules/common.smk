@@ -1,0 +1,78 @@
+# Helpers, paths and wildcard constraints shared by every rule. Logic lives in nbv.workflow.
+import os
+import sys
+import time
+
+from nbv import tracking
+from nbv import workflow as nw
+
+PY = sys.executable
+# Results (and the embedded MLflow store) live under the working directory's results/.
+os.environ.setdefault("NBV_RESULTS", os.path.abspath("results"))
+# One id per workflow invocation groups its MLflow runs (inherited by jobs, also on SLURM).
+os.environ.setdefault(
+    "NBV_INVOCATION", time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
+)
+DEFAULT = nw.custom_name(config["meshes"]) if config.get("meshes") else config["preset"]
+OUT = "results/{preset}"
+
+
+wildcard_constraints:
+    preset=nw.PRESET_RE,
+    object=r"[A-Za-z0-9][A-Za-z0-9._-]*",
+    model=r"nbvnet|nbvnet_stride2|voxnet|fc",
+
+
+def hydra_args(wildcards):
+    """Hydra overrides of a job's preset (quick, paper or a user's folder of meshes)."""
+    return nw.quote(nw.hydra_overrides(wildcards.preset, config))
+
+
+def train_objects(preset):
+    return nw.object_sets(preset, config)[0]
+
+
+def test_objects(preset):
+    return nw.object_sets(preset, config)[1]
+
+
+def source_mesh(wildcards):
+    return nw.mesh_source(wildcards.preset, wildcards.object, config)
+
+
+def preset_shards(wildcards):
+    return expand(
+        "results/{preset}/shards/{object}.npz",
+        preset=wildcards.preset,
+        object=train_objects(wildcards.preset),
+    )
+
+
+def data_targets(preset):
+    return [
+        f"results/{preset}/dataset/index.json",
+        f"results/{preset}/dataset/summary.md",
+    ] + expand(
+        "results/{preset}/objects/{object}/info.json",
+        preset=preset,
+        object=test_objects(preset),
+    )
+
+
+def targets(preset):
+    out = data_targets(preset)
+    if not preset.startswith("custom-"):
+        out += [t.format(preset=preset) for t in train_targets()]
+    return out
+
+
+onstart:
+    tracking.workflow_start()
+
+
+onsuccess:
+    tracking.workflow_end(True)
+
+
+onerror:
+    tracking.workflow_end(False)

@@ -1,0 +1,26 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: nbv workflow configuration
+type: object
+properties:
+  preset:
+    type: string
+    enum: [quick, paper]
+  meshes:
+    type: [string, "null"]
+  settings:
+    type: string
+    enum: [quick, paper]
+  objects:
+    type: [array, "null"]
+    items:
+      type: string
+      pattern: "^[A-Za-z0-9][A-Za-z0-9._-]*$"
+  hydra:
+    type: [array, string]
+    items:
+      type: string
+  threads_train:
+    type: integer
+    minimum: 1
+required: [preset]
+additionalProperties: false

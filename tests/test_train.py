@@ -1,0 +1,307 @@
+"""Training app: metrics, checkpoints, MLflow models, resume, determinism, errors, configs, multirun."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from nbv.io import NBVError, save_npz
+from nbv.shards import PER_EXAMPLE, read_json, sidecar_path, write_index, write_shard
+from nbv.splits import example_split, object_split
+
+REPO = Path(__file__).resolve().parent.parent
+CONF = str(REPO / "conf")
+
+
+def make_dataset(root: Path, n_obj: int = 3, n: int = 40, seed: int = 0) -> Path:
+    """Shards whose label is a simple function of the grid: which of 14 8^3 blocks is occupied."""
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for o in range(n_obj):
+        labels = rng.integers(0, 14, n)
+        grids = (127 + rng.integers(0, 3, (n, 32, 32, 32))).astype(np.uint8)
+        for i, lab in enumerate(labels):
+            a, b = divmod(int(lab), 4)
+            c = (a * 7 + b * 3) % 4
+            grids[i, a * 8:a * 8 + 8, b * 8:b * 8 + 8, c * 8:c * 8 + 8] = 254
+        fields = {k: np.zeros(n, dt) for k, dt in PER_EXAMPLE.items()}
+        fields["labels"] = labels
+        p = root / f"obj{o}.npz"
+        write_shard(p, grids, fields, -np.ones((n, 3)), {"object": f"obj{o}"})
+        paths.append(p)
+    write_index(root / "index.json", paths)
+    return root / "index.json"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("data"))
+
+
+@pytest.fixture()
+def results(tmp_path, monkeypatch) -> Path:
+    res = tmp_path / "results"
+    monkeypatch.setenv("NBV_RESULTS", str(res))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.delenv("NBV_PARENT_RUN_ID", raising=False)
+    monkeypatch.delenv("NBV_TRACKING", raising=False)
+    return res
+
+
+def has_hparams_default() -> bool:
+    cfg = OmegaConf.load(REPO / "conf" / "config.yaml")
+    return any(isinstance(d, dict) and "hparams_search" in d for d in cfg.defaults)
+
+
+def make_cfg(overrides: list[str]):
+    with initialize_config_dir(version_base="1.3", config_dir=CONF):
+        return compose(config_name="config", overrides=overrides)
+
+
+def train_cfg(index: Path, out: Path, model: str = "voxnet", epochs: int = 3, *extra: str):
+    return make_cfg(["experiment=quick", f"model={model}", f"io.index={index}", f"io.out={out}",
+                     f"train.epochs={epochs}", "train.batch_size=40", "train.threads=2",
+                     "train.progress=false", *extra])
+
+
+def run(cfg) -> float:
+    from nbv.train import run_training
+
+    return run_training(cfg)
+
+
+# ------------------------------------------------------------------------------ configs
+
+@pytest.mark.parametrize("model,target", [("nbvnet", "NBVNet"), ("nbvnet_stride2", "NBVNet"),
+                                          ("voxnet", "VoxNet"), ("fc", "FCNet")])
+def test_compose_builds_every_model(model, target):
+    from nbv.train import build_model
+
+    cfg = make_cfg([f"model={model}"])
+    assert cfg.model.name == model and cfg.model._target_ == f"nbv.models.{target}"
+    m = build_model(cfg)
+    assert type(m).__name__ == target
+    if model == "nbvnet_stride2":
+        assert m.stride == 2
+
+
+def test_compose_train_presets_and_search():
+    paper = make_cfg([])
+    assert (paper.train.lr, paper.train.batch_size, paper.train.epochs) == (1e-3, 200, 500)
+    assert paper.train.split == "example" and paper.train.test_fraction == 0.2
+    assert paper.model.dropout == 0.3 and paper.model.init == "trunc_normal"
+    quick = make_cfg(["experiment=quick"])
+    assert quick.preset == "quick" and quick.train.epochs < 20 and quick.train.lr == 1e-3
+    prefix = "" if has_hparams_default() else "+"
+    with initialize_config_dir(version_base="1.3", config_dir=CONF):
+        s = compose(config_name="config", overrides=[f"{prefix}hparams_search=optuna"],
+                    return_hydra_config=True)
+    assert s.hydra.sweeper._target_.endswith("OptunaSweeper")
+    assert s.hydra.sweeper.direction == "maximize"
+    assert set(s.hydra.sweeper.params) == {"train.lr", "model.dropout", "train.batch_size"}
+
+
+def test_unknown_model_is_named():
+    with pytest.raises(Exception, match="resnet"):
+        make_cfg(["model=resnet"])
+
+
+# ------------------------------------------------------------------------------ splits
+
+def test_splits():
+    tr, te = example_split(100, 0.2, seed=0)
+    assert len(te) == 20 and len(tr) == 80 and not set(tr.tolist()) & set(te.tolist())
+    assert torch.equal(te, example_split(100, 0.2, seed=0)[1])
+    objs = np.repeat(["a", "b", "c", "d", "e"], 10)
+    tr, te, held = object_split(objs, 0.2, seed=0)
+    assert len(held) == 1 and set(objs[te.numpy()]) == set(held)
+    assert not set(objs[tr.numpy()]) & set(held)
+    with pytest.raises(NBVError, match="not in the dataset"):
+        object_split(objs, test_objects=["zzz"])
+
+
+# ------------------------------------------------------------------------------ training
+
+def test_train_metrics_checkpoints_mlflow(dataset, results, tmp_path):
+    import mlflow
+    import mlflow.pytorch
+
+    from nbv import tracking
+
+    out = tmp_path / "voxnet"
+    best = run(train_cfg(dataset, out, "voxnet", 3))
+    m = json.loads((out / "metrics.json").read_text())
+    h = m["history"]
+    assert h["epoch"] == [1, 2, 3] and m["epochs_run"] == 3 and m["n_params"] == 918_382
+    assert m["split"]["n_train"] == 96 and m["split"]["n_test"] == 24
+    for k in ("train_loss", "test_loss", "train_acc", "test_acc", "test_top3"):
+        assert len(h[k]) == 3
+    assert all(0 <= a <= t <= 1 for a, t in zip(h["test_acc"], h["test_top3"]))
+    assert m["best"]["test_acc"] == max(h["test_acc"]) == pytest.approx(best)
+    assert h["test_acc"][m["best"]["epoch"] - 1] == m["best"]["test_acc"]
+    assert m["final"]["test_acc"] == h["test_acc"][-1]
+    assert h["train_loss"][-1] < h["train_loss"][0]
+    # confusion matrix counts the test set
+    rows = (out / "confusion.csv").read_text().strip().splitlines()
+    conf = np.array([[int(v) for v in r.split(",")[1:]] for r in rows[1:]])
+    assert conf.shape == (14, 14) and conf.sum() == 24
+    assert np.trace(conf) == round(m["best"]["test_acc"] * 24)
+    assert (out / "confusion.png").stat().st_size > 1000
+    # checkpoints load with weights_only=True and restore the best model
+    ck = torch.load(out / "last.pt", weights_only=True)
+    assert ck["epoch"] == 3 and "optimizer" in ck and "rng" in ck
+    bk = torch.load(out / "best.pt", weights_only=True)
+    from nbv.models import VoxNet
+
+    vm = VoxNet()
+    vm.load_state_dict(bk["model"])
+    # MLflow: step metrics, logged + registered model, models:/ URI
+    mlflow.set_tracking_uri(tracking.tracking_uri())
+    assert tracking.tracking_uri().startswith(f"sqlite:///{results}")
+    client = mlflow.MlflowClient()
+    hist = client.get_metric_history(m["mlflow_run_id"], "test_acc")
+    assert [x.step for x in hist] == [1, 2, 3]
+    assert [x.value for x in hist] == pytest.approx(h["test_acc"])
+    loaded = mlflow.pytorch.load_model("models:/nbv-quick-voxnet/1").eval()
+    x = torch.rand(2, 1, 32, 32, 32)
+    vm.eval()
+    with torch.no_grad():
+        assert torch.allclose(loaded(x), vm(x), atol=1e-6)
+    assert m["mlflow_model_uri"]
+
+
+def test_learns_a_simple_function_quickly(results, tmp_path):
+    index = make_dataset(tmp_path / "learn", n_obj=4, n=100, seed=3)
+    cfg = train_cfg(index, tmp_path / "out", "voxnet", 5, "model.dropout=0.0",
+                    "train.batch_size=50", "train.log_model=false", "tracking=false")
+    assert run(cfg) >= 0.9
+
+
+def test_resume_equals_uninterrupted_and_seed_determinism(dataset, results, tmp_path):
+    import mlflow
+
+    from nbv import tracking
+
+    common = ["train.log_model=false"]
+    a = tmp_path / "a"
+    run(train_cfg(dataset, a, "nbvnet", 3, *common))
+    b = tmp_path / "b"
+    run(train_cfg(dataset, b, "nbvnet", 3, *common))          # same seed
+    c = tmp_path / "c"
+    run(train_cfg(dataset, c, "nbvnet", 3, "train.stop_after=1", *common))   # "interrupted"
+    assert not (c / "metrics.json").exists() and (c / "last.pt").exists()
+    run(train_cfg(dataset, c, "nbvnet", 3, *common))          # resumes from epoch 2
+    ha, hb, hc = (json.loads((d / "metrics.json").read_text()) for d in (a, b, c))
+    keys = ["train_loss", "train_acc", "test_loss", "test_acc", "test_top3"]
+    for k in keys:
+        assert ha["history"][k] == hb["history"][k], k
+        assert ha["history"][k] == pytest.approx(hc["history"][k], rel=1e-6, abs=1e-7), k
+    assert hc["mlflow_run_id"] == json.loads((c / "metrics.json").read_text())["mlflow_run_id"]
+    mlflow.set_tracking_uri(tracking.tracking_uri())
+    steps = [x.step for x in mlflow.MlflowClient().get_metric_history(hc["mlflow_run_id"],
+                                                                        "train_loss")]
+    assert steps == [1, 2, 3]
+    other_seed = tmp_path / "d"
+    run(train_cfg(dataset, other_seed, "nbvnet", 1, "seed=1", "tracking=false", *common))
+    hd = json.loads((other_seed / "metrics.json").read_text())
+    assert hd["history"]["train_loss"][0] != ha["history"]["train_loss"][0]
+
+
+def test_object_split_training(dataset, results, tmp_path):
+    out = tmp_path / "obj"
+    run(train_cfg(dataset, out, "fc", 1, "train.split=object", "train.test_objects=[obj1]",
+                  "tracking=false", "train.log_model=false"))
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["split"] == {"kind": "object", "test_objects": ["obj1"], "seed": 0,
+                          "n_train": 80, "n_test": 40}
+
+
+# ------------------------------------------------------------------------------ bad input
+
+def _copy_dataset(src_index: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src_index.parent, dst)
+    return dst / "index.json"
+
+
+def test_bad_shards_fail_before_training(dataset, results, tmp_path):
+    # truncated shard
+    idx = _copy_dataset(dataset, tmp_path / "trunc")
+    p = idx.parent / "obj1.npz"
+    p.write_bytes(p.read_bytes()[:1000])
+    with pytest.raises(NBVError, match="obj1.npz"):
+        run(train_cfg(idx, tmp_path / "o1", "fc", 1, "tracking=false"))
+    assert not (tmp_path / "o1" / "last.pt").exists()
+    # missing shard
+    idx = _copy_dataset(dataset, tmp_path / "miss")
+    (idx.parent / "obj2.npz").unlink()
+    with pytest.raises(NBVError, match="not found"):
+        run(train_cfg(idx, tmp_path / "o2", "fc", 1, "tracking=false"))
+    # labels out of range (a shard rewritten behind the writer's back, checksum updated)
+    idx = _copy_dataset(dataset, tmp_path / "labels")
+    p = idx.parent / "obj0.npz"
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["labels"][0] = 20
+    side = read_json(sidecar_path(p))
+    side["sha256"] = save_npz(p, **arrays)
+    sidecar_path(p).write_text(json.dumps(side))
+    with pytest.raises(NBVError, match="labels"):
+        run(train_cfg(idx, tmp_path / "o3", "fc", 1, "tracking=false"))
+    # wrong grid size
+    idx = tmp_path / "small" / "index.json"
+    q = idx.parent / "s.npz"
+    fields = {k: np.zeros(4, dt) for k, dt in PER_EXAMPLE.items()}
+    write_shard(q, np.zeros((4, 16, 16, 16), np.uint8), fields, -np.ones((4, 1)), {"object": "s"})
+    write_index(idx, [q])
+    with pytest.raises(NBVError, match="expected"):
+        run(train_cfg(idx, tmp_path / "o4", "fc", 1, "tracking=false"))
+    # no dataset at all
+    with pytest.raises(NBVError, match="not found"):
+        run(train_cfg(tmp_path / "none" / "index.json", tmp_path / "o5", "fc", 1,
+                      "tracking=false"))
+
+
+def test_bad_model_options(dataset, results, tmp_path):
+    with pytest.raises(NBVError, match="init"):
+        run(train_cfg(dataset, tmp_path / "x", "nbvnet", 1, "model.init=xavier",
+                      "tracking=false"))
+    with pytest.raises(NBVError, match="model.name"):
+        run(train_cfg(dataset, tmp_path / "y", "nbvnet", 1, "model.name=resnet",
+                      "tracking=false"))
+
+
+# ------------------------------------------------------------------------------ multirun
+
+def test_hydra_multirun_two_jobs_one_parent(dataset, results, tmp_path):
+    import mlflow
+
+    from nbv import tracking
+
+    env = {**os.environ, "NBV_RESULTS": str(results)}
+    cmd = [sys.executable, "-m", "nbv.train", "-m", "experiment=quick", "model=fc,voxnet",
+           f"io.index={dataset}", f"hydra.sweep.dir={tmp_path / 'multirun'}",
+           "train.epochs=1", "train.batch_size=60", "train.threads=2", "train.progress=false",
+           "train.log_model=false", "io.out=" + str(tmp_path / "mr") + "/${model.name}"]
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ids = [json.loads((tmp_path / "mr" / m / "metrics.json").read_text())["mlflow_run_id"]
+           for m in ("fc", "voxnet")]
+    mlflow.set_tracking_uri(f"sqlite:///{results / 'mlflow.db'}")
+    client = mlflow.MlflowClient()
+    parents = {client.get_run(i).data.tags.get("mlflow.parentRunId") for i in ids}
+    assert len(parents) == 1 and None not in parents
+    parent = client.get_run(parents.pop())
+    assert parent.info.status == "FINISHED"
+    del tracking

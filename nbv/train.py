@@ -352,11 +352,12 @@ def run_training(cfg: DictConfig) -> float:
     hist = {k: [] for k in HIST_KEYS}
     start, best, run_id, best_conf = 1, {"test_acc": -1.0, "epoch": 0}, None, None
     fp = _fingerprint(cfg)
-    if tcfg.get("resume", True) and last_p.exists():
-        ck = load_checkpoint(last_p)
-        if ck.get("fingerprint") != fp:
-            raise NBVError(f"resume: {last_p} was written with another model/training config; "
-                           "delete it (or pass train.resume=false) to start over")
+    ck = load_checkpoint(last_p) if tcfg.get("resume", True) and last_p.exists() else None
+    if ck is not None and ck.get("fingerprint") != fp:
+        log.warning("%s was written with another model/training config: not resuming it, "
+                    "training from scratch", last_p)
+        ck = None
+    if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         torch.set_rng_state(ck["rng"]["torch"])

@@ -52,7 +52,7 @@ class NBVDataset(Dataset):
               memory_format=torch.contiguous_format):
         """A whole batch at once: (float32 (B, 1, R, R, R) on ``device``, int64 labels)."""
         g = self.grids.index_select(0, idx).to(device, non_blocking=True)
-        x = g.unsqueeze(1).to(torch.float32).mul_(1.0 / GRID_SCALE)
+        x = g.unsqueeze(1).to(torch.float32).div_(GRID_SCALE)
         if memory_format is not torch.contiguous_format:
             x = x.contiguous(memory_format=memory_format)
         return x, self.labels.index_select(0, idx).to(device, non_blocking=True)

@@ -110,7 +110,8 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
     """Read, validate, clean and centre a mesh.
 
     Cleaning: merge duplicate vertices, drop degenerate/duplicate triangles and unreferenced
-    vertices, drop connected components of fewer than ``min_component_faces`` faces. Raises
+    vertices, drop connected components of fewer than ``min_component_faces`` faces (but
+    never the largest). Raises
     :class:`NBVError` naming the file for a missing, empty, non-mesh, NaN, zero-area or
     absurdly scaled (largest extent outside [min_extent, max_extent] metres) input.
     """
@@ -142,7 +143,8 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
     clusters, counts, _ = m.cluster_connected_triangles()
     clusters, counts = np.asarray(clusters), np.asarray(counts)
     small = np.flatnonzero(counts < min_component_faces)
-    if len(small) and len(small) < len(counts):
+    small = small[small != np.argmax(counts)]      # never drop the largest component
+    if len(small):
         m.remove_triangles_by_mask(np.isin(clusters, small))
         m.remove_unreferenced_vertices()
     v = np.asarray(m.vertices, dtype=np.float64)
@@ -159,8 +161,7 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
     offset = -(v.max(0) + v.min(0)) / 2
     v = v + offset
     watertight = bool(m.is_watertight())
-    return CleanMesh(v, t, watertight, int(len(small)) if len(small) < len(counts) else 0,
-                     int(n_faces0 - len(t)), offset)
+    return CleanMesh(v, t, watertight, int(len(small)), int(n_faces0 - len(t)), offset)
 
 
 def sample_surface(mesh: CleanMesh, spacing: float, seed: int = 0) -> np.ndarray:

@@ -100,7 +100,8 @@ class _S2DConvPool(torch.autograd.Function):
     max is an ``amax`` over the innermost 8, and the argmax is kept as a one-hot byte mask (the
     *first* maximal sub-position, as ``max_pool3d`` picks it: equal values are common on real grids,
     whose large constant regions give bit-identical convolution outputs). The 8 bytes of a window's
-    equality mask read as one little-endian int64, ``v & -v`` keeps its lowest set byte.
+    equality mask read as one little-endian int64, ``v & -v`` keeps its lowest set byte, whose
+    position is log2(.) / 8 (exact in float64).
     """
 
     @staticmethod
@@ -115,17 +116,18 @@ class _S2DConvPool(torch.autograd.Function):
         m = yv.amax(-1)                         # (B, d, h, w, C) contiguous
         if ctx.needs_input_grad[1]:
             eq = (yv == m.unsqueeze(-1)).view(torch.int64)      # (B, d, h, w, C, 1)
-            first = eq & eq.neg()
-            ctx.save_for_backward(xs, w80, first)
+            first = (eq & eq.neg()).to(torch.float64)           # exactly 2 ** (8 k)
+            k = first.log2_().div_(8).to(torch.uint8)           # k: first maximal sub-position
+            ctx.save_for_backward(xs, w80, k)
         return m.permute(0, 4, 1, 2, 3)         # logical (B, C, d, h, w), channels-last
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
-        xs, w80, first = ctx.saved_tensors
-        gp = g.permute(0, 2, 3, 4, 1)           # (B, d, h, w, C)
-        mask = first.view(torch.uint8)          # (B, d, h, w, C, 8), one 1 per window
-        gy = torch.mul(mask, gp.unsqueeze(-1))  # float32, first max gets the gradient
-        b, d, h, w, c, _ = gy.shape
+        xs, w80, k = ctx.saved_tensors
+        b, d, h, w, c, _ = k.shape
+        gp = g.permute(0, 2, 3, 4, 1).reshape(b, d, h, w, c, 1)   # no copy if channels-last
+        gy = torch.zeros((b, d, h, w, c, 8), dtype=g.dtype, device=g.device)
+        gy.scatter_(5, k.long(), gp)            # the first maximal sub-position gets the grad
         gy = gy.view(b, d, h, w, c * 8).permute(0, 4, 1, 2, 3)
         _, gw, _ = torch.ops.aten.convolution_backward(
             gy, xs, w80, None, [1, 1, 1], [0, 0, 0], [1, 1, 1], False, [0, 0, 0], 1,

@@ -2,4 +2,4 @@
 defaults:
   - paper
   - _self_
-epochs: 8
+epochs: 30

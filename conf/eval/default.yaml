@@ -1,0 +1,28 @@
+# Reconstruction of held-out objects (nbv.evaluate) and the report (nbv.report).
+planners:            # in this order in every table; networks come from `models` below
+  - nbvnet
+  - voxnet
+  - fc
+  - oracle            # ground-truth coverage gain under the paper's constraints (upper bound)
+  - oracle_free       # the same without the overlap / keypoint constraints
+  - random            # uniform among the unvisited classes, seeded by (seed, episode, visited)
+  - unknown_voxels    # classic: unknown voxels seen (rays stop at occupied voxels)
+  - entropy_ig        # classic: occlusion-aware entropy information gain (Isler et al. 2016)
+models: {}           # network name -> checkpoint (best.pt) or MLflow model URI; a listed network
+                     # without an entry is skipped with a warning (e.g. eval.models.nbvnet=PATH)
+n_episodes: 10       # random initial poses per object (the same for every planner)
+seed: 0              # initial poses: seeded by (seed, object name)
+protocols: [paper, budget]
+budget: 10           # fixed-budget protocol: exactly this many next-best views after the initial one
+max_steps: 14        # paper protocol: at most this many next-best views (14 classes, no repeats)
+reference: ${oracle.reference}   # observable | whole: W_obj that coverage is measured against
+threads: 1           # torch / BLAS threads while planning (one grid at a time: 1 is fastest)
+fast_nbvnet: true    # NBV-Net forward by the exact NumPy lowering (checked against torch at load)
+rays:
+  side: 32           # rays per candidate: side x side pixel lattice over the grid's image box
+  step: 0.33         # sample spacing along a ray, in voxels
+unknown_tol: 0.01    # |p - 0.5| <= tol: unknown; p > 0.5 + tol: occupied
+save_grids: true     # store every step's grid (uint8 p*254) in grids.npz
+meshes: null         # a folder of your own meshes: evaluate every mesh in it (see docs/evaluation.md)
+inputs: null         # report: per-object evaluation folders (default: every folder of <out>/eval)
+snapshot: {planner: nbvnet, episode: 0, protocol: paper}   # report: Fig. 7 reconstruction

@@ -1,0 +1,76 @@
+"""A slow, direct implementation of Algorithm 1 for the tests: real point clouds and KD-trees.
+
+P_acu is the actual union of the visited perceptions' points, passed through the density filter
+(points snapped to lattice-cell centres, one per cell) after every integration, exactly as the
+paper's loop reads; coverage, overlap and the keypoints inside the overlap are answered by
+scipy KD-tree queries on those clouds. Nothing here uses the bit masks of nbv.coverage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from nbv.grid import integrate
+from nbv.oracle import OracleParams, iss_keypoint_cells
+
+
+def downsize(points: np.ndarray, leaf: float) -> np.ndarray:
+    cells = np.unique(np.floor(points / leaf).astype(np.int64), axis=0)
+    return (cells + 0.5) * leaf
+
+
+def covered(reference: np.ndarray, cloud: np.ndarray, gap: float) -> np.ndarray:
+    if len(cloud) == 0:
+        return np.zeros(len(reference), dtype=bool)
+    d, _ = cKDTree(cloud).query(reference, k=1, distance_upper_bound=gap + 1e-12)
+    return d <= gap
+
+
+def direct_oracle(view_points: list[np.ndarray], W: np.ndarray, codes: np.ndarray, spec,
+                  n_classes: int, initial: list[int], p: OracleParams, reference: str = "observable"):
+    """Labels and per-example values of Algorithm 1, computed the slow way."""
+    filtered = [downsize(z, p.leaf) for z in view_points]
+    if reference == "observable":
+        ref_mask = np.zeros(len(W), dtype=bool)
+        for z in filtered:
+            ref_mask |= covered(W, z, p.gap)
+        ref = W[ref_mask]
+    else:
+        ref = W
+    kp = []
+    for j in range(n_classes):
+        cells = np.floor(filtered[j] / p.leaf).astype(np.int64)
+        kp.append((iss_keypoint_cells(cells, p) + 0.5) * p.leaf)
+    out = []
+    for v0 in initial:
+        P = np.zeros((0, 3))
+        v, it, seq = v0, 0, []
+
+        def cov_count(cloud):
+            return int(covered(ref, cloud, p.gap).sum())
+
+        while cov_count(P) < p.s_cov * len(ref) and it < p.max_iter:
+            P = downsize(np.concatenate([P, view_points[v]]), p.leaf)
+            seq.append(v)
+            c_now = cov_count(P)
+            best, dmax = None, 0
+            for j in range(n_classes):
+                z = filtered[j]
+                inside = covered(z, P, p.gap)
+                overlap = inside.sum() / len(z) if len(z) else 0.0
+                if overlap > p.thresh_overlap:
+                    n_kp = int(covered(kp[j], P, p.gap).sum()) if len(kp[j]) else 0
+                    if n_kp >= p.min_keypoints:
+                        delta = cov_count(np.concatenate([P, z])) - c_now
+                        if delta > dmax:
+                            best, dmax = (j, overlap, n_kp), delta
+            if best is None:
+                break
+            grid = integrate(spec, [codes[s] for s in seq])
+            out.append(dict(label=best[0], initial=v0, iteration=it, before=c_now / len(ref),
+                            after=(c_now + dmax) / len(ref), overlap=best[1], n_kp=best[2],
+                            logodds=grid))
+            it += 1
+            v = best[0]
+    return out

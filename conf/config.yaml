@@ -9,6 +9,7 @@ defaults:
   - oracle: paper
   - model: nbvnet
   - train: paper
+  - eval: default
   - experiment: null
   - override hydra/job_logging: stdout
   - override hydra/hydra_logging: default

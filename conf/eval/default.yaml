@@ -8,8 +8,10 @@ planners:            # in this order in every table; networks come from `models`
   - random            # uniform among the unvisited classes, seeded by (seed, episode, visited)
   - unknown_voxels    # classic: unknown voxels seen (rays stop at occupied voxels)
   - entropy_ig        # classic: occlusion-aware entropy information gain (Isler et al. 2016)
-models: {}           # network name -> checkpoint (best.pt) or MLflow model URI; a listed network
-                     # without an entry is skipped with a warning (e.g. eval.models.nbvnet=PATH)
+models:              # network name -> checkpoint (best.pt) or MLflow model URI (runs:/..., models:/...)
+  nbvnet: null       # a listed network left null is skipped with a warning; another network:
+  voxnet: null       # +eval.models.NAME=PATH, or io.checkpoint=PATH (named after its model)
+  fc: null
 n_episodes: 10       # random initial poses per object (the same for every planner)
 seed: 0              # initial poses: seeded by (seed, object name)
 protocols: [paper, budget]
@@ -21,6 +23,7 @@ fast_nbvnet: true    # NBV-Net forward by the exact NumPy lowering (checked agai
 rays:
   side: 32           # rays per candidate: side x side pixel lattice over the grid's image box
   step: 0.33         # sample spacing along a ray, in voxels
+classic_exclude_visited: true   # classic utilities score only unvisited candidates
 unknown_tol: 0.01    # |p - 0.5| <= tol: unknown; p > 0.5 + tol: occupied
 save_grids: true     # store every step's grid (uint8 p*254) in grids.npz
 meshes: null         # a folder of your own meshes: evaluate every mesh in it (see docs/evaluation.md)

@@ -1,0 +1,374 @@
+"""Build ``results/<preset>/REPORT.md``: the paper's Table 1 for our objects and planners, the
+classification table from training, Fig. 5-7 equivalents, and the settings that produced them.
+
+    python -m nbv.report experiment=quick io.out=results/quick/REPORT.md \
+        'eval.inputs=[results/quick/eval/006_mustard_bottle,...]'
+
+Inputs: the per-object evaluation folders (``steps.csv``, ``episodes.csv``, ``summary.json``,
+``grids.npz``; default every folder of ``<out>/eval``), and, when present,
+``<out>/train/comparison.md`` / ``curves.png`` / ``<model>/metrics.json``. Tables are written as CSV
+and Markdown under ``<out>/report/``, figures as PNG next to them.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from pathlib import Path
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig
+
+from . import tracking
+from .app import clean_errors, need, to_dict
+from .figures import grid_panel, save
+from .io import NBVError, load_npz, read_json, write_text
+from .shards import dequantise
+
+log = logging.getLogger("nbv.report")
+
+# The paper's Table 1 (NBV-Net and VoxNet, 10 reconstructions from random initial poses).
+PAPER_TABLE1 = {
+    "bottle": {"nbvnet": (93.18, 3.44, 4.1), "voxnet": (83.88, 11.05, 2.2)},
+    "iron": {"nbvnet": (80.77, 1.41, 4.5), "voxnet": (77.64, 1.80, 2.6)},
+    "telephone": {"nbvnet": (84.07, 3.12, 3.5), "voxnet": (79.52, 5.65, 1.8)},
+}
+# Our held-out YCB objects standing in for the paper's (which are not in YCB).
+PAPER_ANALOGUE = {"006_mustard_bottle": "bottle", "035_power_drill": "iron",
+                  "038_padlock": "telephone"}
+NETWORKS = ("nbvnet", "nbvnet_stride2", "voxnet", "fc")
+CLASSIC = ("unknown_voxels", "entropy_ig")
+COLORS = {"nbvnet": "#1f5fd9", "voxnet": "#e07b00", "fc": "#7a7a7a", "oracle": "#111111",
+          "oracle_free": "#6b3fa0", "random": "#c9b400", "unknown_voxels": "#2a9d3a",
+          "entropy_ig": "#d62728", "nbvnet_stride2": "#5fa8ff"}
+
+
+# ----------------------------------------------------------------------------------- reading
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def load_eval(d: Path) -> dict:
+    d = Path(d)
+    for f in ("steps.csv", "episodes.csv", "summary.json"):
+        if not (d / f).is_file():
+            raise NBVError(f"evaluation folder {d}: {f} missing (run nbv.evaluate first)")
+    return {"dir": d, "summary": read_json(d / "summary.json", "evaluation summary"),
+            "steps": read_csv(d / "steps.csv"), "episodes": read_csv(d / "episodes.csv")}
+
+
+def curves(steps: list[dict], planner: str, protocol: str, pad: int | None = None) -> np.ndarray:
+    """(episodes, steps) coverage in %; paper-protocol episodes that stopped early are carried
+    forward at their final coverage up to ``pad`` steps."""
+    by_ep: dict[int, list[float]] = {}
+    for r in steps:
+        if r["planner"] == planner and r["protocol"] == protocol:
+            by_ep.setdefault(int(r["episode"]), []).append((int(r["step"]), float(r["coverage"])))
+    if not by_ep:
+        return np.zeros((0, 0))
+    seqs = [[c for _, c in sorted(v)] for _, v in sorted(by_ep.items())]
+    n = max(pad or 0, max(len(s) for s in seqs))
+    return np.array([s + [s[-1]] * (n - len(s)) for s in seqs]) * 100
+
+
+# ----------------------------------------------------------------------------------- figures
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _draw_curves(ax, steps, planners, protocol, title, pad=None):
+    for p in planners:
+        c = curves(steps, p, protocol, pad)
+        if c.size == 0:
+            continue
+        x = np.arange(c.shape[1])
+        m, s = c.mean(0), c.std(0)
+        col = COLORS.get(p)
+        ls = "--" if p.startswith("oracle") else ("-." if p in CLASSIC else "-")
+        ax.plot(x, m, ls, color=col, label=p, lw=1.6)
+        ax.fill_between(x, np.clip(m - s, 0, 100), np.clip(m + s, 0, 100), color=col, alpha=0.12)
+    ax.set(title=title, xlabel="iteration (next-best views after the initial view)",
+           ylabel="coverage (%)")
+    ax.grid(alpha=0.3)
+    ax.set_ylim(0, 100)
+
+
+def plot_object_coverage(steps_csv: Path, out: Path, name: str) -> None:
+    """One object: coverage against iteration per planner, budget and paper protocols."""
+    plt = _plt()
+    steps = read_csv(steps_csv)
+    planners = list(dict.fromkeys(r["planner"] for r in steps))
+    protos = [p for p in ("budget", "paper") if any(r["protocol"] == p for r in steps)]
+    fig, axes = plt.subplots(1, len(protos), figsize=(5.5 * len(protos), 4), squeeze=False)
+    pad = max((int(r["step"]) for r in steps), default=0) + 1
+    for ax, proto in zip(axes[0], protos):
+        _draw_curves(ax, steps, planners, proto, f"{name}: {proto} protocol", pad)
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    save(fig, out)
+
+
+def plot_fig6(evals: list[dict], planners: list[str], out: Path) -> None:
+    plt = _plt()
+    n = len(evals)
+    fig, axes = plt.subplots(2, n, figsize=(4.6 * n, 7.6), squeeze=False)
+    for j, ev in enumerate(evals):
+        pad = max((int(r["step"]) for r in ev["steps"]), default=0) + 1
+        name = ev["summary"]["object"]
+        _draw_curves(axes[0][j], ev["steps"], planners, "budget", f"{name}\nfixed budget", pad)
+        _draw_curves(axes[1][j], ev["steps"], planners, "paper", f"{name}\npaper protocol "
+                     "(carried forward after the stop)", pad)
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    save(fig, out)
+
+
+def plot_fig7(ev: dict, planner: str, protocol: str, episode: int, out: Path) -> str | None:
+    rows = [r for r in ev["steps"] if r["planner"] == planner and r["protocol"] == protocol
+            and int(r["episode"]) == episode]
+    gpath = ev["dir"] / "grids.npz"
+    if not rows or not gpath.is_file():
+        return None
+    grids = load_npz(gpath, what="evaluation grids")["grids"]
+    rows = sorted(rows, key=lambda r: int(r["step"]))
+    gs, titles = [], []
+    for r in rows:
+        gi = int(r["grid_index"])
+        if gi < 0:
+            return None
+        gs.append(dequantise(grids[gi]))
+        v = "initial" if int(r["view"]) < 0 else f"class {r['view']}"
+        titles.append(f"iter {r['step']} ({v}): {100 * float(r['coverage']):.1f}%")
+    grid_panel(gs, titles, out, cols=min(4, len(gs)))
+    return f"{ev['summary']['object']}, {planner}, {protocol} protocol, episode {episode}"
+
+
+# ----------------------------------------------------------------------------------- tables
+
+def _fmt(v, nd=2):
+    return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
+
+
+def table1_rows(evals: list[dict], planners: list[str]) -> list[dict]:
+    rows = []
+    for ev in evals:
+        obj = ev["summary"]["object"]
+        for p in planners:
+            s = ev["summary"]["planners"].get(p)
+            if not s:
+                continue
+            pa, bu = s.get("paper", {}), s.get("budget", {})
+            rows.append({"object": obj, "planner": p, "S_cov": pa.get("coverage_mean"),
+                         "sigma_s": pa.get("coverage_std"), "I": pa.get("iterations_mean"),
+                         "initial": pa.get("initial_coverage_mean"),
+                         "budget_3": bu.get("coverage_at_3"), "budget_5": bu.get("coverage_at_5"),
+                         "budget_10": bu.get("coverage_at_10"),
+                         "stops_repeat": (pa.get("stop_reasons") or {}).get("repeat"),
+                         "stops_no_gain": (pa.get("stop_reasons") or {}).get("no_gain"),
+                         "decision_ms": s.get("median_decision_ms")})
+    return rows
+
+
+def md_table(header: list[str], rows: list[list]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def write_table(base: Path, header: list[str], rows: list[list]) -> str:
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows(rows)
+    write_text(base.with_suffix(".csv"), buf.getvalue())
+    md = md_table(header, rows)
+    write_text(base.with_suffix(".md"), md)
+    return md
+
+
+def timing_rows(evals: list[dict], planners: list[str]) -> tuple[list[list], dict]:
+    """Median decision time per planner over every decision of every object (steps.csv)."""
+    med = {}
+    for p in planners:
+        t = [float(r["decision_ms"]) for ev in evals for r in ev["steps"]
+             if r["planner"] == p and r["decision_ms"] not in ("", None)]
+        if t:
+            med[p] = float(np.median(t))
+    rows = []
+    for p, m in med.items():
+        sp = [f"{med[c] / m:.0f}× vs {c}" for c in CLASSIC if c in med and p in NETWORKS]
+        rows.append([p, _fmt(m, 3), "; ".join(sp) or "–"])
+    return rows, med
+
+
+# ----------------------------------------------------------------------------------- report
+
+def _train_info(train_dir: Path) -> dict:
+    info = {}
+    for m in NETWORKS:
+        p = train_dir / m / "metrics.json"
+        if p.is_file():
+            try:
+                j = json.loads(p.read_text())
+                info[m] = {"epochs": j.get("epochs_run"), "best_test_acc": (j.get("best") or {}).get("test_acc"),
+                           "split": (j.get("split") or {}).get("kind"),
+                           "seconds_per_epoch": j.get("seconds_per_epoch")}
+            except (json.JSONDecodeError, OSError):
+                pass
+    return info
+
+
+def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
+    """Write the report (Markdown) at ``out`` and its tables/figures in ``out.parent/report``."""
+    out = Path(out)
+    evals = [load_eval(Path(d)) for d in eval_dirs]
+    if not evals:
+        raise NBVError("report: no evaluation folder given (eval.inputs) or found")
+    root = out.parent
+    rdir = root / "report"
+    rdir.mkdir(parents=True, exist_ok=True)
+    listed = list(cfg.eval.planners) if cfg is not None else []
+    seen = list(dict.fromkeys(p for ev in evals for p in ev["summary"]["planners"]))
+    planners = [p for p in listed if p in seen] + [p for p in seen if p not in listed]
+    preset = cfg.preset if cfg is not None else evals[0]["summary"].get("preset", "?")
+
+    # Table 1
+    t1 = table1_rows(evals, planners)
+    hdr = ["object", "planner", "S_cov (%)", "σ_s", "I", "initial (%)", "budget@3 (%)",
+           "budget@5 (%)", "budget@10 (%)", "stops: repeat / no gain"]
+    rows = [[r["object"], r["planner"], _fmt(r["S_cov"]), _fmt(r["sigma_s"]), _fmt(r["I"], 1),
+             _fmt(r["initial"]), _fmt(r["budget_3"]), _fmt(r["budget_5"]), _fmt(r["budget_10"]),
+             f"{r['stops_repeat']} / {r['stops_no_gain']}" if r["stops_repeat"] is not None else "–"]
+            for r in t1]
+    md1 = write_table(rdir / "table1", hdr, rows)
+
+    # the paper's numbers beside ours
+    prow = []
+    for obj, ana in PAPER_ANALOGUE.items():
+        ours = {r["planner"]: r for r in t1 if r["object"] == obj}
+        for net in ("nbvnet", "voxnet"):
+            ps = PAPER_TABLE1[ana][net]
+            o = ours.get(net)
+            prow.append([f"{ana} / {obj}", net, f"{ps[0]:.2f} ± {ps[1]:.2f}", f"{ps[2]:.1f}",
+                         f"{_fmt(o['S_cov'])} ± {_fmt(o['sigma_s'])}" if o else "–",
+                         _fmt(o["I"], 1) if o else "–"])
+    mdp = write_table(rdir / "paper_vs_ours", ["paper object / ours", "network",
+                                                "paper S_cov ± σ", "paper I", "ours S_cov ± σ",
+                                                "ours I"], prow)
+
+    # decision times
+    trows, med = timing_rows(evals, planners)
+    mdt = write_table(rdir / "decision_time", ["planner", "median decision (ms)",
+                                               "network speed-up over classic utilities"], trows)
+
+    # figures
+    plot_fig6(evals, planners, rdir / "fig6_coverage.png")
+    snap = cfg.eval.snapshot if cfg is not None else {"planner": "nbvnet", "episode": 0,
+                                                      "protocol": "paper"}
+    snap_pl = snap["planner"] if snap["planner"] in planners else planners[0]
+    f7 = plot_fig7(evals[0], snap_pl, str(snap["protocol"]), int(snap["episode"]),
+                   rdir / "fig7_grids.png")
+
+    train_dir = root / "train"
+    tinfo = _train_info(train_dir)
+    lines = [f"# NBV reconstruction report: preset `{preset}`", ""]
+    lines += ["Generated by `python -m nbv.report` from the evaluation folders "
+              + ", ".join(f"`{ev['dir']}`" for ev in evals) + ".", ""]
+    s0 = evals[0]["summary"]
+    lines += ["## Settings", "",
+              f"- preset `{preset}`; {s0.get('n_episodes')} random initial poses per object (the "
+              f"same for every planner), fixed budget k = {s0.get('budget')} next-best views; "
+              f"coverage reference: `{s0.get('reference')}` surface sample."]
+    if cfg is not None:
+        lines += [f"- sensor {cfg.sensor.width}×{cfg.sensor.height}, fx = {cfg.sensor.fx}; view "
+                  f"sphere radius {cfg.viewsphere.radius} m, {cfg.viewsphere.n_classes} classes "
+                  f"({cfg.viewsphere.classes}); grid {cfg.grid.resolution}³; oracle gap "
+                  f"{cfg.oracle.gap} m, overlap > {cfg.oracle.thresh_overlap}, ≥ "
+                  f"{cfg.oracle.min_keypoints} ISS keypoints; eval seed {cfg.eval.seed}."]
+    for m, i in tinfo.items():
+        lines.append(f"- {m}: {i['epochs']} epochs, best test accuracy {_fmt(i['best_test_acc'], 3)} "
+                     f"({i['split']} split), {_fmt(i['seconds_per_epoch'], 1)} s/epoch")
+    for ev in evals:
+        s = ev["summary"]
+        fb = {k: v.get("fallbacks") for k, v in (s.get("planner_info") or {}).items()
+              if v.get("fallbacks") is not None}
+        lines.append(f"- {s['object']}: {s.get('reference_points')} reference points "
+                     f"(observable fraction {_fmt(s.get('observable_fraction'), 3)}); oracle "
+                     f"fallbacks (no candidate met the constraints): {fb or '–'}")
+    lines += ["", "## Table 1: reconstruction of the held-out objects", "",
+              "S_cov, σ_s and I under the paper's protocol (stop when the coverage does not "
+              "increase or the planner returns a visited pose; I = next-best views moved to). "
+              "budget@n: mean coverage after n next-best views under the fixed-budget protocol "
+              "(repeats gain nothing). Tables: `report/table1.csv|md`.", "", md1,
+              "## The paper's Table 1 beside ours", "", mdp,
+              "The paper's objects (a bottle, an iron, a telephone from its own set) are not in "
+              "YCB; ours are the YCB mustard bottle, power drill and padlock, chosen as the "
+              "closest shapes (a bottle; a handled tool; a compact object with a handle). Only the "
+              "bottle is a like-for-like shape. The protocol, 14 classes, grid and stop rule are "
+              "the paper's, but the sensor simulation, surface reference (our `observable` "
+              "sample), coverage gap and the training set (our YCB objects and oracle labels) "
+              "differ, so the numbers are comparable in kind (how close each network gets to full "
+              "coverage and in how many views), not digit for digit; the oracle and the classic "
+              "utilities, which the paper did not report, show where those numbers sit between "
+              "a random choice and the resolution-optimal upper bound.", "",
+              "## Decision time", "",
+              "Median time of one `select` (grid in, class out) over every decision of the "
+              "evaluation, this machine's CPU, one thread. The classic utilities ray-cast all "
+              "candidates through the grid; the networks do one forward pass.", "", mdt]
+    comp = train_dir / "comparison.md"
+    lines += ["## Classification (training)", ""]
+    if comp.is_file():
+        lines += [comp.read_text().strip(), ""]
+    else:
+        lines += ["(`train/comparison.md` not present.)", ""]
+    lines += ["## Figures", "",
+              "Coverage against iteration per object, mean ± one standard deviation over the "
+              "episodes (the paper's Fig. 6):", "", "![coverage](report/fig6_coverage.png)", ""]
+    if f7:
+        lines += [f"Grid snapshots along one reconstruction ({f7}; blue occupied, yellow unknown; "
+                  "the paper's Fig. 7):", "", "![grids](report/fig7_grids.png)", ""]
+    if (train_dir / "curves.png").is_file():
+        lines += ["Training curves (the paper's Fig. 5):", "", "![training](train/curves.png)", ""]
+    text = "\n".join(lines) + "\n"
+    write_text(out, text)
+    return text
+
+
+def _default_inputs(cfg) -> list[Path]:
+    d = Path(cfg.paths.out) / "eval"
+    return sorted(p for p in d.iterdir() if (p / "summary.json").is_file()) if d.is_dir() else []
+
+
+@clean_errors
+def run(cfg: DictConfig) -> str:
+    out = Path(need(cfg, "io.out"))
+    inputs = [Path(p) for p in (cfg.eval.inputs or [])] or _default_inputs(cfg)
+    with tracking.job_run("report", cfg.preset, to_dict(cfg), {}, enabled=cfg.tracking) as run_:
+        text = build_report(cfg, inputs, out)
+        if run_:
+            run_.artifact(out)
+            for f in sorted((out.parent / "report").glob("*")):
+                run_.artifact(f, "report")
+    return text
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+    run(cfg)
+    print(f"wrote {cfg.io.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -135,11 +135,21 @@ class _S2DConvPool(torch.autograd.Function):
         return None, gw
 
 
-def conv1_pool_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+def conv1_pool_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                    kernel: str = "auto") -> torch.Tensor:
     """relu(max_pool3d(conv3d(x, weight, bias, padding=1), 2)) for one input channel, fused.
 
-    Returns a channels-last (B, C, D/2, H/2, W/2) tensor.
+    ``kernel``: ``auto`` uses the C kernel of :mod:`nbv.train_kernels` for float32 CPU tensors of
+    width 32 when it can be built, else the space-to-depth PyTorch path (``s2d``, any dtype and
+    device). Returns a channels-last (B, C, D/2, H/2, W/2) tensor.
     """
+    if kernel == "auto" and x.device.type == "cpu" and x.dtype == torch.float32 \
+            and weight.dtype == torch.float32 and x.shape[-1] == 32 and weight.shape[0] <= 64 \
+            and not torch.is_autocast_enabled("cpu"):
+        from . import train_kernels
+
+        if train_kernels.available():
+            return train_kernels.Fused1.apply(x, weight, bias)
     xs = space_to_depth(x)
     m = _S2DConvPool.apply(xs, expand_weight(weight))
     return torch.relu(m + bias.view(1, -1, 1, 1, 1))

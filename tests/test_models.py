@@ -150,3 +150,30 @@ def test_stride2_last_pool_on_a_1_cube():
     m = NBVNet(stride=2).eval()
     assert m.pool.ceil_mode
     assert m.features(torch.rand(2, 1, 32, 32, 32)).shape == (2, 8, 1, 1, 1)
+
+
+def test_c_kernel_first_layer_matches_float64_reference():
+    from nbv import train_kernels
+
+    if not train_kernels.available():
+        pytest.skip("no C++ compiler: the PyTorch space-to-depth path is used instead")
+    torch.manual_seed(3)
+    x = torch.randint(0, 255, (5, 1, 32, 32, 32)).float() / 254
+    x[:2, :, 20:] = 127 / 254                  # ties in constant regions
+    conv = torch.nn.Conv3d(1, 10, 3, padding=1)
+    out = conv1_pool_relu(x, conv.weight, conv.bias)      # C kernel
+    w = conv.weight.detach().double().requires_grad_()
+    b = conv.bias.detach().double().requires_grad_()
+    ref = F.relu(F.max_pool3d(F.conv3d(x.double(), w, b, padding=1), 2))
+    assert torch.allclose(out.double(), ref, atol=2e-6)
+    g = torch.randn(ref.shape, dtype=torch.float64)
+    gr = torch.autograd.grad((ref * g).sum(), (w, b))
+    go = torch.autograd.grad((out * g.float()).sum(), (conv.weight, conv.bias))
+    for a, c in zip(gr, go):
+        assert torch.allclose(c.double(), a, rtol=1e-5, atol=1e-4 * a.abs().max().item() * 1e-2)
+    # the same through the model, and single-grid inference
+    m = NBVNet().eval()
+    ref_m = NBVNet(fast=False).eval()
+    ref_m.load_state_dict(m.state_dict())
+    with torch.no_grad():
+        assert torch.allclose(m(x[:1]), ref_m(x[:1]), atol=1e-5)

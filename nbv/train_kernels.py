@@ -1,0 +1,354 @@
+"""A small C kernel for NBV-Net's first layer on the CPU: Conv3d(1 -> C, k3, s1, p1) + bias ->
+MaxPool3d(2) -> ReLU, forward and weight/bias backward, fused.
+
+Why: the one-channel 3^3 convolution at 32^3 is the most expensive layer of NBV-Net on a CPU, and
+with stock operators it materialises a B x C x 32^3 activation (262 MB for a batch of 200) that is
+then written, pooled, zero-filled and read again in the backward. The kernel computes the 8 conv
+outputs of every 2x2x2 pooling window in registers (AVX-512 over 16 pooled x positions), keeps only
+the window maximum and its position (uint8), and the backward accumulates the 27 weight gradients
+from the input rows and that position. Nothing of 32^3 x C is ever stored.
+
+Exactly the reference maths: conv value = sum of the 27 products + bias, max over the window with
+the first maximal sub-position winning (as ``max_pool3d`` picks it), ReLU; the weight gradient is the
+sum of grad * input over the winning positions whose ReLU is active. Only the summation order of
+floating-point additions differs from oneDNN's (the tests check ~1e-6 agreement).
+
+Built on first use with the system C compiler (``cc -O3 -march=native``, ~1 s, cached under
+``~/.cache/nbv``), called through ctypes (which releases the GIL: the batch is split over
+``torch.get_num_threads()`` Python threads, each chunk's double-precision partial gradients summed in
+a fixed order, so results are deterministic for a given thread count). When no compiler is there, or
+``NBV_NO_C_KERNEL=1``, :func:`available` is False and the models fall back to the pure-PyTorch
+space-to-depth path.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import subprocess
+import tempfile
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger("nbv.train_kernels")
+
+SOURCE = r"""
+// C++ with GCC/Clang vector extensions: one 16-float vector = the 16 pooled x positions of a row
+// (AVX-512 register; two AVX2 registers elsewhere). Requires W == 32 (the grids' size).
+#include <stdint.h>
+#include <string.h>
+#include <math.h>
+
+typedef float v16 __attribute__((vector_size(64)));
+typedef float v16u __attribute__((vector_size(64), aligned(4)));
+typedef int32_t i16 __attribute__((vector_size(64)));
+enum { W = 32, W2 = 16, L = 17 };
+
+static inline v16 loadu(const float* p) { return *(const v16u*)p; }
+
+/* buf[(dz*4+dy)*2+e][j]: padded input row (z = 2pz-1+dz, y = 2py-1+dy) at padded x = 2j+e */
+static void build_buf(const float* xb, int D, int H, int pz, int py, float* buf) {
+    for (int dz = 0; dz < 4; dz++) {
+        const int z = 2 * pz - 1 + dz;
+        for (int dy = 0; dy < 4; dy++) {
+            const int y = 2 * py - 1 + dy;
+            float* e0 = buf + ((dz * 4 + dy) * 2 + 0) * L;
+            float* e1 = buf + ((dz * 4 + dy) * 2 + 1) * L;
+            if (z < 0 || z >= D || y < 0 || y >= H) {
+                memset(e0, 0, sizeof(float) * L);
+                memset(e1, 0, sizeof(float) * L);
+                continue;
+            }
+            const float* row = xb + ((long)z * H + y) * W;
+            e0[0] = 0.0f;
+            for (int j = 1; j < L; j++) e0[j] = row[2 * j - 1];
+            for (int j = 0; j < W2; j++) e1[j] = row[2 * j];
+            e1[W2] = 0.0f;
+        }
+    }
+}
+
+static inline const float* tap_unused(const float* buf, int s, int t) {
+    const int sz = s >> 2, sy = (s >> 1) & 1, sx = s & 1;
+    const int tz = t / 9, ty = (t / 3) % 3, tx = t % 3;
+    const int u = sx + tx;
+    return buf + (((sz + tz) * 4 + (sy + ty)) * 2 + (u & 1)) * L + (u >> 1);
+}
+
+static int OFF[8][27];
+static void init_off() {
+    static int done = 0;
+    if (done) return;
+    for (int s = 0; s < 8; s++) {
+        const int sz = s >> 2, sy = (s >> 1) & 1, sx = s & 1;
+        for (int t = 0; t < 27; t++) {
+            const int tz = t / 9, ty = (t / 3) % 3, tx = t % 3, u = sx + tx;
+            OFF[s][t] = (((sz + tz) * 4 + (sy + ty)) * 2 + (u & 1)) * L + (u >> 1);
+        }
+    }
+    done = 1;
+}
+
+/* One pooled row (b, pz, py): the 8 sub-positions x 27 taps for CC channels in registers. */
+template <int CC>
+static void fwd_row(const float* buf, const float* w, const float* bias, int C, int c0,
+                    float* out, uint8_t* idx, long base) {
+    v16 best[CC], acc[CC];
+    i16 bk[CC];
+    for (int s = 0; s < 8; s++) {
+        for (int c = 0; c < CC; c++) acc[c] = (v16){0};
+        const int* off = OFF[s];
+#pragma GCC unroll 27
+        for (int t = 0; t < 27; t++) {
+            const v16 v = loadu(buf + off[t]);
+            for (int c = 0; c < CC; c++) acc[c] += w[(c0 + c) * 27 + t] * v;
+        }
+        for (int c = 0; c < CC; c++) {
+            const v16 a = acc[c] + bias[c0 + c];
+            if (s == 0) { best[c] = a; bk[c] = (i16){0}; continue; }
+            const i16 gt = a > best[c];
+            best[c] = gt ? a : best[c];
+            bk[c] = gt ? (i16){0} + s : bk[c];
+        }
+    }
+    for (int c = 0; c < CC; c++)
+        for (int p = 0; p < W2; p++) {
+            const float v = best[c][p];
+            out[(base + p) * C + c0 + c] = v > 0.0f ? v : 0.0f;
+            idx[(base + p) * C + c0 + c] = v > 0.0f ? (uint8_t)bk[c][p] : 8;
+        }
+}
+
+/* Weight-gradient partial sums of one row: for each tap, CC register accumulators over s. */
+template <int CC>
+static void bwd_row(const float* buf, const v16* gs, v16* acc, int c0, unsigned present) {
+    for (int t = 0; t < 27; t++) {
+        v16 a[CC];
+        for (int c = 0; c < CC; c++) a[c] = (v16){0};
+        for (int s = 0; s < 8; s++) {
+            if (!(present & (1u << s))) continue;
+            const v16 v = loadu(buf + OFF[s][t]);
+            const v16* g = gs + s * 64 + c0;
+            for (int c = 0; c < CC; c++) a[c] += g[c] * v;
+        }
+        v16* dst = acc + t * 64 + c0;
+        for (int c = 0; c < CC; c++) dst[c] += a[c];
+    }
+}
+
+extern "C" {
+
+/* x (nb, D, H, 32); w (C, 27); bias (C); out (nb, D/2, H/2, 16, C); idx same, 8 = ReLU inactive */
+void fused1_forward(const float* x, int nb, int D, int H, const float* w, const float* bias,
+                    int C, float* out, uint8_t* idx) {
+    init_off();
+    const int D2 = D / 2, H2 = H / 2;
+    float buf[32 * L + 16];
+    for (int b = 0; b < nb; b++) {
+        const float* xb = x + (long)b * D * H * W;
+        for (int pz = 0; pz < D2; pz++)
+        for (int py = 0; py < H2; py++) {
+            build_buf(xb, D, H, pz, py, buf);
+            const long base = (((long)b * D2 + pz) * H2 + py) * W2;
+            int c0 = 0;
+            for (; c0 + 10 <= C; c0 += 10) fwd_row<10>(buf, w, bias, C, c0, out, idx, base);
+            for (; c0 + 4 <= C; c0 += 4) fwd_row<4>(buf, w, bias, C, c0, out, idx, base);
+            for (; c0 < C; c0 += 1) fwd_row<1>(buf, w, bias, C, c0, out, idx, base);
+        }
+    }
+}
+
+/* g (nb, D/2, H/2, 16, C) gradient of out; adds into dw (C, 27) and db (C), doubles. C <= 64 */
+void fused1_backward(const float* x, int nb, int D, int H, const float* g, const uint8_t* idx,
+                     int C, double* dw, double* db) {
+    init_off();
+    const int D2 = D / 2, H2 = H / 2;
+    float buf[32 * L + 16];
+    static thread_local v16 acc[27 * 64], dbacc[64], gs[8 * 64];
+    static thread_local v16 gc[64];
+    static thread_local i16 ic[64];
+    for (int k = 0; k < 27 * 64; k++) acc[k] = (v16){0};
+    for (int c = 0; c < C; c++) dbacc[c] = (v16){0};
+    for (int b = 0; b < nb; b++) {
+        const float* xb = x + (long)b * D * H * W;
+        for (int pz = 0; pz < D2; pz++) {
+            for (int py = 0; py < H2; py++) {
+                const long base = (((long)b * D2 + pz) * H2 + py) * W2;
+                unsigned present = 0;
+                for (int p = 0; p < W2; p++)
+                    for (int c = 0; c < C; c++) {
+                        const int k = idx[(base + p) * C + c];
+                        ic[c][p] = k;
+                        gc[c][p] = g[(base + p) * C + c];
+                        present |= 1u << k;
+                    }
+                present &= 0xFFu;
+                if (!present) continue;
+                build_buf(xb, D, H, pz, py, buf);
+                for (int c = 0; c < C; c++) dbacc[c] += (ic[c] < 8) ? gc[c] : (v16){0};
+                for (int s = 0; s < 8; s++)
+                    for (int c = 0; c < C; c++) gs[s * 64 + c] = (ic[c] == s) ? gc[c] : (v16){0};
+                int c0 = 0;
+                for (; c0 + 10 <= C; c0 += 10) bwd_row<10>(buf, gs, acc, c0, present);
+                for (; c0 + 4 <= C; c0 += 4) bwd_row<4>(buf, gs, acc, c0, present);
+                for (; c0 < C; c0 += 1) bwd_row<1>(buf, gs, acc, c0, present);
+            }
+            /* flush the float partial sums to double once per z slab */
+            for (int t = 0; t < 27; t++)
+                for (int c = 0; c < C; c++) {
+                    double st = 0.0;
+                    for (int p = 0; p < W2; p++) st += acc[t * 64 + c][p];
+                    dw[c * 27 + t] += st;
+                    acc[t * 64 + c] = (v16){0};
+                }
+            for (int c = 0; c < C; c++) {
+                double sb = 0.0;
+                for (int p = 0; p < W2; p++) sb += dbacc[c][p];
+                db[c] += sb;
+                dbacc[c] = (v16){0};
+            }
+        }
+    }
+}
+
+}  // extern "C"
+"""
+
+_lib = None
+_lock = threading.Lock()
+_failed = False
+_pool: ThreadPoolExecutor | None = None
+
+
+def _cpu_tag() -> str:
+    flags = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = line
+                break
+    except OSError:
+        pass
+    return hashlib.sha256((platform.machine() + flags).encode()).hexdigest()[:12]
+
+
+def _build() -> ctypes.CDLL:
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nbv"
+    cflags = ["-O3", "-march=native", "-shared", "-fPIC", "-std=gnu++17", "-ffp-contract=fast"]
+    key = hashlib.sha256((SOURCE + " ".join(cflags) + _cpu_tag()).encode()).hexdigest()[:16]
+    so = cache / f"fused1-{key}.so"
+    if not so.exists():
+        cache.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=cache) as td:
+            src = Path(td) / "fused1.cpp"
+            src.write_text(SOURCE)
+            tmp = Path(td) / so.name
+            cc = os.environ.get("CXX", "c++")
+            subprocess.run([cc, *cflags, str(src), "-o", str(tmp)], check=True,
+                           capture_output=True, timeout=120)
+            os.replace(tmp, so)
+    lib = ctypes.CDLL(str(so))
+    P, I = ctypes.c_void_p, ctypes.c_int
+    lib.fused1_forward.argtypes = [P, I, I, I, P, P, I, P, P]
+    lib.fused1_backward.argtypes = [P, I, I, I, P, P, I, P, P]
+    return lib
+
+
+def available() -> bool:
+    """Whether the C kernel is built (building it on the first call)."""
+    global _lib, _failed
+    if _lib is not None:
+        return True
+    if _failed or os.environ.get("NBV_NO_C_KERNEL", "").lower() in ("1", "true", "on"):
+        return False
+    with _lock:
+        if _lib is None and not _failed:
+            try:
+                _lib = _build()
+            except Exception as e:  # no compiler, read-only cache, ...
+                _failed = True
+                log.warning("NBV-Net fused C kernel unavailable (%s); using the PyTorch path", e)
+    return _lib is not None
+
+
+def _chunks(nb: int) -> list[tuple[int, int]]:
+    t = max(1, min(torch.get_num_threads(), nb))
+    edges = [round(i * nb / t) for i in range(t + 1)]
+    return [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def _run(fn, chunks):
+    global _pool
+    if len(chunks) == 1:
+        return [fn(*chunks[0])]
+    if _pool is None or _pool._max_workers < len(chunks):
+        _pool = ThreadPoolExecutor(max_workers=len(chunks), thread_name_prefix="nbv-fused1")
+    return list(_pool.map(lambda args: fn(*args), chunks))
+
+
+def forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor):
+    """x (B, D, H, W) float32 contiguous -> (out (B, D/2, H/2, W/2, C), idx uint8 same shape)."""
+    nb, d, h, w = x.shape
+    c = weight.shape[0]
+    wt = weight.detach().reshape(c, 27).contiguous()
+    bs = bias.detach().contiguous()
+    out = torch.empty((nb, d // 2, h // 2, w // 2, c), dtype=torch.float32)
+    idx = torch.empty((nb, d // 2, h // 2, w // 2, c), dtype=torch.uint8)
+    per = (d // 2) * (h // 2) * (w // 2) * c
+
+    def part(a: int, b: int):
+        _lib.fused1_forward(x.data_ptr() + a * d * h * w * 4, b - a, d, h, wt.data_ptr(),
+                            bs.data_ptr(), c, out.data_ptr() + a * per * 4, idx.data_ptr() + a * per)
+
+    _run(part, _chunks(nb))
+    return out, idx
+
+
+def backward(x: torch.Tensor, g: torch.Tensor, idx: torch.Tensor, c: int):
+    """Weight (C, 27) and bias (C) gradients, float64, summed in a fixed order."""
+    nb, d, h, w = x.shape
+    per = (d // 2) * (h // 2) * (w // 2) * c
+    chunks = _chunks(nb)
+    parts = [(torch.zeros(c, 27, dtype=torch.float64), torch.zeros(c, dtype=torch.float64))
+             for _ in chunks]
+
+    def part(k: int, a: int, b: int):
+        dw, db = parts[k]
+        _lib.fused1_backward(x.data_ptr() + a * d * h * w * 4, b - a, d, h,
+                             g.data_ptr() + a * per * 4, idx.data_ptr() + a * per, c,
+                             dw.data_ptr(), db.data_ptr())
+
+    _run(part, [(k, a, b) for k, (a, b) in enumerate(chunks)])
+    dw, db = parts[0][0], parts[0][1]
+    for pw, pb in parts[1:]:
+        dw += pw
+        db += pb
+    return dw, db
+
+
+class Fused1(torch.autograd.Function):
+    """relu(max_pool3d(conv3d(x, weight, bias, padding=1), 2)), x (B, 1, D, H, W) float32 CPU.
+    Output: logical (B, C, D/2, H/2, W/2) in channels-last memory. Gradients for weight and bias
+    (x is data)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        nb, _, d, h, w = x.shape
+        xc = x.reshape(nb, d, h, w).contiguous()
+        out, idx = forward(xc, weight, bias)
+        ctx.save_for_backward(xc, idx)
+        ctx.c, ctx.wshape = weight.shape[0], weight.shape
+        return out.permute(0, 4, 1, 2, 3)
+
+    @staticmethod
+    def backward(ctx, g):
+        xc, idx = ctx.saved_tensors
+        gc = g.permute(0, 2, 3, 4, 1).contiguous()
+        dw, db = backward(xc, gc, idx, ctx.c)
+        return None, dw.to(torch.float32).view(ctx.wshape), db.to(torch.float32)

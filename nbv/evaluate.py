@@ -354,7 +354,8 @@ def evaluate_object(mesh: CleanMesh, W: np.ndarray, cfg, name: str,
         with t("planners"):
             planners = make_planners(list(ev.planners), model_sources(cfg), world.ray_table,
                                      world.n_classes, int(ev.seed), float(ev.unknown_tol),
-                                     bool(ev.fast_nbvnet), bool(ev.classic_exclude_visited))
+                                     bool(ev.fast_nbvnet), bool(ev.classic_exclude_visited),
+                                     float(ev.ig_unknown_occupancy))
     protocols = list(ev.protocols)
     episodes = []
     for pl in planners:

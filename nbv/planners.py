@@ -29,12 +29,17 @@ Planners
     the number of distinct unknown voxels a candidate's rays reach before their first occupied
     voxel (the occupied voxel itself is seen, nothing behind it).
 ``entropy_ig`` (Isler et al. 2016 "occlusion aware", Delmerico et al. 2018)
-    U_b(c) = Σ_{r ∈ rays(c)} Σ_i  H(p_i) · Π_{j < i} (1 − p_j),
+    U_b(c) = Σ_{r ∈ rays(c)} Σ_{i < s(r)}  H(p_i) · Π_{j < i} (1 − q_j),
     H(p) = −p log2 p − (1 − p) log2 (1 − p): the entropy of every voxel a ray traverses, weighted by
-    the probability that the ray reaches it (visibility decays with occupancy). A view that sees
-    only certain voxels (p ∈ {0, 1}) gains exactly 0; note that voxels at the grid's clamping bounds
-    (0.12 / 0.97) keep a small entropy, as in OctoMap-based planners, and a voxel seen free once
-    (p = 0.4) still holds 0.97 bits: this utility favours views whose rays cross much of the grid.
+    its visibility, the probability that the ray reaches it (the product of (1 − q) over the voxels
+    before it, with q_j = p_j for observed voxels and q_j = ``unknown_occupancy`` (default 0.2) for
+    unknown ones), and rays stop at their first occupied voxel s(r) (p > 0.5 + tol; it is counted,
+    nothing behind it). A view that sees only certain voxels (p ∈ {0, 1}) gains exactly 0. Voxels at
+    the grid's clamping bounds (0.12 / 0.97) keep a small entropy, as in OctoMap-based planners.
+    ``unknown_occupancy=0.5`` is the literal formula with unknown space at its prior 0.5: on our
+    tight 32^3 grids, where a voxel seen free once has p = 0.4 (0.97 bits, more transparent than an
+    unknown one), visibility through unknown space then decays as 0.5^k and the utility prefers
+    views next to the ones already taken (measured: the box test below fails with it).
 
 As search-based planners that know where they have been, the classic utilities score only the
 unvisited candidates (``exclude_visited``, on by default; all once every class is visited); the
@@ -251,7 +256,11 @@ class UtilityPlanner(Planner):
     kind = "classic"
 
     def __init__(self, rays: RayTable, utility: str, unknown_tol: float = 0.01,
-                 name: str | None = None, exclude_visited: bool = True):
+                 name: str | None = None, exclude_visited: bool = True,
+                 unknown_occupancy: float = 0.2):
+        if not 0 <= unknown_occupancy < 1:
+            raise NBVError(f"eval.ig_unknown_occupancy={unknown_occupancy}: must be in [0, 1)")
+        self.q_unknown = float(unknown_occupancy)
         if utility not in ("unknown_voxels", "entropy_ig"):
             raise NBVError(f"utility {utility!r}: expected unknown_voxels or entropy_ig")
         self.rays, self.utility, self.tol = rays, utility, float(unknown_tol)
@@ -277,16 +286,19 @@ class UtilityPlanner(Planner):
         """(C,) the utility of every candidate, visited or not."""
         p = self._ext(state.prob)
         idx = self.rays.idx
-        if self.utility == "entropy_ig":
-            pv = p[idx].astype(np.float32)                       # (C, N, L)
-            vis = np.cumprod(1.0 - pv, axis=-1)
-            vis = np.concatenate([np.ones_like(vis[..., :1]), vis[..., :-1]], axis=-1)
-            h = entropy(p).astype(np.float32)[idx]
-            return (vis * h).sum(axis=(1, 2), dtype=np.float64)
-        occ = (p > 0.5 + self.tol)[idx]
         unk = (np.abs(p - 0.5) <= self.tol)
         unk[-1] = False
-        before = np.cumsum(occ, axis=-1) - occ                  # occupied voxels strictly before
+        occ_ext = p > 0.5 + self.tol
+        occ = occ_ext[idx]
+        before = np.cumsum(occ, axis=-1, dtype=np.int16) - occ   # occupied voxels strictly before
+        if self.utility == "entropy_ig":
+            q = np.where(unk, self.q_unknown, p).astype(np.float32)
+            t = (1.0 - q)[idx]                                   # (C, N, L) transmittance
+            vis = np.cumprod(t, axis=-1)
+            vis = np.concatenate([np.ones_like(vis[..., :1]), vis[..., :-1]], axis=-1)
+            h = entropy(p).astype(np.float32)[idx]
+            vis[before > 0] = 0.0
+            return (vis * h).sum(axis=(1, 2), dtype=np.float64)
         seen = (before == 0) & unk[idx]
         mask = np.zeros((idx.shape[0], self.rays.r3 + 1), dtype=bool)
         mask[self._rows[seen.ravel()], idx.ravel()[seen.ravel()]] = True
@@ -474,7 +486,7 @@ CLASSIC = ("unknown_voxels", "entropy_ig")
 
 def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
                   unknown_tol: float = 0.01, fast_nbvnet: bool = True,
-                  exclude_visited: bool = True) -> list[Planner]:
+                  exclude_visited: bool = True, ig_unknown_occupancy: float = 0.2) -> list[Planner]:
     """Planners by name, in order; ``models`` maps a network name to its checkpoint / MLflow URI
     (names of the list that are neither a known planner nor in ``models`` are skipped with a
     warning); ``rays_factory()`` builds the shared :class:`RayTable` on first use."""
@@ -489,7 +501,8 @@ def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
             out.append(RandomPlanner(n_classes, seed))
         elif n in CLASSIC:
             rays = rays or rays_factory()
-            out.append(UtilityPlanner(rays, n, unknown_tol, exclude_visited=exclude_visited))
+            out.append(UtilityPlanner(rays, n, unknown_tol, exclude_visited=exclude_visited,
+                                      unknown_occupancy=ig_unknown_occupancy))
         elif models.get(n):
             out.append(load_network(models[n], n, fast=fast_nbvnet))
         else:

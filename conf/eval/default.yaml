@@ -24,6 +24,8 @@ rays:
   side: 32           # rays per candidate: side x side pixel lattice over the grid's image box
   step: 0.33         # sample spacing along a ray, in voxels
 classic_exclude_visited: true   # classic utilities score only unvisited candidates
+ig_unknown_occupancy: 0.2       # entropy_ig: occupancy assumed for unknown voxels in the visibility
+                                # product (0.5: the literal prior; see nbv/planners.py)
 unknown_tol: 0.01    # |p - 0.5| <= tol: unknown; p > 0.5 + tol: occupied
 save_grids: true     # store every step's grid (uint8 p*254) in grids.npz
 meshes: null         # a folder of your own meshes: evaluate every mesh in it (see docs/evaluation.md)

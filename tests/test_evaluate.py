@@ -1,0 +1,283 @@
+"""Evaluation: the loop's stop rules, planner determinism, the oracle's bound, classic utilities on
+a shape with an obvious unseen side, zero information gain of known voxels, fast NBV-Net == torch,
+and the report builder on a tiny fake result set."""
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from nbv.app import CONF_DIR
+from nbv.coverage import pack
+from nbv.evaluate import Episode, Reconstruction, World, run_episode, summarise, write_results
+from nbv.grid import GridSpec, integrate, update_codes
+from nbv.models import build
+from nbv.planners import (FastNBVNet, NetworkPlanner, OraclePlanner, Planner, RandomPlanner,
+                          RayTable, State, UtilityPlanner, entropy, load_network)
+from nbv.render import Camera
+from nbv.viewsphere import look_at
+
+
+def cfg_small(*extra):
+    with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
+        return compose("config", overrides=[
+            "experiment=quick", "sensor.width=160", "sensor.height=120", "sensor.fx=131.25",
+            "sensor.fy=131.25", "viewsphere.n_initial=12", "eval.n_episodes=3", "tracking=false",
+            *extra])
+
+
+def box_mesh(size=(0.1, 0.1, 0.1)):
+    import open3d as o3d
+
+    from nbv.mesh import CleanMesh
+
+    m = o3d.geometry.TriangleMesh.create_box(*size)
+    v = np.asarray(m.vertices) - np.asarray(size) / 2
+    return CleanMesh(v, np.asarray(m.triangles), True, 0, 0, np.zeros(3))
+
+
+@pytest.fixture(scope="module")
+def box_world():
+    from nbv.mesh import sample_surface
+
+    cfg = cfg_small()
+    mesh = box_mesh()
+    W = sample_surface(mesh, 0.004, seed=0)
+    return World(mesh, W, cfg, "box")
+
+
+# ------------------------------------------------------------------ the loop's stop rules
+
+class Scripted(Planner):
+    name = "scripted"
+
+    def __init__(self, seq):
+        self.seq = list(seq)
+
+    def select(self, state):
+        return self.seq[min(len(state.visited), len(self.seq) - 1)] if len(self.seq) else 0
+
+
+def fake_world():
+    """3 classes, 1 initial view, 16 reference points: class 0 sees 0-7, class 1 sees 0-3 (nothing
+    new after class 0), class 2 sees 8-15; the initial view sees 0-3."""
+    sees = {0: range(8), 1: range(4), 2: range(8, 16), 3: range(4)}
+    seen = np.zeros((4, 16), bool)
+    for v, r in sees.items():
+        seen[v, list(r)] = True
+    spec = GridSpec((0.0, 0.0, 0.0), 1.0, 2)
+    masks = SimpleNamespace(seen=pack(seen), near=pack(np.ones((4, 8), bool)),
+                            cells=pack(np.ones((4, 8), bool)), n_cells=np.full(4, 8))
+    ref = pack(np.ones(16, bool))
+    return SimpleNamespace(codes=np.zeros((4, 8), np.int8), masks=masks, ref=ref, n_ref=16,
+                           n_classes=3, spec=spec, cls_seen=masks.seen[:3], kp=masks.cells[:3],
+                           params=SimpleNamespace(thresh_overlap=0.5, min_keypoints=0),
+                           initial_row=lambda e: 3, positions=np.zeros((4, 3)))
+
+
+def test_paper_protocol_stops_on_a_repeat_without_moving():
+    w = fake_world()
+    e = run_episode(w, Scripted([0, 0]), 0, "paper")
+    assert e.stop_reason == "repeat"
+    assert e.views == [-1, 0] and e.iterations == 1
+    assert e.coverage == [0.25, 0.5]
+    assert len(e.decision_ms) == 2          # the stopping decision is timed too
+
+
+def test_paper_protocol_stops_when_coverage_does_not_increase():
+    w = fake_world()
+    e = run_episode(w, Scripted([0, 1, 2]), 0, "paper")
+    assert e.stop_reason == "no_gain"
+    assert e.views == [-1, 0, 1] and e.iterations == 2   # the non-improving move is made
+    assert e.final_coverage == 0.5
+
+
+def test_paper_protocol_max_steps():
+    w = fake_world()
+    e = run_episode(w, Scripted([2, 0, 1]), 0, "paper", max_steps=1)
+    assert e.stop_reason == "max_steps" and e.views == [-1, 2]
+
+
+def test_budget_protocol_takes_exactly_k_views_and_repeats_gain_nothing():
+    w = fake_world()
+    e = run_episode(w, Scripted([0, 0, 2]), 0, "budget", budget=4)
+    assert e.iterations == 4 and e.stop_reason == "budget"
+    assert e.views == [-1, 0, 0, 0, 0]          # visited stays [0]: the script keeps repeating
+    assert e.repeated == [False, False, True, True, True]
+    assert e.coverage == [0.25, 0.5, 0.5, 0.5, 0.5]
+    np.testing.assert_array_equal(e.grids[1], e.grids[4])   # a repeat changes nothing
+    e2 = run_episode(w, Scripted([0, 2, 1]), 0, "budget", budget=3)
+    assert e2.coverage == [0.25, 0.5, 1.0, 1.0]
+
+
+def test_summary_numbers():
+    eps = [Episode("a", "paper", i, [-1, 0], [0.2, c], [1.0, 3.0], [False, False], [], "repeat")
+           for i, c in enumerate([0.5, 0.7])]
+    s = summarise(eps)["a"]
+    assert s["paper"]["coverage_mean"] == pytest.approx(60.0)
+    assert s["paper"]["coverage_std"] == pytest.approx(np.std([50, 70], ddof=1))
+    assert s["paper"]["iterations_mean"] == 1.0 and s["median_decision_ms"] == 2.0
+
+
+# ------------------------------------------------------------------ planners
+
+def _networks(tmp_path):
+    out = []
+    for n in ("nbvnet", "voxnet", "fc"):
+        torch.manual_seed(0)
+        m = build(n).eval()
+        p = tmp_path / f"{n}.pt"
+        torch.save({"format": "nbv-train-ckpt/1", "model": m.state_dict(), "model_name": n,
+                    "config": json.dumps({"model": {"name": n}})}, p)
+        out.append(load_network(p, n))
+    return out
+
+
+def _all_planners(world, tmp_path):
+    rays = world.ray_table()
+    return [OraclePlanner(True), OraclePlanner(False), RandomPlanner(14, 0),
+            UtilityPlanner(rays, "unknown_voxels"), UtilityPlanner(rays, "entropy_ig"),
+            *_networks(tmp_path)]
+
+
+def test_planners_are_deterministic_and_oracle_free_gain_is_an_upper_bound(box_world, tmp_path):
+    w = box_world
+    planners = _all_planners(w, tmp_path)
+    for e in range(w.n_episodes):
+        rec = Reconstruction(w)
+        rec.perceive(w.initial_row(e))
+        for step in range(2):
+            st = rec.state(e, True)
+            gains = st.truth.gains()
+            choice = {p.name: p.select(st) for p in planners}
+            again = {p.name: p.select(rec.state(e, True)) for p in planners}
+            assert choice == again
+            best = gains[choice["oracle_free"]]
+            assert best == gains.max()
+            for n, c in choice.items():
+                assert gains[c] <= best, n
+            rec.perceive(choice["oracle"])
+
+
+def test_fast_nbvnet_equals_torch(tmp_path):
+    torch.manual_seed(1)
+    m = build("nbvnet").eval()
+    f = FastNBVNet(m)
+    rng = np.random.default_rng(0)
+    for g in (rng.random((32, 32, 32)), np.full((32, 32, 32), 0.5)):
+        g = g.astype(np.float32)
+        with torch.no_grad():
+            ref = m(torch.from_numpy(g)[None, None]).numpy()[0]
+        np.testing.assert_allclose(f(g), ref, rtol=1e-4, atol=1e-5)
+    assert NetworkPlanner(m, "nbvnet").fast is not None
+
+
+def test_classic_utilities_pick_a_view_facing_the_unseen_side(box_world):
+    w = box_world
+    pos = np.array([0.4 * np.cos(0.3), 0.0, 0.4 * np.sin(0.3)])      # +x, 17 deg elevation
+    per = w.renderer.render(pos, look_at(pos))
+    L = integrate(w.spec, [update_codes(w.spec, w.camera, per)])
+    prob = (1 / (1 + np.exp(-L))).reshape((32,) * 3)
+    rays = w.ray_table()
+    cls_pos = w.positions[:w.n_classes]
+    st = State(prob, ())
+    for u in ("unknown_voxels", "entropy_ig"):
+        c = UtilityPlanner(rays, u).select(st)
+        assert cls_pos[c] @ pos < 0, (u, c, cls_pos[c])
+
+
+def test_information_gain_of_known_voxels_is_zero():
+    spec = GridSpec((-0.05, -0.05, -0.05), 0.1 / 32)
+    prob = np.zeros((32, 32, 32))
+    prob[16] = 1.0               # an occupied wall at x index 16, certain
+    prob[:16] = 0.5              # unknown behind it (x < 0); free (p = 0) in front
+    cam = Camera(160, 120, 131.25, 131.25)
+    positions = np.array([[0.4, 0.0, 0.0], [-0.4, 0.0, 0.0]])
+    rays = RayTable.build(spec, cam, positions, np.stack([look_at(p) for p in positions]), 24)
+    st = State(prob, ())
+    ig = UtilityPlanner(rays, "entropy_ig").scores(st)
+    uv = UtilityPlanner(rays, "unknown_voxels").scores(st)
+    assert ig[0] == 0.0 and uv[0] == 0.0          # sees only the wall and free space
+    assert ig[1] > 100 and uv[1] > 1000            # the other side: 16 x 32 x 32 unknown voxels
+    assert uv[1] <= 16 * 32 * 32
+    assert entropy(np.array([0.0, 0.5, 1.0])).tolist() == [0.0, 1.0, 0.0]
+
+
+def test_random_planner_avoids_visited_and_is_seeded_by_state():
+    p = RandomPlanner(14, 3)
+    st = State(np.full((32,) * 3, 0.5), tuple(range(13)), 2)
+    assert p.select(st) == 13
+    a = [RandomPlanner(14, s).select(State(None, (), 0)) for s in range(20)]
+    assert len(set(a)) > 3
+
+
+# ------------------------------------------------------------------ report
+
+def test_report_on_a_tiny_fake_result_set(tmp_path):
+    from nbv.report import build_report
+
+    cfg = cfg_small()
+    g = np.full((32, 32, 32), 127, np.uint8)
+    dirs = []
+    for obj, covs in (("006_mustard_bottle", (0.6, 0.8)), ("toy", (0.5, 0.5))):
+        eps = []
+        for e, c in enumerate(covs):
+            eps.append(Episode("nbvnet", "paper", e, [-1, 3, 5], [0.3, c - 0.1, c], [0.5, 0.7, 0.9],
+                               [False] * 3, [g] * 3, "repeat"))
+            eps.append(Episode("nbvnet", "budget", e, [-1, 3, 5, 5], [0.3, c - 0.1, c, c],
+                               [0.5, 0.7, 0.9], [False, False, False, True], [g] * 4, "budget"))
+            eps.append(Episode("unknown_voxels", "paper", e, [-1, 2], [0.3, 0.9], [10.0, 10.0],
+                               [False] * 2, [g] * 2, "no_gain"))
+        d = tmp_path / "eval" / obj
+        write_results(d, obj, eps, None, {"reference": "observable", "n_episodes": 2, "budget": 3,
+                                          "reference_points": 100})
+        dirs.append(d)
+    text = build_report(cfg, dirs, tmp_path / "REPORT.md")
+    assert (tmp_path / "REPORT.md").read_text() == text
+    assert "| 006_mustard_bottle | nbvnet | 70.00 | 14.14 | 2.0 | 30.00 | 70.00 |" in text
+    assert "| toy | unknown_voxels | 90.00 | 0.00 | 1.0 |" in text
+    assert "93.18 ± 3.44" in text and "70.00 ± 14.14" in text          # the paper's beside ours
+    # nbvnet decisions 0.5, 0.7, 0.9 (x 8 episodes): median 0.7; unknown_voxels 10 -> 14x
+    assert "| nbvnet | 0.700 | 14× vs unknown_voxels |" in text
+    for f in ("table1.csv", "table1.md", "paper_vs_ours.csv", "decision_time.csv",
+              "fig6_coverage.png", "fig7_grids.png"):
+        assert (tmp_path / "report" / f).stat().st_size > 0
+    csv_rows = (tmp_path / "report" / "table1.csv").read_text().splitlines()
+    assert csv_rows[0].startswith("object,planner,S_cov") and len(csv_rows) == 5
+
+
+# ------------------------------------------------------------------ end to end (one object)
+
+def test_evaluate_app_end_to_end(tmp_path, box_world):
+    from nbv.evaluate import run_object
+    from nbv.io import save_npz
+
+    mesh = box_mesh()
+    from nbv.mesh import sample_surface
+
+    mp = tmp_path / "box.ply"
+    import open3d as o3d
+
+    o3d.io.write_triangle_mesh(str(mp), mesh.to_o3d())
+    torch.manual_seed(0)
+    ck = tmp_path / "nbvnet.pt"
+    torch.save({"format": "nbv-train-ckpt/1", "model": build("nbvnet").state_dict(),
+                "model_name": "nbvnet"}, ck)
+    W = sample_surface(mesh, 0.004, seed=0)
+    save_npz(tmp_path / "surface.npz", points=W)
+    cfg = cfg_small(f"eval.models.nbvnet={ck}", "eval.planners=[nbvnet,oracle,random,unknown_voxels]",
+                    "eval.n_episodes=2", "eval.budget=4")
+    s = run_object(cfg, "box", mp, W, tmp_path / "out")
+    assert set(s["planners"]) == {"nbvnet", "oracle", "random", "unknown_voxels"}
+    rows = (tmp_path / "out" / "steps.csv").read_text().splitlines()
+    bud = [r for r in rows[1:] if ",budget," in r]
+    assert len(bud) == 4 * 2 * 5                       # planners x episodes x (1 + budget)
+    for p in s["planners"].values():
+        assert 0 < p["budget"]["coverage_mean"][-1] <= 100
+        assert p["budget"]["coverage_mean"] == sorted(p["budget"]["coverage_mean"])
+    assert s["planners"]["oracle"]["budget"]["coverage_mean"][-1] >= \
+        s["planners"]["random"]["budget"]["coverage_mean"][-1] - 1e-9
+    assert (tmp_path / "out" / "coverage.png").is_file()

@@ -135,6 +135,20 @@ class _S2DConvPool(torch.autograd.Function):
         return None, gw
 
 
+def conv(x: torch.Tensor, layer: nn.Conv3d) -> torch.Tensor:
+    """``layer(x)``; for small inference batches on the CPU it calls oneDNN directly (PyTorch's
+    heuristic sends batch-1 3-D convolutions to its slow im2col kernel: 1.7 ms against 0.4 ms for
+    NBV-Net's second layer). Same operator as ``F.conv3d`` uses for large batches."""
+    if x.shape[0] < 16 and not torch.is_grad_enabled() and x.device.type == "cpu" \
+            and x.dtype == torch.float32 and torch.backends.mkldnn.is_available() \
+            and not torch.is_autocast_enabled("cpu") and layer.padding_mode == "zeros" \
+            and layer.groups == 1:
+        return torch.ops.aten.mkldnn_convolution(
+            x, layer.weight, layer.bias, list(layer.padding), list(layer.stride),
+            list(layer.dilation), 1)
+    return layer(x)
+
+
 def conv1_pool_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
                     kernel: str = "auto") -> torch.Tensor:
     """relu(max_pool3d(conv3d(x, weight, bias, padding=1), 2)) for one input channel, fused.
@@ -215,9 +229,9 @@ class NBVNet(nn.Module):
                     and not any(s % 2 for s in x.shape[2:]):
                 x = conv1_pool_relu(x, self.conv1.weight, self.conv1.bias)
             else:
-                x = F.relu(self.pool(self.conv1(x)))
-            x = F.relu(self.pool(self.conv2(x)))
-            x = F.relu(self.pool(self.conv3(x)))
+                x = F.relu(self.pool(conv(x, self.conv1)))
+            x = F.relu(self.pool(conv(x, self.conv2)))
+            x = F.relu(self.pool(conv(x, self.conv3)))
         return self.conv_drop(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -259,10 +273,11 @@ class VoxNet(nn.Module):
         init_conv(self, init)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.drop1(F.leaky_relu(self.conv1(x), self.slope))
         if self.fast:
-            x = F.leaky_relu(self.pool(self.conv2(x)), self.slope)
+            x = self.drop1(F.leaky_relu(conv(x, self.conv1), self.slope))
+            x = F.leaky_relu(self.pool(conv(x, self.conv2)), self.slope)
         else:
+            x = self.drop1(F.leaky_relu(self.conv1(x), self.slope))
             x = self.pool(F.leaky_relu(self.conv2(x), self.slope))
         x = self.drop2(x).flatten(1)
         x = self.drop3(F.relu(self.fc1(x)))

@@ -81,11 +81,28 @@ def build_model(cfg: DictConfig) -> torch.nn.Module:
         raise NBVError(f"model {cfg.model.get('name')}: cannot be built from its config ({cause})") from e
 
 
+def _multirun_output_dir() -> Path | None:
+    """The job's own folder under Hydra multirun (``multirun/DATE/TIME/N``), else None."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        hc = HydraConfig.get()
+        if hc.mode == RunMode.MULTIRUN:
+            return Path(hc.runtime.output_dir)
+    except Exception:
+        pass
+    return None
+
+
 def io_paths(cfg: DictConfig) -> tuple[Path, Path]:
+    """Dataset index and output folder: ``io.index`` / ``io.out`` when given; else the preset's
+    dataset and ``<paths.out>/train/<model>``, or, under multirun, each job's own folder (so that
+    the jobs of a sweep neither overwrite nor resume each other)."""
     io = cfg.get("io") or {}
     index = Path(io.get("index") or Path(cfg.paths.out) / "dataset" / "index.json")
-    out = Path(io.get("out") or Path(cfg.paths.out) / "train" / model_name(cfg))
-    return index, out
+    out = io.get("out") or _multirun_output_dir() or Path(cfg.paths.out) / "train" / model_name(cfg)
+    return index, Path(out)
 
 
 @contextlib.contextmanager
@@ -450,7 +467,8 @@ def run_training(cfg: DictConfig) -> float:
             if tcfg.get("log_model", True):
                 bestm = build_model(cfg)
                 bestm.load_state_dict(load_checkpoint(best_p)["model"])
-                model_uri = _log_model(run, bestm, cfg.preset, name, register=True)
+                model_uri = _log_model(run, bestm, cfg.preset, name,
+                                       register=_multirun_output_dir() is None)
             metrics["mlflow_model_uri"] = model_uri
             write_json(out / "metrics.json", metrics)
             for f in ("metrics.json", "confusion.csv", "confusion.png"):

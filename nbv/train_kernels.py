@@ -144,15 +144,16 @@ static void bwd_row(const float* buf, const v16* gs, v16* acc, int c0, unsigned 
 
 extern "C" {
 
-/* x (nb, D, H, 32); w (C, 27); bias (C); out (nb, D/2, H/2, 16, C); idx same, 8 = ReLU inactive */
+/* x (nb, D, H, 32); w (C, 27); bias (C); out (nb, D/2, H/2, 16, C); idx same, 8 = ReLU inactive.
+   Only the pooled z slabs pz0 <= pz < pz1 are computed (to split one grid over threads). */
 void fused1_forward(const float* x, int nb, int D, int H, const float* w, const float* bias,
-                    int C, float* out, uint8_t* idx) {
+                    int C, float* out, uint8_t* idx, int pz0, int pz1) {
     init_off();
     const int D2 = D / 2, H2 = H / 2;
     float buf[32 * L + 16];
     for (int b = 0; b < nb; b++) {
         const float* xb = x + (long)b * D * H * W;
-        for (int pz = 0; pz < D2; pz++)
+        for (int pz = pz0; pz < pz1; pz++)
         for (int py = 0; py < H2; py++) {
             build_buf(xb, D, H, pz, py, buf);
             const long base = (((long)b * D2 + pz) * H2 + py) * W2;
@@ -255,7 +256,7 @@ def _build() -> ctypes.CDLL:
             os.replace(tmp, so)
     lib = ctypes.CDLL(str(so))
     P, I = ctypes.c_void_p, ctypes.c_int
-    lib.fused1_forward.argtypes = [P, I, I, I, P, P, I, P, P]
+    lib.fused1_forward.argtypes = [P, I, I, I, P, P, I, P, P, I, I]
     lib.fused1_backward.argtypes = [P, I, I, I, P, P, I, P, P]
     return lib
 
@@ -302,11 +303,18 @@ def forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor):
     idx = torch.empty((nb, d // 2, h // 2, w // 2, c), dtype=torch.uint8)
     per = (d // 2) * (h // 2) * (w // 2) * c
 
-    def part(a: int, b: int):
+    def part(a: int, b: int, z0: int, z1: int):
         _lib.fused1_forward(x.data_ptr() + a * d * h * w * 4, b - a, d, h, wt.data_ptr(),
-                            bs.data_ptr(), c, out.data_ptr() + a * per * 4, idx.data_ptr() + a * per)
+                            bs.data_ptr(), c, out.data_ptr() + a * per * 4,
+                            idx.data_ptr() + a * per, z0, z1)
 
-    _run(part, _chunks(nb))
+    t = torch.get_num_threads()
+    if nb >= t:
+        _run(part, [(a, b, 0, d // 2) for a, b in _chunks(nb)])
+    else:   # a single grid (inference): split its z slabs over the threads
+        edges = [round(i * (d // 2) / t) for i in range(t + 1)]
+        _run(part, [(a, a + 1, z0, z1) for a in range(nb)
+                    for z0, z1 in zip(edges[:-1], edges[1:]) if z1 > z0])
     return out, idx
 
 

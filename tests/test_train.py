@@ -293,11 +293,14 @@ def test_hydra_multirun_two_jobs_one_parent(dataset, results, tmp_path):
     cmd = [sys.executable, "-m", "nbv.train", "-m", "experiment=quick", "model=fc,voxnet",
            f"io.index={dataset}", f"hydra.sweep.dir={tmp_path / 'multirun'}",
            "train.epochs=1", "train.batch_size=60", "train.threads=2", "train.progress=false",
-           "train.log_model=false", "io.out=" + str(tmp_path / "mr") + "/${model.name}"]
+           "train.log_model=false"]
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
-    ids = [json.loads((tmp_path / "mr" / m / "metrics.json").read_text())["mlflow_run_id"]
-           for m in ("fc", "voxnet")]
+    # without io.out every job writes into its own multirun folder
+    ms = [json.loads((tmp_path / "multirun" / str(j) / "metrics.json").read_text())
+          for j in (0, 1)]
+    assert [m["model"] for m in ms] == ["fc", "voxnet"]
+    ids = [m["mlflow_run_id"] for m in ms]
     mlflow.set_tracking_uri(f"sqlite:///{results / 'mlflow.db'}")
     client = mlflow.MlflowClient()
     parents = {client.get_run(i).data.tags.get("mlflow.parentRunId") for i in ids}

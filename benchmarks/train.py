@@ -1,0 +1,150 @@
+"""Training speed and prediction latency of NBV-Net, VoxNet and FC on this machine.
+
+    .venv/bin/python benchmarks/train.py                       # 15,000 examples, batch 200, 2 threads
+    .venv/bin/python benchmarks/train.py --precision bf16_onednn --models voxnet,fc
+    .venv/bin/python benchmarks/train.py --baseline-steps 5    # also the naive fp32 reference
+
+One epoch per network through the training code itself (:func:`nbv.train.train_epoch`: uint8 grids
+converted per batch, fused Adam, the models' fast paths), on synthetic grids shaped like the real
+ones (0.5 background, occupied and free blobs). Then the latency of one prediction (a single grid ->
+class; median of many). The last line of output is one JSON object with every figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from nbv.dataset import NBVDataset  # noqa: E402
+from nbv.models import FCNet, NBVNet, VoxNet, count_parameters  # noqa: E402
+from nbv.train import precision_ctx, train_epoch  # noqa: E402
+
+TARGET_S = {"nbvnet": 30.0, "voxnet": 15.0, "fc": 12.0}
+BUILD = {"nbvnet": NBVNet, "nbvnet_stride2": lambda **k: NBVNet(stride=2, **k), "voxnet": VoxNet,
+         "fc": FCNet}
+
+
+def synthetic(n: int, seed: int = 0) -> NBVDataset:
+    """n uint8 grids: 127 (unknown) background, an occupied blob and a free region per grid."""
+    rng = np.random.default_rng(seed)
+    g = np.full((n, 32, 32, 32), 127, np.uint8)
+    lo = rng.integers(4, 20, (n, 3))
+    size = rng.integers(6, 12, (n, 3))
+    for i in range(n):
+        (a, b, c), (p, q, r) = lo[i], size[i]
+        g[i, a:a + p, b:b + q, c:c + r] = 247
+        g[i, :a, :, :] = 30
+    ds = NBVDataset.__new__(NBVDataset)
+    ds.grids = torch.from_numpy(g)
+    ds.labels = torch.from_numpy(rng.integers(0, 14, n).astype(np.int64))
+    ds.objects = np.array(["synthetic"] * n)
+    ds.shards = []
+    return ds
+
+
+def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast: bool = True,
+                  steps: int | None = None, fused: bool = True) -> tuple[float, bool]:
+    """Seconds of one epoch (or ``steps`` steps scaled to a full epoch: returns extrapolated=True)."""
+    torch.manual_seed(0)
+    model = BUILD[name](fast=fast)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3, fused=fused or None)
+    mem = torch.channels_last_3d if fast and name != "fc" else torch.contiguous_format
+    dev = torch.device("cpu")
+    n = len(data)
+    idx = torch.arange(n)
+    # warm-up: oneDNN primitive creation, first-touch of the optimiser state
+    train_epoch(model, opt, data, idx[:batch * 2], batch, 0, 0, dev, mem, precision, False, "")
+    if steps is None:
+        t0 = time.perf_counter()
+        train_epoch(model, opt, data, idx, batch, 0, 1, dev, mem, precision, False, "")
+        return time.perf_counter() - t0, False
+    t0 = time.perf_counter()
+    train_epoch(model, opt, data, idx[:batch * steps], batch, 0, 1, dev, mem, precision, False, "")
+    return (time.perf_counter() - t0) * (n / (batch * steps)), True
+
+
+def latency_ms(name: str, precision: str, runs: int, fast: bool = True) -> float:
+    torch.manual_seed(0)
+    model = BUILD[name](fast=fast).eval()
+    x = torch.rand(1, 1, 32, 32, 32)
+    dev = torch.device("cpu")
+    with torch.no_grad(), precision_ctx(precision, dev):
+        for _ in range(20):
+            model(x).argmax(1)
+        ts = []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            int(model(x).argmax(1))
+            ts.append(time.perf_counter() - t0)
+    return statistics.median(ts) * 1000
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--examples", type=int, default=15000)
+    ap.add_argument("--batch", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--models", default="nbvnet,voxnet,fc")
+    ap.add_argument("--precision", default="fp32", help="fp32 | bf16 | bf16_onednn, or per model "
+                    "as name=prec,... (e.g. voxnet=bf16,fc=bf16_onednn)")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="time only this many steps and scale to a full epoch (quicker)")
+    ap.add_argument("--baseline-steps", type=int, default=0,
+                    help="also time the naive reference (fp32, stock layers, plain Adam) over "
+                         "this many steps, scaled to an epoch")
+    ap.add_argument("--latency-runs", type=int, default=300)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    models = [m for m in a.models.split(",") if m]
+    if "=" in a.precision:
+        prec = {m: "fp32" for m in models}
+        prec.update(dict(kv.split("=") for kv in a.precision.split(",")))
+    else:
+        prec = {m: a.precision for m in models}
+    from nbv import train_kernels
+
+    c_kernel = train_kernels.available()
+    print(f"torch {torch.__version__}, {a.threads} threads, {platform.processor() or platform.machine()}, "
+          f"NBV-Net C kernel: {'yes' if c_kernel else 'no (PyTorch fallback)'}")
+    data = synthetic(a.examples)
+    print(f"{a.examples} synthetic examples, batch {a.batch}, "
+          f"{-(-a.examples // a.batch)} steps per epoch")
+    res: dict = {"examples": a.examples, "batch": a.batch, "threads": a.threads,
+                 "torch": torch.__version__, "c_kernel": c_kernel, "precision": prec,
+                 "epoch_s": {}, "epoch_extrapolated": bool(a.steps), "latency_ms": {},
+                 "params": {}, "target_epoch_s": TARGET_S, "baseline_epoch_s": {},
+                 "load_avg_1min": os.getloadavg()[0]}
+    for m in models:
+        s, _ = epoch_seconds(m, data, a.batch, prec[m], steps=a.steps)
+        lat = latency_ms(m, prec[m], a.latency_runs)
+        res["epoch_s"][m], res["latency_ms"][m] = round(s, 2), round(lat, 3)
+        res["params"][m] = count_parameters(BUILD[m]())
+        tgt = TARGET_S.get(m)
+        print(f"{m:15s} {s:7.1f} s/epoch{' (scaled)' if a.steps else ''}"
+              f"{f' (target {tgt:.0f} s)' if tgt else ''}   prediction {lat:6.2f} ms  [{prec[m]}]",
+              flush=True)
+        if a.baseline_steps:
+            b, _ = epoch_seconds(m, data, a.batch, "fp32", fast=False, steps=a.baseline_steps,
+                                 fused=False)
+            bl = latency_ms(m, "fp32", max(50, a.latency_runs // 3), fast=False)
+            res["baseline_epoch_s"][m] = round(b, 2)
+            res.setdefault("baseline_latency_ms", {})[m] = round(bl, 3)
+            print(f"{'  naive ' + m:15s} {b:7.1f} s/epoch (scaled from {a.baseline_steps} steps)"
+                  f"   prediction {bl:6.2f} ms", flush=True)
+    res["load_avg_1min_end"] = os.getloadavg()[0]
+    print(json.dumps(res, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

@@ -15,14 +15,7 @@ validate(config, "workflow/schemas/config.schema.yaml")
 
 include: "workflow/rules/common.smk"
 include: "workflow/rules/data.smk"
-if os.path.exists("workflow/rules/train.smk"):  # TEMP until training lands
-
-    include: "workflow/rules/train.smk"
-
-else:
-
-    def train_targets():
-        return []
+include: "workflow/rules/train.smk"
 
 
 rule all:

@@ -74,6 +74,34 @@ def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast:
     return (time.perf_counter() - t0) * (n / (batch * steps)), True
 
 
+def loss_equivalence(name: str, data: NBVDataset, batch: int, precision: str,
+                     steps: int) -> dict:
+    """Train ``steps`` steps in fp32 and in ``precision`` from the same weights, batches and
+    dropout masks; return both loss curves and their largest difference."""
+    import torch.nn.functional as F
+
+    curves = {}
+    for prec in ("fp32", precision):
+        torch.manual_seed(0)
+        model = BUILD[name]()
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3, fused=True)
+        mem = torch.channels_last_3d if name != "fc" else torch.contiguous_format
+        losses = []
+        for i in range(steps):
+            x, y = data.batch(torch.arange(i * batch, (i + 1) * batch) % len(data), "cpu", mem)
+            torch.manual_seed(1000 + i)
+            opt.zero_grad(set_to_none=True)
+            with precision_ctx(prec, torch.device("cpu")):
+                out = model(x)
+            loss = F.cross_entropy(out.float(), y)
+            loss.backward()
+            opt.step()
+            losses.append(round(loss.item(), 5))
+        curves[prec] = losses
+    diff = max(abs(a - b) for a, b in zip(curves["fp32"], curves[precision]))
+    return {"steps": steps, "max_abs_loss_diff": round(diff, 5), "curves": curves}
+
+
 def latency_ms(name: str, precision: str, runs: int, fast: bool = True) -> float:
     torch.manual_seed(0)
     model = BUILD[name](fast=fast).eval()
@@ -104,6 +132,11 @@ def main() -> None:
                     help="also time the naive reference (fp32, stock layers, plain Adam) over "
                          "this many steps, scaled to an epoch")
     ap.add_argument("--latency-runs", type=int, default=300)
+    ap.add_argument("--latency-threads", type=int, default=None,
+                    help="threads for the single-grid predictions (default: --threads)")
+    ap.add_argument("--equivalence-steps", type=int, default=0,
+                    help="for every network not in fp32: compare this many training steps' "
+                         "losses against fp32")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     models = [m for m in a.models.split(",") if m]
@@ -121,19 +154,28 @@ def main() -> None:
     print(f"{a.examples} synthetic examples, batch {a.batch}, "
           f"{-(-a.examples // a.batch)} steps per epoch")
     res: dict = {"examples": a.examples, "batch": a.batch, "threads": a.threads,
+                 "latency_threads": a.latency_threads or a.threads,
                  "torch": torch.__version__, "c_kernel": c_kernel, "precision": prec,
                  "epoch_s": {}, "epoch_extrapolated": bool(a.steps), "latency_ms": {},
                  "params": {}, "target_epoch_s": TARGET_S, "baseline_epoch_s": {},
                  "load_avg_1min": os.getloadavg()[0]}
     for m in models:
         s, _ = epoch_seconds(m, data, a.batch, prec[m], steps=a.steps)
+        torch.set_num_threads(a.latency_threads or a.threads)
         lat = latency_ms(m, prec[m], a.latency_runs)
+        torch.set_num_threads(a.threads)
         res["epoch_s"][m], res["latency_ms"][m] = round(s, 2), round(lat, 3)
         res["params"][m] = count_parameters(BUILD[m]())
         tgt = TARGET_S.get(m)
         print(f"{m:15s} {s:7.1f} s/epoch{' (scaled)' if a.steps else ''}"
               f"{f' (target {tgt:.0f} s)' if tgt else ''}   prediction {lat:6.2f} ms  [{prec[m]}]",
               flush=True)
+        if a.equivalence_steps and prec[m] != "fp32":
+            eq = loss_equivalence(m, data, a.batch, prec[m], a.equivalence_steps)
+            res.setdefault("equivalence", {})[m] = eq
+            print(f"  {m} {prec[m]} vs fp32 over {eq['steps']} steps: max |loss diff| "
+                  f"{eq['max_abs_loss_diff']:.4f} (fp32 {eq['curves']['fp32'][0]:.4f} -> "
+                  f"{eq['curves']['fp32'][-1]:.4f})", flush=True)
         if a.baseline_steps:
             b, _ = epoch_seconds(m, data, a.batch, "fp32", fast=False, steps=a.baseline_steps,
                                  fused=False)

@@ -385,6 +385,7 @@ def _planner_meta(planners: list[Planner]) -> dict:
         if getattr(p, "source", None):
             m["source"] = str(p.source)
             m["fast_path"] = getattr(p, "fast", None) is not None
+            m["fast_path_race_ms"] = getattr(p, "timing", None)
         if hasattr(p, "fallbacks"):
             m["fallbacks"] = p.fallbacks
         meta[p.name] = m

@@ -57,6 +57,7 @@ then gathers, a cumulative product and sums in NumPy.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -339,16 +340,29 @@ def _s2d_weight(w: np.ndarray) -> np.ndarray:
 
 
 class _Block:
-    """relu(maxpool2(conv3d(x, k3, s1, p1))) on a channels-last (D, D, D, C) array: one GEMM."""
+    """relu(maxpool2(conv3d(x, k3, s1, p1))) on a channels-last (D, D, D, C) array: one GEMM.
+
+    Pooling windows whose whole 4^3 x C receptive field holds one value v (common: large regions
+    of a grid are uniformly unknown or free) skip the GEMM: their 8 conv outputs are v * Σw, so the
+    window's output is relu(max_s(v * S_s) + b) with S_s the kernel sums of sub-position s.
+    """
 
     def __init__(self, w: np.ndarray, b: np.ndarray, D: int):
         O, C = w.shape[:2]
         self.wb, self.b, self.O, self.C, self.D = _s2d_weight(w), b.astype(np.float32), O, C, D
+        S = self.wb.sum(0).reshape(8, O)
+        self.smax, self.smin = S.max(0), S.min(0)
         h, d2 = D // 2, D // 2 + 1
         self.xp = np.zeros((D + 2, D + 2, D + 2, C), np.float32)
         self.ph = np.empty((d2, d2, d2, 2, 2, 2, C), np.float32)
         self.P = np.empty((h, h, h, 2, 2, 2, 2, 2, 2, C), np.float32)
-        self.y = np.empty((h ** 3, 8 * O), np.float32)
+        self.out = np.empty((h ** 3, O), np.float32)
+
+    def _pool(self, y: np.ndarray) -> np.ndarray:
+        O = self.O
+        m = np.maximum(y[:, :4 * O], y[:, 4 * O:])
+        m = np.maximum(m[:, :2 * O], m[:, 2 * O:])
+        return np.maximum(m[:, :O], m[:, O:])
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         D, C, O, h, d2 = self.D, self.C, self.O, self.D // 2, self.D // 2 + 1
@@ -358,14 +372,24 @@ class _Block:
             for Kh in range(2):
                 for Kw in range(2):
                     self.P[:, :, :, Kd, Kh, Kw] = self.ph[Kd:Kd + h, Kh:Kh + h, Kw:Kw + h]
-        np.matmul(self.P.reshape(h ** 3, 64 * C), self.wb, out=self.y)
-        y = self.y
-        m = np.maximum(y[:, :4 * O], y[:, 4 * O:])
-        m = np.maximum(m[:, :2 * O], m[:, 2 * O:])
-        m = np.maximum(m[:, :O], m[:, O:])
-        m += self.b
-        np.maximum(m, 0, out=m)
-        return m.reshape(h, h, h, O)
+        P = self.P.reshape(h ** 3, 64 * C)
+        lo, hi = P.min(1), P.max(1)
+        uni = lo == hi
+        out = self.out
+        if uni.all():
+            m = np.empty((h ** 3, O), np.float32)
+        elif not uni.any():
+            m = self._pool(P @ self.wb)
+        else:
+            m = np.empty((h ** 3, O), np.float32)
+            nz = np.flatnonzero(~uni)
+            m[nz] = self._pool(P[nz] @ self.wb)
+        if uni.any():
+            v = lo[uni][:, None]
+            m[uni] = np.maximum(v * self.smax, v * self.smin)
+        np.add(m, self.b, out=out)
+        np.maximum(out, 0, out=out)
+        return out.reshape(h, h, h, O)
 
 
 class FastNBVNet:
@@ -413,6 +437,7 @@ class NetworkPlanner(Planner):
         self.model, self.name, self.source = model.eval(), name, source
         self._torch = torch
         self.fast = None
+        self.timing: dict = {}
         if fast and type(model).__name__ == "NBVNet" and getattr(model, "stride", 1) == 1:
             f = FastNBVNet(model)
             rng = np.random.default_rng(0)
@@ -421,8 +446,32 @@ class NetworkPlanner(Planner):
                 ref = model(torch.from_numpy(probe)[None, None]).numpy()[0]
             if np.allclose(f(probe), ref, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(ref).max())):
                 self.fast = f
+                self.timing = self._race(f)
+                if self.timing["torch_ms"] < self.timing["numpy_ms"]:
+                    self.fast = None          # the module itself is faster here: use it
             else:
                 log.warning("%s: the NumPy fast path disagrees with torch; using torch", name)
+
+    def _race(self, f, rounds: int = 15) -> dict:
+        """Best-of time of the NumPy path and the torch module on a grid like the evaluation's
+        (uniformly unknown, a free slab, an occupied shell), interleaved."""
+        torch = self._torch
+        g = np.full((32, 32, 32), 127, np.uint8)
+        g[20:] = 102
+        g[12:20, 8:24, 8:24] = 178
+        x = dequantise(g)
+        t = torch.from_numpy(x)[None, None]
+        best = {"numpy_ms": np.inf, "torch_ms": np.inf}
+        with torch.no_grad():
+            for _ in range(rounds):
+                a = time.perf_counter()
+                f(x)
+                b = time.perf_counter()
+                self.model(t)
+                c = time.perf_counter()
+                best["numpy_ms"] = min(best["numpy_ms"], (b - a) * 1e3)
+                best["torch_ms"] = min(best["torch_ms"], (c - b) * 1e3)
+        return best
 
     def scores(self, state: State) -> np.ndarray:
         x = dequantise(quantise(state.prob))

@@ -172,7 +172,8 @@ def test_fast_nbvnet_equals_torch(tmp_path):
         with torch.no_grad():
             ref = m(torch.from_numpy(g)[None, None]).numpy()[0]
         np.testing.assert_allclose(f(g), ref, rtol=1e-4, atol=1e-5)
-    assert NetworkPlanner(m, "nbvnet").fast is not None
+    pl = NetworkPlanner(m, "nbvnet")
+    assert set(pl.timing) == {"numpy_ms", "torch_ms"}   # raced; the faster one is used
 
 
 def test_classic_utilities_pick_a_view_facing_the_unseen_side(box_world):

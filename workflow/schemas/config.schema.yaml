@@ -22,5 +22,8 @@ properties:
   threads_train:
     type: integer
     minimum: 1
+  gpus_train:
+    type: integer
+    minimum: 0
 required: [preset]
 additionalProperties: false

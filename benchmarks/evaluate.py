@@ -1,0 +1,148 @@
+"""Decision time per planner and the wall time of a whole reconstruction episode.
+
+    .venv/bin/python benchmarks/evaluate.py [--preset quick] [--object 006_mustard_bottle]
+                                            [--states 40] [--repeats 5] [--threads 1]
+
+* Decision time: the median over ``--states`` reconstruction states (the grids met along the
+  oracle's and the random planner's episodes of the object, so every planner sees the same
+  states) x ``--repeats`` calls of one ``select`` (grid in, class out), every planner measured in
+  this one run, interleaved state by state so that load on the machine hits them alike.
+* Speed-up: each network's median against each classic utility's (which ray-cast all 14
+  candidates through the grid).
+* Episode: a whole fixed-budget reconstruction of 10 next-best views with NBV-Net, rendering
+  every perception live (ray casting the mesh), updating the grid and P_acu, and planning:
+  median wall time over the object's initial poses.
+
+Networks: ``results/<preset>/train/<model>/best.pt`` when it exists, else a randomly initialised
+network of the same architecture (the time of a forward pass does not depend on the weights; the
+output says which). The last line is one JSON object of the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--object", default="006_mustard_bottle")
+    ap.add_argument("--states", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--budget", type=int, default=10)
+    a = ap.parse_args()
+
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    from nbv.app import CONF_DIR
+    from nbv.evaluate import Reconstruction, World, run_episode, set_threads
+    from nbv.io import load_npz
+    from nbv.mesh import load_mesh
+    from nbv.models import build
+    from nbv.planners import NetworkPlanner, OraclePlanner, RandomPlanner, UtilityPlanner, load_network
+
+    set_threads(a.threads)
+    with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
+        cfg = compose("config", overrides=[f"experiment={a.preset}", "tracking=false"])
+    obj_dir = REPO / "results" / a.preset / "objects" / a.object
+    if not (obj_dir / "mesh.ply").is_file():
+        sys.exit(f"{obj_dir}/mesh.ply missing: run `snakemake --cores 2 {obj_dir}/info.json` first")
+    mesh = load_mesh(obj_dir / "mesh.ply")
+    W = load_npz(obj_dir / "surface.npz")["points"]
+    t0 = time.perf_counter()
+    world = World(mesh, W, cfg, a.object)
+    t_world = time.perf_counter() - t0
+    rays = world.ray_table()
+
+    nets, sources = [], {}
+    for n in ("nbvnet", "voxnet", "fc"):
+        ck = REPO / "results" / a.preset / "train" / n / "best.pt"
+        if ck.is_file():
+            nets.append(load_network(ck, n))
+            sources[n] = str(ck.relative_to(REPO))
+        else:
+            torch.manual_seed(0)
+            nets.append(NetworkPlanner(build(n), n))
+            sources[n] = "random init (no checkpoint)"
+    planners = [*nets, UtilityPlanner(rays, "unknown_voxels"), UtilityPlanner(rays, "entropy_ig"),
+                OraclePlanner(True), OraclePlanner(False), RandomPlanner(14, 0)]
+
+    # the states: grids along oracle and random episodes (the same for every planner)
+    states = []
+    for guide in (OraclePlanner(True), RandomPlanner(14, 1)):
+        for e in range(world.n_episodes):
+            rec = Reconstruction(world)
+            rec.perceive(world.initial_row(e))
+            for _ in range(3):
+                states.append(rec.state(e, True))
+                c = guide.select(states[-1])
+                if c in rec.visited:
+                    break
+                rec.perceive(c)
+    states = states[:a.states]
+    times = {p.name: [] for p in planners}
+    for st in states:
+        for p in planners:
+            p.select(st)                      # warm (caches, first-call allocations)
+            for _ in range(a.repeats):
+                t = time.perf_counter()
+                p.select(st)
+                times[p.name].append((time.perf_counter() - t) * 1e3)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    p90 = {k: float(np.percentile(v, 90)) for k, v in times.items()}
+
+    # whole episodes with live rendering
+    nbv = nets[0]
+    ep_s, rend_views = [], 0
+    for e in range(world.n_episodes):
+        t = time.perf_counter()
+        ep = run_episode(world, nbv, e, "budget", a.budget, live=True, keep_grids=False)
+        ep_s.append(time.perf_counter() - t)
+        rend_views += 1 + sum(not r for r in ep.repeated[1:])
+    speed = {f"{n.name}_vs_{c}": med[c] / med[n.name] for n in nets for c in ("unknown_voxels", "entropy_ig")}
+
+    load = None
+    try:
+        import os
+
+        load = os.getloadavg()[0]
+    except OSError:
+        pass
+    print(f"object {a.object} ({a.preset} preset, {cfg.sensor.width}x{cfg.sensor.height}), "
+          f"{len(states)} states x {a.repeats} calls, {a.threads} thread(s), load avg {load}")
+    print(f"world (renders, masks, keypoints) built in {t_world:.2f} s; ray table "
+          f"{rays.idx.shape} (candidates, rays, voxels per ray)")
+    print("median decision time (p90):")
+    for k in med:
+        src = f"  [{sources[k]}]" if k in sources else ""
+        print(f"  {k:>15}: {med[k]:8.3f} ms  ({p90[k]:.3f}){src}")
+    for n in nets:
+        print(f"  {n.name} is {med['unknown_voxels'] / med[n.name]:.1f}x faster than unknown_voxels and "
+              f"{med['entropy_ig'] / med[n.name]:.1f}x faster than entropy_ig")
+    print(f"NBV-Net under 1 ms: {'yes' if med['nbvnet'] < 1.0 else 'NO'} ({med['nbvnet']:.3f} ms; "
+          f"NumPy fast path: {nets[0].fast is not None})")
+    print(f"episode of {a.budget} next-best views with NBV-Net, rendering included: median "
+          f"{np.median(ep_s):.3f} s, max {np.max(ep_s):.3f} s over {len(ep_s)} initial poses "
+          f"({rend_views / len(ep_s):.1f} renders per episode); under 1 s: "
+          f"{'yes' if np.median(ep_s) < 1.0 else 'NO'}")
+    print(json.dumps({"object": a.object, "preset": a.preset, "threads": a.threads,
+                      "load_avg": load, "states": len(states), "repeats": a.repeats,
+                      "median_decision_ms": med, "p90_decision_ms": p90, "speedup": speed,
+                      "episode_s_median": float(np.median(ep_s)), "episode_s_max": float(np.max(ep_s)),
+                      "episode_views": a.budget, "network_sources": sources,
+                      "nbvnet_fast_path": nets[0].fast is not None}, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

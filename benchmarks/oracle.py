@@ -1,0 +1,96 @@
+"""Benchmark of the data stages (render, masks, grids, oracle) for a number of paper objects.
+
+    python benchmarks/oracle.py --objects 14            # core work, in-process, one thread
+    python benchmarks/oracle.py --objects 14 --workflow # the Snakemake data DAG, MLflow included
+
+Prints per-stage seconds and examples/s, and ends with one JSON line of its figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+
+def core(n_objects: int, preset: str) -> dict:
+    from hydra import compose, initialize_config_dir
+
+    from nbv.app import CONF_DIR, Timer
+    from nbv.label import label_object
+    from nbv.mesh import load_mesh, resolve_object, sample_surface
+    from nbv.views import Renders, render_object
+
+    with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
+        cfg = compose("config", overrides=[f"experiment={preset}"])
+    names = list(cfg.objects.train)[:n_objects]
+    t = Timer()
+    examples, t0 = 0, time.perf_counter()
+    for name in names:
+        with t("prepare"):
+            mesh = load_mesh(resolve_object(name, "ycb", None))
+            W = sample_surface(mesh, float(cfg.oracle.surface_spacing))
+        a, _ = render_object(mesh, cfg, name, progress=False, timer=t)
+        from nbv.grid import GridSpec
+        from nbv.render import Camera
+
+        r = Renders(a["positions"], a["rotations"], int(a["n_classes"]), a["initial_ids"], a["points"],
+                    a["offsets"], a["codes"], GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), cfg.grid),
+                    Camera.from_cfg(cfg.sensor))
+        res, _ = label_object(r, W, cfg, timer=t, progress=False)
+        examples += len(res.examples)
+        print(f"  {name}: {len(res.examples)} examples", flush=True)
+    wall = time.perf_counter() - t0
+    return {"objects": len(names), "examples": examples, "wall_s": round(wall, 2),
+            "examples_per_s": round(examples / wall, 1),
+            "stage_s": {k: round(v, 2) for k, v in t.seconds.items()}}
+
+
+def workflow(preset: str, cores: int) -> dict:
+    work = Path(tempfile.mkdtemp(prefix="nbv-bench-"))
+    try:
+        target = f"results/{preset}/dataset/index.json"
+        t0 = time.perf_counter()
+        subprocess.run([str(REPO / ".venv/bin/snakemake"), "-s", str(REPO / "Snakefile"), "--directory",
+                        str(work), "--cores", str(cores), "-q", target], check=True,
+                       env={**os.environ, "NBV_RESULTS": str(work / "results")})
+        wall = time.perf_counter() - t0
+        idx = json.loads((work / target).read_text())
+        return {"workflow_wall_s": round(wall, 1), "workflow_examples": idx["n_examples"],
+                "workflow_shards": len(idx["shards"]), "cores": cores}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--objects", type=int, default=14)
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--workflow", action="store_true", help="also time the Snakemake data DAG")
+    ap.add_argument("--cores", type=int, default=2)
+    a = ap.parse_args()
+    out = {"preset": a.preset}
+    print(f"core data work, {a.objects} objects of the {a.preset} preset, one process:")
+    out.update(core(a.objects, a.preset))
+    print(f"  {out['examples']} examples in {out['wall_s']} s = {out['examples_per_s']} examples/s")
+    for k, v in out["stage_s"].items():
+        print(f"  {k:>12}: {v:7.2f} s")
+    if a.workflow:
+        print(f"Snakemake data DAG ({a.preset}, --cores {a.cores}, MLflow on):", flush=True)
+        out.update(workflow(a.preset, a.cores))
+        print(f"  {out['workflow_examples']} examples, {out['workflow_shards']} shards in "
+              f"{out['workflow_wall_s']} s wall")
+    print(json.dumps(out, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Idempotent set-up: system package for Open3D, the virtual environment, pinned Python packages.
+# Usage: bash scripts/setup.sh   (run by scripts/run.sh and scripts/test.sh)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# Open3D's wheel needs libusb-1.0.so.0 (Debian package libusb-1.0-0) to import.
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  if command -v apt-get >/dev/null; then
+    echo "[setup] installing libusb-1.0-0 (needed by Open3D)"
+    $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || {
+      $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }
+  else
+    echo "[setup] warning: cannot install libusb-1.0 (no apt-get); install it with your package manager" >&2
+  fi
+fi
+
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null || PY=python3
+if [ ! -x .venv/bin/python ]; then
+  echo "[setup] creating .venv with $($PY --version)"
+  "$PY" -m venv .venv
+fi
+stamp=.venv/.nbv-installed
+want=$(cat requirements.lock pyproject.toml | sha256sum | cut -d' ' -f1)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  echo "[setup] installing pinned packages (requirements.lock; torch 2.13.0 CPU build)"
+  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q -r requirements.lock
+  .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
+  .venv/bin/python -c "import open3d, torch, snakemake, hydra, mlflow" >/dev/null
+  echo "$want" > "$stamp"
+fi

@@ -66,6 +66,35 @@ def targets(preset):
     return out
 
 
+# --- training (rules in train.smk) ---
+TRAIN_MODELS = ["nbvnet", "voxnet", "fc"]
+
+# Minutes per training job (500 epochs on 2 CPU threads for `paper`; a few epochs for `quick`).
+_TRAIN_RUNTIME = {
+    "paper": {"nbvnet": 900, "nbvnet_stride2": 240, "voxnet": 600, "fc": 600},
+    "quick": {"nbvnet": 30, "nbvnet_stride2": 15, "voxnet": 20, "fc": 20},
+}
+
+
+def _train_runtime(wildcards):
+    table = _TRAIN_RUNTIME.get(wildcards.preset, _TRAIN_RUNTIME["paper"])
+    return table[wildcards.model]
+
+
+def _train_mem(wildcards):
+    # FC: 50 M parameters + Adam moments + gradients ~0.8 GB, plus the uint8 dataset.
+    return 6000 if wildcards.model == "fc" else 4000
+
+
+def train_targets():
+    """Comparison outputs, as templates over {preset} (see `targets` in common.smk)."""
+    return [
+        "results/{preset}/train/comparison.csv",
+        "results/{preset}/train/comparison.md",
+        "results/{preset}/train/curves.png",
+    ]
+
+
 onstart:
     tracking.workflow_start()
 

@@ -5,22 +5,25 @@ rule prepare_object:
     input:
         source_mesh,
     output:
-        mesh=OUT + "/objects/{object}/mesh.ply",
-        surface=OUT + "/objects/{object}/surface.npz",
-        info=OUT + "/objects/{object}/info.json",
+        mesh="results/{preset}/objects/{object}/mesh.ply",
+        surface="results/{preset}/objects/{object}/surface.npz",
+        info="results/{preset}/objects/{object}/info.json",
     log:
-        OUT + "/logs/prepare/{object}.log",
+        "results/{preset}/logs/prepare/{object}.log",
     benchmark:
-        OUT + "/benchmarks/prepare/{object}.tsv"
+        "results/{preset}/benchmarks/prepare/{object}.tsv"
     params:
+        py=PY,
         hydra=hydra_args,
         out=subpath(output.info, parent=True),
     threads: 1
     resources:
         mem_mb=2000,
         runtime=10,
+    conda:
+        "../envs/nbv.yaml"
     shell:
-        "{PY} -m nbv.prepare {params.hydra} object={wildcards.object} io.out={params.out} "
+        "{params.py} -m nbv.prepare {params.hydra} object={wildcards.object} io.out={params.out} "
         "> {log} 2>&1"
 
 
@@ -28,19 +31,22 @@ rule render_views:
     input:
         mesh=rules.prepare_object.output.mesh,
     output:
-        OUT + "/renders/{object}.npz",
+        "results/{preset}/renders/{object}.npz",
     log:
-        OUT + "/logs/render/{object}.log",
+        "results/{preset}/logs/render/{object}.log",
     benchmark:
-        OUT + "/benchmarks/render/{object}.tsv"
+        "results/{preset}/benchmarks/render/{object}.tsv"
     params:
+        py=PY,
         hydra=hydra_args,
     threads: 1
     resources:
         mem_mb=3000,
         runtime=20,
+    conda:
+        "../envs/nbv.yaml"
     shell:
-        "{PY} -m nbv.views {params.hydra} object={wildcards.object} io.mesh={input.mesh} "
+        "{params.py} -m nbv.views {params.hydra} object={wildcards.object} io.mesh={input.mesh} "
         "io.out={output} > {log} 2>&1"
 
 
@@ -49,20 +55,23 @@ rule label_oracle:
         renders=rules.render_views.output[0],
         surface=rules.prepare_object.output.surface,
     output:
-        shard=OUT + "/shards/{object}.npz",
-        sidecar=OUT + "/shards/{object}.json",
+        shard="results/{preset}/shards/{object}.npz",
+        sidecar="results/{preset}/shards/{object}.json",
     log:
-        OUT + "/logs/label/{object}.log",
+        "results/{preset}/logs/label/{object}.log",
     benchmark:
-        OUT + "/benchmarks/label/{object}.tsv"
+        "results/{preset}/benchmarks/label/{object}.tsv"
     params:
+        py=PY,
         hydra=hydra_args,
     threads: 1
     resources:
         mem_mb=4000,
         runtime=20,
+    conda:
+        "../envs/nbv.yaml"
     shell:
-        "{PY} -m nbv.label {params.hydra} object={wildcards.object} io.renders={input.renders} "
+        "{params.py} -m nbv.label {params.hydra} object={wildcards.object} io.renders={input.renders} "
         "io.surface={input.surface} io.out={output.shard} > {log} 2>&1"
 
 
@@ -70,13 +79,14 @@ rule dataset_summary:
     input:
         preset_shards,
     output:
-        index=OUT + "/dataset/index.json",
-        summary=OUT + "/dataset/summary.md",
+        index="results/{preset}/dataset/index.json",
+        summary="results/{preset}/dataset/summary.md",
     log:
-        OUT + "/logs/dataset_summary.log",
+        "results/{preset}/logs/dataset_summary.log",
     benchmark:
-        OUT + "/benchmarks/dataset_summary.tsv"
+        "results/{preset}/benchmarks/dataset_summary.tsv"
     params:
+        py=PY,
         hydra=hydra_args,
         out=subpath(output.index, parent=True),
         shards=lambda wc, input: "[" + ",".join(input) + "]",
@@ -84,6 +94,8 @@ rule dataset_summary:
     resources:
         mem_mb=4000,
         runtime=10,
+    conda:
+        "../envs/nbv.yaml"
     shell:
-        "{PY} -m nbv.summarize {params.hydra} 'io.shards={params.shards}' io.out={params.out} "
+        "{params.py} -m nbv.summarize {params.hydra} 'io.shards={params.shards}' io.out={params.out} "
         "> {log} 2>&1"

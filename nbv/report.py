@@ -215,6 +215,26 @@ def timing_rows(evals: list[dict], planners: list[str]) -> tuple[list[list], dic
 
 # ----------------------------------------------------------------------------------- report
 
+def comparison_lines(t1: list[dict]) -> list[str]:
+    """One generated sentence per paper object: our networks against the paper's and our bounds."""
+    out = []
+    for obj, ana in PAPER_ANALOGUE.items():
+        ours = {r["planner"]: r for r in t1 if r["object"] == obj}
+        parts = []
+        for net in ("nbvnet", "voxnet"):
+            o, ps = ours.get(net), PAPER_TABLE1[ana][net]
+            if o and o["S_cov"] is not None:
+                parts.append(f"{net} {o['S_cov']:.1f}% in {o['I']:.1f} it against the paper's "
+                             f"{ps[0]:.1f}% in {ps[2]:.1f} ({o['S_cov'] - ps[0]:+.1f} points)")
+        if not parts:
+            continue
+        bounds = [f"{b} {ours[b]['S_cov']:.1f}%" for b in ("oracle", "random", "unknown_voxels")
+                  if b in ours and ours[b]["S_cov"] is not None]
+        out.append(f"- {ana} / {obj}: " + "; ".join(parts)
+                   + (f"; here the {', '.join(bounds)}." if bounds else "."))
+    return out
+
+
 def _train_info(train_dir: Path) -> dict:
     info = {}
     for m in NETWORKS:
@@ -278,8 +298,13 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
     snap = cfg.eval.snapshot if cfg is not None else {"planner": "nbvnet", "episode": 0,
                                                       "protocol": "paper"}
     snap_pl = snap["planner"] if snap["planner"] in planners else planners[0]
-    f7 = plot_fig7(evals[0], snap_pl, str(snap["protocol"]), int(snap["episode"]),
-                   rdir / "fig7_grids.png")
+    ep7 = snap.get("episode")
+    if ep7 is None:     # the snapshot planner's longest reconstruction on the first object
+        eps7 = [r for r in evals[0]["episodes"] if r["planner"] == snap_pl
+                and r["protocol"] == str(snap["protocol"])]
+        ep7 = int(max(eps7, key=lambda r: (int(r["iterations"]), -int(r["episode"])))["episode"]) \
+            if eps7 else 0
+    f7 = plot_fig7(evals[0], snap_pl, str(snap["protocol"]), int(ep7), rdir / "fig7_grids.png")
 
     train_dir = root / "train"
     tinfo = _train_info(train_dir)
@@ -323,10 +348,13 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
               "coverage and in how many views), not digit for digit; the oracle and the classic "
               "utilities, which the paper did not report, show where those numbers sit between "
               "a random choice and the resolution-optimal upper bound.", "",
+              *comparison_lines(t1), "",
               "## Decision time", "",
               "Median time of one `select` (grid in, class out) over every decision of the "
               "evaluation, this machine's CPU, one thread. The classic utilities ray-cast all "
-              "candidates through the grid; the networks do one forward pass.", "", mdt]
+              "candidates through the grid; the networks do one forward pass. Measured inside the "
+              "evaluation jobs, which may run in parallel with other jobs on a loaded machine; "
+              "`benchmarks/evaluate.py` measures all planners interleaved in one process.", "", mdt]
     comp = train_dir / "comparison.md"
     lines += ["## Classification (training)", ""]
     if comp.is_file():

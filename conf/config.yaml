@@ -11,6 +11,7 @@ defaults:
   - train: paper
   - eval: default
   - experiment: null
+  - hparams_search: null   # e.g. hparams_search=optuna (with -m)
   - override hydra/job_logging: stdout
   - override hydra/hydra_logging: default
 

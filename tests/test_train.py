@@ -101,7 +101,7 @@ def test_compose_train_presets_and_search():
     assert paper.train.split == "example" and paper.train.test_fraction == 0.2
     assert paper.model.dropout == 0.3 and paper.model.init == "trunc_normal"
     quick = make_cfg(["experiment=quick"])
-    assert quick.preset == "quick" and quick.train.epochs < 20 and quick.train.lr == 1e-3
+    assert quick.preset == "quick" and quick.train.epochs == 30 and quick.train.lr == 1e-3
     prefix = "" if has_hparams_default() else "+"
     with initialize_config_dir(version_base="1.3", config_dir=CONF):
         s = compose(config_name="config", overrides=[f"{prefix}hparams_search=optuna"],

@@ -59,8 +59,8 @@ def results(tmp_path, monkeypatch) -> Path:
 
 
 def has_hparams_default() -> bool:
-    cfg = OmegaConf.load(REPO / "conf" / "config.yaml")
-    return any(isinstance(d, dict) and "hparams_search" in d for d in cfg.defaults)
+    defaults = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / "config.yaml"))["defaults"]
+    return any(isinstance(d, dict) and "hparams_search" in d for d in defaults)
 
 
 def make_cfg(overrides: list[str]):

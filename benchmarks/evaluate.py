@@ -11,7 +11,8 @@
   candidates through the grid).
 * Episode: a whole fixed-budget reconstruction of 10 next-best views with NBV-Net, rendering
   every perception live (ray casting the mesh), updating the grid and P_acu, and planning:
-  median wall time over the object's initial poses.
+  median and max wall time over the object's initial poses (11 renders each: the initial view
+  and 10 next-best views, repeated poses rendered again, as a real sensor would).
 
 Networks: ``results/<preset>/train/<model>/best.pt`` when it exists, else a randomly initialised
 network of the same architecture (the time of a forward pass does not depend on the weights; the
@@ -56,6 +57,9 @@ def main() -> None:
     with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
         cfg = compose("config", overrides=[f"experiment={a.preset}", "tracking=false"])
     obj_dir = REPO / "results" / a.preset / "objects" / a.object
+    if not (obj_dir / "mesh.ply").is_file():   # the prepared mesh does not depend on the preset
+        found = sorted((REPO / "results").glob(f"*/objects/{a.object}/mesh.ply"))
+        obj_dir = found[0].parent if found else obj_dir
     if not (obj_dir / "mesh.ply").is_file():
         sys.exit(f"{obj_dir}/mesh.ply missing: run `snakemake --cores 2 {obj_dir}/info.json` first")
     mesh = load_mesh(obj_dir / "mesh.ply")
@@ -102,14 +106,31 @@ def main() -> None:
     med = {k: float(np.median(v)) for k, v in times.items()}
     p90 = {k: float(np.percentile(v, 90)) for k, v in times.items()}
 
-    # whole episodes with live rendering
+    # whole episodes, every one of the 10 perceptions rendered live (a repeated pose too: the
+    # sensor takes a new image; it is integrated like any other) + grid update + P_acu + decision
+    from nbv.app import object_seed
+    from nbv.grid import update_codes
+
     nbv = nets[0]
-    ep_s, rend_views = [], 0
+    ep_s, parts = [], {"render": 0.0, "grid": 0.0, "decide": 0.0}
     for e in range(world.n_episodes):
         t = time.perf_counter()
-        ep = run_episode(world, nbv, e, "budget", a.budget, live=True, keep_grids=False)
+        rec = Reconstruction(world)
+        row = world.initial_row(e)
+        for step in range(a.budget + 1):
+            t1 = time.perf_counter()
+            per = world.renderer.render(world.positions[row], world.rotations[row],
+                                        rng=object_seed(int(cfg.seed), a.object, row))
+            t2 = time.perf_counter()
+            rec.perceive(row, update_codes(world.spec, world.camera, per))
+            t3 = time.perf_counter()
+            parts["render"] += t2 - t1
+            parts["grid"] += t3 - t2
+            if step < a.budget:
+                row = nbv.select(rec.state(e, False))
+                parts["decide"] += time.perf_counter() - t3
         ep_s.append(time.perf_counter() - t)
-        rend_views += 1 + sum(not r for r in ep.repeated[1:])
+    parts = {k: v / world.n_episodes for k, v in parts.items()}
     speed = {f"{n.name}_vs_{c}": med[c] / med[n.name] for n in nets for c in ("unknown_voxels", "entropy_ig")}
 
     load = None
@@ -119,7 +140,7 @@ def main() -> None:
         load = os.getloadavg()[0]
     except OSError:
         pass
-    print(f"object {a.object} ({a.preset} preset, {cfg.sensor.width}x{cfg.sensor.height}), "
+    print(f"object {a.object} ({obj_dir.relative_to(REPO)}; {a.preset} preset, {cfg.sensor.width}x{cfg.sensor.height}), "
           f"{len(states)} states x {a.repeats} calls, {a.threads} thread(s), load avg {load}")
     print(f"world (renders, masks, keypoints) built in {t_world:.2f} s; ray table "
           f"{rays.idx.shape} (candidates, rays, voxels per ray)")
@@ -131,17 +152,18 @@ def main() -> None:
         print(f"  {n.name} is {med['unknown_voxels'] / med[n.name]:.1f}x faster than unknown_voxels and "
               f"{med['entropy_ig'] / med[n.name]:.1f}x faster than entropy_ig")
     print(f"NBV-Net under 1 ms: {'yes' if med['nbvnet'] < 1.0 else 'NO'} ({med['nbvnet']:.3f} ms; "
-          f"NumPy fast path: {nets[0].fast is not None})")
+          f"forward by {nets[0].path}; load-time race, best of 15: {nets[0].timing})")
     print(f"episode of {a.budget} next-best views with NBV-Net, rendering included: median "
           f"{np.median(ep_s):.3f} s, max {np.max(ep_s):.3f} s over {len(ep_s)} initial poses "
-          f"({rend_views / len(ep_s):.1f} renders per episode); under 1 s: "
-          f"{'yes' if np.median(ep_s) < 1.0 else 'NO'}")
+          f"({a.budget + 1} renders each; per episode: render {parts['render']:.3f} s, grid + P_acu "
+          f"{parts['grid']:.3f} s, decisions {parts['decide']:.3f} s); under 1 s: "
+          f"{'yes' if np.max(ep_s) < 1.0 else 'NO'}")
     print(json.dumps({"object": a.object, "preset": a.preset, "threads": a.threads,
                       "load_avg": load, "states": len(states), "repeats": a.repeats,
                       "median_decision_ms": med, "p90_decision_ms": p90, "speedup": speed,
                       "episode_s_median": float(np.median(ep_s)), "episode_s_max": float(np.max(ep_s)),
-                      "episode_views": a.budget, "network_sources": sources,
-                      "nbvnet_fast_path": nets[0].fast is not None}, sort_keys=True))
+                      "episode_views": a.budget, "episode_parts_s": parts, "network_sources": sources,
+                      "nbvnet_forward": nets[0].path, "nbvnet_race_ms": nets[0].timing}, sort_keys=True))
 
 
 if __name__ == "__main__":

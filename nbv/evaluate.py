@@ -384,8 +384,8 @@ def _planner_meta(planners: list[Planner]) -> dict:
         m = {"kind": p.kind}
         if getattr(p, "source", None):
             m["source"] = str(p.source)
-            m["fast_path"] = getattr(p, "fast", None) is not None
-            m["fast_path_race_ms"] = getattr(p, "timing", None)
+            m["forward"] = getattr(p, "path", "torch")
+            m["forward_race_best_ms"] = getattr(p, "timing", None)
         if hasattr(p, "fallbacks"):
             m["fallbacks"] = p.fallbacks
         meta[p.name] = m

@@ -415,7 +415,12 @@ class FastNBVNet:
 
     def __call__(self, grid: np.ndarray) -> np.ndarray:
         x = np.asarray(grid, np.float32).reshape(32, 32, 32, 1)
-        for blk in self.blocks:
+        x = self.blocks[0](x)
+        return self.tail(x)
+
+    def tail(self, x: np.ndarray) -> np.ndarray:
+        """Blocks 2-3 and the FC layers from block 1's channels-last (16, 16, 16, 10) output."""
+        for blk in self.blocks[1:]:
             x = blk(x)
         z = x.reshape(1, -1)
         for i, (w, b) in enumerate(self.fcs):
@@ -424,6 +429,25 @@ class FastNBVNet:
             if i < len(self.fcs) - 1:
                 np.maximum(z, 0, out=z)
         return z[0]
+
+
+class HybridNBVNet:
+    """Block 1 by :func:`nbv.models.conv1_pool_relu` (the training code's fused conv + pool + ReLU,
+    a C kernel where it can be built), the rest by :class:`FastNBVNet`'s NumPy GEMMs."""
+
+    def __init__(self, model, fast: FastNBVNet):
+        import torch
+
+        from .models import conv1_pool_relu
+
+        self.torch, self.c1, self.f = torch, conv1_pool_relu, fast
+        self.w, self.b = model.conv1.weight.detach(), model.conv1.bias.detach()
+
+    def __call__(self, grid: np.ndarray) -> np.ndarray:
+        t = self.torch.from_numpy(np.ascontiguousarray(grid, np.float32))[None, None]
+        with self.torch.no_grad():
+            y = self.c1(t, self.w, self.b)               # (1, C, 16, 16, 16), channels-last
+        return self.f.tail(y[0].permute(1, 2, 3, 0).numpy())
 
 
 class NetworkPlanner(Planner):
@@ -437,6 +461,7 @@ class NetworkPlanner(Planner):
         self.model, self.name, self.source = model.eval(), name, source
         self._torch = torch
         self.fast = None
+        self.path = "torch"
         self.timing: dict = {}
         if fast and type(model).__name__ == "NBVNet" and getattr(model, "stride", 1) == 1:
             f = FastNBVNet(model)
@@ -444,33 +469,42 @@ class NetworkPlanner(Planner):
             probe = dequantise(rng.integers(0, 255, (32, 32, 32), dtype=np.uint8))
             with torch.no_grad():
                 ref = model(torch.from_numpy(probe)[None, None]).numpy()[0]
-            if np.allclose(f(probe), ref, rtol=1e-4, atol=1e-4 * max(1.0, np.abs(ref).max())):
-                self.fast = f
-                self.timing = self._race(f)
-                if self.timing["torch_ms"] < self.timing["numpy_ms"]:
-                    self.fast = None          # the module itself is faster here: use it
-            else:
+            tol = dict(rtol=1e-4, atol=1e-4 * max(1.0, float(np.abs(ref).max())))
+            cands = {}
+            if np.allclose(f(probe), ref, **tol):
+                cands["numpy"] = f
+            try:
+                h = HybridNBVNet(model, f)
+                if np.allclose(h(probe), ref, **tol):
+                    cands["hybrid"] = h
+            except Exception as e:  # noqa: BLE001 (an optional speed-up only)
+                log.info("%s: hybrid path unavailable (%s)", name, e)
+            if not cands:
                 log.warning("%s: the NumPy fast path disagrees with torch; using torch", name)
+            else:
+                self.timing = self._race(cands)
+                best = min(self.timing, key=self.timing.get)
+                self.path = best.removesuffix("_ms")
+                self.fast = cands.get(self.path)     # None: the module itself is fastest here
 
-    def _race(self, f, rounds: int = 15) -> dict:
-        """Best-of time of the NumPy path and the torch module on a grid like the evaluation's
-        (uniformly unknown, a free slab, an occupied shell), interleaved."""
+    def _race(self, cands: dict, rounds: int = 15) -> dict:
+        """Best-of time (ms) of each implementation on a grid like the evaluation's (uniformly
+        unknown, a free slab, an occupied block), interleaved round by round."""
         torch = self._torch
         g = np.full((32, 32, 32), 127, np.uint8)
         g[20:] = 102
         g[12:20, 8:24, 8:24] = 178
         x = dequantise(g)
         t = torch.from_numpy(x)[None, None]
-        best = {"numpy_ms": np.inf, "torch_ms": np.inf}
+        fns = {**{f"{k}_ms": (lambda f=f: f(x)) for k, f in cands.items()},
+               "torch_ms": lambda: self.model(t)}
+        best = {k: np.inf for k in fns}
         with torch.no_grad():
             for _ in range(rounds):
-                a = time.perf_counter()
-                f(x)
-                b = time.perf_counter()
-                self.model(t)
-                c = time.perf_counter()
-                best["numpy_ms"] = min(best["numpy_ms"], (b - a) * 1e3)
-                best["torch_ms"] = min(best["torch_ms"], (c - b) * 1e3)
+                for k, fn in fns.items():
+                    a = time.perf_counter()
+                    fn()
+                    best[k] = min(best[k], (time.perf_counter() - a) * 1e3)
         return best
 
     def scores(self, state: State) -> np.ndarray:

@@ -278,12 +278,18 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
     prow = []
     for obj, ana in PAPER_ANALOGUE.items():
         ours = {r["planner"]: r for r in t1 if r["object"] == obj}
+        if not ours:
+            continue
         for net in ("nbvnet", "voxnet"):
             ps = PAPER_TABLE1[ana][net]
             o = ours.get(net)
             prow.append([f"{ana} / {obj}", net, f"{ps[0]:.2f} ± {ps[1]:.2f}", f"{ps[2]:.1f}",
                          f"{_fmt(o['S_cov'])} ± {_fmt(o['sigma_s'])}" if o else "–",
                          _fmt(o["I"], 1) if o else "–"])
+    if not prow:   # none of our stand-ins for the paper's objects was evaluated
+        prow = [[f"{ana} / –", net, f"{PAPER_TABLE1[ana][net][0]:.2f} ± {PAPER_TABLE1[ana][net][1]:.2f}",
+                 f"{PAPER_TABLE1[ana][net][2]:.1f}", "–", "–"]
+                for ana in PAPER_TABLE1 for net in ("nbvnet", "voxnet")]
     mdp = write_table(rdir / "paper_vs_ours", ["paper object / ours", "network",
                                                 "paper S_cov ± σ", "paper I", "ours S_cov ± σ",
                                                 "ours I"], prow)

@@ -173,7 +173,14 @@ def test_fast_nbvnet_equals_torch(tmp_path):
             ref = m(torch.from_numpy(g)[None, None]).numpy()[0]
         np.testing.assert_allclose(f(g), ref, rtol=1e-4, atol=1e-5)
     pl = NetworkPlanner(m, "nbvnet")
-    assert set(pl.timing) == {"numpy_ms", "torch_ms"}   # raced; the faster one is used
+    assert {"numpy_ms", "torch_ms"} <= set(pl.timing)     # raced; the fastest one is used
+    assert pl.path in ("numpy", "hybrid", "torch")
+    from nbv.planners import HybridNBVNet
+
+    g = rng.random((32, 32, 32)).astype(np.float32)
+    with torch.no_grad():
+        ref = m(torch.from_numpy(g)[None, None]).numpy()[0]
+    np.testing.assert_allclose(HybridNBVNet(m, f)(g), ref, rtol=1e-4, atol=1e-5)
 
 
 def test_classic_utilities_pick_a_view_facing_the_unseen_side(box_world):

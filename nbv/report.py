@@ -303,14 +303,20 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
     plot_fig6(evals, planners, rdir / "fig6_coverage.png")
     snap = cfg.eval.snapshot if cfg is not None else {"planner": "nbvnet", "episode": 0,
                                                       "protocol": "paper"}
-    snap_pl = snap["planner"] if snap["planner"] in planners else planners[0]
+    proto7 = str(snap["protocol"])
+    eps_all = [r for r in evals[0]["episodes"] if r["protocol"] == proto7]
+    snap_pl = snap.get("planner")
+    if snap_pl not in planners:   # null: the network (else any planner) with the longest run
+        nets = [p for p in planners if p in NETWORKS] or planners
+        snap_pl = max(nets, key=lambda p: (max((int(r["iterations"]) for r in eps_all
+                                                 if r["planner"] == p), default=-1),
+                                           -nets.index(p)))
     ep7 = snap.get("episode")
     if ep7 is None:     # the snapshot planner's longest reconstruction on the first object
-        eps7 = [r for r in evals[0]["episodes"] if r["planner"] == snap_pl
-                and r["protocol"] == str(snap["protocol"])]
+        eps7 = [r for r in eps_all if r["planner"] == snap_pl]
         ep7 = int(max(eps7, key=lambda r: (int(r["iterations"]), -int(r["episode"])))["episode"]) \
             if eps7 else 0
-    f7 = plot_fig7(evals[0], snap_pl, str(snap["protocol"]), int(ep7), rdir / "fig7_grids.png")
+    f7 = plot_fig7(evals[0], snap_pl, proto7, int(ep7), rdir / "fig7_grids.png")
 
     train_dir = root / "train"
     tinfo = _train_info(train_dir)

@@ -30,4 +30,5 @@ unknown_tol: 0.01    # |p - 0.5| <= tol: unknown; p > 0.5 + tol: occupied
 save_grids: true     # store every step's grid (uint8 p*254) in grids.npz
 meshes: null         # a folder of your own meshes: evaluate every mesh in it (see docs/evaluation.md)
 inputs: null         # report: per-object evaluation folders (default: every folder of <out>/eval)
-snapshot: {planner: nbvnet, episode: null, protocol: paper}   # report: Fig. 7 (null: the longest)
+snapshot: {planner: null, episode: null, protocol: paper}   # report: Fig. 7 (null: the network
+                                                            # with the longest reconstruction)

@@ -61,7 +61,7 @@ def workflow(preset: str, cores: int) -> dict:
         target = f"results/{preset}/dataset/index.json"
         t0 = time.perf_counter()
         subprocess.run([str(REPO / ".venv/bin/snakemake"), "-s", str(REPO / "Snakefile"), "--directory",
-                        str(work), "--cores", str(cores), "-q", target], check=True,
+                        str(work), "--cores", str(cores), target], check=True,
                        env={**os.environ, "NBV_RESULTS": str(work / "results")})
         wall = time.perf_counter() - t0
         idx = json.loads((work / target).read_text())

@@ -58,7 +58,6 @@ def label_object(r: Renders, W: np.ndarray, cfg, timer: Timer | None = None,
 
 def shard_arrays(res: OracleResult, n_classes: int, initial_ids: np.ndarray, max_iter: int):
     ex = res.examples
-    R = ex[0].grid.shape[0] if ex else 0
     grids = np.stack([e.grid for e in ex]) if ex else np.zeros((0, 32, 32, 32), np.uint8)
     visited = np.full((len(ex), max_iter), -1, dtype=np.int16)
     for i, e in enumerate(ex):
@@ -74,7 +73,6 @@ def shard_arrays(res: OracleResult, n_classes: int, initial_ids: np.ndarray, max
         "gain": [e.gain for e in ex], "overlap": [e.overlap for e in ex],
         "n_keypoints": [e.n_keypoints for e in ex],
     }
-    del R
     return grids, fields, visited
 
 

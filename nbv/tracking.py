@@ -96,7 +96,7 @@ def experiment_name(preset: str) -> str:
 
 def ensure_experiment(name: str) -> str:
     """Get or create an experiment (artifacts under ``<results>/mlartifacts`` for SQLite)."""
-    mlflow = _mlflow()
+    _mlflow()
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient()
@@ -116,7 +116,6 @@ def ensure_experiment(name: str) -> str:
                 raise
             return exp.experiment_id
 
-    del mlflow
     return retry(get_or_create)
 
 
@@ -154,10 +153,22 @@ def safe_params(params: dict[str, Any]) -> dict[str, str]:
     return out
 
 
+def scheduler_tags() -> dict[str, str]:
+    """Where the job ran: host, and the SLURM job (id, cluster, partition) when under SLURM."""
+    import socket
+
+    tags = {"nbv.host": socket.gethostname()}
+    for env, tag in (("SLURM_JOB_ID", "nbv.slurm.job_id"), ("SLURM_CLUSTER_NAME", "nbv.slurm.cluster"),
+                     ("SLURM_JOB_PARTITION", "nbv.slurm.partition")):
+        if os.environ.get(env):
+            tags[tag] = os.environ[env]
+    return tags
+
+
 def start_parent(preset: str, targets: str) -> tuple[str, str]:
     """Create the experiment and the invocation's parent run; return (run_id, invocation id)."""
     check_tracking()
-    mlflow = _mlflow()
+    _mlflow()
     from mlflow.tracking import MlflowClient
 
     exp = ensure_experiment(experiment_name(preset))
@@ -166,7 +177,6 @@ def start_parent(preset: str, targets: str) -> tuple[str, str]:
     run = retry(lambda: client.create_run(exp, run_name=f"workflow {targets} {inv}", tags={
         "nbv.invocation": inv, "nbv.preset": preset, "nbv.rule": "workflow",
         "nbv.git_commit": git_commit(), "nbv.targets": targets}))
-    del mlflow
     return run.info.run_id, inv
 
 
@@ -274,6 +284,7 @@ def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
             "nbv.invocation": os.environ.get("NBV_INVOCATION", "interactive")}
     for k, v in (wildcards or {}).items():
         tags[f"nbv.wildcard.{k}"] = v
+    tags.update(scheduler_tags())
     parent = os.environ.get("NBV_PARENT_RUN_ID")
     if not parent and os.environ.get("NBV_INVOCATION"):
         parent = _invocation_parent(exp, os.environ["NBV_INVOCATION"], preset)

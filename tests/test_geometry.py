@@ -110,3 +110,29 @@ def test_masks_equal_kdtree_answers():
         near_bits = m.cell_bits(cells[(i + 1) % 3]) & m.near[i]
         assert popcount(near_bits) == (d2 <= gap).sum()
     assert popcount(pack(np.ones(10, bool))) == 10
+
+
+def test_axial_noise_is_seeded_and_has_the_configured_spread():
+    mesh = box_mesh((1.0, 1.0, 0.1))
+    cam = Camera(160, 120, 100.0, 100.0, near=0.01, far=3.0, noise_base=0.002, noise_quad=0.0)
+    P, R = poses(np.array([[0.0, 0.0, 0.45]]))
+    r = Renderer(mesh, cam)
+    a = r.render(P[0], R[0], rng=np.random.default_rng(7))
+    b = r.render(P[0], R[0], rng=np.random.default_rng(7))
+    np.testing.assert_array_equal(a.depth, b.depth)
+    err = a.depth - 0.4
+    assert abs(err.mean()) < 3e-4 and err.std() == pytest.approx(0.002, rel=0.05)
+    from nbv.io import NBVError
+
+    with pytest.raises(NBVError, match="seeded generator"):
+        r.render(P[0], R[0])
+
+
+def test_colliding_class_views_are_refused(cfg_factory):
+    from nbv.io import NBVError
+    from nbv.views import render_object
+
+    cfg = cfg_factory("viewsphere.radius=0.11", "viewsphere.n_initial=4", "sensor.width=64",
+                      "sensor.height=48", "sensor.fx=52.5", "sensor.fy=52.5")
+    with pytest.raises(NBVError, match="collide with the object"):
+        render_object(box_mesh((0.2, 0.2, 0.2)), cfg, "box", progress=False)

@@ -14,7 +14,6 @@ os.environ.setdefault(
     "NBV_INVOCATION", time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
 )
 DEFAULT = nw.custom_name(config["meshes"]) if config.get("meshes") else config["preset"]
-OUT = "results/{preset}"
 
 
 wildcard_constraints:
@@ -62,7 +61,7 @@ def data_targets(preset):
 def targets(preset):
     out = data_targets(preset)
     if not preset.startswith("custom-"):
-        out += [t.format(preset=preset) for t in train_targets()]
+        out += [t.format(preset=preset) for t in train_targets() + eval_targets()]
     return out
 
 
@@ -93,6 +92,29 @@ def train_targets():
         "results/{preset}/train/comparison.md",
         "results/{preset}/train/curves.png",
     ]
+
+
+# --- evaluation (rules in evaluate.smk) ---
+EVAL_MODELS = ["nbvnet", "voxnet", "fc"]
+
+
+def _eval_models(wildcards):
+    return expand(
+        "results/{preset}/train/{model}/best.pt", preset=wildcards.preset, model=EVAL_MODELS
+    )
+
+
+def _eval_dirs(wildcards):
+    return expand(
+        "results/{preset}/eval/{object}/summary.json",
+        preset=wildcards.preset,
+        object=test_objects(wildcards.preset),
+    )
+
+
+def eval_targets():
+    """Report outputs, as templates over {preset} (hang them on `targets` in common.smk)."""
+    return ["results/{preset}/REPORT.md"]
 
 
 onstart:

@@ -1,44 +1,23 @@
 # Evaluation stages: reconstruct each held-out test object with every planner, then the report.
-# Uses OUT, PY, hydra_args, test_objects from common.smk and the train_model outputs of train.smk.
-
-EVAL_MODELS = ["nbvnet", "voxnet", "fc"]
-
-
-def _eval_models(wildcards):
-    return expand(
-        OUT + "/train/{model}/best.pt", preset=wildcards.preset, model=EVAL_MODELS
-    )
-
-
-def _eval_dirs(wildcards):
-    return expand(
-        OUT + "/eval/{object}/summary.json",
-        preset=wildcards.preset,
-        object=test_objects(wildcards.preset),
-    )
-
-
-def eval_targets():
-    """Report outputs, as templates over {preset} (hang them on `targets` in common.smk)."""
-    return ["results/{preset}/REPORT.md"]
-
+# Uses PY, hydra_args, EVAL_MODELS and the input helpers from common.smk, and train.smk's outputs.
 
 rule evaluate_object:
     input:
-        mesh=OUT + "/objects/{object}/mesh.ply",
-        surface=OUT + "/objects/{object}/surface.npz",
+        mesh="results/{preset}/objects/{object}/mesh.ply",
+        surface="results/{preset}/objects/{object}/surface.npz",
         models=_eval_models,
     output:
-        steps=OUT + "/eval/{object}/steps.csv",
-        episodes=OUT + "/eval/{object}/episodes.csv",
-        summary=OUT + "/eval/{object}/summary.json",
-        grids=OUT + "/eval/{object}/grids.npz",
-        figure=OUT + "/eval/{object}/coverage.png",
+        steps="results/{preset}/eval/{object}/steps.csv",
+        episodes="results/{preset}/eval/{object}/episodes.csv",
+        summary="results/{preset}/eval/{object}/summary.json",
+        grids="results/{preset}/eval/{object}/grids.npz",
+        figure="results/{preset}/eval/{object}/coverage.png",
     log:
-        OUT + "/logs/evaluate/{object}.log",
+        "results/{preset}/logs/evaluate/{object}.log",
     benchmark:
-        OUT + "/benchmarks/evaluate/{object}.tsv"
+        "results/{preset}/benchmarks/evaluate/{object}.tsv"
     params:
+        py=PY,
         hydra=hydra_args,
         out=subpath(output.summary, parent=True),
         models=lambda wc, input: " ".join(
@@ -48,8 +27,10 @@ rule evaluate_object:
     resources:
         mem_mb=4000,
         runtime=30,
+    conda:
+        "../envs/nbv.yaml"
     shell:
-        "{PY} -m nbv.evaluate {params.hydra} object={wildcards.object} io.mesh={input.mesh} "
+        "{params.py} -m nbv.evaluate {params.hydra} object={wildcards.object} io.mesh={input.mesh} "
         "io.surface={input.surface} io.out={params.out} {params.models} eval.threads={threads} "
         "> {log} 2>&1"
 
@@ -57,18 +38,19 @@ rule evaluate_object:
 rule build_report:
     input:
         evals=_eval_dirs,
-        comparison=OUT + "/train/comparison.md",
-        curves=OUT + "/train/curves.png",
+        comparison="results/{preset}/train/comparison.md",
+        curves="results/{preset}/train/curves.png",
     output:
-        report=OUT + "/REPORT.md",
-        table1=OUT + "/report/table1.csv",
-        table1_md=OUT + "/report/table1.md",
-        fig6=OUT + "/report/fig6_coverage.png",
+        report="results/{preset}/REPORT.md",
+        table1="results/{preset}/report/table1.csv",
+        table1_md="results/{preset}/report/table1.md",
+        fig6="results/{preset}/report/fig6_coverage.png",
     log:
-        OUT + "/logs/report.log",
+        "results/{preset}/logs/report.log",
     benchmark:
-        OUT + "/benchmarks/report.tsv"
+        "results/{preset}/benchmarks/report.tsv"
     params:
+        py=PY,
         hydra=hydra_args,
         inputs=lambda wc, input: "["
         + ",".join(os.path.dirname(p) for p in input.evals)
@@ -77,6 +59,8 @@ rule build_report:
     resources:
         mem_mb=2000,
         runtime=10,
+    conda:
+        "../envs/nbv.yaml"
     shell:
-        "{PY} -m nbv.report {params.hydra} 'eval.inputs={params.inputs}' io.out={output.report} "
+        "{params.py} -m nbv.report {params.hydra} 'eval.inputs={params.inputs}' io.out={output.report} "
         "> {log} 2>&1"

@@ -83,10 +83,37 @@ def retry(fn: Callable[[], T], attempts: int = 12, base: float = 0.05) -> T:
     raise AssertionError("unreachable")
 
 
+_STORES_READY: set[str] = set()
+
+
+def _init_sqlite_store(uri: str) -> None:
+    """Create/upgrade a SQLite store's tables under a file lock, once per process.
+
+    MLflow runs its schema migrations when a process first opens a store; two processes opening
+    a fresh ``mlflow.db`` at once (a Hydra sweep's first jobs, parallel jobs without ``onstart``)
+    both migrate and one fails (``duplicate column name: step``). The lock makes them take turns.
+    """
+    import fcntl
+
+    from mlflow.tracking import MlflowClient
+
+    db = Path(uri[len("sqlite:///"):]) if uri.startswith("sqlite:///") else None
+    if db is None or str(db) in ("", ":memory:"):
+        return
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(db.with_name(db.name + ".init.lock"), "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        retry(lambda: MlflowClient(uri).search_experiments(max_results=1))
+
+
 def _mlflow():
     import mlflow
 
-    mlflow.set_tracking_uri(tracking_uri())
+    uri = tracking_uri()
+    mlflow.set_tracking_uri(uri)
+    if uri.startswith("sqlite:") and uri not in _STORES_READY:
+        _init_sqlite_store(uri)
+        _STORES_READY.add(uri)
     return mlflow
 
 

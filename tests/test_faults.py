@@ -1,0 +1,147 @@
+"""Faults: kill -9 of the whole DAG at random moments, then ``--rerun-incomplete`` gives outputs
+identical to an uninterrupted run; kill -9 of training mid-epoch, then resume gives the same
+metrics; the same seed gives the same bytes.
+
+Reduced preset (tests/dagutil.py): 2 meshes, 6 initial views at 160x120, a 2-epoch VoxNet, tracking
+on. Default: 3 kills; ``-m slow``: 10 kills (the issue's number). The seed of the kill moments is
+printed (NBV_FAULT_SEED=... replays it)."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from .dagutil import (REF_CONFIG, REF_OVERRIDES, REF_TARGETS, REPO, diff_digests, env_for,
+                      kill_group, no_temp_files, npz_complete, output_digest, reference_run, smk,
+                      smk_cmd)
+
+
+def check_no_partial_outputs(out: Path) -> None:
+    """Every file under its final name is complete (atomic writes): .npz load fully, .json parse,
+    checkpoints load; temporary files may remain (kill -9 cannot clean up) but never as outputs."""
+    for p in out.rglob("*"):
+        if not p.is_file() or p.name.startswith("."):
+            continue
+        if p.suffix == ".npz":
+            assert npz_complete(p), f"{p}: truncated"
+        elif p.suffix == ".json":
+            json.loads(p.read_text())
+        elif p.suffix == ".pt":
+            import torch
+
+            torch.load(p, map_location="cpu", weights_only=True)
+
+
+@pytest.mark.parametrize("kills", [3, pytest.param(10, marks=pytest.mark.slow)])
+def test_kill9_dag_then_rerun_incomplete_is_identical(tmp_path_factory, tmp_path, kills):
+    ref = reference_run(tmp_path_factory)
+    seed = int(os.environ.get("NBV_FAULT_SEED", time.time_ns() % 100000))
+    rng = random.Random(seed)
+    print(f"NBV_FAULT_SEED={seed}")
+    work = tmp_path / "killed"
+    work.mkdir()
+    meshes = ref / "meshes"          # the same source files (their path is in the configs)
+    out = work / "results" / "custom-meshes"
+    moments = []
+    finished_early = 0
+    for k in range(kills):
+        # snakemake --unlock first: a kill -9 leaves its lock behind (as a crash would)
+        smk(work, "--unlock", *REF_TARGETS, meshes=meshes, overrides=REF_OVERRIDES, config=REF_CONFIG)
+        cmd = smk_cmd(work, *REF_TARGETS, "--rerun-incomplete", meshes=meshes,
+                      overrides=REF_OVERRIDES, config=REF_CONFIG)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                env=env_for(work), start_new_session=True)
+        t = rng.uniform(2.0, 14.0)
+        moments.append(round(t, 1))
+        try:
+            proc.wait(timeout=t)
+            finished_early += 1       # the DAG was done before this moment
+            break
+        except subprocess.TimeoutExpired:
+            kill_group(proc)          # snakemake and every job it started
+        check_no_partial_outputs(out)
+    print(f"killed at {moments} s after each start; finished before the kill: {finished_early}")
+    smk(work, "--unlock", *REF_TARGETS, meshes=meshes, overrides=REF_OVERRIDES, config=REF_CONFIG)
+    smk(work, *REF_TARGETS, "--rerun-incomplete", meshes=meshes, overrides=REF_OVERRIDES,
+        config=REF_CONFIG)
+    check_no_partial_outputs(out)
+    a = output_digest(ref / "results" / "custom-meshes", ref)
+    b = output_digest(out, work)
+    assert len(a) > 20 and any(k.startswith("shards/") for k in a) and "train/voxnet/best.pt" in a
+    assert not diff_digests(a, b), diff_digests(a, b)
+    # the uninterrupted reference left no temporary files at all
+    assert not no_temp_files(ref / "results")
+
+
+def test_same_seed_same_shards_bytes(tmp_path_factory, tmp_path):
+    """Two uninterrupted runs with the same seed: identical shard bytes and sidecar values.
+    (Training curves with the same seed: tests/test_train.py::test_resume_equals_uninterrupted_and_seed_determinism.)"""
+    ref = reference_run(tmp_path_factory)
+    work = tmp_path / "again"
+    work.mkdir()
+    smk(work, "all", meshes=ref / "meshes", overrides=REF_OVERRIDES, config=REF_CONFIG)
+    for name in ("box0", "ball1"):
+        a = ref / "results" / "custom-meshes" / "shards" / f"{name}.npz"
+        b = work / "results" / "custom-meshes" / "shards" / f"{name}.npz"
+        assert a.read_bytes() == b.read_bytes(), name
+    a = output_digest(ref / "results" / "custom-meshes", ref)
+    b = output_digest(work / "results" / "custom-meshes", work)
+    common = [k for k in a if not k.startswith("train/")]
+    assert not [k for k in common if a[k] != b.get(k)]
+
+
+def test_kill9_training_mid_epoch_resumes_to_the_same_metrics(tmp_path, monkeypatch):
+    """kill -9 of `python -m nbv.train` during an epoch (after >= 1 checkpoint), then the same
+    command: it resumes from last.pt and ends with the metrics of an uninterrupted run.
+    (Library-level clean stop + resume: tests/test_train.py::test_resume_equals_uninterrupted_and_seed_determinism.)"""
+    from .test_train import make_dataset
+
+    index = make_dataset(tmp_path / "data", n_obj=3, n=60)
+    res = tmp_path / "results"
+    env = {**env_for(tmp_path), "NBV_RESULTS": str(res)}
+
+    def cmd(out: Path) -> list[str]:
+        return [sys.executable, "-m", "nbv.train", "experiment=quick", "model=nbvnet",
+                f"io.index={index}", f"io.out={out}", "train.epochs=4", "train.batch_size=20",
+                "train.threads=1", "train.progress=false", "train.log_model=false"]
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    r = subprocess.run(cmd(a), cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    killed_in = None
+    for _attempt in range(3):
+        shutil.rmtree(b, ignore_errors=True)
+        proc = subprocess.Popen(cmd(b), cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, start_new_session=True)
+        last = b / "last.pt"
+        deadline = time.time() + 240
+        while not last.exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.02)
+        if proc.poll() is not None:
+            continue
+        import torch
+
+        time.sleep(0.3)          # into the next epoch
+        kill_group(proc)
+        epoch_done = int(torch.load(last, map_location="cpu", weights_only=True)["epoch"])
+        if epoch_done < 4 and not (b / "metrics.json").exists():
+            killed_in = epoch_done + 1
+            break
+    assert killed_in, "could not kill training mid-run (it finished first three times)"
+    r = subprocess.run(cmd(b), cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "resuming" in (r.stdout + r.stderr)
+    ha, hb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
+    for k in ("train_loss", "train_acc", "test_loss", "test_acc", "test_top3"):
+        np.testing.assert_allclose(hb["history"][k], ha["history"][k], rtol=1e-6, atol=1e-7,
+                                   err_msg=f"{k} (killed in epoch {killed_in})")
+    print(f"killed in epoch {killed_in}")

@@ -54,8 +54,10 @@ def synthetic(n: int, seed: int = 0) -> NBVDataset:
 
 
 def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast: bool = True,
-                  steps: int | None = None, fused: bool = True) -> tuple[float, bool]:
-    """Seconds of one epoch (or ``steps`` steps scaled to a full epoch: returns extrapolated=True)."""
+                  steps: int | None = None, fused: bool = True) -> tuple[float, float]:
+    """Wall and process-CPU seconds of one epoch (or of ``steps`` steps scaled to a full epoch).
+    CPU seconds are what the epoch costs when other processes share the cores; on an idle
+    machine wall ~ CPU / threads."""
     torch.manual_seed(0)
     model = BUILD[name](fast=fast)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3, fused=fused or None)
@@ -65,13 +67,36 @@ def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast:
     idx = torch.arange(n)
     # warm-up: oneDNN primitive creation, first-touch of the optimiser state
     train_epoch(model, opt, data, idx[:batch * 2], batch, 0, 0, dev, mem, precision, False, "")
-    if steps is None:
+    scale = 1.0 if steps is None else n / (batch * steps)
+    sub = idx if steps is None else idx[:batch * steps]
+    t0, c0 = time.perf_counter(), time.process_time()
+    train_epoch(model, opt, data, sub, batch, 0, 1, dev, mem, precision, False, "")
+    return (time.perf_counter() - t0) * scale, (time.process_time() - c0) * scale
+
+
+def fastest_step_s(name: str, data: NBVDataset, batch: int, precision: str, steps: int) -> float:
+    """The fastest of ``steps`` individually timed training steps (same operations as
+    :func:`nbv.train.train_epoch`). On shared cores it approximates an uncontended step."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    model = BUILD[name]().train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3, fused=True)
+    mem = torch.channels_last_3d if name != "fc" else torch.contiguous_format
+    best = float("inf")
+    for i in range(steps + 1):
         t0 = time.perf_counter()
-        train_epoch(model, opt, data, idx, batch, 0, 1, dev, mem, precision, False, "")
-        return time.perf_counter() - t0, False
-    t0 = time.perf_counter()
-    train_epoch(model, opt, data, idx[:batch * steps], batch, 0, 1, dev, mem, precision, False, "")
-    return (time.perf_counter() - t0) * (n / (batch * steps)), True
+        x, y = data.batch(torch.arange(i * batch, (i + 1) * batch) % len(data), "cpu", mem)
+        opt.zero_grad(set_to_none=True)
+        with precision_ctx(precision, torch.device("cpu")):
+            out = model(x)
+        loss = F.cross_entropy(out.float(), y)
+        loss.backward()
+        opt.step()
+        loss.item()
+        if i:                                   # the first step warms up
+            best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def loss_equivalence(name: str, data: NBVDataset, batch: int, precision: str,
@@ -132,6 +157,9 @@ def main() -> None:
                     help="also time the naive reference (fp32, stock layers, plain Adam) over "
                          "this many steps, scaled to an epoch")
     ap.add_argument("--latency-runs", type=int, default=300)
+    ap.add_argument("--fastest-of", type=int, default=15,
+                    help="also time this many single steps and scale the fastest to an epoch "
+                         "(0: off)")
     ap.add_argument("--latency-threads", type=int, default=None,
                     help="threads for the single-grid predictions (default: --threads)")
     ap.add_argument("--equivalence-steps", type=int, default=0,
@@ -160,7 +188,12 @@ def main() -> None:
                  "params": {}, "target_epoch_s": TARGET_S, "baseline_epoch_s": {},
                  "load_avg_1min": os.getloadavg()[0]}
     for m in models:
-        s, _ = epoch_seconds(m, data, a.batch, prec[m], steps=a.steps)
+        s, cpu = epoch_seconds(m, data, a.batch, prec[m], steps=a.steps)
+        res.setdefault("epoch_cpu_s", {})[m] = round(cpu, 2)
+        fs = fastest_step_s(m, data, a.batch, prec[m], a.fastest_of) if a.fastest_of else None
+        steps_per_epoch = -(-a.examples // a.batch)
+        if fs is not None:
+            res.setdefault("fastest_step_epoch_s", {})[m] = round(fs * steps_per_epoch, 2)
         torch.set_num_threads(a.latency_threads or a.threads)
         lat = latency_ms(m, prec[m], a.latency_runs)
         torch.set_num_threads(a.threads)
@@ -168,7 +201,10 @@ def main() -> None:
         res["params"][m] = count_parameters(BUILD[m]())
         tgt = TARGET_S.get(m)
         print(f"{m:15s} {s:7.1f} s/epoch{' (scaled)' if a.steps else ''}"
-              f"{f' (target {tgt:.0f} s)' if tgt else ''}   prediction {lat:6.2f} ms  [{prec[m]}]",
+              f"{f' (target {tgt:.0f} s)' if tgt else ''}, CPU {cpu:6.1f} s   prediction "
+              f"{lat:6.2f} ms  [{prec[m]}]"
+              + (f"\n{'':15s} {fs * steps_per_epoch:7.1f} s/epoch from the fastest of "
+                 f"{a.fastest_of} steps" if fs is not None else ""),
               flush=True)
         if a.equivalence_steps and prec[m] != "fp32":
             eq = loss_equivalence(m, data, a.batch, prec[m], a.equivalence_steps)
@@ -177,12 +213,14 @@ def main() -> None:
                   f"{eq['max_abs_loss_diff']:.4f} (fp32 {eq['curves']['fp32'][0]:.4f} -> "
                   f"{eq['curves']['fp32'][-1]:.4f})", flush=True)
         if a.baseline_steps:
-            b, _ = epoch_seconds(m, data, a.batch, "fp32", fast=False, steps=a.baseline_steps,
-                                 fused=False)
+            b, bcpu = epoch_seconds(m, data, a.batch, "fp32", fast=False,
+                                    steps=a.baseline_steps, fused=False)
+            res.setdefault("baseline_epoch_cpu_s", {})[m] = round(bcpu, 2)
             bl = latency_ms(m, "fp32", max(50, a.latency_runs // 3), fast=False)
             res["baseline_epoch_s"][m] = round(b, 2)
             res.setdefault("baseline_latency_ms", {})[m] = round(bl, 3)
-            print(f"{'  naive ' + m:15s} {b:7.1f} s/epoch (scaled from {a.baseline_steps} steps)"
+            print(f"{'  naive ' + m:15s} {b:7.1f} s/epoch (scaled from {a.baseline_steps} steps), "
+                  f"CPU {bcpu:6.1f} s"
                   f"   prediction {bl:6.2f} ms", flush=True)
     res["load_avg_1min_end"] = os.getloadavg()[0]
     print(json.dumps(res, sort_keys=True))

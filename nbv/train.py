@@ -488,7 +488,6 @@ def main(cfg: DictConfig) -> float:
     try:
         return run_training(cfg)
     except NBVError as e:
-        log.error("%s", e)
         raise SystemExit(f"error: {e}") from None
 
 

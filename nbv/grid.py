@@ -92,7 +92,7 @@ def update_codes(spec: GridSpec, camera: Camera, perception: Perception,
                  centres: np.ndarray | None = None) -> np.ndarray:
     """Per-voxel update of one perception: int8 (R^3,) of HIT / MISS / NONE (see module doc)."""
     centres = spec.centres if centres is None else centres
-    pc = (centres - perception.position) @ perception.rotation  # world -> camera
+    pc = np.einsum("ij,jk->ik", centres - perception.position, perception.rotation)  # world -> camera
     u, v = camera.project(pc)
     z = pc[:, 2]
     inview = (z > camera.near) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)

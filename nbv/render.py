@@ -116,7 +116,8 @@ class Renderer:
         u0, u1, v0, v1 = self._roi(position, rotation)
         if u1 > u0 and v1 > v0:
             d_cam = self._dirs[v0:v1, u0:u1].reshape(-1, 3)
-            d_w = (d_cam @ rotation.T.astype(np.float32))
+            # einsum, not matmul: numpy's matmul of (N, 3) x (3, 3) is ~10x slower here
+            d_w = np.einsum("ij,kj->ik", d_cam, rotation.astype(np.float32))
             rays = np.concatenate([np.broadcast_to(position.astype(np.float32), d_w.shape), d_w], 1)
             t = self.scene.cast_rays(O.core.Tensor(np.ascontiguousarray(rays)))["t_hit"].numpy()
             if c.noise_base > 0 or c.noise_quad > 0:
@@ -129,5 +130,5 @@ class Renderer:
             depth[v0:v1, u0:u1] = t.reshape(v1 - v0, u1 - u0)
         ok = np.isfinite(depth)
         p_cam = self._dirs[ok] * depth[ok][:, None]
-        points = (p_cam.astype(np.float64) @ rotation.T + position).astype(np.float32)
+        points = (np.einsum("ij,kj->ik", p_cam.astype(np.float64), rotation) + position).astype(np.float32)
         return Perception(depth, points, position, rotation)

@@ -212,6 +212,19 @@ def save_checkpoint(path: Path, **state) -> None:
         torch.save({"format": CKPT_FORMAT, **state}, tmp)
 
 
+def publish(src: Path, dst: Path) -> None:
+    """Make ``dst`` a hard link to ``src`` (a copy where links are not possible), atomically."""
+    tmp = dst.with_name(f".{dst.name}.link-{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        import shutil
+
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
 def load_checkpoint(path: Path) -> dict[str, Any]:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
@@ -365,7 +378,9 @@ def run_training(cfg: DictConfig) -> float:
 
     # --- resume
     out.mkdir(parents=True, exist_ok=True)
-    last_p, best_p = out / "last.pt", out / "best.pt"
+    # best.pt is a hard link to .best-state.pt: a workflow that deletes its declared outputs
+    # before rerunning a job (Snakemake does) leaves the resume state intact.
+    last_p, best_p, best_state = out / "last.pt", out / "best.pt", out / ".best-state.pt"
     hist = {k: [] for k in HIST_KEYS}
     start, best, run_id, best_conf = 1, {"test_acc": -1.0, "epoch": 0}, None, None
     fp = _fingerprint(cfg)
@@ -374,6 +389,11 @@ def run_training(cfg: DictConfig) -> float:
         log.warning("%s was written with another model/training config: not resuming it, "
                     "training from scratch", last_p)
         ck = None
+    if ck is not None and int(ck["best"]["epoch"]) > 0 and not best_state.exists():
+        log.warning("%s lacks its best-model state %s: training from scratch", last_p, best_state)
+        ck = None
+    if ck is not None and int(ck["best"]["epoch"]) > 0 and not best_p.exists():
+        publish(best_state, best_p)
     if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
@@ -421,9 +441,10 @@ def run_training(cfg: DictConfig) -> float:
             if m["test_acc"] > best["test_acc"]:
                 best = {"epoch": epoch, **{k: m[k] for k in HIST_KEYS if k != "epoch_seconds"}}
                 best_conf = conf
-                save_checkpoint(best_p, model=model.state_dict(), epoch=epoch, best=best,
+                save_checkpoint(best_state, model=model.state_dict(), epoch=epoch, best=best,
                                 model_name=name, fingerprint=fp,
                                 config=json.dumps(params, default=str))
+                publish(best_state, best_p)
             no_gain = epoch - int(best["epoch"])
             stop = patience is not None and no_gain >= int(patience)
             interrupted = stop_after is not None and epoch >= int(stop_after)

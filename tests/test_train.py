@@ -200,6 +200,7 @@ def test_resume_equals_uninterrupted_and_seed_determinism(dataset, results, tmp_
     c = tmp_path / "c"
     run(train_cfg(dataset, c, "nbvnet", 3, "train.stop_after=1", *common))   # "interrupted"
     assert not (c / "metrics.json").exists() and (c / "last.pt").exists()
+    (c / "best.pt").unlink()            # Snakemake deletes a job's declared outputs on a rerun
     run(train_cfg(dataset, c, "nbvnet", 3, *common))          # resumes from epoch 2
     ha, hb, hc = (json.loads((d / "metrics.json").read_text()) for d in (a, b, c))
     keys = ["train_loss", "train_acc", "test_loss", "test_acc", "test_top3"]

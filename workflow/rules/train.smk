@@ -5,8 +5,9 @@ rule train_model:
     input:
         index="results/{preset}/dataset/index.json",
     output:
-        # last.pt is deliberately not an output: Snakemake would delete it before a rerun, and
-        # the app resumes from it after an interruption.
+        # last.pt (and .best-state.pt, which best.pt is a hard link to) are deliberately not
+        # outputs: Snakemake deletes a job's outputs before rerunning it, and the app resumes
+        # from them after an interruption.
         metrics="results/{preset}/train/{model}/metrics.json",
         best="results/{preset}/train/{model}/best.pt",
         confusion="results/{preset}/train/{model}/confusion.csv",

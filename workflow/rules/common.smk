@@ -85,6 +85,11 @@ def _train_mem(wildcards):
     return 6000 if wildcards.model == "fc" else 4000
 
 
+def train_epochs_override(wildcards):
+    """`--config epochs=N` shortens training without touching the data stages' parameters."""
+    return f"train.epochs={config['epochs']}" if config.get("epochs") else ""
+
+
 def train_targets():
     """Comparison outputs, as templates over {preset} (see `targets` in common.smk)."""
     return [

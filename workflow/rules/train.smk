@@ -20,6 +20,7 @@ rule train_model:
         py=PY,
         hydra=hydra_args,
         out=subpath(output.metrics, parent=True),
+        epochs=train_epochs_override,
     threads: config.get("threads_train", 2)
     resources:
         mem_mb=_train_mem,
@@ -29,7 +30,8 @@ rule train_model:
         "../envs/nbv.yaml"
     shell:
         "{params.py} -m nbv.train {params.hydra} model={wildcards.model} io.index={input.index} "
-        "io.out={params.out} train.threads={threads} train.progress=false > {log} 2>&1"
+        "io.out={params.out} train.threads={threads} train.progress=false {params.epochs} "
+        "> {log} 2>&1"
 
 
 rule compare_models:

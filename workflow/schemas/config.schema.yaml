@@ -19,6 +19,9 @@ properties:
     type: [array, string]
     items:
       type: string
+  epochs:
+    type: [integer, "null"]
+    minimum: 1
   threads_train:
     type: integer
     minimum: 1

@@ -55,9 +55,21 @@ def check_tracking(timeout: float = 5.0) -> str:
     """Fail fast, with a clear message, if the tracking server cannot be reached."""
     uri = tracking_uri()
     if uri.startswith(("http://", "https://")):
-        url = uri.rstrip("/") + "/health"
+        # urllib cannot take user:password in the URL (it would read "user" as the host): ask the
+        # redacted URL and send the credentials (URL's or MLflow's env variables) as a header
+        url = redact_uri(uri).rstrip("/") + "/health"
+        req = urllib.request.Request(url)
+        p = urllib.parse.urlsplit(uri)
+        user = urllib.parse.unquote(p.username or "") or os.environ.get("MLFLOW_TRACKING_USERNAME")
+        pw = urllib.parse.unquote(p.password or "") or os.environ.get("MLFLOW_TRACKING_PASSWORD", "")
+        if user:
+            import base64
+
+            req.add_header("Authorization", "Basic " + base64.b64encode(f"{user}:{pw}".encode()).decode())
+        elif os.environ.get("MLFLOW_TRACKING_TOKEN"):
+            req.add_header("Authorization", f"Bearer {os.environ['MLFLOW_TRACKING_TOKEN']}")
         try:
-            with urllib.request.urlopen(url, timeout=timeout) as r:  # noqa: S310 (http(s) only)
+            with urllib.request.urlopen(req, timeout=timeout) as r:  # noqa: S310 (http(s) only)
                 if r.status != 200:
                     raise NBVError(f"MLFLOW_TRACKING_URI={redact_uri(uri)}: /health answered {r.status}")
         except NBVError:
@@ -199,7 +211,12 @@ def start_parent(preset: str, targets: str) -> tuple[str, str]:
     from mlflow.tracking import MlflowClient
 
     exp = ensure_experiment(experiment_name(preset))
-    inv = os.environ.get("NBV_INVOCATION") or time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
+    inv = os.environ.get("NBV_INVOCATION")
+    if inv:
+        # an invocation id shared by several processes (a sweep's jobs started by submitit, each
+        # in its own process, SLURM jobs): one parent for all of them, found or created under a lock
+        return _invocation_parent(exp, inv, preset, targets), inv
+    inv = time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
     client = MlflowClient()
     run = retry(lambda: client.create_run(exp, run_name=f"workflow {targets} {inv}", tags={
         "nbv.invocation": inv, "nbv.preset": preset, "nbv.rule": "workflow",
@@ -214,7 +231,7 @@ def end_parent(run_id: str, ok: bool) -> None:
     retry(lambda: MlflowClient().set_terminated(run_id, "FINISHED" if ok else "FAILED"))
 
 
-def _invocation_parent(exp_id: str, invocation: str, preset: str) -> str:
+def _invocation_parent(exp_id: str, invocation: str, preset: str, targets: str | None = None) -> str:
     """The parent run of (experiment, invocation), created once under a file lock."""
     import fcntl
 
@@ -229,9 +246,12 @@ def _invocation_parent(exp_id: str, invocation: str, preset: str) -> str:
         found = retry(lambda: client.search_runs([exp_id], filter_string=flt, max_results=1))
         if found:
             return found[0].info.run_id
-        run = retry(lambda: client.create_run(exp_id, run_name=f"workflow {invocation}", tags={
-            "nbv.invocation": invocation, "nbv.preset": preset, "nbv.rule": "workflow",
-            "nbv.git_commit": git_commit()}))
+        tags = {"nbv.invocation": invocation, "nbv.preset": preset, "nbv.rule": "workflow",
+                "nbv.git_commit": git_commit()}
+        if targets:
+            tags["nbv.targets"] = targets
+        run = retry(lambda: client.create_run(exp_id, run_name=" ".join(
+            ["workflow", *([targets] if targets else []), invocation]), tags=tags))
         return run.info.run_id
 
 
@@ -332,3 +352,19 @@ def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
             r.metrics({"job_seconds": time.perf_counter() - t0})
         finally:
             retry(lambda: mlflow.end_run("FINISHED" if ok else "FAILED"))
+
+
+try:  # a Hydra callback (conf/config.yaml: hydra.callbacks): one invocation id per multirun
+    from hydra.experimental.callback import Callback as _HydraCallback
+except Exception:  # pragma: no cover - hydra is a dependency
+    _HydraCallback = object  # type: ignore[assignment,misc]
+
+
+class SweepInvocation(_HydraCallback):  # type: ignore[misc,valid-type]
+    """At the start of a multirun, in the launching process, export ``NBV_INVOCATION`` (unless
+    already set, e.g. by Snakemake): launchers that run every job in a process of its own
+    (hydra-submitit-launcher on SLURM or locally) pass it on, so the sweep's runs share one parent."""
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        os.environ.setdefault("NBV_INVOCATION", "sweep-" + time.strftime("%Y%m%d-%H%M%S")
+                              + f"-{os.getpid()}")

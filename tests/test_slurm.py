@@ -137,16 +137,15 @@ def test_hydra_multirun_through_submitit(cluster, tmp_path):
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-5000:]
     ms = [json.loads((sweep / str(j) / "metrics.json").read_text()) for j in (0, 1)]
     assert [m["model"] for m in ms] == ["fc", "voxnet"]
-    # the jobs ran under SLURM: submitit's folder holds one log pair per SLURM job
-    jobs = {f.name.split("_")[0] for f in (sweep / ".submitit").rglob("*_log.out")}
-    assert len(jobs) == 2, sorted((sweep / ".submitit").rglob("*"))
+    # the jobs ran under SLURM: a job array, one submitit folder (and log) per task
+    tasks = sorted({f.parent.name for f in (sweep / ".submitit").rglob("*_log.out")})
+    assert len(tasks) == 2 and len({t.split("_")[0] for t in tasks}) == 1, tasks
     import mlflow
 
     mlflow.set_tracking_uri(f"sqlite:///{res / 'mlflow.db'}")
     client = mlflow.MlflowClient()
     runs = [client.get_run(m["mlflow_run_id"]) for m in ms]
-    assert {r.data.tags["nbv.slurm.job_id"].split("_")[0] for r in runs} <= {j.split("_")[0] for j in jobs} | {
-        r.data.tags["nbv.slurm.job_id"] for r in runs}
     assert len({r.data.tags["nbv.slurm.job_id"] for r in runs}) == 2
+    assert {r.data.tags["nbv.slurm.cluster"] for r in runs} == {"nbvtest"}
     parents = {r.data.tags.get("mlflow.parentRunId") for r in runs}
     assert len(parents) == 1 and None not in parents

@@ -43,3 +43,7 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  callbacks:
+    # one NBV_INVOCATION per multirun: jobs in processes of their own share one MLflow parent
+    nbv_invocation:
+      _target_: nbv.tracking.SweepInvocation

@@ -115,6 +115,19 @@ def _init_sqlite_store(uri: str) -> None:
     db.parent.mkdir(parents=True, exist_ok=True)
     with open(db.with_name(db.name + ".init.lock"), "w") as f:
         fcntl.flock(f, fcntl.LOCK_EX)
+        if not db.exists() or db.stat().st_size == 0:
+            # a new store is built under a temporary name and renamed when its schema is complete:
+            # MLflow's migrations are not one transaction, and a kill -9 in the middle of them
+            # left a half-made mlflow.db that every later run failed on ("table ... exists")
+            tmp = db.with_name(f".{db.name}.tmp-{os.getpid()}")
+            for old in (tmp, tmp.with_name(tmp.name + "-journal")):
+                old.unlink(missing_ok=True)
+            try:
+                MlflowClient(f"sqlite:///{tmp}").search_experiments(max_results=1)
+                os.replace(tmp, db)
+            finally:
+                for left in (tmp, tmp.with_name(tmp.name + "-journal")):
+                    left.unlink(missing_ok=True)
         retry(lambda: MlflowClient(uri).search_experiments(max_results=1))
 
 
@@ -122,6 +135,13 @@ def _mlflow():
     import mlflow
 
     uri = tracking_uri()
+    p = urllib.parse.urlsplit(uri)
+    if p.scheme in ("http", "https") and (p.username or p.password):
+        # credentials in the URI go to MLflow's own variables, and MLflow gets the URI without
+        # them: it prints "View run ... at: <uri>" into every job's log
+        os.environ.setdefault("MLFLOW_TRACKING_USERNAME", urllib.parse.unquote(p.username or ""))
+        os.environ.setdefault("MLFLOW_TRACKING_PASSWORD", urllib.parse.unquote(p.password or ""))
+        uri = redact_uri(uri)
     mlflow.set_tracking_uri(uri)
     if uri.startswith("sqlite:") and uri not in _STORES_READY:
         _init_sqlite_store(uri)

@@ -96,14 +96,17 @@ def strip_volatile(o):
     return o
 
 
-def output_digest(root: Path, work: Path | None = None) -> dict[str, object]:
+def output_digest(root: Path, work: Path | None = None, meshes: Path | None = None) -> dict[str, object]:
     """What must be identical between an interrupted+resumed and an uninterrupted run:
     bytes of shards, meshes, W_obj samples, renders and tables; JSON values without times, run ids
-    and hosts (the work folder ``work`` written as <W>); checkpoint tensors and values."""
-    w = str(work) if work else None
+    and hosts (the source ``meshes`` folder written as <M>, the work folder ``work`` as <W>);
+    checkpoint tensors and values."""
+    subs = [(str(m), t) for m, t in ((meshes, "<M>"), (work, "<W>")) if m]
 
     def norm(text: str) -> str:
-        return text.replace(w, "<W>") if w else text
+        for m, t in subs:
+            text = text.replace(m, t)
+        return text
 
     out: dict[str, object] = {}
     for p in sorted(root.rglob("*")):

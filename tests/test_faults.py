@@ -74,29 +74,18 @@ def test_kill9_dag_then_rerun_incomplete_is_identical(tmp_path_factory, tmp_path
     smk(work, *REF_TARGETS, "--rerun-incomplete", meshes=meshes, overrides=REF_OVERRIDES,
         config=REF_CONFIG)
     check_no_partial_outputs(out)
-    a = output_digest(ref / "results" / "custom-meshes", ref)
-    b = output_digest(out, work)
+    a = output_digest(ref / "results" / "custom-meshes", ref, ref / "meshes")
+    b = output_digest(out, work, ref / "meshes")
     assert len(a) > 20 and any(k.startswith("shards/") for k in a) and "train/voxnet/best.pt" in a
     assert not diff_digests(a, b), diff_digests(a, b)
     # the uninterrupted reference left no temporary files at all
     assert not no_temp_files(ref / "results")
 
 
-def test_same_seed_same_shards_bytes(tmp_path_factory, tmp_path):
-    """Two uninterrupted runs with the same seed: identical shard bytes and sidecar values.
-    (Training curves with the same seed: tests/test_train.py::test_resume_equals_uninterrupted_and_seed_determinism.)"""
-    ref = reference_run(tmp_path_factory)
-    work = tmp_path / "again"
-    work.mkdir()
-    smk(work, "all", meshes=ref / "meshes", overrides=REF_OVERRIDES, config=REF_CONFIG)
-    for name in ("box0", "ball1"):
-        a = ref / "results" / "custom-meshes" / "shards" / f"{name}.npz"
-        b = work / "results" / "custom-meshes" / "shards" / f"{name}.npz"
-        assert a.read_bytes() == b.read_bytes(), name
-    a = output_digest(ref / "results" / "custom-meshes", ref)
-    b = output_digest(work / "results" / "custom-meshes", work)
-    common = [k for k in a if not k.startswith("train/")]
-    assert not [k for k in common if a[k] != b.get(k)]
+# Same seed, two uninterrupted runs, identical shard bytes: the MLflow-server test runs the reduced
+# DAG a second time and compares every output with the reference run
+# (tests/test_mlflow_server.py::test_dag_logs_to_a_server_like_to_the_embedded_store); training
+# curves: tests/test_train.py::test_resume_equals_uninterrupted_and_seed_determinism.
 
 
 def test_kill9_training_mid_epoch_resumes_to_the_same_metrics(tmp_path, monkeypatch):

@@ -19,7 +19,8 @@ import pytest
 from .dagutil import (BIN, REF_CONFIG, REF_OVERRIDES, REF_TARGETS, REPO, SMALL, diff_digests, env_for,
                       kill_group, make_meshes, output_digest, reference_run, smk)
 
-SECRET = "s3cret-Pw-417"
+SECRET = "s3cret-Pw-417"          # the server password, in MLFLOW_TRACKING_URI
+PARAM_SECRET = "hunter2-Xq9"       # a secret-looking config value (db.password=...)
 
 
 def free_port() -> int:
@@ -89,17 +90,20 @@ def test_dag_logs_to_a_server_like_to_the_embedded_store(server, tmp_path_factor
     work.mkdir()
     # credentials in the URI: sent to the server, never logged
     uri = f"http://nbv:{SECRET}@127.0.0.1:{port}"
-    p = smk(work, *REF_TARGETS, meshes=ref / "meshes", overrides=REF_OVERRIDES + ["+db.password=" + SECRET],
+    p = smk(work, *REF_TARGETS, meshes=ref / "meshes", overrides=REF_OVERRIDES + ["+db.password=" + PARAM_SECRET],
             config=REF_CONFIG, env=env_for(work, MLFLOW_TRACKING_URI=uri))
     assert not (work / "results" / "mlflow.db").exists()          # nothing went to SQLite
+    # (Snakemake echoes its own command line, PARAM_SECRET included: secrets belong in the
+    # environment, not on command lines; the URI's password is never printed)
     assert SECRET not in p.stdout + p.stderr
     for f in (work / "results").rglob("*"):
         if f.is_file() and f.suffix in (".log", ".json", ".md", ".txt", ".csv"):
-            assert SECRET not in f.read_text(errors="replace"), f
+            text = f.read_text(errors="replace")
+            assert SECRET not in text and PARAM_SECRET not in text, f
 
     # the same seed: the outputs are those of the reference run (shards byte for byte)
-    a = output_digest(ref / "results" / "custom-meshes", ref)
-    b = output_digest(work / "results" / "custom-meshes", work)
+    a = output_digest(ref / "results" / "custom-meshes", ref, ref / "meshes")
+    b = output_digest(work / "results" / "custom-meshes", work, ref / "meshes")
     assert not diff_digests(a, b), diff_digests(a, b)
 
     # the same runs, grouping, params and artifacts as in the embedded store
@@ -135,7 +139,8 @@ def test_dag_logs_to_a_server_like_to_the_embedded_store(server, tmp_path_factor
     assert (kids["params.db.password"] == "***").all()
     assert any(sdir.joinpath("artifacts").rglob("info.json"))
     for col in srv.columns:
-        assert not srv[col].astype(str).str.contains(SECRET).any(), col
+        for secret in (SECRET, PARAM_SECRET):
+            assert not srv[col].astype(str).str.contains(secret).any(), col
 
 
 def _no_lock_errors(*texts: str) -> None:

@@ -97,7 +97,9 @@ def main(argv: list[str] | None = None) -> int:
         metrics = load(a.metrics)
         a.out.mkdir(parents=True, exist_ok=True)
         write_tables(table(metrics), a.out)
-        plot_curves(metrics, a.out)
+        # Fig. 5 shows one curve per network: the example split where there is one
+        ex = [m for m in metrics if m["split"]["kind"] == "example"] or metrics
+        plot_curves(ex, a.out)
     except NBVError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

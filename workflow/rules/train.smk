@@ -34,9 +34,42 @@ rule train_model:
         "> {log} 2>&1"
 
 
+rule train_model_object_split:
+    input:
+        index="results/{preset}/dataset/index.json",
+    output:
+        metrics="results/{preset}/train/object_split/{model}/metrics.json",
+        best="results/{preset}/train/object_split/{model}/best.pt",
+    log:
+        "results/{preset}/logs/train/object_split/{model}.log",
+    benchmark:
+        "results/{preset}/benchmarks/train/object_split/{model}.tsv"
+    params:
+        py=PY,
+        hydra=hydra_args,
+        out=subpath(output.metrics, parent=True),
+        epochs=train_epochs_override,
+    threads: config.get("threads_train", 2)
+    resources:
+        mem_mb=_train_mem,
+        runtime=_train_runtime,
+        gpu=config.get("gpus_train", 0),
+    conda:
+        "../envs/nbv.yaml"
+    shell:
+        "{params.py} -m nbv.train {params.hydra} model={wildcards.model} io.index={input.index} "
+        "io.out={params.out} train.split=object train.threads={threads} train.progress=false "
+        "train.log_model=false {params.epochs} > {log} 2>&1"
+
+
 rule compare_models:
     input:
         expand("results/{preset}/train/{model}/metrics.json", model=TRAIN_MODELS, allow_missing=True),
+        expand(
+            "results/{preset}/train/object_split/{model}/metrics.json",
+            model=TRAIN_MODELS,
+            allow_missing=True,
+        ),
     output:
         csv="results/{preset}/train/comparison.csv",
         md="results/{preset}/train/comparison.md",

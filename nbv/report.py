@@ -337,6 +337,14 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
     for m, i in tinfo.items():
         lines.append(f"- {m}: {i['epochs']} epochs, best test accuracy {_fmt(i['best_test_acc'], 3)} "
                      f"({i['split']} split), {_fmt(i['seconds_per_epoch'], 1)} s/epoch")
+    if cfg is not None and tinfo:
+        short = {m: i["epochs"] for m, i in tinfo.items() if i["epochs"] != int(cfg.train.epochs)}
+        if short:
+            lines.append(f"- **Shortened training**: the preset `{preset}` trains for "
+                         f"{int(cfg.train.epochs)} epochs; these networks were trained for "
+                         + ", ".join(f"{m} {e}" for m, e in short.items())
+                         + " epochs (`snakemake ... --config epochs=N`). The data settings are the "
+                         "preset's; accuracies and coverages are those of the shortened training.")
     for ev in evals:
         s = ev["summary"]
         fb = {k: v.get("fallbacks") for k, v in (s.get("planner_info") or {}).items()

@@ -248,12 +248,11 @@ def test_paths_cannot_escape_results(tmp_path):
     obj_re = r"[A-Za-z0-9][A-Za-z0-9._-]*"      # the object wildcard constraint (common.smk)
     common = (REPO / "workflow" / "rules" / "common.smk").read_text()
     assert f'object=r"{obj_re}"' in common and "preset=nw.PRESET_RE" in common
-    for bad in ("../x", "a/b", "..", "/etc/passwd", ".hidden"):
-        assert not re.fullmatch(obj_re, bad) or "/" not in bad and not bad.startswith(".")
-        assert not re.fullmatch(obj_re, bad) if ("/" in bad or bad.startswith(".")) else True
+    for bad in ("../x", "a/b", "..", "/etc/passwd", ".hidden", "a/../../b"):
+        assert not re.fullmatch(obj_re, bad), bad
     for bad in ("../quick", "custom-a/../../x", "quick/.."):
         assert not re.fullmatch(PRESET_RE, bad)
-    assert custom_name("/tmp/my meshes/../evil;rm -rf") .startswith("custom-")
+    assert re.fullmatch(PRESET_RE, custom_name("/tmp/my meshes/evil;rm -rf"))
     assert "/" not in custom_name("/tmp/a/..") and ";" not in custom_name("/x/evil;rm")
     with pytest.raises(NBVError, match="not a valid object name"):
         object_sets("quick", {"objects": ["../../etc/passwd"], "hydra": []})

@@ -34,7 +34,7 @@ def work(tmp_path_factory):
     box = o3d.geometry.TriangleMesh.create_box(0.12, 0.08, 0.1)
     o3d.io.write_triangle_mesh(str(w / "meshes" / "box.ply"), box)
     sph = o3d.geometry.TriangleMesh.create_sphere(0.05, resolution=30)
-    o3d.io.write_triangle_mesh(str(w / "meshes" / "ball.obj"), sph)
+    o3d.io.write_triangle_mesh(str(w / "meshes" / "1e3.obj"), sph)   # a name Hydra would read as a float
     (w / "meshes" / "bad.obj").write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
     return w
 
@@ -46,12 +46,12 @@ def test_bad_mesh_fails_alone_then_the_dag_completes(work):
     log = (out / "logs" / "prepare" / "bad.log").read_text()
     assert "bad.obj" in log and "NaN" in log
     assert not (out / "objects" / "bad").exists()              # nothing written for it
-    for name in ("box", "ball"):                               # the others still ran
+    for name in ("box", "1e3"):                               # the others still ran
         assert (out / "shards" / f"{name}.npz").is_file()
     (work / "meshes" / "bad.obj").unlink()
     smk(work)
     idx = json.loads((out / "dataset" / "index.json").read_text())
-    assert sorted(s["object"] for s in idx["shards"]) == ["ball", "box"]
+    assert sorted(s["object"] for s in idx["shards"]) == ["1e3", "box"]
     assert idx["n_examples"] > 0
     from nbv.shards import read_shard
 
@@ -61,7 +61,7 @@ def test_bad_mesh_fails_alone_then_the_dag_completes(work):
         assert set(np.unique(sh.fields["initial_view"])) <= set(range(6))
         assert (sh.fields["coverage_after"] > sh.fields["coverage_before"]).all()
     summary = (out / "dataset" / "summary.md").read_text()
-    assert "| ball" in summary and "Class histogram" in summary
+    assert "| 1e3" in summary and "Class histogram" in summary
     for f in ("class_histogram.png", "grids.png", "examples_per_object.csv", "coverage_per_iteration.md"):
         assert (out / "dataset" / f).stat().st_size > 0
     for rule in ("prepare", "render", "label"):
@@ -81,7 +81,7 @@ def test_bad_mesh_fails_alone_then_the_dag_completes(work):
     # the second invocation re-ran only what the failure left undone: the summary
     assert sorted(children["tags.nbv.rule"]) == ["dataset_summary"]
     labels = ok[ok["tags.nbv.rule"] == "label"]
-    assert sorted(labels["tags.nbv.wildcard.object"]) == ["ball", "box"]
+    assert sorted(labels["tags.nbv.wildcard.object"]) == ["1e3", "box"]
     assert (labels["metrics.examples"] > 0).all()
     assert labels["params.oracle.gap"].astype(float).eq(0.005).all()
     assert labels["tags.output.shard.sha256"].str.len().eq(64).all()

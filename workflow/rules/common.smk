@@ -27,6 +27,11 @@ def hydra_args(wildcards):
     return nw.quote(nw.hydra_overrides(wildcards.preset, config))
 
 
+def object_arg(wildcards):
+    """`object='NAME'` quoted for Hydra, so that names like `nan`, `true` or `1e3` stay strings."""
+    return nw.quote([f"object='{wildcards.object}'"])
+
+
 def train_objects(preset):
     return nw.object_sets(preset, config)[0]
 

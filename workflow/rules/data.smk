@@ -14,6 +14,7 @@ rule prepare_object:
         "results/{preset}/benchmarks/prepare/{object}.tsv"
     params:
         py=PY,
+        obj=object_arg,
         hydra=hydra_args,
         out=subpath(output.info, parent=True),
     threads: 1
@@ -23,7 +24,7 @@ rule prepare_object:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.prepare {params.hydra} object={wildcards.object} io.out={params.out} "
+        "{params.py} -m nbv.prepare {params.hydra} {params.obj} io.out={params.out} "
         "> {log} 2>&1"
 
 
@@ -38,6 +39,7 @@ rule render_views:
         "results/{preset}/benchmarks/render/{object}.tsv"
     params:
         py=PY,
+        obj=object_arg,
         hydra=hydra_args,
     threads: 1
     resources:
@@ -46,7 +48,7 @@ rule render_views:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.views {params.hydra} object={wildcards.object} io.mesh={input.mesh} "
+        "{params.py} -m nbv.views {params.hydra} {params.obj} io.mesh={input.mesh} "
         "io.out={output} > {log} 2>&1"
 
 
@@ -63,6 +65,7 @@ rule label_oracle:
         "results/{preset}/benchmarks/label/{object}.tsv"
     params:
         py=PY,
+        obj=object_arg,
         hydra=hydra_args,
     threads: 1
     resources:
@@ -71,7 +74,7 @@ rule label_oracle:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.label {params.hydra} object={wildcards.object} io.renders={input.renders} "
+        "{params.py} -m nbv.label {params.hydra} {params.obj} io.renders={input.renders} "
         "io.surface={input.surface} io.out={output.shard} > {log} 2>&1"
 
 

@@ -18,6 +18,7 @@ rule evaluate_object:
         "results/{preset}/benchmarks/evaluate/{object}.tsv"
     params:
         py=PY,
+        obj=object_arg,
         hydra=hydra_args,
         out=subpath(output.summary, parent=True),
         models=lambda wc, input: " ".join(
@@ -30,7 +31,7 @@ rule evaluate_object:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.evaluate {params.hydra} object={wildcards.object} io.mesh={input.mesh} "
+        "{params.py} -m nbv.evaluate {params.hydra} {params.obj} io.mesh={input.mesh} "
         "io.surface={input.surface} io.out={params.out} {params.models} eval.threads={threads} "
         "> {log} 2>&1"
 

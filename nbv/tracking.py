@@ -225,23 +225,16 @@ def scheduler_tags() -> dict[str, str]:
 
 
 def start_parent(preset: str, targets: str) -> tuple[str, str]:
-    """Create the experiment and the invocation's parent run; return (run_id, invocation id)."""
+    """Create the experiment and the invocation's parent run; return (run_id, invocation id).
+
+    An invocation id shared by several processes (``NBV_INVOCATION``: a sweep's jobs started by
+    submitit, SLURM jobs) gets one parent for all of them, found or created under a lock.
+    """
     check_tracking()
     _mlflow()
-    from mlflow.tracking import MlflowClient
-
     exp = ensure_experiment(experiment_name(preset))
-    inv = os.environ.get("NBV_INVOCATION")
-    if inv:
-        # an invocation id shared by several processes (a sweep's jobs started by submitit, each
-        # in its own process, SLURM jobs): one parent for all of them, found or created under a lock
-        return _invocation_parent(exp, inv, preset, targets), inv
-    inv = time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
-    client = MlflowClient()
-    run = retry(lambda: client.create_run(exp, run_name=f"workflow {targets} {inv}", tags={
-        "nbv.invocation": inv, "nbv.preset": preset, "nbv.rule": "workflow",
-        "nbv.git_commit": git_commit(), "nbv.targets": targets}))
-    return run.info.run_id, inv
+    inv = os.environ.get("NBV_INVOCATION") or time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
+    return _invocation_parent(exp, inv, preset, targets), inv
 
 
 def end_parent(run_id: str, ok: bool) -> None:

@@ -234,7 +234,22 @@ class NBVNet(nn.Module):
             x = F.relu(self.pool(conv(x, self.conv3)))
         return self.conv_drop(x)
 
+    def _one_grid_kernel(self, x: torch.Tensor) -> bool:
+        """Whether this call is a single-grid CPU prediction the C inference kernel can run."""
+        if not (self.fast and self.stride == 1 and not self.training
+                and tuple(x.shape) == (1, 1, GRID, GRID, GRID) and x.dtype == torch.float32
+                and x.device.type == "cpu" and not torch.is_grad_enabled()
+                and not torch.is_autocast_enabled("cpu")):
+            return False
+        from . import infer_kernels
+
+        return infer_kernels.available()
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self._one_grid_kernel(x):
+            from . import infer_kernels
+
+            return infer_kernels.nbvnet_forward(self, x)
         x = self.features(x).flatten(1)
         for fc in (self.fc1, self.fc2, self.fc3, self.fc4):
             x = self.drop(F.relu(fc(x)))

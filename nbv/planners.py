@@ -467,12 +467,25 @@ class NetworkPlanner(Planner):
             f = FastNBVNet(model)
             rng = np.random.default_rng(0)
             probe = dequantise(rng.integers(0, 255, (32, 32, 32), dtype=np.uint8))
-            with torch.no_grad():
-                ref = model(torch.from_numpy(probe)[None, None]).numpy()[0]
+            fast_flag, model.fast = model.fast, False     # the stock operators as reference
+            try:
+                with torch.no_grad():
+                    ref = model(torch.from_numpy(probe)[None, None]).numpy()[0]
+            finally:
+                model.fast = fast_flag
             tol = dict(rtol=1e-4, atol=1e-4 * max(1.0, float(np.abs(ref).max())))
             cands = {}
             if np.allclose(f(probe), ref, **tol):
                 cands["numpy"] = f
+            try:
+                from . import infer_kernels
+
+                if infer_kernels.available():
+                    k = infer_kernels.PackedNBVNet(model)
+                    if np.allclose(k(probe), ref, **tol):
+                        cands["kernel"] = k
+            except Exception as e:  # noqa: BLE001 (an optional speed-up only)
+                log.info("%s: C inference kernel unavailable (%s)", name, e)
             try:
                 h = HybridNBVNet(model, f)
                 if np.allclose(h(probe), ref, **tol):

@@ -239,22 +239,34 @@ def _cpu_tag() -> str:
     return hashlib.sha256((platform.machine() + flags).encode()).hexdigest()[:12]
 
 
-def _build() -> ctypes.CDLL:
+def enabled() -> bool:
+    """False when ``NBV_NO_C_KERNEL`` asks for the pure-PyTorch paths."""
+    return os.environ.get("NBV_NO_C_KERNEL", "").lower() not in ("1", "true", "on")
+
+
+def compile_library(name: str, source: str) -> ctypes.CDLL:
+    """Build ``source`` (C++) into ``~/.cache/nbv/<name>-<hash>.so`` once and load it; the hash
+    covers the source, the flags and this CPU's feature flags (``-march=native``)."""
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nbv"
-    cflags = ["-O3", "-march=native", "-shared", "-fPIC", "-std=gnu++17", "-ffp-contract=fast"]
-    key = hashlib.sha256((SOURCE + " ".join(cflags) + _cpu_tag()).encode()).hexdigest()[:16]
-    so = cache / f"fused1-{key}.so"
+    cflags = ["-O3", "-march=native", "-shared", "-fPIC", "-std=gnu++17", "-ffp-contract=fast",
+              "-pthread"]
+    key = hashlib.sha256((source + " ".join(cflags) + _cpu_tag()).encode()).hexdigest()[:16]
+    so = cache / f"{name}-{key}.so"
     if not so.exists():
         cache.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=cache) as td:
-            src = Path(td) / "fused1.cpp"
-            src.write_text(SOURCE)
+            src = Path(td) / f"{name}.cpp"
+            src.write_text(source)
             tmp = Path(td) / so.name
             cc = os.environ.get("CXX", "c++")
             subprocess.run([cc, *cflags, str(src), "-o", str(tmp)], check=True,
                            capture_output=True, timeout=120)
             os.replace(tmp, so)
-    lib = ctypes.CDLL(str(so))
+    return ctypes.CDLL(str(so))
+
+
+def _build() -> ctypes.CDLL:
+    lib = compile_library("fused1", SOURCE)
     P, I = ctypes.c_void_p, ctypes.c_int
     lib.fused1_forward.argtypes = [P, I, I, I, P, P, I, P, P, I, I]
     lib.fused1_backward.argtypes = [P, I, I, I, P, P, I, P, P]
@@ -266,7 +278,7 @@ def available() -> bool:
     global _lib, _failed
     if _lib is not None:
         return True
-    if _failed or os.environ.get("NBV_NO_C_KERNEL", "").lower() in ("1", "true", "on"):
+    if _failed or not enabled():
         return False
     with _lock:
         if _lib is None and not _failed:

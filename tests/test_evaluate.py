@@ -18,6 +18,7 @@ from nbv.models import build
 from nbv.planners import (FastNBVNet, NetworkPlanner, OraclePlanner, Planner, RandomPlanner,
                           RayTable, State, UtilityPlanner, entropy, load_network)
 from nbv.render import Camera
+from nbv.shards import dequantise, quantise
 from nbv.viewsphere import look_at
 
 
@@ -166,20 +167,28 @@ def test_fast_nbvnet_equals_torch(tmp_path):
     torch.manual_seed(1)
     m = build("nbvnet").eval()
     f = FastNBVNet(m)
+    stock = build("nbvnet", fast=False).eval()            # stock operators as the reference
+    stock.load_state_dict(m.state_dict())
     rng = np.random.default_rng(0)
     for g in (rng.random((32, 32, 32)), np.full((32, 32, 32), 0.5)):
         g = g.astype(np.float32)
         with torch.no_grad():
-            ref = m(torch.from_numpy(g)[None, None]).numpy()[0]
+            ref = stock(torch.from_numpy(g)[None, None]).numpy()[0]
         np.testing.assert_allclose(f(g), ref, rtol=1e-4, atol=1e-5)
     pl = NetworkPlanner(m, "nbvnet")
     assert {"numpy_ms", "torch_ms"} <= set(pl.timing)     # raced; the fastest one is used
-    assert pl.path in ("numpy", "hybrid", "torch")
+    assert pl.path in ("numpy", "hybrid", "kernel", "torch")
+    from nbv import infer_kernels
+
+    if infer_kernels.available():
+        assert "kernel_ms" in pl.timing
     from nbv.planners import HybridNBVNet
 
     g = rng.random((32, 32, 32)).astype(np.float32)
     with torch.no_grad():
-        ref = m(torch.from_numpy(g)[None, None]).numpy()[0]
+        ref = stock(torch.from_numpy(g)[None, None]).numpy()[0]
+    np.testing.assert_allclose(pl.scores(State(g, ())), stock(torch.from_numpy(
+        dequantise(quantise(g)))[None, None]).detach().numpy()[0], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(HybridNBVNet(m, f)(g), ref, rtol=1e-4, atol=1e-5)
 
 

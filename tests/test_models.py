@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -177,3 +178,43 @@ def test_c_kernel_first_layer_matches_float64_reference():
     ref_m.load_state_dict(m.state_dict())
     with torch.no_grad():
         assert torch.allclose(m(x[:1]), ref_m(x[:1]), atol=1e-5)
+
+
+def test_inference_kernel_matches_float64_reference():
+    """The one-grid C kernel (the whole stride-1 NBV-Net) against the stock network in float64,
+    on grids with ties and constant regions; 1 and 2 threads give the same bytes; it repacks when
+    the weights change; batches, training mode and grads keep the PyTorch path."""
+    from nbv import infer_kernels
+
+    if not infer_kernels.available():
+        pytest.skip("no C++ compiler: single-grid inference uses the PyTorch path")
+    torch.manual_seed(5)
+    m = NBVNet().eval()
+    ref = NBVNet(fast=False).eval().double()
+    ref.load_state_dict(m.state_dict())
+    rng = np.random.default_rng(2)
+    q = rng.integers(0, 255, (32, 32, 32)).astype(np.float32) / 254
+    q[20:] = 127 / 254                              # uniformly unknown slab: exact ties
+    grids = [q, np.full((32,) * 3, 0.5, np.float32), np.zeros((32,) * 3, np.float32),
+             np.ones((32,) * 3, np.float32), rng.random((32, 32, 32)).astype(np.float32)]
+    packed = infer_kernels.PackedNBVNet(m)
+    with torch.no_grad():
+        for g in grids:
+            want = ref(torch.from_numpy(g).double()[None, None])[0].numpy()
+            one, two = packed(g, threads=1), packed(g, threads=2)
+            assert one.tobytes() == two.tobytes()
+            np.testing.assert_allclose(one, want, rtol=1e-5, atol=1e-6 * max(1, abs(want).max()))
+            got = m(torch.from_numpy(g)[None, None])      # the module dispatches to the kernel
+            assert got.shape == (1, 14) and np.array_equal(got[0].numpy(), one)
+        # weights changed in place: the module's cached packing is refreshed
+        before = m(torch.from_numpy(q)[None, None]).clone()
+        m.fc5.bias += 1.0
+        after = m(torch.from_numpy(q)[None, None])
+        assert torch.allclose(after, before + 1.0, atol=1e-5)
+        # a batch of 2 does not take the kernel but agrees with it
+        b = m(torch.from_numpy(np.stack([q, grids[4]]))[:, None])
+        assert torch.allclose(b[0], after[0], rtol=1e-4, atol=1e-5)
+    assert not m._one_grid_kernel(torch.zeros(2, 1, 32, 32, 32))
+    assert not m.train()._one_grid_kernel(torch.zeros(1, 1, 32, 32, 32))
+    with pytest.raises(ValueError, match="stride-1"):
+        infer_kernels.PackedNBVNet(NBVNet(stride=2))

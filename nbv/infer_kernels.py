@@ -1,0 +1,323 @@
+"""One-grid NBV-Net inference in one C call: the whole stride-1 network (3 x conv + pool + ReLU,
+5 FC layers) on a single 32^3 grid, for the planner's decision and the benchmark's prediction.
+
+Why: at batch 1 the eager network is dominated by per-operator overhead (PyTorch sends batch-1
+3-D convolutions to a slow im2col path, every op allocates, the FC layers are matrix-vector
+products). Here every convolution is computed straight from a zero-padded planar buffer with
+AVX-512 vectors along x (16 x positions per register, weights broadcast), the 2^3 max-pool, bias
+and ReLU are applied to the 8 conv rows of a pooling window while they are in registers, and the
+FC layers are matrix-vector products over rows padded to 16 floats. The work of each layer is
+split over the threads (one extra ``std::thread`` per call, spin barriers between layers).
+
+Exactly the module's maths in eval mode (dropout off): conv value = 27·C products + bias,
+``max_pool3d(2)``, ReLU, ``Linear`` = W x + b; only the order of floating-point additions differs
+(max and bias commute exactly). :func:`nbvnet_forward` is checked against the module in the tests;
+:class:`nbv.planners.NetworkPlanner` checks it again on load before using it.
+
+Built like :mod:`nbv.train_kernels` (system C++ compiler, ``-O3 -march=native``, cached under
+``~/.cache/nbv``); without a compiler, or with ``NBV_NO_C_KERNEL=1``, :func:`available` is False.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import threading
+
+import numpy as np
+import torch
+
+from . import train_kernels
+
+SOURCE = r"""
+#include <stdint.h>
+#include <string.h>
+#include <atomic>
+#include <thread>
+
+typedef float v16 __attribute__((vector_size(64)));
+typedef float v16u __attribute__((vector_size(64), aligned(4)));
+typedef float v8 __attribute__((vector_size(32)));
+typedef float v8u __attribute__((vector_size(32), aligned(4)));
+
+static inline v16 ld(const float* p, v16*) { return *(const v16u*)p; }
+static inline v8 ld(const float* p, v8*) { return *(const v8u*)p; }
+static inline v16 vmax(v16 a, v16 b) { return a > b ? a : b; }
+static inline v8 vmax(v8 a, v8 b) { return a > b ? a : b; }
+
+struct Barrier {
+    std::atomic<int> count{0}, gen{0};
+    int n;
+    explicit Barrier(int n_) : n(n_) {}
+    void wait() {
+        const int g = gen.load(std::memory_order_acquire);
+        if (count.fetch_add(1, std::memory_order_acq_rel) + 1 == n) {
+            count.store(0, std::memory_order_relaxed);
+            gen.fetch_add(1, std::memory_order_release);
+        } else {
+            /* spin briefly (layers take tens of microseconds), then yield the core: a
+               descheduled partner (a loaded machine) must not be waited for by spinning */
+            for (int i = 0; gen.load(std::memory_order_acquire) == g; i++) {
+                if (i < 4000) __builtin_ia32_pause();
+                else std::this_thread::yield();
+            }
+        }
+    }
+};
+
+/* relu(maxpool2(conv3d(in, k3, s1, p1) + b)) for pooled rows r0 <= r < r1 (r = pz * D/2 + py).
+   in: IC planes of (D+2)^3, zero border; w: [ic][27][OC]; out: OC planes of (D/2 + 2*op)^3 with
+   op = 1 (padded for the next layer, interior written) or 0 (flat). D = NV * lanes of V. */
+template <typename V, int NV, int OC>
+static void conv_pool_relu(const float* in, int IC, const float* w, const float* b, float* out,
+                           int op, int r0, int r1) {
+    constexpr int LN = sizeof(V) / sizeof(float), D = NV * LN, P = D + 2, H = D / 2;
+    const int Q = H + 2 * op;
+    const long plane = (long)P * P * P, oplane = (long)Q * Q * Q;
+    for (int r = r0; r < r1; r++) {
+        const int pz = r / H, py = r % H;
+        V m[OC][NV];
+        for (int s = 0; s < 4; s++) {
+            const int z = 2 * pz + (s >> 1), y = 2 * py + (s & 1);
+            V acc[OC][NV];
+            for (int o = 0; o < OC; o++)
+                for (int j = 0; j < NV; j++) acc[o][j] = (V){0};
+            for (int ic = 0; ic < IC; ic++) {
+                const float* base = in + ic * plane + ((long)z * P + y) * P;
+                const float* wi = w + ic * 27 * OC;
+                for (int kz = 0; kz < 3; kz++)
+                    for (int ky = 0; ky < 3; ky++) {
+                        const float* row = base + (kz * P + ky) * P;
+                        const float* wk = wi + (kz * 9 + ky * 3) * OC;
+#pragma GCC unroll 3
+                        for (int kx = 0; kx < 3; kx++) {
+                            V v[NV];
+                            for (int j = 0; j < NV; j++) v[j] = ld(row + kx + j * LN, (V*)0);
+                            for (int o = 0; o < OC; o++) {
+                                const float wv = wk[kx * OC + o];
+                                for (int j = 0; j < NV; j++) acc[o][j] += wv * v[j];
+                            }
+                        }
+                    }
+            }
+            for (int o = 0; o < OC; o++)
+                for (int j = 0; j < NV; j++) m[o][j] = s ? vmax(m[o][j], acc[o][j]) : acc[o][j];
+        }
+        for (int o = 0; o < OC; o++) {
+            float* dst = out + o * oplane + ((long)(pz + op) * Q + (py + op)) * Q + op;
+            float t[D];
+            for (int j = 0; j < NV; j++)
+                for (int l = 0; l < LN; l++) t[j * LN + l] = m[o][j][l];
+            for (int px = 0; px < H; px++) {
+                const float a = t[2 * px], c = t[2 * px + 1];
+                const float v = (a > c ? a : c) + b[o];
+                dst[px] = v > 0.0f ? v : 0.0f;
+            }
+        }
+    }
+}
+
+/* y[o] = act(b[o] + W[o, :] . x) for o0 <= o < o1; W rows padded to K (a multiple of 16). */
+static void gemv(const float* W, const float* b, const float* x, int K, float* y, int o0, int o1,
+                 int relu) {
+    int o = o0;
+    for (; o + 4 <= o1; o += 4) {
+        v16 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0}, c0 = {0}, c1 = {0}, c2 = {0}, c3 = {0};
+        const float *w0 = W + (long)o * K, *w1 = w0 + K, *w2 = w1 + K, *w3 = w2 + K;
+        int k = 0;
+        for (; k + 32 <= K; k += 32) {
+            const v16 xa = ld(x + k, (v16*)0), xb = ld(x + k + 16, (v16*)0);
+            a0 += ld(w0 + k, (v16*)0) * xa; c0 += ld(w0 + k + 16, (v16*)0) * xb;
+            a1 += ld(w1 + k, (v16*)0) * xa; c1 += ld(w1 + k + 16, (v16*)0) * xb;
+            a2 += ld(w2 + k, (v16*)0) * xa; c2 += ld(w2 + k + 16, (v16*)0) * xb;
+            a3 += ld(w3 + k, (v16*)0) * xa; c3 += ld(w3 + k + 16, (v16*)0) * xb;
+        }
+        for (; k < K; k += 16) {
+            const v16 xa = ld(x + k, (v16*)0);
+            a0 += ld(w0 + k, (v16*)0) * xa; a1 += ld(w1 + k, (v16*)0) * xa;
+            a2 += ld(w2 + k, (v16*)0) * xa; a3 += ld(w3 + k, (v16*)0) * xa;
+        }
+        v16 s[4] = {a0 + c0, a1 + c1, a2 + c2, a3 + c3};
+        for (int i = 0; i < 4; i++) {
+            float t = b[o + i];
+            for (int l = 0; l < 16; l++) t += s[i][l];
+            y[o + i] = (relu && t < 0.0f) ? 0.0f : t;
+        }
+    }
+    for (; o < o1; o++) {
+        v16 a = {0};
+        const float* wr = W + (long)o * K;
+        for (int k = 0; k < K; k += 16) a += ld(wr + k, (v16*)0) * ld(x + k, (v16*)0);
+        float t = b[o];
+        for (int l = 0; l < 16; l++) t += a[l];
+        y[o] = (relu && t < 0.0f) ? 0.0f : t;
+    }
+}
+
+struct Net {
+    const float *w1, *b1, *w2, *b2, *w3, *b3;
+    const float* fw[5];
+    const float* fb[5];
+    int fin[5], fout[5];      /* fin padded to a multiple of 16 */
+    float *p1, *p2, *p3, *feat, *h[4];   /* workspaces; borders and tails stay zero */
+};
+
+static void split(int n, int t, int T, int* a, int* b) {
+    *a = (int)((long)n * t / T);
+    *b = (int)((long)n * (t + 1) / T);
+}
+
+static void run(const Net* net, int t, int T, Barrier* bar, float* logits) {
+    int a, b;
+    split(16 * 16, t, T, &a, &b);
+    conv_pool_relu<v16, 2, 10>(net->p1, 1, net->w1, net->b1, net->p2, 1, a, b);
+    bar->wait();
+    split(8 * 8, t, T, &a, &b);
+    conv_pool_relu<v16, 1, 12>(net->p2, 10, net->w2, net->b2, net->p3, 1, a, b);
+    bar->wait();
+    split(4 * 4, t, T, &a, &b);
+    conv_pool_relu<v8, 1, 8>(net->p3, 12, net->w3, net->b3, net->feat, 0, a, b);
+    bar->wait();
+    const float* x = net->feat;
+    for (int l = 0; l < 5; l++) {
+        float* y = l < 4 ? net->h[l] : logits;
+        const int n = net->fout[l];
+        if (n >= 64) {
+            split(n / 4, t, T, &a, &b);
+            gemv(net->fw[l], net->fb[l], x, net->fin[l], y, 4 * a, b == n / 4 ? n : 4 * b, l < 4);
+            bar->wait();
+        } else {
+            if (t == 0) gemv(net->fw[l], net->fb[l], x, net->fin[l], y, 0, n, l < 4);
+            bar->wait();
+        }
+        x = y;
+    }
+}
+
+extern "C" {
+
+/* grid: 32^3 floats (z, y, x); fills the padded input buffer, runs the net on `threads`. */
+void nbvnet_forward(const Net* net, const float* grid, float* logits, int threads) {
+    for (int z = 0; z < 32; z++)
+        for (int y = 0; y < 32; y++)
+            memcpy(net->p1 + ((long)(z + 1) * 34 + (y + 1)) * 34 + 1, grid + (z * 32 + y) * 32,
+                   32 * sizeof(float));
+    const int T = threads < 1 ? 1 : (threads > 2 ? 2 : threads);
+    Barrier bar(T);
+    if (T == 1) { run(net, 0, 1, &bar, logits); return; }
+    std::thread th(run, net, 1, T, &bar, logits);
+    run(net, 0, T, &bar, logits);
+    th.join();
+}
+
+int nbvnet_net_size() { return (int)sizeof(Net); }
+
+}
+"""
+
+_lib = None
+_lock = threading.Lock()
+_failed = False
+
+
+def available() -> bool:
+    """Whether the inference kernel is built (building it on the first call)."""
+    global _lib, _failed
+    if _lib is not None:
+        return True
+    if _failed or not train_kernels.enabled():
+        return False
+    with _lock:
+        if _lib is None and not _failed:
+            try:
+                lib = train_kernels.compile_library("nbvnet_infer", SOURCE)
+                lib.nbvnet_forward.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
+                lib.nbvnet_net_size.restype = ctypes.c_int
+                _lib = lib
+            except Exception as e:  # no compiler, read-only cache, ...
+                _failed = True
+                train_kernels.log.warning("NBV-Net inference kernel unavailable (%s)", e)
+    return _lib is not None
+
+
+class _Net(ctypes.Structure):
+    _fields_ = ([(n, ctypes.c_void_p) for n in ("w1", "b1", "w2", "b2", "w3", "b3")]
+                + [("fw", ctypes.c_void_p * 5), ("fb", ctypes.c_void_p * 5),
+                   ("fin", ctypes.c_int * 5), ("fout", ctypes.c_int * 5)]
+                + [(n, ctypes.c_void_p) for n in ("p1", "p2", "p3", "feat")]
+                + [("h", ctypes.c_void_p * 4)])
+
+
+def _pad16(n: int) -> int:
+    return (n + 15) // 16 * 16
+
+
+class PackedNBVNet:
+    """A stride-1 NBV-Net's weights repacked for the kernel, with its workspaces.
+
+    ``key`` identifies the weights it was packed from (parameter storage and version counters):
+    :func:`nbvnet_forward` repacks when the module's weights have changed since.
+    """
+
+    def __init__(self, model):
+        convs = (model.conv1, model.conv2, model.conv3)
+        want = ((1, 10), (10, 12), (12, 8))
+        for c, (i, o) in zip(convs, want):
+            if (c.in_channels, c.out_channels, c.kernel_size, c.stride, c.padding) != \
+                    (i, o, (3, 3, 3), (1, 1, 1), (1, 1, 1)):
+                raise ValueError("the kernel runs the stride-1 NBV-Net (10/12/8 channels) only")
+        fcs = (model.fc1, model.fc2, model.fc3, model.fc4, model.fc5)
+        if fcs[0].in_features != 512:
+            raise ValueError("fc1 must read the 8 x 4^3 features")
+        self.key = weights_key(model)
+        keep = []
+
+        def arr(a: np.ndarray) -> int:
+            a = np.ascontiguousarray(a, np.float32)
+            keep.append(a)
+            return a.ctypes.data
+
+        net = _Net()
+        for k, c in enumerate(convs, 1):
+            w = c.weight.detach().cpu().numpy()                       # (O, C, 3, 3, 3)
+            setattr(net, f"w{k}", arr(w.reshape(w.shape[0], w.shape[1], 27).transpose(1, 2, 0)))
+            setattr(net, f"b{k}", arr(c.bias.detach().cpu().numpy()))
+        for i, f in enumerate(fcs):
+            w = f.weight.detach().cpu().numpy()
+            kin = _pad16(w.shape[1])
+            wp = np.zeros((w.shape[0], kin), np.float32)
+            wp[:, :w.shape[1]] = w
+            net.fw[i], net.fb[i] = arr(wp), arr(f.bias.detach().cpu().numpy())
+            net.fin[i], net.fout[i] = kin, w.shape[0]
+        net.p1 = arr(np.zeros(34 ** 3, np.float32))
+        net.p2 = arr(np.zeros(10 * 18 ** 3, np.float32))
+        net.p3 = arr(np.zeros(12 * 10 ** 3, np.float32))
+        net.feat = arr(np.zeros(512, np.float32))
+        for i, f in enumerate(fcs[:4]):
+            net.h[i] = arr(np.zeros(_pad16(f.out_features), np.float32))
+        self.n_classes = fcs[4].out_features
+        self.net, self._keep, self.lock = net, keep, threading.Lock()
+
+    def __call__(self, grid: np.ndarray, threads: int | None = None) -> np.ndarray:
+        """Logits (n_classes,) float32 of one (32, 32, 32) grid (z, y, x) of probabilities."""
+        g = np.ascontiguousarray(grid, np.float32)
+        if g.size != 32 ** 3:
+            raise ValueError(f"grid of {g.size} values: expected 32^3")
+        out = np.empty(self.n_classes, np.float32)
+        t = torch.get_num_threads() if threads is None else threads
+        with self.lock:
+            _lib.nbvnet_forward(ctypes.byref(self.net), g.ctypes.data, out.ctypes.data, int(t))
+        return out
+
+
+def weights_key(model) -> tuple:
+    return tuple((p.data_ptr(), p._version) for p in model.parameters())
+
+
+def nbvnet_forward(model, x: torch.Tensor) -> torch.Tensor:
+    """Logits (1, n_classes) of ``model`` (a stride-1 NBV-Net in eval mode) on x (1, 1, 32^3)."""
+    packed = getattr(model, "_packed", None)
+    if packed is None or packed.key != weights_key(model):
+        packed = PackedNBVNet(model)
+        object.__setattr__(model, "_packed", packed)   # not a submodule or buffer
+    out = packed(x.detach().reshape(32, 32, 32).contiguous().numpy())
+    return torch.from_numpy(out)[None]

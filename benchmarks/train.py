@@ -143,6 +143,39 @@ def latency_ms(name: str, precision: str, runs: int, fast: bool = True) -> float
     return statistics.median(ts) * 1000
 
 
+def training_flops(name: str) -> float:
+    """Floating-point operations of one training example (forward + backward) of the network's
+    convolutions and linear layers: 2 x MACs for the forward, the weight gradient and the input
+    gradient (none for the first layer, whose input is data). Counted with forward hooks."""
+    model = BUILD[name](fast=False).eval()
+    macs: list[tuple[bool, float]] = []
+
+    def hook(mod, inp, out):
+        k = mod.weight[0].numel()            # in_channels x kernel volume, or in_features
+        macs.append((len(macs) == 0, float(out[0].numel() * k)))
+
+    hs = [m.register_forward_hook(hook) for m in model.modules()
+          if isinstance(m, (torch.nn.Conv3d, torch.nn.Linear))]
+    with torch.no_grad():
+        model(torch.zeros(1, 1, 32, 32, 32))
+    for h in hs:
+        h.remove()
+    return sum(2.0 * m * (2 if first else 3) for first, m in macs)
+
+
+def gemm_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
+    """Best-of rate (GFLOP/s) of an n x n x n matrix product at the current thread count: the
+    practical arithmetic ceiling of this CPU for the dtype."""
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    torch.mm(a, b)
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * n ** 3 / best / 1e9
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--examples", type=int, default=15000)
@@ -165,6 +198,8 @@ def main() -> None:
     ap.add_argument("--equivalence-steps", type=int, default=0,
                     help="for every network not in fp32: compare this many training steps' "
                          "losses against fp32")
+    ap.add_argument("--no-floor", action="store_true",
+                    help="skip the GEMM-rate measurement and the compute floor per epoch")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     models = [m for m in a.models.split(",") if m]
@@ -187,6 +222,19 @@ def main() -> None:
                  "epoch_s": {}, "epoch_extrapolated": bool(a.steps), "latency_ms": {},
                  "params": {}, "target_epoch_s": TARGET_S, "baseline_epoch_s": {},
                  "load_avg_1min": os.getloadavg()[0]}
+    if not a.no_floor:
+        rates = {"fp32": gemm_gflops(torch.float32), "bf16": gemm_gflops(torch.bfloat16)}
+        res["gemm_gflops"] = {k: round(v, 1) for k, v in rates.items()}
+        print(f"matrix product 2048^3 at {a.threads} threads: fp32 {rates['fp32']:.0f} GFLOP/s, "
+              f"bf16 {rates['bf16']:.0f} GFLOP/s")
+        for m in models:
+            f = training_flops(m) * a.examples
+            fl = {k: round(f / (r * 1e9), 1) for k, r in rates.items()}
+            res.setdefault("train_tflop_per_epoch", {})[m] = round(f / 1e12, 2)
+            res.setdefault("floor_epoch_s", {})[m] = fl
+            print(f"  {m:13s} {f / 1e12:5.2f} TFLOP per epoch: no faster than {fl['fp32']:5.1f} s "
+                  f"in fp32, {fl['bf16']:5.1f} s in bf16 at those rates"
+                  f"{f' (target {TARGET_S[m]:.0f} s)' if m in TARGET_S else ''}", flush=True)
     for m in models:
         s, cpu = epoch_seconds(m, data, a.batch, prec[m], steps=a.steps)
         res.setdefault("epoch_cpu_s", {})[m] = round(cpu, 2)

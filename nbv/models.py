@@ -287,9 +287,26 @@ class VoxNet(nn.Module):
         self.fc2 = nn.Linear(128, num_classes)
         init_conv(self, init)
 
+    def _fused_dropout(self, x: torch.Tensor) -> bool:
+        """Training-mode float32 CPU activations go through the fused leaky-ReLU + dropout
+        kernel of :mod:`nbv.train_kernels` (one pass; PyTorch's ``bernoulli_`` mask on the
+        200 x 32 x 14^3 activation costs ~1/5 of a training step)."""
+        if not (self.training and 0.0 < self.drop1.p < 1.0 and x.device.type == "cpu"
+                and x.dtype == torch.float32 and x.requires_grad):
+            return False
+        from . import train_kernels
+
+        return train_kernels.dropout_available()
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.fast:
-            x = self.drop1(F.leaky_relu(conv(x, self.conv1), self.slope))
+            x = conv(x, self.conv1)
+            if self._fused_dropout(x):
+                from .train_kernels import LeakyDropout
+
+                x = LeakyDropout.apply(x, self.drop1.p, self.slope)
+            else:
+                x = self.drop1(F.leaky_relu(x, self.slope))
             x = F.leaky_relu(self.pool(conv(x, self.conv2)), self.slope)
         else:
             x = self.drop1(F.leaky_relu(self.conv1(x), self.slope))

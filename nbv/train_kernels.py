@@ -372,3 +372,152 @@ class Fused1(torch.autograd.Function):
         gc = g.permute(0, 2, 3, 4, 1).contiguous()
         dw, db = backward(xc, gc, idx, ctx.c)
         return None, dw.to(torch.float32).view(ctx.wshape), db.to(torch.float32)
+
+
+# ------------------------------------------------------------------ fused leaky ReLU + dropout
+
+DROPOUT_SOURCE = r"""
+// y = leaky_relu(x) * keep / (1 - p), and a byte per element for the backward:
+// 0 dropped, 1 kept with x > 0, 2 kept with x <= 0. keep = (16 random bits >= thr), the bits from
+// a counter-based generator (splitmix64 of the seed and the index of each group of 4 elements),
+// so the mask depends only on the seed and the element's position, not on the thread split.
+#include <stdint.h>
+
+typedef float v16 __attribute__((vector_size(64)));
+typedef uint64_t u64x8 __attribute__((vector_size(64)));
+typedef uint16_t u16x32 __attribute__((vector_size(64)));
+typedef int32_t i32x16 __attribute__((vector_size(64)));
+typedef uint8_t u8x16 __attribute__((vector_size(16)));
+typedef float v16u __attribute__((vector_size(64), aligned(4)));
+typedef u8x16 u8x16u __attribute__((aligned(1)));
+
+static inline uint64_t mix(uint64_t z) {
+    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+    z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+    return z ^ (z >> 31);
+}
+static inline u64x8 mixv(u64x8 z) {
+    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+    z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+    return z ^ (z >> 31);
+}
+static const uint64_t GOLD = 0x9e3779b97f4a7c15ULL;
+
+static inline void half(v16 x, i32x16 keep, float scale, float slope, float* y, uint8_t* code) {
+    const i32x16 pos = x > 0.0f;
+    const v16 lk = pos ? x : x * slope;
+    const v16 out = keep ? lk * scale : (v16){0};
+    *(v16u*)y = out;
+    const i32x16 c = keep ? (pos ? (i32x16){0} + 1 : (i32x16){0} + 2) : (i32x16){0};
+    *(u8x16u*)code = __builtin_convertvector(c, u8x16);
+}
+
+extern "C" {
+
+/* elements [i0, i1) of x; i0 a multiple of 32 */
+void leaky_dropout_forward(const float* x, long i0, long i1, uint64_t seed, uint32_t thr,
+                           float scale, float slope, float* y, uint8_t* code) {
+    long i = i0;
+    const u64x8 lane = {0, 1, 2, 3, 4, 5, 6, 7};
+    for (; i + 32 <= i1; i += 32) {
+        const u64x8 g = (u64x8){0} + (uint64_t)(i >> 2);
+        const u16x32 r = (u16x32)mixv(seed + (g + lane) * GOLD);
+        const u16x32 k16 = r >= (u16x32){0} + (uint16_t)thr;   /* all-ones lanes: keep */
+        const i32x16 k0 = __builtin_convertvector(
+            __builtin_shufflevector(k16, k16, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+            i32x16);
+        const i32x16 k1 = __builtin_convertvector(
+            __builtin_shufflevector(k16, k16, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28,
+                                    29, 30, 31), i32x16);
+        half(*(const v16u*)(x + i), k0, scale, slope, y + i, code + i);
+        half(*(const v16u*)(x + i + 16), k1, scale, slope, y + i + 16, code + i + 16);
+    }
+    for (; i < i1; i++) {
+        const uint64_t h = mix(seed + (uint64_t)(i >> 2) * GOLD);
+        const uint32_t r = (uint32_t)(h >> (16 * (i & 3))) & 0xFFFFu;
+        const float v = x[i];
+        const int keep = r >= thr, pos = v > 0.0f;
+        y[i] = keep ? (pos ? v : v * slope) * scale : 0.0f;
+        code[i] = keep ? (pos ? 1 : 2) : 0;
+    }
+}
+
+void leaky_dropout_backward(const float* g, const uint8_t* code, long i0, long i1, float scale,
+                            float slope, float* gin) {
+    const float lut[4] = {0.0f, scale, scale * slope, 0.0f};
+    for (long i = i0; i < i1; i++) gin[i] = g[i] * lut[code[i] & 3];
+}
+
+}
+"""
+
+_dlib = None
+_dfailed = False
+
+
+def dropout_available() -> bool:
+    """Whether the fused leaky-ReLU + dropout kernel is built (building it on the first call)."""
+    global _dlib, _dfailed
+    if _dlib is not None:
+        return True
+    if _dfailed or not enabled():
+        return False
+    with _lock:
+        if _dlib is None and not _dfailed:
+            try:
+                lib = compile_library("leaky_dropout", DROPOUT_SOURCE)
+                P, L, F = ctypes.c_void_p, ctypes.c_long, ctypes.c_float
+                lib.leaky_dropout_forward.argtypes = [P, L, L, ctypes.c_uint64, ctypes.c_uint32,
+                                                      F, F, P, P]
+                lib.leaky_dropout_backward.argtypes = [P, P, L, L, F, F, P]
+                _dlib = lib
+            except Exception as e:  # no compiler, read-only cache, ...
+                _dfailed = True
+                log.warning("fused dropout kernel unavailable (%s); using PyTorch's", e)
+    return _dlib is not None
+
+
+def _element_chunks(n: int) -> list[tuple[int, int]]:
+    t = max(1, torch.get_num_threads())
+    edges = [min(n, (round(i * n / t) + 31) // 32 * 32) for i in range(t)] + [n]
+    return [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+class LeakyDropout(torch.autograd.Function):
+    """dropout(leaky_relu(x, slope), p) in training mode, one pass each way: the mask is drawn by
+    a counter-based generator seeded from PyTorch's (so ``torch.manual_seed`` fixes it, whatever
+    the thread count), each element kept with probability 1 - thr/65536 (thr = round(p * 65536)),
+    kept values scaled by 1 / (1 - p) as ``F.dropout`` does. float32 CPU tensors only."""
+
+    @staticmethod
+    def forward(ctx, x, p: float, slope: float):
+        xc = x.contiguous() if not x.is_contiguous(memory_format=torch.channels_last_3d) else x
+        y = torch.empty_like(xc)
+        code = torch.empty_like(xc, dtype=torch.uint8)
+        seed = int(torch.randint(0, 2 ** 62, (1,)).item())
+        thr = min(65536, max(0, round(p * 65536)))
+        scale = 1.0 / (1.0 - p)
+        n = xc.numel()
+        xp, yp, cp = xc.data_ptr(), y.data_ptr(), code.data_ptr()
+        _run(lambda a, b: _dlib.leaky_dropout_forward(xp, a, b, seed, thr, scale, slope, yp, cp),
+             _element_chunks(n))
+        ctx.save_for_backward(code)
+        ctx.scale, ctx.slope = scale, slope
+        return y
+
+    @staticmethod
+    def backward(ctx, g):
+        (code,) = ctx.saved_tensors
+        gc = g if g.stride() == code.stride() else g.contiguous(memory_format=_format_of(code))
+        gin = torch.empty_like(gc)
+        gp, cp, ip = gc.data_ptr(), code.data_ptr(), gin.data_ptr()
+        _run(lambda a, b: _dlib.leaky_dropout_backward(gp, cp, a, b, ctx.scale, ctx.slope, ip),
+             _element_chunks(code.numel()))
+        return gin, None, None
+
+
+def _format_of(t: torch.Tensor):
+    if t.dim() == 5 and t.is_contiguous(memory_format=torch.channels_last_3d) \
+            and not t.is_contiguous():
+        return torch.channels_last_3d
+    return torch.contiguous_format

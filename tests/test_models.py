@@ -218,3 +218,43 @@ def test_inference_kernel_matches_float64_reference():
     assert not m.train()._one_grid_kernel(torch.zeros(1, 1, 32, 32, 32))
     with pytest.raises(ValueError, match="stride-1"):
         infer_kernels.PackedNBVNet(NBVNet(stride=2))
+
+
+def test_fused_leaky_dropout_kernel():
+    """VoxNet's fused leaky ReLU + dropout: keep rate 1 - p, the values and gradient of
+    leaky_relu(x) * keep / (1 - p) for its own mask, fixed by the seed whatever the threads."""
+    from nbv import train_kernels as tk
+
+    if not tk.dropout_available():
+        pytest.skip("no C++ compiler: PyTorch's dropout is used")
+    torch.manual_seed(0)
+    x = torch.randn(8, 32, 14, 14, 14).contiguous(memory_format=torch.channels_last_3d)
+    x.requires_grad_()
+    torch.manual_seed(1)
+    y = tk.LeakyDropout.apply(x, 0.2, 0.1)
+    assert y.stride() == x.stride()
+    keep = y != 0
+    n = keep.numel()
+    assert abs(keep.float().mean().item() - 0.8) < 4 * (0.16 / n) ** 0.5
+    ref = F.leaky_relu(x, 0.1) * keep * (1 / 0.8)
+    assert torch.allclose(y, ref, rtol=1e-6, atol=0)
+    g = torch.randn_like(y)
+    (gy,) = torch.autograd.grad((y * g).sum(), x)
+    (gr,) = torch.autograd.grad((ref * g).sum(), x)
+    assert torch.allclose(gy, gr, rtol=1e-6, atol=0)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        torch.manual_seed(1)
+        y1 = tk.LeakyDropout.apply(x, 0.2, 0.1)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(y1, y)
+    torch.manual_seed(2)
+    assert not torch.equal(tk.LeakyDropout.apply(x, 0.2, 0.1), y)
+    # the model takes it in training mode only, for float32 with a dropout rate
+    m = VoxNet()
+    h = torch.randn(2, 32, 14, 14, 14, requires_grad=True)
+    assert m.train()._fused_dropout(h) and not m.eval()._fused_dropout(h)
+    assert not VoxNet(dropout=0.0).train()._fused_dropout(h)
+    assert not m.train()._fused_dropout(h.double())

@@ -28,7 +28,7 @@ import torch  # noqa: E402
 
 from nbv.dataset import NBVDataset  # noqa: E402
 from nbv.models import FCNet, NBVNet, VoxNet, count_parameters  # noqa: E402
-from nbv.train import precision_ctx, train_epoch  # noqa: E402
+from nbv.train import precision_ctx, retain_freed_memory, train_epoch  # noqa: E402
 
 TARGET_S = {"nbvnet": 30.0, "voxnet": 15.0, "fc": 12.0}
 BUILD = {"nbvnet": NBVNet, "nbvnet_stride2": lambda **k: NBVNet(stride=2, **k), "voxnet": VoxNet,
@@ -200,8 +200,11 @@ def main() -> None:
                          "losses against fp32")
     ap.add_argument("--no-floor", action="store_true",
                     help="skip the GEMM-rate measurement and the compute floor per epoch")
+    ap.add_argument("--no-retain", action="store_true",
+                    help="leave glibc's malloc thresholds alone (what nbv.train changes)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    retained = retain_freed_memory() if not a.no_retain else False
     models = [m for m in a.models.split(",") if m]
     if "=" in a.precision:
         prec = {m: "fp32" for m in models}
@@ -221,7 +224,7 @@ def main() -> None:
                  "torch": torch.__version__, "c_kernel": c_kernel, "precision": prec,
                  "epoch_s": {}, "epoch_extrapolated": bool(a.steps), "latency_ms": {},
                  "params": {}, "target_epoch_s": TARGET_S, "baseline_epoch_s": {},
-                 "load_avg_1min": os.getloadavg()[0]}
+                 "load_avg_1min": os.getloadavg()[0], "retain_freed_memory": retained}
     if not a.no_floor:
         rates = {"fp32": gemm_gflops(torch.float32), "bf16": gemm_gflops(torch.bfloat16)}
         res["gemm_gflops"] = {k: round(v, 1) for k, v in rates.items()}

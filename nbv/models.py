@@ -292,7 +292,7 @@ class VoxNet(nn.Module):
         kernel of :mod:`nbv.train_kernels` (one pass; PyTorch's ``bernoulli_`` mask on the
         200 x 32 x 14^3 activation costs ~1/5 of a training step)."""
         if not (self.training and 0.0 < self.drop1.p < 1.0 and x.device.type == "cpu"
-                and x.dtype == torch.float32 and x.requires_grad):
+                and x.dtype in (torch.float32, torch.bfloat16) and x.requires_grad):
             return False
         from . import train_kernels
 

@@ -16,6 +16,8 @@ the shuffling and dropout of epoch e depend only on (seed, e).
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import json
 import logging
 import math
@@ -41,6 +43,24 @@ CKPT_FORMAT = "nbv-train-ckpt/1"
 
 
 # ------------------------------------------------------------------------------ setup helpers
+
+def retain_freed_memory() -> bool:
+    """Make glibc keep freed large blocks for reuse instead of unmapping them.
+
+    By default a block above the mmap threshold (32 MB at most) is ``mmap``-ed on allocation and
+    returned to the OS when freed, so every training step page-faults its big activations and
+    gradients in again (FC's 196 MB weight gradient, VoxNet's 70 MB activations): a third of an
+    FC step, a third of a VoxNet step here. Raising the mmap and trim thresholds makes freed
+    memory reusable at once; the process keeps its peak footprint. Returns whether it applied
+    (False off glibc)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(mallopt(M_MMAP_THRESHOLD, 1 << 30)) and bool(mallopt(M_TRIM_THRESHOLD, 2 ** 31 - 1))
+
 
 def select_device(name: str = "auto", threads: int | None = None) -> torch.device:
     """CUDA when present (``auto``), else CPU with ``threads`` (default: the usable cores, <= 16)."""
@@ -388,6 +408,7 @@ def run_training(cfg: DictConfig) -> float:
     tcfg = cfg.train
     check_train_config(tcfg)
     name = model_name(cfg)
+    retain_freed_memory()
     index, out = io_paths(cfg)
     # --- everything that can be wrong is checked before training starts
     data = NBVDataset(index if str(index).endswith(".json") else [index], resolution=32)

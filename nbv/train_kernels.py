@@ -382,6 +382,7 @@ DROPOUT_SOURCE = r"""
 // a counter-based generator (splitmix64 of the seed and the index of each group of 4 elements),
 // so the mask depends only on the seed and the element's position, not on the thread split.
 #include <stdint.h>
+#include <string.h>
 
 typedef float v16 __attribute__((vector_size(64)));
 typedef uint64_t u64x8 __attribute__((vector_size(64)));
@@ -412,15 +413,13 @@ static inline void half(v16 x, i32x16 keep, float scale, float slope, float* y, 
     *(u8x16u*)code = __builtin_convertvector(c, u8x16);
 }
 
-extern "C" {
-
-/* elements [i0, i1) of x; i0 a multiple of 32 */
-void leaky_dropout_forward(const float* x, long i0, long i1, uint64_t seed, uint32_t thr,
-                           float scale, float slope, float* y, uint8_t* code) {
-    long i = i0;
+/* n elements at xl, yl, cl whose absolute index starts at gi (a multiple of 32) */
+static void fwd_impl(const float* xl, long gi, long n, uint64_t seed, uint32_t thr, float scale,
+                     float slope, float* yl, uint8_t* cl) {
+    long k = 0;
     const u64x8 lane = {0, 1, 2, 3, 4, 5, 6, 7};
-    for (; i + 32 <= i1; i += 32) {
-        const u64x8 g = (u64x8){0} + (uint64_t)(i >> 2);
+    for (; k + 32 <= n; k += 32) {
+        const u64x8 g = (u64x8){0} + (uint64_t)((gi + k) >> 2);
         const u16x32 r = (u16x32)mixv(seed + (g + lane) * GOLD);
         const u16x32 k16 = r >= (u16x32){0} + (uint16_t)thr;   /* all-ones lanes: keep */
         const i32x16 k0 = __builtin_convertvector(
@@ -429,23 +428,64 @@ void leaky_dropout_forward(const float* x, long i0, long i1, uint64_t seed, uint
         const i32x16 k1 = __builtin_convertvector(
             __builtin_shufflevector(k16, k16, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28,
                                     29, 30, 31), i32x16);
-        half(*(const v16u*)(x + i), k0, scale, slope, y + i, code + i);
-        half(*(const v16u*)(x + i + 16), k1, scale, slope, y + i + 16, code + i + 16);
+        half(*(const v16u*)(xl + k), k0, scale, slope, yl + k, cl + k);
+        half(*(const v16u*)(xl + k + 16), k1, scale, slope, yl + k + 16, cl + k + 16);
     }
-    for (; i < i1; i++) {
+    for (; k < n; k++) {
+        const long i = gi + k;
         const uint64_t h = mix(seed + (uint64_t)(i >> 2) * GOLD);
         const uint32_t r = (uint32_t)(h >> (16 * (i & 3))) & 0xFFFFu;
-        const float v = x[i];
+        const float v = xl[k];
         const int keep = r >= thr, pos = v > 0.0f;
-        y[i] = keep ? (pos ? v : v * slope) * scale : 0.0f;
-        code[i] = keep ? (pos ? 1 : 2) : 0;
+        yl[k] = keep ? (pos ? v : v * slope) * scale : 0.0f;
+        cl[k] = keep ? (pos ? 1 : 2) : 0;
     }
+}
+
+extern "C" {
+
+/* elements [i0, i1) of x; i0 a multiple of 32 */
+void leaky_dropout_forward(const float* x, long i0, long i1, uint64_t seed, uint32_t thr,
+                           float scale, float slope, float* y, uint8_t* code) {
+    fwd_impl(x + i0, i0, i1 - i0, seed, thr, scale, slope, y + i0, code + i0);
 }
 
 void leaky_dropout_backward(const float* g, const uint8_t* code, long i0, long i1, float scale,
                             float slope, float* gin) {
     const float lut[4] = {0.0f, scale, scale * slope, 0.0f};
     for (long i = i0; i < i1; i++) gin[i] = g[i] * lut[code[i] & 3];
+}
+
+/* bfloat16 tensors (autocast): computed in float, rounded to nearest even once */
+static inline float bf2f(uint16_t h) {
+    uint32_t u = (uint32_t)h << 16;
+    float f;
+    memcpy(&f, &u, 4);
+    return f;
+}
+static inline uint16_t f2bf(float f) {
+    uint32_t u;
+    memcpy(&u, &f, 4);
+    if ((u & 0x7F800000u) == 0x7F800000u) return (uint16_t)((u >> 16) | ((u & 0xFFFFu) ? 0x40u : 0u));
+    return (uint16_t)((u + 0x7FFFu + ((u >> 16) & 1u)) >> 16);
+}
+
+void leaky_dropout_forward_bf16(const uint16_t* x, long i0, long i1, uint64_t seed, uint32_t thr,
+                                float scale, float slope, uint16_t* y, uint8_t* code) {
+    float xf[32], yf[32];
+    for (long i = i0; i < i1; i += 32) {
+        const long n = i1 - i < 32 ? i1 - i : 32;
+        for (long k = 0; k < n; k++) xf[k] = bf2f(x[i + k]);
+        for (long k = n; k < 32; k++) xf[k] = 0.0f;
+        fwd_impl(xf, i, n, seed, thr, scale, slope, yf, code + i);
+        for (long k = 0; k < n; k++) y[i + k] = f2bf(yf[k]);
+    }
+}
+
+void leaky_dropout_backward_bf16(const uint16_t* g, const uint8_t* code, long i0, long i1,
+                                 float scale, float slope, uint16_t* gin) {
+    const float lut[4] = {0.0f, scale, scale * slope, 0.0f};
+    for (long i = i0; i < i1; i++) gin[i] = f2bf(bf2f(g[i]) * lut[code[i] & 3]);
 }
 
 }
@@ -470,6 +510,8 @@ def dropout_available() -> bool:
                 lib.leaky_dropout_forward.argtypes = [P, L, L, ctypes.c_uint64, ctypes.c_uint32,
                                                       F, F, P, P]
                 lib.leaky_dropout_backward.argtypes = [P, P, L, L, F, F, P]
+                lib.leaky_dropout_forward_bf16.argtypes = lib.leaky_dropout_forward.argtypes
+                lib.leaky_dropout_backward_bf16.argtypes = lib.leaky_dropout_backward.argtypes
                 _dlib = lib
             except Exception as e:  # no compiler, read-only cache, ...
                 _dfailed = True
@@ -487,7 +529,8 @@ class LeakyDropout(torch.autograd.Function):
     """dropout(leaky_relu(x, slope), p) in training mode, one pass each way: the mask is drawn by
     a counter-based generator seeded from PyTorch's (so ``torch.manual_seed`` fixes it, whatever
     the thread count), each element kept with probability 1 - thr/65536 (thr = round(p * 65536)),
-    kept values scaled by 1 / (1 - p) as ``F.dropout`` does. float32 CPU tensors only."""
+    kept values scaled by 1 / (1 - p) as ``F.dropout`` does. float32 or bfloat16 (autocast) CPU
+    tensors; bfloat16 values are computed in float and rounded once."""
 
     @staticmethod
     def forward(ctx, x, p: float, slope: float):
@@ -499,8 +542,9 @@ class LeakyDropout(torch.autograd.Function):
         scale = 1.0 / (1.0 - p)
         n = xc.numel()
         xp, yp, cp = xc.data_ptr(), y.data_ptr(), code.data_ptr()
-        _run(lambda a, b: _dlib.leaky_dropout_forward(xp, a, b, seed, thr, scale, slope, yp, cp),
-             _element_chunks(n))
+        fn = _dlib.leaky_dropout_forward_bf16 if xc.dtype == torch.bfloat16 \
+            else _dlib.leaky_dropout_forward
+        _run(lambda a, b: fn(xp, a, b, seed, thr, scale, slope, yp, cp), _element_chunks(n))
         ctx.save_for_backward(code)
         ctx.scale, ctx.slope = scale, slope
         return y
@@ -511,8 +555,9 @@ class LeakyDropout(torch.autograd.Function):
         gc = g if g.stride() == code.stride() else g.contiguous(memory_format=_format_of(code))
         gin = torch.empty_like(gc)
         gp, cp, ip = gc.data_ptr(), code.data_ptr(), gin.data_ptr()
-        _run(lambda a, b: _dlib.leaky_dropout_backward(gp, cp, a, b, ctx.scale, ctx.slope, ip),
-             _element_chunks(code.numel()))
+        fn = _dlib.leaky_dropout_backward_bf16 if gc.dtype == torch.bfloat16 \
+            else _dlib.leaky_dropout_backward
+        _run(lambda a, b: fn(gp, cp, a, b, ctx.scale, ctx.slope, ip), _element_chunks(code.numel()))
         return gin, None, None
 
 

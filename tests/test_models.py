@@ -252,6 +252,18 @@ def test_fused_leaky_dropout_kernel():
     assert torch.equal(y1, y)
     torch.manual_seed(2)
     assert not torch.equal(tk.LeakyDropout.apply(x, 0.2, 0.1), y)
+    # bfloat16 (autocast): the same mask, the float result rounded once to nearest even
+    xb = x.detach().bfloat16().requires_grad_()
+    torch.manual_seed(1)
+    yb = tk.LeakyDropout.apply(xb, 0.2, 0.1)
+    torch.manual_seed(1)
+    yf = tk.LeakyDropout.apply(xb.detach().float(), 0.2, 0.1)
+    assert yb.dtype == torch.bfloat16 and torch.equal(yb, yf.bfloat16())
+    gb = g.bfloat16()
+    (gxb,) = torch.autograd.grad((yb.float() * gb.float()).sum(), xb)
+    want = (gb.float() * torch.where(yf != 0, torch.where(xb.detach().float() > 0, 1.25, 0.125),
+                                     0.0)).bfloat16()
+    assert torch.allclose(gxb.float(), want.float(), rtol=1e-2, atol=0)
     # the model takes it in training mode only, for float32 with a dropout rate
     m = VoxNet()
     h = torch.randn(2, 32, 14, 14, 14, requires_grad=True)

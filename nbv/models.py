@@ -135,6 +135,20 @@ class _S2DConvPool(torch.autograd.Function):
         return None, gw
 
 
+def act_dropout(x: torch.Tensor, drop: nn.Dropout, slope: float = 0.0,
+                fast: bool = True) -> torch.Tensor:
+    """``drop(leaky_relu(x, slope))`` (``slope=0``: ReLU). In training mode, for float32 or
+    bfloat16 CPU activations that need a gradient, one fused pass of the C kernel in
+    :mod:`nbv.train_kernels` (PyTorch's ``bernoulli_`` mask alone costs ~1/5 of a VoxNet step)."""
+    if fast and drop.training and 0.0 < drop.p < 1.0 and x.device.type == "cpu" \
+            and x.dtype in (torch.float32, torch.bfloat16) and x.requires_grad:
+        from . import train_kernels
+
+        if train_kernels.dropout_available():
+            return train_kernels.LeakyDropout.apply(x, drop.p, slope)
+    return drop(F.leaky_relu(x, slope) if slope else F.relu(x))
+
+
 def conv(x: torch.Tensor, layer: nn.Conv3d) -> torch.Tensor:
     """``layer(x)``; for small inference batches on the CPU it calls oneDNN directly (PyTorch's
     heuristic sends batch-1 3-D convolutions to its slow im2col kernel: 1.7 ms against 0.4 ms for
@@ -252,7 +266,7 @@ class NBVNet(nn.Module):
             return infer_kernels.nbvnet_forward(self, x)
         x = self.features(x).flatten(1)
         for fc in (self.fc1, self.fc2, self.fc3, self.fc4):
-            x = self.drop(F.relu(fc(x)))
+            x = act_dropout(fc(x), self.drop, fast=self.fast)
         return self.fc5(x)
 
 
@@ -287,32 +301,16 @@ class VoxNet(nn.Module):
         self.fc2 = nn.Linear(128, num_classes)
         init_conv(self, init)
 
-    def _fused_dropout(self, x: torch.Tensor) -> bool:
-        """Training-mode float32 CPU activations go through the fused leaky-ReLU + dropout
-        kernel of :mod:`nbv.train_kernels` (one pass; PyTorch's ``bernoulli_`` mask on the
-        200 x 32 x 14^3 activation costs ~1/5 of a training step)."""
-        if not (self.training and 0.0 < self.drop1.p < 1.0 and x.device.type == "cpu"
-                and x.dtype in (torch.float32, torch.bfloat16) and x.requires_grad):
-            return False
-        from . import train_kernels
-
-        return train_kernels.dropout_available()
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.fast:
-            x = conv(x, self.conv1)
-            if self._fused_dropout(x):
-                from .train_kernels import LeakyDropout
-
-                x = LeakyDropout.apply(x, self.drop1.p, self.slope)
-            else:
-                x = self.drop1(F.leaky_relu(x, self.slope))
-            x = F.leaky_relu(self.pool(conv(x, self.conv2)), self.slope)
+            x = act_dropout(conv(x, self.conv1), self.drop1, self.slope)
+            x = act_dropout(self.pool(conv(x, self.conv2)), self.drop2, self.slope).flatten(1)
+            x = act_dropout(self.fc1(x), self.drop3)
         else:
             x = self.drop1(F.leaky_relu(self.conv1(x), self.slope))
             x = self.pool(F.leaky_relu(self.conv2(x), self.slope))
-        x = self.drop2(x).flatten(1)
-        x = self.drop3(F.relu(self.fc1(x)))
+            x = self.drop2(x).flatten(1)
+            x = self.drop3(F.relu(self.fc1(x)))
         return self.fc2(x)
 
 
@@ -337,7 +335,7 @@ class FCNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x.flatten(1)
         for fc in self.hidden:
-            x = self.drop(F.relu(fc(x)))
+            x = act_dropout(fc(x), self.drop, fast=self.fast)
         return self.out(x)
 
 
@@ -357,4 +355,4 @@ def loss_fn(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = ["NBVNet", "VoxNet", "FCNet", "nbvnet_stride2", "build", "loss_fn", "count_parameters",
-           "conv1_pool_relu", "expand_weight", "space_to_depth", "MODELS"]
+           "act_dropout", "conv1_pool_relu", "expand_weight", "space_to_depth", "MODELS"]

@@ -407,7 +407,7 @@ static const uint64_t GOLD = 0x9e3779b97f4a7c15ULL;
 static inline void half(v16 x, i32x16 keep, float scale, float slope, float* y, uint8_t* code) {
     const i32x16 pos = x > 0.0f;
     const v16 lk = pos ? x : x * slope;
-    const v16 out = keep ? lk * scale : (v16){0};
+    const v16 out = keep ? lk * scale + 0.0f : (v16){0};   /* + 0: -0 -> +0 (slope 0: ReLU) */
     *(v16u*)y = out;
     const i32x16 c = keep ? (pos ? (i32x16){0} + 1 : (i32x16){0} + 2) : (i32x16){0};
     *(u8x16u*)code = __builtin_convertvector(c, u8x16);
@@ -437,7 +437,7 @@ static void fwd_impl(const float* xl, long gi, long n, uint64_t seed, uint32_t t
         const uint32_t r = (uint32_t)(h >> (16 * (i & 3))) & 0xFFFFu;
         const float v = xl[k];
         const int keep = r >= thr, pos = v > 0.0f;
-        yl[k] = keep ? (pos ? v : v * slope) * scale : 0.0f;
+        yl[k] = keep ? (pos ? v : v * slope) * scale + 0.0f : 0.0f;
         cl[k] = keep ? (pos ? 1 : 2) : 0;
     }
 }

@@ -128,9 +128,10 @@ def test_fast_path_equals_reference(cls, kw):
 
 
 def test_fast_path_float32_training_steps_match_reference():
-    """A few fp32 Adam steps of the fast NBV-Net follow the reference's losses."""
+    """A few fp32 Adam steps of the fast NBV-Net follow the reference's losses (dropout off: the
+    fast path draws its masks with its own generator, tested in test_fused_leaky_dropout_kernel)."""
     torch.manual_seed(2)
-    fast, ref = NBVNet(fast=True, conv_dropout=False), NBVNet(fast=False, conv_dropout=False)
+    fast, ref = NBVNet(fast=True, dropout=0.0), NBVNet(fast=False, dropout=0.0)
     ref.load_state_dict(fast.state_dict())
     opts = [torch.optim.Adam(m.parameters(), 1e-3) for m in (fast, ref)]
     x = torch.randint(0, 255, (16, 1, 32, 32, 32)).float() / 254
@@ -138,7 +139,6 @@ def test_fast_path_float32_training_steps_match_reference():
     for step in range(4):
         losses = []
         for m, o in zip((fast, ref), opts):
-            torch.manual_seed(100 + step)       # same dropout masks
             o.zero_grad(set_to_none=True)
             loss = loss_fn(m(x), y)
             loss.backward()
@@ -264,9 +264,20 @@ def test_fused_leaky_dropout_kernel():
     want = (gb.float() * torch.where(yf != 0, torch.where(xb.detach().float() > 0, 1.25, 0.125),
                                      0.0)).bfloat16()
     assert torch.allclose(gxb.float(), want.float(), rtol=1e-2, atol=0)
-    # the model takes it in training mode only, for float32 with a dropout rate
-    m = VoxNet()
+    # the models' dispatch: training mode, a rate, float32/bfloat16 with a gradient
+    from nbv.models import act_dropout
+
+    drop = torch.nn.Dropout(0.3).train()
     h = torch.randn(2, 32, 14, 14, 14, requires_grad=True)
-    assert m.train()._fused_dropout(h) and not m.eval()._fused_dropout(h)
-    assert not VoxNet(dropout=0.0).train()._fused_dropout(h)
-    assert not m.train()._fused_dropout(h.double())
+    torch.manual_seed(4)
+    a = act_dropout(h, drop, 0.1)
+    torch.manual_seed(4)
+    assert torch.equal(a, tk.LeakyDropout.apply(h, 0.3, 0.1))
+    r = act_dropout(h, drop)                                  # slope 0: ReLU, no -0.0
+    assert (r >= 0).all() and not torch.signbit(r).any()
+    assert torch.equal(act_dropout(h, drop.eval(), 0.1), F.leaky_relu(h, 0.1))
+    assert torch.equal(act_dropout(h, torch.nn.Dropout(0.0).train()), F.relu(h))
+    torch.manual_seed(4)
+    ref = F.dropout(F.leaky_relu(h.double(), 0.1), 0.3, True)
+    torch.manual_seed(4)
+    assert torch.equal(act_dropout(h.double(), drop.train(), 0.1), ref)   # float64: PyTorch's

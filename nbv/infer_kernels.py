@@ -29,6 +29,7 @@ import torch
 from . import train_kernels
 
 SOURCE = r"""
+#include <math.h>
 #include <stdint.h>
 #include <string.h>
 #include <atomic>
@@ -209,6 +210,27 @@ void nbvnet_forward(const Net* net, const float* grid, float* logits, int thread
     th.join();
 }
 
+/* The same from occupancy probabilities (float64), quantised on the way in exactly as the
+   training data are (nbv.shards.quantise then dequantise): code = rint(clip(p, 0, 1) * 254),
+   value = (float)code / 254. */
+void nbvnet_forward_prob(const Net* net, const double* prob, float* logits, int threads) {
+    for (int z = 0; z < 32; z++)
+        for (int y = 0; y < 32; y++) {
+            float* dst = net->p1 + ((long)(z + 1) * 34 + (y + 1)) * 34 + 1;
+            const double* src = prob + (z * 32 + y) * 32;
+            for (int x = 0; x < 32; x++) {
+                const double v = src[x] < 0.0 ? 0.0 : (src[x] > 1.0 ? 1.0 : src[x]);
+                dst[x] = (float)(uint8_t)nearbyint(v * 254.0) / 254.0f;
+            }
+        }
+    const int T = threads < 1 ? 1 : (threads > 2 ? 2 : threads);
+    Barrier bar(T);
+    if (T == 1) { run(net, 0, 1, &bar, logits); return; }
+    std::thread th(run, net, 1, T, &bar, logits);
+    run(net, 0, T, &bar, logits);
+    th.join();
+}
+
 int nbvnet_net_size() { return (int)sizeof(Net); }
 
 }
@@ -231,6 +253,7 @@ def available() -> bool:
             try:
                 lib = train_kernels.compile_library("nbvnet_infer", SOURCE)
                 lib.nbvnet_forward.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
+                lib.nbvnet_forward_prob.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
                 lib.nbvnet_net_size.restype = ctypes.c_int
                 _lib = lib
             except Exception as e:  # no compiler, read-only cache, ...
@@ -306,6 +329,20 @@ class PackedNBVNet:
         t = torch.get_num_threads() if threads is None else threads
         with self.lock:
             _lib.nbvnet_forward(ctypes.byref(self.net), g.ctypes.data, out.ctypes.data, int(t))
+        return out
+
+
+    def from_prob(self, prob: np.ndarray, threads: int | None = None) -> np.ndarray:
+        """Logits of an occupancy-probability grid (float64), quantised as the training grids are
+        (``dequantise(quantise(prob))``, bit for bit) while it is copied in."""
+        p = np.ascontiguousarray(prob, np.float64)
+        if p.size != 32 ** 3:
+            raise ValueError(f"grid of {p.size} values: expected 32^3")
+        out = np.empty(self.n_classes, np.float32)
+        t = torch.get_num_threads() if threads is None else threads
+        with self.lock:
+            _lib.nbvnet_forward_prob(ctypes.byref(self.net), p.ctypes.data, out.ctypes.data,
+                                     int(t))
         return out
 
 

@@ -521,6 +521,8 @@ class NetworkPlanner(Planner):
         return best
 
     def scores(self, state: State) -> np.ndarray:
+        if self.path == "kernel":        # quantises while copying in (bit-identical)
+            return self.fast.from_prob(state.prob).astype(np.float64)
         x = dequantise(quantise(state.prob))
         if self.fast is not None:
             return self.fast(x).astype(np.float64)

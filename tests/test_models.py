@@ -214,6 +214,13 @@ def test_inference_kernel_matches_float64_reference():
         # a batch of 2 does not take the kernel but agrees with it
         b = m(torch.from_numpy(np.stack([q, grids[4]]))[:, None])
         assert torch.allclose(b[0], after[0], rtol=1e-4, atol=1e-5)
+    # probabilities in, quantised on the way exactly as nbv.shards does (ties, out of range)
+    from nbv.shards import dequantise, quantise
+
+    p = rng.random((32, 32, 32))
+    p.flat[:254] = (np.arange(254) + 0.5) / 254            # exact .5 codes: round half to even
+    p.flat[300:310] = [-0.2, 1.3, 0.0, 1.0, 0.5, -1e-9, 1 + 1e-9, 0.25, 0.75, 1e-300]
+    assert packed.from_prob(p).tobytes() == packed(dequantise(quantise(p))).tobytes()
     assert not m._one_grid_kernel(torch.zeros(2, 1, 32, 32, 32))
     assert not m.train()._one_grid_kernel(torch.zeros(1, 1, 32, 32, 32))
     with pytest.raises(ValueError, match="stride-1"):

@@ -28,7 +28,8 @@ import torch  # noqa: E402
 
 from nbv.dataset import NBVDataset  # noqa: E402
 from nbv.models import FCNet, NBVNet, VoxNet, count_parameters  # noqa: E402
-from nbv.train import precision_ctx, retain_freed_memory, train_epoch  # noqa: E402
+from nbv.train import (make_optimizer, precision_ctx, retain_freed_memory,  # noqa: E402
+                       train_epoch)
 
 TARGET_S = {"nbvnet": 30.0, "voxnet": 15.0, "fc": 12.0}
 BUILD = {"nbvnet": NBVNet, "nbvnet_stride2": lambda **k: NBVNet(stride=2, **k), "voxnet": VoxNet,
@@ -53,6 +54,16 @@ def synthetic(n: int, seed: int = 0) -> NBVDataset:
     return ds
 
 
+def optimizer(model, precision: str, fused: bool = True):
+    """The training code's optimizer (Adam, lr 1e-3; ShadowAdam for FC under bf16)."""
+    from types import SimpleNamespace
+
+    t = SimpleNamespace(optimizer="adam", lr=1e-3, weight_decay=0.0, fused_adam=fused,
+                        precision=precision)
+    t.get = lambda k, d=None: getattr(t, k, d)
+    return make_optimizer(model, t, torch.device("cpu"))
+
+
 def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast: bool = True,
                   steps: int | None = None, fused: bool = True) -> tuple[float, float]:
     """Wall and process-CPU seconds of one epoch (or of ``steps`` steps scaled to a full epoch).
@@ -60,7 +71,7 @@ def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast:
     machine wall ~ CPU / threads."""
     torch.manual_seed(0)
     model = BUILD[name](fast=fast)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3, fused=fused or None)
+    opt = optimizer(model, precision, fused)
     mem = torch.channels_last_3d if fast and name != "fc" else torch.contiguous_format
     dev = torch.device("cpu")
     n = len(data)
@@ -81,7 +92,7 @@ def fastest_step_s(name: str, data: NBVDataset, batch: int, precision: str, step
 
     torch.manual_seed(0)
     model = BUILD[name]().train()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3, fused=True)
+    opt = optimizer(model, precision)
     mem = torch.channels_last_3d if name != "fc" else torch.contiguous_format
     best = float("inf")
     for i in range(steps + 1):
@@ -109,7 +120,7 @@ def loss_equivalence(name: str, data: NBVDataset, batch: int, precision: str,
     for prec in ("fp32", precision):
         torch.manual_seed(0)
         model = BUILD[name]()
-        opt = torch.optim.Adam(model.parameters(), lr=1e-3, fused=True)
+        opt = optimizer(model, prec)
         mem = torch.channels_last_3d if name != "fc" else torch.contiguous_format
         losses = []
         for i in range(steps):

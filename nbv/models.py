@@ -332,10 +332,26 @@ class FCNet(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.fast = fast
 
+    def bf16_shadow_weights(self) -> list[nn.Parameter]:
+        """Weights worth a bfloat16 shadow under ``train.precision=bf16`` (see
+        :mod:`nbv.optim`): the 32768 x 1500 first layer, 97% of the parameters."""
+        return [self.hidden[0].weight]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x.flatten(1)
-        for fc in self.hidden:
-            x = act_dropout(fc(x), self.drop, fast=self.fast)
+        for i, fc in enumerate(self.hidden):
+            sh = None
+            if i == 0 and self.fast and self.training and not x.requires_grad \
+                    and torch.is_autocast_enabled("cpu") \
+                    and torch.get_autocast_dtype("cpu") == torch.bfloat16:
+                from .optim import ShadowLinear, shadow_of
+
+                sh = shadow_of(fc.weight)
+                if sh is not None:
+                    y = ShadowLinear.apply(x, fc.weight, fc.bias, sh)
+            if sh is None:
+                y = fc(x)
+            x = act_dropout(y, self.drop, fast=self.fast)
         return self.out(x)
 
 

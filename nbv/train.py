@@ -150,9 +150,17 @@ def make_optimizer(model: torch.nn.Module, tcfg, device: torch.device) -> torch.
     if tcfg.optimizer != "adam":
         raise NBVError(f"train.optimizer={tcfg.optimizer!r}: only 'adam' (the paper's) is provided")
     fused = tcfg.get("fused_adam", True)
-    return torch.optim.Adam(model.parameters(), lr=float(tcfg.lr),
-                            weight_decay=float(tcfg.get("weight_decay", 0.0)),
-                            fused=bool(fused) or None)
+    kw = dict(lr=float(tcfg.lr), weight_decay=float(tcfg.get("weight_decay", 0.0)),
+              fused=bool(fused) or None)
+    shadow = []
+    if str(tcfg.get("precision", "fp32")) == "bf16" and device.type == "cpu" \
+            and hasattr(model, "bf16_shadow_weights"):
+        shadow = model.bf16_shadow_weights()
+    if shadow:          # bf16 autocast without casting these weights every step (nbv.optim)
+        from .optim import ShadowAdam
+
+        return ShadowAdam(model.parameters(), shadow=shadow, **kw)
+    return torch.optim.Adam(model.parameters(), **kw)
 
 
 def topk_correct(logits: torch.Tensor, labels: torch.Tensor) -> tuple[int, int]:

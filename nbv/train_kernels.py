@@ -566,3 +566,78 @@ def _format_of(t: torch.Tensor):
             and not t.is_contiguous():
         return torch.channels_last_3d
     return torch.contiguous_format
+
+
+# ------------------------------------------------ Adam with a bfloat16 shadow of the weights
+
+ADAM_SOURCE = r"""
+// One Adam step (torch.optim.Adam's formulas, amsgrad off) of a float32 parameter whose gradient
+// arrives in bfloat16, writing the updated parameter's bfloat16 copy (round to nearest even) in
+// the same pass: the next forward reads it instead of casting the parameter again.
+#include <stdint.h>
+#include <string.h>
+#include <math.h>
+
+static inline float bf2f(uint16_t h) {
+    uint32_t u = (uint32_t)h << 16;
+    float f;
+    memcpy(&f, &u, 4);
+    return f;
+}
+static inline uint16_t f2bf(float f) {
+    uint32_t u;
+    memcpy(&u, &f, 4);
+    if ((u & 0x7F800000u) == 0x7F800000u) return (uint16_t)((u >> 16) | ((u & 0xFFFFu) ? 0x40u : 0u));
+    return (uint16_t)((u + 0x7FFFu + ((u >> 16) & 1u)) >> 16);
+}
+
+extern "C" void adam_bf16_shadow(float* __restrict p, const uint16_t* __restrict g,
+                                 float* __restrict m, float* __restrict v,
+                                 uint16_t* __restrict shadow, long i0, long i1, float beta1,
+                                 float beta2, float step_size, float bc2_sqrt, float eps,
+                                 float wd) {
+    const float w1 = 1.0f - beta1, w2 = 1.0f - beta2;
+    for (long i = i0; i < i1; i++) {
+        float gi = bf2f(g[i]);
+        if (wd != 0.0f) gi += wd * p[i];
+        const float mi = m[i] + w1 * (gi - m[i]);          /* exp_avg.lerp_(grad, 1 - beta1) */
+        const float vi = v[i] * beta2 + w2 * (gi * gi);    /* mul_(beta2).addcmul_(g, g, 1-b2) */
+        const float denom = sqrtf(vi) / bc2_sqrt + eps;
+        const float pi = p[i] - step_size * (mi / denom);
+        m[i] = mi;
+        v[i] = vi;
+        p[i] = pi;
+        shadow[i] = f2bf(pi);
+    }
+}
+"""
+
+_alib = None
+_afailed = False
+
+
+def adam_shadow_available() -> bool:
+    """Whether the Adam + bfloat16-shadow kernel is built (building it on the first call)."""
+    global _alib, _afailed
+    if _alib is not None:
+        return True
+    if _afailed or not enabled():
+        return False
+    with _lock:
+        if _alib is None and not _afailed:
+            try:
+                lib = compile_library("adam_bf16_shadow", ADAM_SOURCE)
+                P, L, F = ctypes.c_void_p, ctypes.c_long, ctypes.c_float
+                lib.adam_bf16_shadow.argtypes = [P] * 5 + [L, L] + [F] * 6
+                _alib = lib
+            except Exception as e:  # no compiler, read-only cache, ...
+                _afailed = True
+                log.warning("Adam bf16-shadow kernel unavailable (%s)", e)
+    return _alib is not None
+
+
+def adam_shadow_step(p, g, m, v, shadow, beta1, beta2, step_size, bc2_sqrt, eps, wd):
+    """In place over contiguous CPU tensors: p, m, v float32; g, shadow bfloat16."""
+    args = [t.data_ptr() for t in (p, g, m, v, shadow)]
+    f = [float(x) for x in (beta1, beta2, step_size, bc2_sqrt, eps, wd)]
+    _run(lambda a, b: _alib.adam_bf16_shadow(*args, a, b, *f), _element_chunks(p.numel()))

@@ -309,3 +309,60 @@ def test_hydra_multirun_two_jobs_one_parent(dataset, results, tmp_path):
     parent = client.get_run(parents.pop())
     assert parent.info.status == "FINISHED"
     del tracking
+
+
+def test_bf16_shadow_adam_matches_autocast_adam():
+    """train.precision=bf16 on FC: ShadowAdam + ShadowLinear give autocast + Adam's step (the
+    bf16 gradient, Adam in float32) without casting the 49 M weights; the kept bf16 copy is the
+    updated weight rounded to nearest even; the state dict is Adam's; nothing is pickled."""
+    import pickle
+    from types import SimpleNamespace
+
+    import torch.nn.functional as F
+
+    from nbv import optim as nopt
+    from nbv import train_kernels
+    from nbv.models import FCNet
+    from nbv.train import make_optimizer, precision_ctx
+
+    if not train_kernels.adam_shadow_available():
+        pytest.skip("no C++ compiler: bf16 uses plain autocast")
+    t = SimpleNamespace(optimizer="adam", lr=1e-3, weight_decay=0.0, fused_adam=True,
+                        precision="bf16")
+    t.get = lambda k, d=None: getattr(t, k, d)
+    x = torch.randint(0, 255, (8, 1, 32, 32, 32)).float() / 254
+    y = torch.randint(0, 14, (8,))
+    cpu = torch.device("cpu")
+    out = {}
+    for mode in ("autocast", "shadow"):
+        torch.manual_seed(0)
+        m = FCNet().train()
+        opt = (torch.optim.Adam(m.parameters(), lr=1e-3, fused=True) if mode == "autocast"
+               else make_optimizer(m, t, cpu))
+        torch.manual_seed(7)
+        opt.zero_grad(set_to_none=True)
+        with precision_ctx("bf16", cpu):
+            loss = F.cross_entropy(m(x).float(), y)
+        loss.backward()
+        w = m.hidden[0].weight
+        if mode == "shadow":
+            assert isinstance(opt, nopt.ShadowAdam) and w.grad is None   # the grad went around
+        opt.step()
+        out[mode] = (loss.item(), w.detach().clone(), opt.state_dict(), m, opt)
+    (la, wa, sa, _, _), (ls, ws, ss, ms, os_) = out["autocast"], out["shadow"]
+    assert la == ls
+    assert torch.allclose(wa, ws, rtol=0, atol=1e-7)
+    assert torch.allclose(sa["state"][0]["exp_avg"], ss["state"][0]["exp_avg"], atol=1e-9)
+    assert sa["state"][0].keys() == ss["state"][0].keys() and float(ss["state"][0]["step"]) == 1
+    w = ms.hidden[0].weight
+    assert torch.equal(nopt.shadow_of(w), w.detach().bfloat16())
+    assert "_nbv" not in "".join(vars(w)) and len(pickle.dumps(ms)) < 1.05 * 4 * 50_360_114
+    torch.optim.Adam(ms.parameters(), lr=1e-3).load_state_dict(ss)         # plain Adam resumes
+    with torch.no_grad():
+        w.add_(1.0)                                 # changed by someone else: the copy follows
+    assert torch.equal(nopt.shadow_of(w), w.detach().bfloat16())
+    del out, os_, opt
+    import gc
+
+    gc.collect()
+    assert nopt.shadow_of(w) is None                # no live optimizer: autocast's path again

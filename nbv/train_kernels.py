@@ -244,12 +244,12 @@ def enabled() -> bool:
     return os.environ.get("NBV_NO_C_KERNEL", "").lower() not in ("1", "true", "on")
 
 
-def compile_library(name: str, source: str) -> ctypes.CDLL:
+def compile_library(name: str, source: str, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL:
     """Build ``source`` (C++) into ``~/.cache/nbv/<name>-<hash>.so`` once and load it; the hash
     covers the source, the flags and this CPU's feature flags (``-march=native``)."""
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nbv"
     cflags = ["-O3", "-march=native", "-shared", "-fPIC", "-std=gnu++17", "-ffp-contract=fast",
-              "-pthread"]
+              "-pthread", *extra_flags]
     key = hashlib.sha256((source + " ".join(cflags) + _cpu_tag()).encode()).hexdigest()[:16]
     so = cache / f"{name}-{key}.so"
     if not so.exists():
@@ -584,11 +584,12 @@ static inline float bf2f(uint16_t h) {
     memcpy(&f, &u, 4);
     return f;
 }
-static inline uint16_t f2bf(float f) {
+static inline uint16_t f2bf(float f) {     /* round to nearest even; NaN stays NaN */
     uint32_t u;
     memcpy(&u, &f, 4);
-    if ((u & 0x7F800000u) == 0x7F800000u) return (uint16_t)((u >> 16) | ((u & 0xFFFFu) ? 0x40u : 0u));
-    return (uint16_t)((u + 0x7FFFu + ((u >> 16) & 1u)) >> 16);
+    const uint32_t rounded = (u + 0x7FFFu + ((u >> 16) & 1u)) >> 16;
+    const uint32_t quiet = (u >> 16) | 0x40u;
+    return (uint16_t)(((u & 0x7FFFFFFFu) > 0x7F800000u) ? quiet : rounded);
 }
 
 extern "C" void adam_bf16_shadow(float* __restrict p, const uint16_t* __restrict g,
@@ -597,9 +598,9 @@ extern "C" void adam_bf16_shadow(float* __restrict p, const uint16_t* __restrict
                                  float beta2, float step_size, float bc2_sqrt, float eps,
                                  float wd) {
     const float w1 = 1.0f - beta1, w2 = 1.0f - beta2;
+#pragma GCC ivdep
     for (long i = i0; i < i1; i++) {
-        float gi = bf2f(g[i]);
-        if (wd != 0.0f) gi += wd * p[i];
+        const float gi = bf2f(g[i]) + wd * p[i];          /* wd = 0: + 0 changes nothing */
         const float mi = m[i] + w1 * (gi - m[i]);          /* exp_avg.lerp_(grad, 1 - beta1) */
         const float vi = v[i] * beta2 + w2 * (gi * gi);    /* mul_(beta2).addcmul_(g, g, 1-b2) */
         const float denom = sqrtf(vi) / bc2_sqrt + eps;
@@ -626,7 +627,8 @@ def adam_shadow_available() -> bool:
     with _lock:
         if _alib is None and not _afailed:
             try:
-                lib = compile_library("adam_bf16_shadow", ADAM_SOURCE)
+                # sqrtf without errno (IEEE sqrt of v >= 0 either way) so the loop vectorises
+                lib = compile_library("adam_bf16_shadow", ADAM_SOURCE, ("-fno-math-errno",))
                 P, L, F = ctypes.c_void_p, ctypes.c_long, ctypes.c_float
                 lib.adam_bf16_shadow.argtypes = [P] * 5 + [L, L] + [F] * 6
                 _alib = lib

@@ -16,6 +16,20 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   fi
 fi
 
+# The CPU kernels (nbv/train_kernels.py, nbv/infer_kernels.py) are built with the system C++
+# compiler on first use; without one the models fall back to slower pure-PyTorch paths.
+if ! command -v "${CXX:-c++}" >/dev/null 2>&1; then
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  if command -v apt-get >/dev/null; then
+    echo "[setup] installing g++ (builds the CPU kernels)"
+    $SUDO apt-get install -y -q g++ >/dev/null 2>&1 || {
+      $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q g++ >/dev/null; } || \
+      echo "[setup] warning: cannot install g++; the pure-PyTorch fallbacks will be used" >&2
+  else
+    echo "[setup] warning: no C++ compiler and no apt-get; the pure-PyTorch fallbacks will be used" >&2
+  fi
+fi
+
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null || PY=python3
 if [ ! -x .venv/bin/python ]; then

@@ -58,8 +58,12 @@ struct Barrier {
             /* spin briefly (layers take tens of microseconds), then yield the core: a
                descheduled partner (a loaded machine) must not be waited for by spinning */
             for (int i = 0; gen.load(std::memory_order_acquire) == g; i++) {
+#if defined(__x86_64__) || defined(__i386__)
                 if (i < 4000) __builtin_ia32_pause();
                 else std::this_thread::yield();
+#else
+                std::this_thread::yield();
+#endif
             }
         }
     }

@@ -25,6 +25,7 @@ import threading
 
 import numpy as np
 import torch
+from torch.utils.weak import WeakIdKeyDictionary
 
 from . import train_kernels
 
@@ -354,11 +355,19 @@ def weights_key(model) -> tuple:
     return tuple((p.data_ptr(), p._version) for p in model.parameters())
 
 
-def nbvnet_forward(model, x: torch.Tensor) -> torch.Tensor:
-    """Logits (1, n_classes) of ``model`` (a stride-1 NBV-Net in eval mode) on x (1, 1, 32^3)."""
-    packed = getattr(model, "_packed", None)
+_PACKED = WeakIdKeyDictionary()     # model -> PackedNBVNet (kept off the module: it pickles)
+
+
+def packed_for(model) -> PackedNBVNet:
+    """The model's packed weights, repacked when its parameters changed since."""
+    packed = _PACKED.get(model)
     if packed is None or packed.key != weights_key(model):
         packed = PackedNBVNet(model)
-        object.__setattr__(model, "_packed", packed)   # not a submodule or buffer
-    out = packed(x.detach().reshape(32, 32, 32).contiguous().numpy())
+        _PACKED[model] = packed
+    return packed
+
+
+def nbvnet_forward(model, x: torch.Tensor) -> torch.Tensor:
+    """Logits (1, n_classes) of ``model`` (a stride-1 NBV-Net in eval mode) on x (1, 1, 32^3)."""
+    out = packed_for(model)(x.detach().reshape(32, 32, 32).contiguous().numpy())
     return torch.from_numpy(out)[None]

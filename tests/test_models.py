@@ -222,6 +222,12 @@ def test_inference_kernel_matches_float64_reference():
     p.flat[300:310] = [-0.2, 1.3, 0.0, 1.0, 0.5, -1e-9, 1 + 1e-9, 0.25, 0.75, 1e-300]
     assert packed.from_prob(p).tobytes() == packed(dequantise(quantise(p))).tobytes()
     assert not m._one_grid_kernel(torch.zeros(2, 1, 32, 32, 32))
+    import io
+    import pickle
+
+    pickle.dumps(m)                     # the packed kernel state is kept off the module
+    buf = io.BytesIO()
+    torch.save(m, buf)                  # (mlflow.pytorch.log_model pickles the whole module)
     assert not m.train()._one_grid_kernel(torch.zeros(1, 1, 32, 32, 32))
     with pytest.raises(ValueError, match="stride-1"):
         infer_kernels.PackedNBVNet(NBVNet(stride=2))

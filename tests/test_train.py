@@ -132,6 +132,31 @@ def test_splits():
 
 # ------------------------------------------------------------------------------ training
 
+@pytest.mark.parametrize("model", ["nbvnet", "fc"])
+def test_logged_mlflow_model_loads_and_predicts(dataset, results, tmp_path, model):
+    """The logged MLflow model of the networks with CPU kernels (NBV-Net's one-grid inference,
+    FC's bf16 weight copy) pickles and loads back into a planner that predicts as the checkpoint
+    does; the kernels' bookkeeping is not part of the pickled module."""
+    import mlflow
+
+    from nbv import tracking
+    from nbv.planners import load_network
+
+    out = tmp_path / model
+    extra = ["train.precision=bf16"] if model == "fc" else []
+    run(train_cfg(dataset, out, model, 1, *extra))
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mlflow_model_uri"]
+    mlflow.set_tracking_uri(tracking.tracking_uri())
+    a = load_network(m["mlflow_model_uri"], model)
+    b = load_network(out / "best.pt", model)
+    from nbv.planners import State
+
+    g = np.random.default_rng(0).random((32, 32, 32))
+    np.testing.assert_allclose(a.scores(State(g, ())), b.scores(State(g, ())), rtol=1e-5,
+                               atol=1e-6)
+
+
 def test_train_metrics_checkpoints_mlflow(dataset, results, tmp_path):
     import mlflow
     import mlflow.pytorch

@@ -132,11 +132,11 @@ def test_splits():
 
 # ------------------------------------------------------------------------------ training
 
-@pytest.mark.parametrize("model", ["nbvnet", "fc"])
+@pytest.mark.parametrize("model", ["nbvnet"])
 def test_logged_mlflow_model_loads_and_predicts(dataset, results, tmp_path, model):
-    """The logged MLflow model of the networks with CPU kernels (NBV-Net's one-grid inference,
-    FC's bf16 weight copy) pickles and loads back into a planner that predicts as the checkpoint
-    does; the kernels' bookkeeping is not part of the pickled module."""
+    """The logged MLflow model of NBV-Net (whose one-grid predictions run the C kernel) pickles
+    and loads back into a planner that predicts as the checkpoint does; the kernel's packed
+    weights are not part of the pickled module. (FC's bf16 weight copy: the ShadowAdam test.)"""
     import mlflow
 
     from nbv import tracking

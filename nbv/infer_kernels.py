@@ -199,6 +199,16 @@ static void run(const Net* net, int t, int T, Barrier* bar, float* logits) {
     }
 }
 
+/* Runs the net on 1 or 2 threads (this one and one std::thread) once p1 holds the input. */
+static void launch(const Net* net, float* logits, int threads) {
+    const int T = threads < 1 ? 1 : (threads > 2 ? 2 : threads);
+    Barrier bar(T);
+    if (T == 1) { run(net, 0, 1, &bar, logits); return; }
+    std::thread th(run, net, 1, T, &bar, logits);
+    run(net, 0, T, &bar, logits);
+    th.join();
+}
+
 extern "C" {
 
 /* grid: 32^3 floats (z, y, x); fills the padded input buffer, runs the net on `threads`. */
@@ -207,12 +217,7 @@ void nbvnet_forward(const Net* net, const float* grid, float* logits, int thread
         for (int y = 0; y < 32; y++)
             memcpy(net->p1 + ((long)(z + 1) * 34 + (y + 1)) * 34 + 1, grid + (z * 32 + y) * 32,
                    32 * sizeof(float));
-    const int T = threads < 1 ? 1 : (threads > 2 ? 2 : threads);
-    Barrier bar(T);
-    if (T == 1) { run(net, 0, 1, &bar, logits); return; }
-    std::thread th(run, net, 1, T, &bar, logits);
-    run(net, 0, T, &bar, logits);
-    th.join();
+    launch(net, logits, threads);
 }
 
 /* The same from occupancy probabilities (float64), quantised on the way in exactly as the
@@ -228,12 +233,7 @@ void nbvnet_forward_prob(const Net* net, const double* prob, float* logits, int 
                 dst[x] = (float)(uint8_t)nearbyint(v * 254.0) / 254.0f;
             }
         }
-    const int T = threads < 1 ? 1 : (threads > 2 ? 2 : threads);
-    Barrier bar(T);
-    if (T == 1) { run(net, 0, 1, &bar, logits); return; }
-    std::thread th(run, net, 1, T, &bar, logits);
-    run(net, 0, T, &bar, logits);
-    th.join();
+    launch(net, logits, threads);
 }
 
 int nbvnet_net_size() { return (int)sizeof(Net); }
@@ -241,30 +241,18 @@ int nbvnet_net_size() { return (int)sizeof(Net); }
 }
 """
 
-_lib = None
-_lock = threading.Lock()
-_failed = False
+def _declare(lib: ctypes.CDLL) -> None:
+    lib.nbvnet_forward.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
+    lib.nbvnet_forward_prob.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
+
+
+_LIB = train_kernels.LazyLibrary("nbvnet_infer", SOURCE, _declare,
+                                 "NBV-Net inference kernel (PyTorch's path is used)")
 
 
 def available() -> bool:
     """Whether the inference kernel is built (building it on the first call)."""
-    global _lib, _failed
-    if _lib is not None:
-        return True
-    if _failed or not train_kernels.enabled():
-        return False
-    with _lock:
-        if _lib is None and not _failed:
-            try:
-                lib = train_kernels.compile_library("nbvnet_infer", SOURCE)
-                lib.nbvnet_forward.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
-                lib.nbvnet_forward_prob.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
-                lib.nbvnet_net_size.restype = ctypes.c_int
-                _lib = lib
-            except Exception as e:  # no compiler, read-only cache, ...
-                _failed = True
-                train_kernels.log.warning("NBV-Net inference kernel unavailable (%s)", e)
-    return _lib is not None
+    return _LIB.get() is not None
 
 
 class _Net(ctypes.Structure):
@@ -327,27 +315,21 @@ class PackedNBVNet:
 
     def __call__(self, grid: np.ndarray, threads: int | None = None) -> np.ndarray:
         """Logits (n_classes,) float32 of one (32, 32, 32) grid (z, y, x) of probabilities."""
-        g = np.ascontiguousarray(grid, np.float32)
+        return self._forward(_LIB.get().nbvnet_forward, grid, np.float32, threads)
+
+    def from_prob(self, prob: np.ndarray, threads: int | None = None) -> np.ndarray:
+        """Logits of an occupancy-probability grid (float64), quantised as the training grids are
+        (``dequantise(quantise(prob))``, bit for bit) while it is copied in."""
+        return self._forward(_LIB.get().nbvnet_forward_prob, prob, np.float64, threads)
+
+    def _forward(self, fn, grid: np.ndarray, dtype, threads: int | None) -> np.ndarray:
+        g = np.ascontiguousarray(grid, dtype)
         if g.size != 32 ** 3:
             raise ValueError(f"grid of {g.size} values: expected 32^3")
         out = np.empty(self.n_classes, np.float32)
         t = torch.get_num_threads() if threads is None else threads
         with self.lock:
-            _lib.nbvnet_forward(ctypes.byref(self.net), g.ctypes.data, out.ctypes.data, int(t))
-        return out
-
-
-    def from_prob(self, prob: np.ndarray, threads: int | None = None) -> np.ndarray:
-        """Logits of an occupancy-probability grid (float64), quantised as the training grids are
-        (``dequantise(quantise(prob))``, bit for bit) while it is copied in."""
-        p = np.ascontiguousarray(prob, np.float64)
-        if p.size != 32 ** 3:
-            raise ValueError(f"grid of {p.size} values: expected 32^3")
-        out = np.empty(self.n_classes, np.float32)
-        t = torch.get_num_threads() if threads is None else threads
-        with self.lock:
-            _lib.nbvnet_forward_prob(ctypes.byref(self.net), p.ctypes.data, out.ctypes.data,
-                                     int(t))
+            fn(ctypes.byref(self.net), g.ctypes.data, out.ctypes.data, int(t))
         return out
 
 

@@ -221,9 +221,7 @@ void fused1_backward(const float* x, int nb, int D, int H, const float* g, const
 }  // extern "C"
 """
 
-_lib = None
 _lock = threading.Lock()
-_failed = False
 _pool: ThreadPoolExecutor | None = None
 
 
@@ -265,29 +263,47 @@ def compile_library(name: str, source: str, extra_flags: tuple[str, ...] = ()) -
     return ctypes.CDLL(str(so))
 
 
-def _build() -> ctypes.CDLL:
-    lib = compile_library("fused1", SOURCE)
+class LazyLibrary:
+    """A kernel library compiled and loaded on first use (:func:`compile_library`); ``get()`` is
+    None, after one warning, when it cannot be built or ``NBV_NO_C_KERNEL`` is set."""
+
+    def __init__(self, name: str, source: str, declare, what: str,
+                 flags: tuple[str, ...] = ()):
+        self.name, self.source, self.declare, self.what, self.flags = (name, source, declare,
+                                                                      what, flags)
+        self._lib: ctypes.CDLL | None = None
+        self._failed = False
+
+    def get(self) -> ctypes.CDLL | None:
+        if not enabled():
+            return None
+        if self._lib is not None or self._failed:
+            return self._lib
+        with _lock:
+            if self._lib is None and not self._failed:
+                try:
+                    lib = compile_library(self.name, self.source, self.flags)
+                    self.declare(lib)
+                    self._lib = lib
+                except Exception as e:  # no compiler, read-only cache, ...
+                    self._failed = True
+                    log.warning("%s unavailable (%s)", self.what, e)
+        return self._lib
+
+
+def _declare_fused1(lib: ctypes.CDLL) -> None:
     P, I = ctypes.c_void_p, ctypes.c_int
     lib.fused1_forward.argtypes = [P, I, I, I, P, P, I, P, P, I, I]
     lib.fused1_backward.argtypes = [P, I, I, I, P, P, I, P, P]
-    return lib
+
+
+_FUSED1 = LazyLibrary("fused1", SOURCE, _declare_fused1,
+                      "NBV-Net fused C kernel (the PyTorch path is used)")
 
 
 def available() -> bool:
     """Whether the C kernel is built (building it on the first call)."""
-    global _lib, _failed
-    if _lib is not None:
-        return True
-    if _failed or not enabled():
-        return False
-    with _lock:
-        if _lib is None and not _failed:
-            try:
-                _lib = _build()
-            except Exception as e:  # no compiler, read-only cache, ...
-                _failed = True
-                log.warning("NBV-Net fused C kernel unavailable (%s); using the PyTorch path", e)
-    return _lib is not None
+    return _FUSED1.get() is not None
 
 
 def _chunks(nb: int) -> list[tuple[int, int]]:
@@ -316,7 +332,7 @@ def forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor):
     per = (d // 2) * (h // 2) * (w // 2) * c
 
     def part(a: int, b: int, z0: int, z1: int):
-        _lib.fused1_forward(x.data_ptr() + a * d * h * w * 4, b - a, d, h, wt.data_ptr(),
+        _FUSED1.get().fused1_forward(x.data_ptr() + a * d * h * w * 4, b - a, d, h, wt.data_ptr(),
                             bs.data_ptr(), c, out.data_ptr() + a * per * 4,
                             idx.data_ptr() + a * per, z0, z1)
 
@@ -340,7 +356,7 @@ def backward(x: torch.Tensor, g: torch.Tensor, idx: torch.Tensor, c: int):
 
     def part(k: int, a: int, b: int):
         dw, db = parts[k]
-        _lib.fused1_backward(x.data_ptr() + a * d * h * w * 4, b - a, d, h,
+        _FUSED1.get().fused1_backward(x.data_ptr() + a * d * h * w * 4, b - a, d, h,
                              g.data_ptr() + a * per * 4, idx.data_ptr() + a * per, c,
                              dw.data_ptr(), db.data_ptr())
 
@@ -491,32 +507,21 @@ void leaky_dropout_backward_bf16(const uint16_t* g, const uint8_t* code, long i0
 }
 """
 
-_dlib = None
-_dfailed = False
+def _declare_dropout(lib: ctypes.CDLL) -> None:
+    P, L, F = ctypes.c_void_p, ctypes.c_long, ctypes.c_float
+    lib.leaky_dropout_forward.argtypes = [P, L, L, ctypes.c_uint64, ctypes.c_uint32, F, F, P, P]
+    lib.leaky_dropout_backward.argtypes = [P, P, L, L, F, F, P]
+    lib.leaky_dropout_forward_bf16.argtypes = lib.leaky_dropout_forward.argtypes
+    lib.leaky_dropout_backward_bf16.argtypes = lib.leaky_dropout_backward.argtypes
+
+
+_DROPOUT = LazyLibrary("leaky_dropout", DROPOUT_SOURCE, _declare_dropout,
+                       "fused dropout kernel (PyTorch's dropout is used)")
 
 
 def dropout_available() -> bool:
     """Whether the fused leaky-ReLU + dropout kernel is built (building it on the first call)."""
-    global _dlib, _dfailed
-    if _dlib is not None:
-        return True
-    if _dfailed or not enabled():
-        return False
-    with _lock:
-        if _dlib is None and not _dfailed:
-            try:
-                lib = compile_library("leaky_dropout", DROPOUT_SOURCE)
-                P, L, F = ctypes.c_void_p, ctypes.c_long, ctypes.c_float
-                lib.leaky_dropout_forward.argtypes = [P, L, L, ctypes.c_uint64, ctypes.c_uint32,
-                                                      F, F, P, P]
-                lib.leaky_dropout_backward.argtypes = [P, P, L, L, F, F, P]
-                lib.leaky_dropout_forward_bf16.argtypes = lib.leaky_dropout_forward.argtypes
-                lib.leaky_dropout_backward_bf16.argtypes = lib.leaky_dropout_backward.argtypes
-                _dlib = lib
-            except Exception as e:  # no compiler, read-only cache, ...
-                _dfailed = True
-                log.warning("fused dropout kernel unavailable (%s); using PyTorch's", e)
-    return _dlib is not None
+    return _DROPOUT.get() is not None
 
 
 def _element_chunks(n: int) -> list[tuple[int, int]]:
@@ -542,8 +547,9 @@ class LeakyDropout(torch.autograd.Function):
         scale = 1.0 / (1.0 - p)
         n = xc.numel()
         xp, yp, cp = xc.data_ptr(), y.data_ptr(), code.data_ptr()
-        fn = _dlib.leaky_dropout_forward_bf16 if xc.dtype == torch.bfloat16 \
-            else _dlib.leaky_dropout_forward
+        lib = _DROPOUT.get()
+        fn = lib.leaky_dropout_forward_bf16 if xc.dtype == torch.bfloat16 \
+            else lib.leaky_dropout_forward
         _run(lambda a, b: fn(xp, a, b, seed, thr, scale, slope, yp, cp), _element_chunks(n))
         ctx.save_for_backward(code)
         ctx.scale, ctx.slope = scale, slope
@@ -555,8 +561,9 @@ class LeakyDropout(torch.autograd.Function):
         gc = g if g.stride() == code.stride() else g.contiguous(memory_format=_format_of(code))
         gin = torch.empty_like(gc)
         gp, cp, ip = gc.data_ptr(), code.data_ptr(), gin.data_ptr()
-        fn = _dlib.leaky_dropout_backward_bf16 if gc.dtype == torch.bfloat16 \
-            else _dlib.leaky_dropout_backward
+        lib = _DROPOUT.get()
+        fn = lib.leaky_dropout_backward_bf16 if gc.dtype == torch.bfloat16 \
+            else lib.leaky_dropout_backward
         _run(lambda a, b: fn(gp, cp, a, b, ctx.scale, ctx.slope, ip), _element_chunks(code.numel()))
         return gin, None, None
 
@@ -613,33 +620,24 @@ extern "C" void adam_bf16_shadow(float* __restrict p, const uint16_t* __restrict
 }
 """
 
-_alib = None
-_afailed = False
+def _declare_adam(lib: ctypes.CDLL) -> None:
+    P, L, F = ctypes.c_void_p, ctypes.c_long, ctypes.c_float
+    lib.adam_bf16_shadow.argtypes = [P] * 5 + [L, L] + [F] * 6
+
+
+# sqrtf without errno (IEEE sqrt of v >= 0 either way) so the loop vectorises
+_ADAM = LazyLibrary("adam_bf16_shadow", ADAM_SOURCE, _declare_adam,
+                    "Adam bf16-shadow kernel (bf16 uses plain autocast)", ("-fno-math-errno",))
 
 
 def adam_shadow_available() -> bool:
     """Whether the Adam + bfloat16-shadow kernel is built (building it on the first call)."""
-    global _alib, _afailed
-    if _alib is not None:
-        return True
-    if _afailed or not enabled():
-        return False
-    with _lock:
-        if _alib is None and not _afailed:
-            try:
-                # sqrtf without errno (IEEE sqrt of v >= 0 either way) so the loop vectorises
-                lib = compile_library("adam_bf16_shadow", ADAM_SOURCE, ("-fno-math-errno",))
-                P, L, F = ctypes.c_void_p, ctypes.c_long, ctypes.c_float
-                lib.adam_bf16_shadow.argtypes = [P] * 5 + [L, L] + [F] * 6
-                _alib = lib
-            except Exception as e:  # no compiler, read-only cache, ...
-                _afailed = True
-                log.warning("Adam bf16-shadow kernel unavailable (%s)", e)
-    return _alib is not None
+    return _ADAM.get() is not None
 
 
 def adam_shadow_step(p, g, m, v, shadow, beta1, beta2, step_size, bc2_sqrt, eps, wd):
     """In place over contiguous CPU tensors: p, m, v float32; g, shadow bfloat16."""
     args = [t.data_ptr() for t in (p, g, m, v, shadow)]
     f = [float(x) for x in (beta1, beta2, step_size, bc2_sqrt, eps, wd)]
-    _run(lambda a, b: _alib.adam_bf16_shadow(*args, a, b, *f), _element_chunks(p.numel()))
+    lib = _ADAM.get()
+    _run(lambda a, b: lib.adam_bf16_shadow(*args, a, b, *f), _element_chunks(p.numel()))

@@ -85,11 +85,22 @@ def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast:
     return (time.perf_counter() - t0) * scale, (time.process_time() - c0) * scale
 
 
+def one_step(model, opt, x: torch.Tensor, y: torch.Tensor, precision: str) -> float:
+    """One training step as :func:`nbv.train.train_epoch` takes it; returns the loss."""
+    import torch.nn.functional as F
+
+    opt.zero_grad(set_to_none=True)
+    with precision_ctx(precision, torch.device("cpu")):
+        out = model(x)
+    loss = F.cross_entropy(out.float(), y)
+    loss.backward()
+    opt.step()
+    return loss.item()
+
+
 def fastest_step_s(name: str, data: NBVDataset, batch: int, precision: str, steps: int) -> float:
     """The fastest of ``steps`` individually timed training steps (same operations as
     :func:`nbv.train.train_epoch`). On shared cores it approximates an uncontended step."""
-    import torch.nn.functional as F
-
     torch.manual_seed(0)
     model = BUILD[name]().train()
     opt = optimizer(model, precision)
@@ -98,13 +109,7 @@ def fastest_step_s(name: str, data: NBVDataset, batch: int, precision: str, step
     for i in range(steps + 1):
         t0 = time.perf_counter()
         x, y = data.batch(torch.arange(i * batch, (i + 1) * batch) % len(data), "cpu", mem)
-        opt.zero_grad(set_to_none=True)
-        with precision_ctx(precision, torch.device("cpu")):
-            out = model(x)
-        loss = F.cross_entropy(out.float(), y)
-        loss.backward()
-        opt.step()
-        loss.item()
+        one_step(model, opt, x, y, precision)
         if i:                                   # the first step warms up
             best = min(best, time.perf_counter() - t0)
     return best
@@ -114,8 +119,6 @@ def loss_equivalence(name: str, data: NBVDataset, batch: int, precision: str,
                      steps: int) -> dict:
     """Train ``steps`` steps in fp32 and in ``precision`` from the same weights, batches and
     dropout masks; return both loss curves and their largest difference."""
-    import torch.nn.functional as F
-
     curves = {}
     for prec in ("fp32", precision):
         torch.manual_seed(0)
@@ -126,13 +129,7 @@ def loss_equivalence(name: str, data: NBVDataset, batch: int, precision: str,
         for i in range(steps):
             x, y = data.batch(torch.arange(i * batch, (i + 1) * batch) % len(data), "cpu", mem)
             torch.manual_seed(1000 + i)
-            opt.zero_grad(set_to_none=True)
-            with precision_ctx(prec, torch.device("cpu")):
-                out = model(x)
-            loss = F.cross_entropy(out.float(), y)
-            loss.backward()
-            opt.step()
-            losses.append(round(loss.item(), 5))
+            losses.append(round(one_step(model, opt, x, y, prec), 5))
         curves[prec] = losses
     diff = max(abs(a - b) for a, b in zip(curves["fp32"], curves[precision]))
     return {"steps": steps, "max_abs_loss_diff": round(diff, 5), "curves": curves}

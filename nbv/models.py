@@ -129,10 +129,11 @@ class _S2DConvPool(torch.autograd.Function):
         gy = torch.zeros((b, d, h, w, c, 8), dtype=g.dtype, device=g.device)
         gy.scatter_(5, k.long(), gp)            # the first maximal sub-position gets the grad
         gy = gy.view(b, d, h, w, c * 8).permute(0, 4, 1, 2, 3)
+        # under autocast the forward convolved bf16 copies: the backward does likewise
         _, gw, _ = torch.ops.aten.convolution_backward(
-            gy, xs, w80, None, [1, 1, 1], [0, 0, 0], [1, 1, 1], False, [0, 0, 0], 1,
-            [False, True, False])
-        return None, gw
+            gy, xs.to(gy.dtype), w80.to(gy.dtype), None, [1, 1, 1], [0, 0, 0], [1, 1, 1], False,
+            [0, 0, 0], 1, [False, True, False])
+        return None, gw.to(w80.dtype)
 
 
 def act_dropout(x: torch.Tensor, drop: nn.Dropout, slope: float = 0.0,

@@ -294,3 +294,26 @@ def test_fused_leaky_dropout_kernel():
     ref = F.dropout(F.leaky_relu(h.double(), 0.1), 0.3, True)
     torch.manual_seed(4)
     assert torch.equal(act_dropout(h.double(), drop.train(), 0.1), ref)   # float64: PyTorch's
+
+
+def test_nbvnet_trains_under_bf16_autocast():
+    """train.precision=bf16 with NBV-Net: the space-to-depth first layer's backward runs in the
+    dtype its forward ran in, and its gradient follows fp32's."""
+    torch.manual_seed(0)
+    m = NBVNet(dropout=0.0).train()
+    x = (torch.randint(0, 255, (8, 1, 32, 32, 32)).float() / 254).contiguous(
+        memory_format=torch.channels_last_3d)
+    y = torch.randint(0, 14, (8,))
+    grads, losses = {}, {}
+    for prec in ("fp32", "bf16"):
+        m.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=prec == "bf16"):
+            out = m(x)
+        loss = loss_fn(out.float(), y)
+        loss.backward()
+        grads[prec], losses[prec] = m.conv1.weight.grad.clone(), loss.item()
+    assert grads["bf16"].dtype == torch.float32 and torch.isfinite(grads["bf16"]).all()
+    assert losses["bf16"] == pytest.approx(losses["fp32"], abs=0.02)
+    # bf16 rounding also moves some max-pool winners, so the directions agree only roughly
+    cos = F.cosine_similarity(grads["fp32"].flatten(), grads["bf16"].flatten(), dim=0)
+    assert cos > 0.9, float(cos)

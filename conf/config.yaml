@@ -19,6 +19,7 @@ preset: paper          # name of the preset (results/<preset>/, MLflow experimen
 seed: 0
 object: null           # the object a per-object job works on
 tracking: true         # log this job to MLflow
+kernels: null          # speed code of nbv/kernels: true | false | null (env NBV_KERNELS decides, on)
 
 paths:
   results: ${oc.env:NBV_RESULTS,results}

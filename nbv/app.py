@@ -62,3 +62,27 @@ class Timer:
             yield
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+
+def model_names() -> tuple[str, ...]:
+    """The networks this project defines: the ``name`` of every ``conf/model/*.yaml``, sorted.
+    The one list that the workflow's rules, the report and the benchmarks read."""
+    names = []
+    for p in sorted(Path(CONF_DIR, "model").glob("*.yaml")):
+        name = OmegaConf.load(p).get("name")
+        if name != p.stem:
+            raise NBVError(f"{p}: name {name!r} must equal the file's stem {p.stem!r}")
+        names.append(str(name))
+    return tuple(names)
+
+
+def use_kernels(cfg: DictConfig) -> bool:
+    """Apply the config key ``kernels`` (true | false | null: the environment ``NBV_KERNELS``
+    decides, on by default) to :mod:`nbv.kernels`; returns whether they are on."""
+    from . import kernels
+
+    v = OmegaConf.select(cfg, "kernels", default=None)
+    if v is not None and not isinstance(v, bool):
+        raise NBVError(f"kernels={v!r}: expected true, false or null")
+    kernels.set_enabled(v)
+    return kernels.enabled()

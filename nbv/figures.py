@@ -1,6 +1,9 @@
-"""Matplotlib figures (headless Agg backend): voxel grids, histograms."""
+"""Matplotlib figures (headless Agg backend): voxel grids, coverage curves (Fig. 6), grid
+snapshots (Fig. 7)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import matplotlib
 
@@ -8,10 +11,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .io import atomic_path  # noqa: E402
+from .io import atomic_path, load_npz, write_text  # noqa: E402
+from .planning.utilities import CLASSIC  # noqa: E402
+from .shards import dequantise  # noqa: E402
+from .tables import curves, read_csv  # noqa: E402
 
 OCCUPIED = (0.12, 0.35, 0.85, 0.9)   # blue, as in the paper's figures
 UNKNOWN = (0.98, 0.80, 0.10, 0.10)   # yellow, translucent
+COLORS = {"nbvnet": "#1f5fd9", "voxnet": "#e07b00", "fc": "#7a7a7a", "oracle": "#111111",
+          "oracle_free": "#6b3fa0", "random": "#c9b400", "unknown_voxels": "#2a9d3a",
+          "entropy_ig": "#d62728", "nbvnet_stride2": "#5fa8ff"}
 
 
 def save(fig, path) -> None:
@@ -44,3 +53,89 @@ def grid_panel(grids: list[np.ndarray], titles: list[str], path, cols: int = 4) 
     for i, (g, t) in enumerate(zip(grids, titles)):
         draw_grid(fig.add_subplot(rows, cols, i + 1, projection="3d"), g, t)
     save(fig, path)
+
+
+def _draw_curves(ax, steps, planners, protocol, title, pad=None):
+    for p in planners:
+        c = curves(steps, p, protocol, pad)
+        if c.size == 0:
+            continue
+        x = np.arange(c.shape[1])
+        m, s = c.mean(0), c.std(0)
+        col = COLORS.get(p)
+        ls = "--" if p.startswith("oracle") else ("-." if p in CLASSIC else "-")
+        ax.plot(x, m, ls, color=col, label=p, lw=1.6)
+        ax.fill_between(x, np.clip(m - s, 0, 100), np.clip(m + s, 0, 100), color=col, alpha=0.12)
+    ax.set(title=title, xlabel="iteration (next-best views after the initial view)",
+           ylabel="coverage (%)")
+    ax.grid(alpha=0.3)
+    ax.set_ylim(0, 100)
+
+
+def plot_object_coverage(steps_csv: Path, out: Path, name: str) -> None:
+    """One object: coverage against iteration per planner, budget and paper protocols."""
+    steps = read_csv(steps_csv)
+    planners = list(dict.fromkeys(r["planner"] for r in steps))
+    protos = [p for p in ("budget", "paper") if any(r["protocol"] == p for r in steps)]
+    fig, axes = plt.subplots(1, len(protos), figsize=(5.5 * len(protos), 4), squeeze=False)
+    pad = max((int(r["step"]) for r in steps), default=0) + 1
+    for ax, proto in zip(axes[0], protos):
+        _draw_curves(ax, steps, planners, proto, f"{name}: {proto} protocol", pad)
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    save(fig, out)
+
+
+def plot_fig6(evals: list[dict], planners: list[str], out: Path) -> None:
+    n = len(evals)
+    fig, axes = plt.subplots(2, n, figsize=(4.6 * n, 7.6), squeeze=False)
+    for j, ev in enumerate(evals):
+        pad = max((int(r["step"]) for r in ev["steps"]), default=0) + 1
+        name = ev["summary"]["object"]
+        _draw_curves(axes[0][j], ev["steps"], planners, "budget", f"{name}\nfixed budget", pad)
+        _draw_curves(axes[1][j], ev["steps"], planners, "paper", f"{name}\npaper protocol "
+                     "(carried forward after the stop)", pad)
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    save(fig, out)
+
+
+def plot_fig7(ev: dict, planner: str, protocol: str, episode: int, out: Path) -> str | None:
+    rows = [r for r in ev["steps"] if r["planner"] == planner and r["protocol"] == protocol
+            and int(r["episode"]) == episode]
+    gpath = ev["dir"] / "grids.npz"
+    if not rows or not gpath.is_file():
+        return None
+    grids = load_npz(gpath, what="evaluation grids")["grids"]
+    rows = sorted(rows, key=lambda r: int(r["step"]))
+    gs, titles = [], []
+    for r in rows:
+        gi = int(r["grid_index"])
+        if gi < 0:
+            return None
+        gs.append(dequantise(grids[gi]))
+        v = "initial" if int(r["view"]) < 0 else f"class {r['view']}"
+        titles.append(f"iter {r['step']} ({v}): {100 * float(r['coverage']):.1f}%")
+    grid_panel(gs, titles, out, cols=min(4, len(gs)))
+    return f"{ev['summary']['object']}, {planner}, {protocol} protocol, episode {episode}"
+
+
+def save_confusion(out: Path, conf: np.ndarray, title: str) -> None:
+    lines = ["true\\pred," + ",".join(str(c) for c in range(conf.shape[1]))]
+    lines += [f"{i}," + ",".join(str(int(v)) for v in row) for i, row in enumerate(conf)]
+    write_text(out / "confusion.csv", "\n".join(lines) + "\n")
+    rown = conf / np.maximum(conf.sum(1, keepdims=True), 1)
+    fig, ax = plt.subplots(figsize=(6.4, 5.6))
+    im = ax.imshow(rown, cmap="Blues", vmin=0, vmax=1)
+    for i in range(conf.shape[0]):
+        for j in range(conf.shape[1]):
+            if conf[i, j]:
+                ax.text(j, i, int(conf[i, j]), ha="center", va="center", fontsize=6,
+                        color="white" if rown[i, j] > 0.5 else "black")
+    ax.set(xlabel="predicted class", ylabel="true class (oracle NBV)", title=title,
+           xticks=range(conf.shape[1]), yticks=range(conf.shape[0]))
+    fig.colorbar(im, ax=ax, label="fraction of the true class")
+    fig.tight_layout()
+    with atomic_path(out / "confusion.png") as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)

@@ -1,33 +1,20 @@
-"""Build ``results/<preset>/REPORT.md``: the paper's Table 1 for our objects and planners, the
-classification table from training, Fig. 5-7 equivalents, and the settings that produced them.
-
-    python -m nbv.report experiment=quick io.out=results/quick/REPORT.md \
-        'eval.inputs=[results/quick/eval/006_mustard_bottle,...]'
+"""Write ``REPORT.md``: the paper's Table 1 for our objects and planners, the classification
+table from training, Fig. 5-7 equivalents, and the settings that produced them.
 
 Inputs: the per-object evaluation folders (``steps.csv``, ``episodes.csv``, ``summary.json``,
-``grids.npz``; default every folder of ``<out>/eval``), and, when present,
-``<out>/train/comparison.md`` / ``curves.png`` / ``<model>/metrics.json``. Tables are written as CSV
-and Markdown under ``<out>/report/``, figures as PNG next to them.
+``grids.npz``), and, when present, ``<out>/train/comparison.md`` / ``curves.png`` /
+``<split>/<model>/metrics.json``. Tables are written as CSV and Markdown under ``<out>/report/``,
+figures as PNG next to them.
 """
 
 from __future__ import annotations
 
-import csv
 import json
-import logging
 from pathlib import Path
 
-import hydra
-import numpy as np
-from omegaconf import DictConfig
-
-from . import tracking
-from .app import clean_errors, need, to_dict
-from .figures import grid_panel, save
-from .io import NBVError, load_npz, read_json, write_text
-from .shards import dequantise
-
-log = logging.getLogger("nbv.report")
+from .figures import plot_fig6, plot_fig7
+from .io import NBVError, write_text
+from .tables import NETWORKS, _fmt, load_eval, table1_rows, timing_rows, write_table
 
 # The paper's Table 1 (NBV-Net and VoxNet, 10 reconstructions from random initial poses).
 PAPER_TABLE1 = {
@@ -38,182 +25,7 @@ PAPER_TABLE1 = {
 # Our held-out YCB objects standing in for the paper's (which are not in YCB).
 PAPER_ANALOGUE = {"006_mustard_bottle": "bottle", "035_power_drill": "iron",
                   "038_padlock": "telephone"}
-NETWORKS = ("nbvnet", "nbvnet_stride2", "voxnet", "fc")
-CLASSIC = ("unknown_voxels", "entropy_ig")
-COLORS = {"nbvnet": "#1f5fd9", "voxnet": "#e07b00", "fc": "#7a7a7a", "oracle": "#111111",
-          "oracle_free": "#6b3fa0", "random": "#c9b400", "unknown_voxels": "#2a9d3a",
-          "entropy_ig": "#d62728", "nbvnet_stride2": "#5fa8ff"}
 
-
-# ----------------------------------------------------------------------------------- reading
-
-def read_csv(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def load_eval(d: Path) -> dict:
-    d = Path(d)
-    for f in ("steps.csv", "episodes.csv", "summary.json"):
-        if not (d / f).is_file():
-            raise NBVError(f"evaluation folder {d}: {f} missing (run nbv.evaluate first)")
-    return {"dir": d, "summary": read_json(d / "summary.json", "evaluation summary"),
-            "steps": read_csv(d / "steps.csv"), "episodes": read_csv(d / "episodes.csv")}
-
-
-def curves(steps: list[dict], planner: str, protocol: str, pad: int | None = None) -> np.ndarray:
-    """(episodes, steps) coverage in %; paper-protocol episodes that stopped early are carried
-    forward at their final coverage up to ``pad`` steps."""
-    by_ep: dict[int, list[float]] = {}
-    for r in steps:
-        if r["planner"] == planner and r["protocol"] == protocol:
-            by_ep.setdefault(int(r["episode"]), []).append((int(r["step"]), float(r["coverage"])))
-    if not by_ep:
-        return np.zeros((0, 0))
-    seqs = [[c for _, c in sorted(v)] for _, v in sorted(by_ep.items())]
-    n = max(pad or 0, max(len(s) for s in seqs))
-    return np.array([s + [s[-1]] * (n - len(s)) for s in seqs]) * 100
-
-
-# ----------------------------------------------------------------------------------- figures
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _draw_curves(ax, steps, planners, protocol, title, pad=None):
-    for p in planners:
-        c = curves(steps, p, protocol, pad)
-        if c.size == 0:
-            continue
-        x = np.arange(c.shape[1])
-        m, s = c.mean(0), c.std(0)
-        col = COLORS.get(p)
-        ls = "--" if p.startswith("oracle") else ("-." if p in CLASSIC else "-")
-        ax.plot(x, m, ls, color=col, label=p, lw=1.6)
-        ax.fill_between(x, np.clip(m - s, 0, 100), np.clip(m + s, 0, 100), color=col, alpha=0.12)
-    ax.set(title=title, xlabel="iteration (next-best views after the initial view)",
-           ylabel="coverage (%)")
-    ax.grid(alpha=0.3)
-    ax.set_ylim(0, 100)
-
-
-def plot_object_coverage(steps_csv: Path, out: Path, name: str) -> None:
-    """One object: coverage against iteration per planner, budget and paper protocols."""
-    plt = _plt()
-    steps = read_csv(steps_csv)
-    planners = list(dict.fromkeys(r["planner"] for r in steps))
-    protos = [p for p in ("budget", "paper") if any(r["protocol"] == p for r in steps)]
-    fig, axes = plt.subplots(1, len(protos), figsize=(5.5 * len(protos), 4), squeeze=False)
-    pad = max((int(r["step"]) for r in steps), default=0) + 1
-    for ax, proto in zip(axes[0], protos):
-        _draw_curves(ax, steps, planners, proto, f"{name}: {proto} protocol", pad)
-    axes[0][-1].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    save(fig, out)
-
-
-def plot_fig6(evals: list[dict], planners: list[str], out: Path) -> None:
-    plt = _plt()
-    n = len(evals)
-    fig, axes = plt.subplots(2, n, figsize=(4.6 * n, 7.6), squeeze=False)
-    for j, ev in enumerate(evals):
-        pad = max((int(r["step"]) for r in ev["steps"]), default=0) + 1
-        name = ev["summary"]["object"]
-        _draw_curves(axes[0][j], ev["steps"], planners, "budget", f"{name}\nfixed budget", pad)
-        _draw_curves(axes[1][j], ev["steps"], planners, "paper", f"{name}\npaper protocol "
-                     "(carried forward after the stop)", pad)
-    axes[0][-1].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    save(fig, out)
-
-
-def plot_fig7(ev: dict, planner: str, protocol: str, episode: int, out: Path) -> str | None:
-    rows = [r for r in ev["steps"] if r["planner"] == planner and r["protocol"] == protocol
-            and int(r["episode"]) == episode]
-    gpath = ev["dir"] / "grids.npz"
-    if not rows or not gpath.is_file():
-        return None
-    grids = load_npz(gpath, what="evaluation grids")["grids"]
-    rows = sorted(rows, key=lambda r: int(r["step"]))
-    gs, titles = [], []
-    for r in rows:
-        gi = int(r["grid_index"])
-        if gi < 0:
-            return None
-        gs.append(dequantise(grids[gi]))
-        v = "initial" if int(r["view"]) < 0 else f"class {r['view']}"
-        titles.append(f"iter {r['step']} ({v}): {100 * float(r['coverage']):.1f}%")
-    grid_panel(gs, titles, out, cols=min(4, len(gs)))
-    return f"{ev['summary']['object']}, {planner}, {protocol} protocol, episode {episode}"
-
-
-# ----------------------------------------------------------------------------------- tables
-
-def _fmt(v, nd=2):
-    return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
-
-
-def table1_rows(evals: list[dict], planners: list[str]) -> list[dict]:
-    rows = []
-    for ev in evals:
-        obj = ev["summary"]["object"]
-        for p in planners:
-            s = ev["summary"]["planners"].get(p)
-            if not s:
-                continue
-            pa, bu = s.get("paper", {}), s.get("budget", {})
-            rows.append({"object": obj, "planner": p, "S_cov": pa.get("coverage_mean"),
-                         "sigma_s": pa.get("coverage_std"), "I": pa.get("iterations_mean"),
-                         "initial": pa.get("initial_coverage_mean"),
-                         "budget_3": bu.get("coverage_at_3"), "budget_5": bu.get("coverage_at_5"),
-                         "budget_10": bu.get("coverage_at_10"),
-                         "stops_repeat": (pa.get("stop_reasons") or {}).get("repeat"),
-                         "stops_no_gain": (pa.get("stop_reasons") or {}).get("no_gain"),
-                         "decision_ms": s.get("median_decision_ms")})
-    return rows
-
-
-def md_table(header: list[str], rows: list[list]) -> str:
-    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out) + "\n"
-
-
-def write_table(base: Path, header: list[str], rows: list[list]) -> str:
-    import io
-
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    w.writerows(rows)
-    write_text(base.with_suffix(".csv"), buf.getvalue())
-    md = md_table(header, rows)
-    write_text(base.with_suffix(".md"), md)
-    return md
-
-
-def timing_rows(evals: list[dict], planners: list[str]) -> tuple[list[list], dict]:
-    """Median decision time per planner over every decision of every object (steps.csv)."""
-    med = {}
-    for p in planners:
-        t = [float(r["decision_ms"]) for ev in evals for r in ev["steps"]
-             if r["planner"] == p and r["decision_ms"] not in ("", None)]
-        if t:
-            med[p] = float(np.median(t))
-    rows = []
-    for p, m in med.items():
-        sp = [f"{med[c] / m:.0f}× vs {c}" for c in CLASSIC if c in med and p in NETWORKS]
-        rows.append([p, _fmt(m, 3), "; ".join(sp) or "–"])
-    return rows, med
-
-
-# ----------------------------------------------------------------------------------- report
 
 def comparison_lines(t1: list[dict]) -> list[str]:
     """One generated sentence per paper object: our networks against the paper's and our bounds."""
@@ -392,31 +204,3 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
     text = "\n".join(lines) + "\n"
     write_text(out, text)
     return text
-
-
-def _default_inputs(cfg) -> list[Path]:
-    d = Path(cfg.paths.out) / "eval"
-    return sorted(p for p in d.iterdir() if (p / "summary.json").is_file()) if d.is_dir() else []
-
-
-@clean_errors
-def run(cfg: DictConfig) -> str:
-    out = Path(need(cfg, "io.out"))
-    inputs = [Path(p) for p in (cfg.eval.inputs or [])] or _default_inputs(cfg)
-    with tracking.job_run("report", cfg.preset, to_dict(cfg), {}, enabled=cfg.tracking) as run_:
-        text = build_report(cfg, inputs, out)
-        if run_:
-            run_.artifact(out)
-            for f in sorted((out.parent / "report").glob("*")):
-                run_.artifact(f, "report")
-    return text
-
-
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
-def main(cfg: DictConfig) -> None:
-    run(cfg)
-    print(f"wrote {cfg.io.out}")
-
-
-if __name__ == "__main__":
-    main()

@@ -9,7 +9,7 @@ from hydra import compose, initialize_config_dir
 
 from .app import CONF_DIR
 from .io import NBVError
-from .mesh import NAME_RE, list_mesh_dir, resolve_object
+from .geometry.mesh import NAME_RE, list_mesh_dir, resolve_object
 
 PRESETS = ("quick", "paper")
 PRESET_RE = r"(quick|paper|custom-[A-Za-z0-9_-]+)"

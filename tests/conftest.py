@@ -23,7 +23,7 @@ def cfg_factory():
 def sphere_mesh(radius=0.1, resolution=60):
     import open3d as o3d
 
-    from nbv.mesh import CleanMesh
+    from nbv.geometry.mesh import CleanMesh
 
     m = o3d.geometry.TriangleMesh.create_sphere(radius=radius, resolution=resolution)
     v = np.asarray(m.vertices)
@@ -33,7 +33,7 @@ def sphere_mesh(radius=0.1, resolution=60):
 def box_mesh(size=(0.1, 0.1, 0.1)):
     import open3d as o3d
 
-    from nbv.mesh import CleanMesh
+    from nbv.geometry.mesh import CleanMesh
 
     m = o3d.geometry.TriangleMesh.create_box(*size)
     v = np.asarray(m.vertices) - np.asarray(size) / 2

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nbv.grid import integrate
-from nbv.oracle import OracleParams, iss_keypoint_cells
+from nbv.recon.grid import integrate
+from nbv.recon.oracle import OracleParams, iss_keypoint_cells
 
 
 def downsize(points: np.ndarray, leaf: float) -> np.ndarray:

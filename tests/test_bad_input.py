@@ -210,7 +210,7 @@ def test_corrupt_and_foreign_checkpoints_are_refused(tmp_path):
     assert not (out / "metrics.json").exists()
 
     from nbv.io import NBVError
-    from nbv.planners import load_network as network_planner
+    from nbv.planning import load_network as network_planner
 
     torch.save({"model": Evil()}, tmp_path / "best.pt")
     with pytest.raises(NBVError, match="best.pt.*cannot be loaded"):

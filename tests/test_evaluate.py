@@ -1,5 +1,5 @@
 """Evaluation: the loop's stop rules, planner determinism, the oracle's bound, classic utilities on
-a shape with an obvious unseen side, zero information gain of known voxels, fast NBV-Net == torch,
+a shape with an obvious unseen side, zero information gain of known voxels, the network planner's one path,
 and the report builder on a tiny fake result set."""
 
 import json
@@ -11,15 +11,16 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from nbv.app import CONF_DIR
-from nbv.coverage import pack
-from nbv.evaluate import Episode, Reconstruction, World, run_episode, summarise, write_results
-from nbv.grid import GridSpec, integrate, update_codes
+from nbv.recon.coverage import pack
+from nbv.recon.episode import Episode, Reconstruction, World, run_episode
+from nbv.tables import summarise, write_results
+from nbv.recon.grid import GridSpec, integrate, update_codes
 from nbv.models import build
-from nbv.planners import (FastNBVNet, NetworkPlanner, OraclePlanner, Planner, RandomPlanner,
+from nbv.planning import (NetworkPlanner, OraclePlanner, Planner, RandomPlanner,
                           RayTable, State, UtilityPlanner, entropy, load_network)
-from nbv.render import Camera
+from nbv.geometry.render import Camera
 from nbv.shards import dequantise, quantise
-from nbv.viewsphere import look_at
+from nbv.geometry.viewsphere import look_at
 
 
 def cfg_small(*extra):
@@ -33,7 +34,7 @@ def cfg_small(*extra):
 def box_mesh(size=(0.1, 0.1, 0.1)):
     import open3d as o3d
 
-    from nbv.mesh import CleanMesh
+    from nbv.geometry.mesh import CleanMesh
 
     m = o3d.geometry.TriangleMesh.create_box(*size)
     v = np.asarray(m.vertices) - np.asarray(size) / 2
@@ -42,7 +43,7 @@ def box_mesh(size=(0.1, 0.1, 0.1)):
 
 @pytest.fixture(scope="module")
 def box_world():
-    from nbv.mesh import sample_surface
+    from nbv.geometry.mesh import sample_surface
 
     cfg = cfg_small()
     mesh = box_mesh()
@@ -163,33 +164,21 @@ def test_planners_are_deterministic_and_oracle_free_gain_is_an_upper_bound(box_w
             rec.perceive(choice["oracle"])
 
 
-def test_fast_nbvnet_equals_torch(tmp_path):
+def test_network_planner_path_is_fixed_and_matches_the_plain_network():
+    """One forward path per planner, chosen by the kernels switch (no race), recorded in
+    ``path``; its scores are the plain network's on the quantised grid."""
+    from nbv import kernels
+
     torch.manual_seed(1)
     m = build("nbvnet").eval()
-    f = FastNBVNet(m)
-    stock = build("nbvnet", fast=False).eval()            # stock operators as the reference
-    stock.load_state_dict(m.state_dict())
     rng = np.random.default_rng(0)
-    for g in (rng.random((32, 32, 32)), np.full((32, 32, 32), 0.5)):
-        g = g.astype(np.float32)
-        with torch.no_grad():
-            ref = stock(torch.from_numpy(g)[None, None]).numpy()[0]
-        np.testing.assert_allclose(f(g), ref, rtol=1e-4, atol=1e-5)
     pl = NetworkPlanner(m, "nbvnet")
-    assert {"numpy_ms", "torch_ms"} <= set(pl.timing)     # raced; the fastest one is used
-    assert pl.path in ("numpy", "hybrid", "kernel", "torch")
-    from nbv import infer_kernels
-
-    if infer_kernels.available():
-        assert "kernel_ms" in pl.timing
-    from nbv.planners import HybridNBVNet
-
-    g = rng.random((32, 32, 32)).astype(np.float32)
-    with torch.no_grad():
-        ref = stock(torch.from_numpy(g)[None, None]).numpy()[0]
-    np.testing.assert_allclose(pl.scores(State(g, ())), stock(torch.from_numpy(
-        dequantise(quantise(g)))[None, None]).detach().numpy()[0], rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(HybridNBVNet(m, f)(g), ref, rtol=1e-4, atol=1e-5)
+    assert pl.path == ("kernel" if kernels.enabled() else "torch")
+    assert NetworkPlanner(m, "nbvnet", use_kernels=False).path == "torch"
+    for g in (rng.random((32, 32, 32)), np.full((32, 32, 32), 0.5)):
+        with torch.no_grad():
+            ref = m(torch.from_numpy(dequantise(quantise(g)))[None, None]).numpy()[0]
+        np.testing.assert_allclose(pl.scores(State(g, ())), ref, rtol=1e-4, atol=1e-5)
 
 
 def test_classic_utilities_pick_a_view_facing_the_unseen_side(box_world):
@@ -269,11 +258,11 @@ def test_report_on_a_tiny_fake_result_set(tmp_path):
 # ------------------------------------------------------------------ end to end (one object)
 
 def test_evaluate_app_end_to_end(tmp_path, box_world):
-    from nbv.evaluate import run_object
+    from nbv.stages.evaluate import run_object
     from nbv.io import save_npz
 
     mesh = box_mesh()
-    from nbv.mesh import sample_surface
+    from nbv.geometry.mesh import sample_surface
 
     mp = tmp_path / "box.ply"
     import open3d as o3d

@@ -89,7 +89,7 @@ def test_kill9_dag_then_rerun_incomplete_is_identical(tmp_path_factory, tmp_path
 
 
 def test_kill9_training_mid_epoch_resumes_to_the_same_metrics(tmp_path, monkeypatch):
-    """kill -9 of `python -m nbv.train` during an epoch (after >= 1 checkpoint), then the same
+    """kill -9 of `python -m nbv.stages.train` during an epoch (after >= 1 checkpoint), then the same
     command: it resumes from last.pt and ends with the metrics of an uninterrupted run.
     (Library-level clean stop + resume: tests/test_train.py::test_resume_equals_uninterrupted_and_seed_determinism.)"""
     from .test_train import make_dataset
@@ -99,7 +99,7 @@ def test_kill9_training_mid_epoch_resumes_to_the_same_metrics(tmp_path, monkeypa
     env = {**env_for(tmp_path), "NBV_RESULTS": str(res)}
 
     def cmd(out: Path) -> list[str]:
-        return [sys.executable, "-m", "nbv.train", "experiment=quick", "model=nbvnet",
+        return [sys.executable, "-m", "nbv.stages.train", "experiment=quick", "model=nbvnet",
                 f"io.index={index}", f"io.out={out}", "train.epochs=4", "train.batch_size=20",
                 "train.threads=1", "train.progress=false", "train.log_model=false"]
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from nbv.coverage import pack, popcount, snap, view_masks
-from nbv.render import Camera, Renderer
-from nbv.viewsphere import authors_classes, hemisphere_spiral, look_at, poses, random_hemisphere
+from nbv.recon.coverage import pack, popcount, snap, view_masks
+from nbv.geometry.render import Camera, Renderer
+from nbv.geometry.viewsphere import authors_classes, hemisphere_spiral, look_at, poses, random_hemisphere
 
 from .conftest import box_mesh, sphere_mesh
 
@@ -130,7 +130,7 @@ def test_axial_noise_is_seeded_and_has_the_configured_spread():
 
 def test_colliding_class_views_are_refused(cfg_factory):
     from nbv.io import NBVError
-    from nbv.views import render_object
+    from nbv.recon.renders import render_object
 
     cfg = cfg_factory("viewsphere.radius=0.11", "viewsphere.n_initial=4", "sensor.width=64",
                       "sensor.height=48", "sensor.fx=52.5", "sensor.fy=52.5")

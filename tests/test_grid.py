@@ -3,9 +3,9 @@
 import numpy as np
 from omegaconf import OmegaConf
 
-from nbv.grid import HIT, MISS, NONE, GridSpec, integrate, probabilities, update_codes
-from nbv.render import Camera, Renderer
-from nbv.viewsphere import poses
+from nbv.recon.grid import HIT, MISS, NONE, GridSpec, integrate, probabilities, update_codes
+from nbv.geometry.render import Camera, Renderer
+from nbv.geometry.viewsphere import poses
 
 from .conftest import box_mesh
 

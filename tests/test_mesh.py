@@ -5,7 +5,7 @@ import open3d as o3d
 import pytest
 
 from nbv.io import NBVError
-from nbv.mesh import list_mesh_dir, load_mesh, resolve_object, sample_surface
+from nbv.geometry.mesh import list_mesh_dir, load_mesh, resolve_object, sample_surface
 
 
 def write_box(path, size=0.1, offset=(1.0, 2.0, 3.0), extra_sliver=False):

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from nbv.label import label_object, shard_arrays
-from nbv.mesh import load_mesh, resolve_object
-from nbv.oracle import OracleParams
-from nbv.views import load_renders, render_object
+from nbv.stages.label import label_object, shard_arrays
+from nbv.geometry.mesh import load_mesh, resolve_object
+from nbv.recon.oracle import OracleParams
+from nbv.recon.renders import load_renders, render_object
 from nbv.io import save_npz
 
 from .conftest import make_cfg
@@ -23,7 +23,7 @@ def mug(tmp_path_factory):
     arrays, dropped = render_object(mesh, cfg, "025_mug", progress=False)
     path = tmp_path_factory.mktemp("r") / "mug.npz"
     save_npz(path, **arrays)
-    from nbv.mesh import sample_surface
+    from nbv.geometry.mesh import sample_surface
 
     return mesh, load_renders(path), sample_surface(mesh, 0.0025), dropped
 
@@ -48,7 +48,7 @@ def test_fast_oracle_equals_direct(mug, overrides):
         assert e.coverage_after == pytest.approx(s["after"], abs=1e-12)
         assert e.overlap == pytest.approx(s["overlap"], abs=1e-12)
         assert e.n_keypoints == s["n_kp"]
-        from nbv.grid import probabilities
+        from nbv.recon.grid import probabilities
         from nbv.shards import quantise
 
         np.testing.assert_array_equal(e.grid, quantise(probabilities(r.spec, s["logodds"])))

@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from nbv.dataset import NBVDataset
+from nbv.learn.dataset import NBVDataset
 from nbv.io import NBVError, sha256_file
 from nbv.shards import (PER_EXAMPLE, dequantise, quantise, read_index, read_shard, write_index,
                         write_shard)

@@ -124,9 +124,9 @@ def test_hydra_multirun_through_submitit(cluster, tmp_path):
     index = make_dataset(tmp_path / "data", n_obj=2, n=20)
     res = tmp_path / "results"
     sweep = tmp_path / "multirun"
-    # `python -m nbv.train` defines main() in __main__, which cloudpickle (submitit's job transport)
-    # copies by value and cannot; importing it from nbv.train sends a reference (docs/faults.md)
-    cmd = ["timeout", "-k", "10", "300", sys.executable, "-c", "from nbv.train import main; main()",
+    # `python -m nbv.stages.train` defines main() in __main__, which cloudpickle (submitit's job transport)
+    # copies by value and cannot; importing it from nbv.stages.train sends a reference (docs/faults.md)
+    cmd = ["timeout", "-k", "10", "300", sys.executable, "-c", "from nbv.stages.train import main; main()",
            "--config-path", str(REPO / "conf"), "-m", "hydra/launcher=slurm", "hydra.job.name=train",
            "hydra.launcher.cpus_per_task=1", "hydra.launcher.mem_gb=2", "hydra.launcher.timeout_min=10",
            "experiment=quick", "model=fc,voxnet", f"io.index={index}", f"hydra.sweep.dir={sweep}",

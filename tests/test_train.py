@@ -16,7 +16,7 @@ from omegaconf import OmegaConf
 
 from nbv.io import NBVError, save_npz
 from nbv.shards import PER_EXAMPLE, read_json, sidecar_path, write_index, write_shard
-from nbv.splits import example_split, object_split
+from nbv.learn.splits import example_split, object_split
 
 REPO = Path(__file__).resolve().parent.parent
 CONF = str(REPO / "conf")
@@ -75,7 +75,7 @@ def train_cfg(index: Path, out: Path, model: str = "voxnet", epochs: int = 3, *e
 
 
 def run(cfg) -> float:
-    from nbv.train import run_training
+    from nbv.stages.train import run_training
 
     return run_training(cfg)
 
@@ -85,7 +85,7 @@ def run(cfg) -> float:
 @pytest.mark.parametrize("model,target", [("nbvnet", "NBVNet"), ("nbvnet_stride2", "NBVNet"),
                                           ("voxnet", "VoxNet"), ("fc", "FCNet")])
 def test_compose_builds_every_model(model, target):
-    from nbv.train import build_model
+    from nbv.learn.loop import build_model
 
     cfg = make_cfg([f"model={model}"])
     assert cfg.model.name == model and cfg.model._target_ == f"nbv.models.{target}"
@@ -140,7 +140,7 @@ def test_logged_mlflow_model_loads_and_predicts(dataset, results, tmp_path, mode
     import mlflow
 
     from nbv import tracking
-    from nbv.planners import load_network
+    from nbv.planning import load_network
 
     out = tmp_path / model
     extra = ["train.precision=bf16"] if model == "fc" else []
@@ -150,7 +150,7 @@ def test_logged_mlflow_model_loads_and_predicts(dataset, results, tmp_path, mode
     mlflow.set_tracking_uri(tracking.tracking_uri())
     a = load_network(m["mlflow_model_uri"], model)
     b = load_network(out / "best.pt", model)
-    from nbv.planners import State
+    from nbv.planning import State
 
     g = np.random.default_rng(0).random((32, 32, 32))
     np.testing.assert_allclose(a.scores(State(g, ())), b.scores(State(g, ())), rtol=1e-5,
@@ -316,7 +316,7 @@ def test_hydra_multirun_two_jobs_one_parent(dataset, results, tmp_path):
     from nbv import tracking
 
     env = {**os.environ, "NBV_RESULTS": str(results)}
-    cmd = [sys.executable, "-m", "nbv.train", "-m", "experiment=quick", "model=fc,voxnet",
+    cmd = [sys.executable, "-m", "nbv.stages.train", "-m", "experiment=quick", "model=fc,voxnet",
            f"io.index={dataset}", f"hydra.sweep.dir={tmp_path / 'multirun'}",
            "train.epochs=1", "train.batch_size=60", "train.threads=2", "train.progress=false",
            "train.log_model=false"]
@@ -345,12 +345,12 @@ def test_bf16_shadow_adam_matches_autocast_adam():
 
     import torch.nn.functional as F
 
-    from nbv import optim as nopt
-    from nbv import train_kernels
+    from nbv import kernels
+    from nbv.kernels import optim as nopt
+    from nbv.learn.loop import make_optimizer, precision_ctx
     from nbv.models import FCNet
-    from nbv.train import make_optimizer, precision_ctx
 
-    if not train_kernels.adam_shadow_available():
+    if not kernels.enabled() or not nopt.adam_shadow_available():
         pytest.skip("no C++ compiler: bf16 uses plain autocast")
     t = SimpleNamespace(optimizer="adam", lr=1e-3, weight_decay=0.0, fused_adam=True,
                         precision="bf16")
@@ -362,12 +362,13 @@ def test_bf16_shadow_adam_matches_autocast_adam():
     for mode in ("autocast", "shadow"):
         torch.manual_seed(0)
         m = FCNet().train()
+        fast = kernels.accelerate(m)
         opt = (torch.optim.Adam(m.parameters(), lr=1e-3, fused=True) if mode == "autocast"
-               else make_optimizer(m, t, cpu))
+               else make_optimizer(m, t, fast))
         torch.manual_seed(7)
         opt.zero_grad(set_to_none=True)
         with precision_ctx("bf16", cpu):
-            loss = F.cross_entropy(m(x).float(), y)
+            loss = F.cross_entropy(fast(x).float(), y)
         loss.backward()
         w = m.hidden[0].weight
         if mode == "shadow":

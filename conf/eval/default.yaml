@@ -19,13 +19,12 @@ budget: 10           # fixed-budget protocol: exactly this many next-best views 
 max_steps: 14        # paper protocol: at most this many next-best views (14 classes, no repeats)
 reference: ${oracle.reference}   # observable | whole: W_obj that coverage is measured against
 threads: 1           # torch / BLAS threads while planning (one grid at a time: 1 is fastest)
-fast_nbvnet: true    # NBV-Net forward by the exact NumPy lowering (checked against torch at load)
 rays:
   side: 32           # rays per candidate: side x side pixel lattice over the grid's image box
   step: 0.33         # sample spacing along a ray, in voxels
 classic_exclude_visited: true   # classic utilities score only unvisited candidates
 ig_unknown_occupancy: 0.2       # entropy_ig: occupancy assumed for unknown voxels in the visibility
-                                # product (0.5: the literal prior; see nbv/planners.py)
+                                # product (0.5: the literal prior; see nbv/planning/utilities.py)
 unknown_tol: 0.01    # |p - 0.5| <= tol: unknown; p > 0.5 + tol: occupied
 save_grids: true     # store every step's grid (uint8 p*254) in grids.npz
 meshes: null         # a folder of your own meshes: evaluate every mesh in it (see docs/evaluation.md)

@@ -3,4 +3,3 @@ _target_: nbv.models.FCNet
 name: fc
 dropout: 0.3
 init: default
-fast: true

@@ -6,4 +6,3 @@ stride: 2
 dropout: 0.3
 conv_dropout: true
 init: trunc_normal
-fast: true

@@ -3,4 +3,3 @@ _target_: nbv.models.VoxNet
 name: voxnet
 dropout: [0.2, 0.3, 0.4]
 init: trunc_normal
-fast: true

@@ -1,0 +1,142 @@
+"""One-grid NBV-Net inference in one C call: the whole stride-1 network (3 x conv + pool + ReLU,
+5 FC layers) on a single 32^3 grid, for the planner's decision and the benchmark's prediction.
+
+Why: at batch 1 the eager network is dominated by per-operator overhead (PyTorch sends batch-1
+3-D convolutions to a slow im2col path, every op allocates, the FC layers are matrix-vector
+products). Here every convolution is computed straight from a zero-padded planar buffer with
+AVX-512 vectors along x (16 x positions per register, weights broadcast), the 2^3 max-pool, bias
+and ReLU are applied to the 8 conv rows of a pooling window while they are in registers, and the
+FC layers are matrix-vector products over rows padded to 16 floats. The work of each layer is
+split over the threads (one extra ``std::thread`` per call, spin barriers between layers).
+
+Exactly the module's maths in eval mode (dropout off): conv value = 27·C products + bias,
+``max_pool3d(2)``, ReLU, ``Linear`` = W x + b; only the order of floating-point additions differs
+(max and bias commute exactly). The tests check it against the plain module.
+
+Source ``src/nbvnet_infer.cpp``, built by :mod:`nbv.kernels.build`; without a compiler, or with the
+kernels switched off, :func:`available` is False.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import threading
+
+import numpy as np
+import torch
+from torch.utils.weak import WeakIdKeyDictionary
+
+from .build import LazyLibrary
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    lib.nbvnet_forward.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
+    lib.nbvnet_forward_prob.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
+
+
+_LIB = LazyLibrary("nbvnet_infer", _declare, "NBV-Net inference kernel")
+
+
+def available() -> bool:
+    """Whether the inference kernel is built (building it on the first call)."""
+    return _LIB.get() is not None
+
+
+class _Net(ctypes.Structure):
+    _fields_ = ([(n, ctypes.c_void_p) for n in ("w1", "b1", "w2", "b2", "w3", "b3")]
+                + [("fw", ctypes.c_void_p * 5), ("fb", ctypes.c_void_p * 5),
+                   ("fin", ctypes.c_int * 5), ("fout", ctypes.c_int * 5)]
+                + [(n, ctypes.c_void_p) for n in ("p1", "p2", "p3", "feat")]
+                + [("h", ctypes.c_void_p * 4)])
+
+
+def _pad16(n: int) -> int:
+    return (n + 15) // 16 * 16
+
+
+class PackedNBVNet:
+    """A stride-1 NBV-Net's weights repacked for the kernel, with its workspaces.
+
+    ``key`` identifies the weights it was packed from (parameter storage and version counters):
+    :func:`nbvnet_forward` repacks when the module's weights have changed since.
+    """
+
+    def __init__(self, model):
+        convs = (model.conv1, model.conv2, model.conv3)
+        want = ((1, 10), (10, 12), (12, 8))
+        for c, (i, o) in zip(convs, want):
+            if (c.in_channels, c.out_channels, c.kernel_size, c.stride, c.padding) != \
+                    (i, o, (3, 3, 3), (1, 1, 1), (1, 1, 1)):
+                raise ValueError("the kernel runs the stride-1 NBV-Net (10/12/8 channels) only")
+        fcs = (model.fc1, model.fc2, model.fc3, model.fc4, model.fc5)
+        if fcs[0].in_features != 512:
+            raise ValueError("fc1 must read the 8 x 4^3 features")
+        self.key = weights_key(model)
+        keep = []
+
+        def arr(a: np.ndarray) -> int:
+            a = np.ascontiguousarray(a, np.float32)
+            keep.append(a)
+            return a.ctypes.data
+
+        net = _Net()
+        for k, c in enumerate(convs, 1):
+            w = c.weight.detach().cpu().numpy()                       # (O, C, 3, 3, 3)
+            setattr(net, f"w{k}", arr(w.reshape(w.shape[0], w.shape[1], 27).transpose(1, 2, 0)))
+            setattr(net, f"b{k}", arr(c.bias.detach().cpu().numpy()))
+        for i, f in enumerate(fcs):
+            w = f.weight.detach().cpu().numpy()
+            kin = _pad16(w.shape[1])
+            wp = np.zeros((w.shape[0], kin), np.float32)
+            wp[:, :w.shape[1]] = w
+            net.fw[i], net.fb[i] = arr(wp), arr(f.bias.detach().cpu().numpy())
+            net.fin[i], net.fout[i] = kin, w.shape[0]
+        net.p1 = arr(np.zeros(34 ** 3, np.float32))
+        net.p2 = arr(np.zeros(10 * 18 ** 3, np.float32))
+        net.p3 = arr(np.zeros(12 * 10 ** 3, np.float32))
+        net.feat = arr(np.zeros(512, np.float32))
+        for i, f in enumerate(fcs[:4]):
+            net.h[i] = arr(np.zeros(_pad16(f.out_features), np.float32))
+        self.n_classes = fcs[4].out_features
+        self.net, self._keep, self.lock = net, keep, threading.Lock()
+
+    def __call__(self, grid: np.ndarray, threads: int | None = None) -> np.ndarray:
+        """Logits (n_classes,) float32 of one (32, 32, 32) grid (z, y, x) of probabilities."""
+        return self._forward(_LIB.get().nbvnet_forward, grid, np.float32, threads)
+
+    def from_prob(self, prob: np.ndarray, threads: int | None = None) -> np.ndarray:
+        """Logits of an occupancy-probability grid (float64), quantised as the training grids are
+        (``dequantise(quantise(prob))``, bit for bit) while it is copied in."""
+        return self._forward(_LIB.get().nbvnet_forward_prob, prob, np.float64, threads)
+
+    def _forward(self, fn, grid: np.ndarray, dtype, threads: int | None) -> np.ndarray:
+        g = np.ascontiguousarray(grid, dtype)
+        if g.size != 32 ** 3:
+            raise ValueError(f"grid of {g.size} values: expected 32^3")
+        out = np.empty(self.n_classes, np.float32)
+        t = torch.get_num_threads() if threads is None else threads
+        with self.lock:
+            fn(ctypes.byref(self.net), g.ctypes.data, out.ctypes.data, int(t))
+        return out
+
+
+def weights_key(model) -> tuple:
+    return tuple((p.data_ptr(), p._version) for p in model.parameters())
+
+
+_PACKED = WeakIdKeyDictionary()     # model -> PackedNBVNet (kept off the module: it pickles)
+
+
+def packed_for(model) -> PackedNBVNet:
+    """The model's packed weights, repacked when its parameters changed since."""
+    packed = _PACKED.get(model)
+    if packed is None or packed.key != weights_key(model):
+        packed = PackedNBVNet(model)
+        _PACKED[model] = packed
+    return packed
+
+
+def nbvnet_forward(model, x: torch.Tensor) -> torch.Tensor:
+    """Logits (1, n_classes) of ``model`` (a stride-1 NBV-Net in eval mode) on x (1, 1, 32^3)."""
+    out = packed_for(model)(x.detach().reshape(32, 32, 32).contiguous().numpy())
+    return torch.from_numpy(out)[None]

@@ -1,0 +1,180 @@
+// C++ with GCC/Clang vector extensions: one 16-float vector = the 16 pooled x positions of a row
+// (AVX-512 register; two AVX2 registers elsewhere). Requires W == 32 (the grids' size).
+#include <stdint.h>
+#include <string.h>
+#include <math.h>
+
+typedef float v16 __attribute__((vector_size(64)));
+typedef float v16u __attribute__((vector_size(64), aligned(4)));
+typedef int32_t i16 __attribute__((vector_size(64)));
+enum { W = 32, W2 = 16, L = 17 };
+
+static inline v16 loadu(const float* p) { return *(const v16u*)p; }
+
+/* buf[(dz*4+dy)*2+e][j]: padded input row (z = 2pz-1+dz, y = 2py-1+dy) at padded x = 2j+e */
+static void build_buf(const float* xb, int D, int H, int pz, int py, float* buf) {
+    for (int dz = 0; dz < 4; dz++) {
+        const int z = 2 * pz - 1 + dz;
+        for (int dy = 0; dy < 4; dy++) {
+            const int y = 2 * py - 1 + dy;
+            float* e0 = buf + ((dz * 4 + dy) * 2 + 0) * L;
+            float* e1 = buf + ((dz * 4 + dy) * 2 + 1) * L;
+            if (z < 0 || z >= D || y < 0 || y >= H) {
+                memset(e0, 0, sizeof(float) * L);
+                memset(e1, 0, sizeof(float) * L);
+                continue;
+            }
+            const float* row = xb + ((long)z * H + y) * W;
+            e0[0] = 0.0f;
+            for (int j = 1; j < L; j++) e0[j] = row[2 * j - 1];
+            for (int j = 0; j < W2; j++) e1[j] = row[2 * j];
+            e1[W2] = 0.0f;
+        }
+    }
+}
+
+static inline const float* tap_unused(const float* buf, int s, int t) {
+    const int sz = s >> 2, sy = (s >> 1) & 1, sx = s & 1;
+    const int tz = t / 9, ty = (t / 3) % 3, tx = t % 3;
+    const int u = sx + tx;
+    return buf + (((sz + tz) * 4 + (sy + ty)) * 2 + (u & 1)) * L + (u >> 1);
+}
+
+static int OFF[8][27];
+static void init_off() {
+    static int done = 0;
+    if (done) return;
+    for (int s = 0; s < 8; s++) {
+        const int sz = s >> 2, sy = (s >> 1) & 1, sx = s & 1;
+        for (int t = 0; t < 27; t++) {
+            const int tz = t / 9, ty = (t / 3) % 3, tx = t % 3, u = sx + tx;
+            OFF[s][t] = (((sz + tz) * 4 + (sy + ty)) * 2 + (u & 1)) * L + (u >> 1);
+        }
+    }
+    done = 1;
+}
+
+/* One pooled row (b, pz, py): the 8 sub-positions x 27 taps for CC channels in registers. */
+template <int CC>
+static void fwd_row(const float* buf, const float* w, const float* bias, int C, int c0,
+                    float* out, uint8_t* idx, long base) {
+    v16 best[CC], acc[CC];
+    i16 bk[CC];
+    for (int s = 0; s < 8; s++) {
+        for (int c = 0; c < CC; c++) acc[c] = (v16){0};
+        const int* off = OFF[s];
+#pragma GCC unroll 27
+        for (int t = 0; t < 27; t++) {
+            const v16 v = loadu(buf + off[t]);
+            for (int c = 0; c < CC; c++) acc[c] += w[(c0 + c) * 27 + t] * v;
+        }
+        for (int c = 0; c < CC; c++) {
+            const v16 a = acc[c] + bias[c0 + c];
+            if (s == 0) { best[c] = a; bk[c] = (i16){0}; continue; }
+            const i16 gt = a > best[c];
+            best[c] = gt ? a : best[c];
+            bk[c] = gt ? (i16){0} + s : bk[c];
+        }
+    }
+    for (int c = 0; c < CC; c++)
+        for (int p = 0; p < W2; p++) {
+            const float v = best[c][p];
+            out[(base + p) * C + c0 + c] = v > 0.0f ? v : 0.0f;
+            idx[(base + p) * C + c0 + c] = v > 0.0f ? (uint8_t)bk[c][p] : 8;
+        }
+}
+
+/* Weight-gradient partial sums of one row: for each tap, CC register accumulators over s. */
+template <int CC>
+static void bwd_row(const float* buf, const v16* gs, v16* acc, int c0, unsigned present) {
+    for (int t = 0; t < 27; t++) {
+        v16 a[CC];
+        for (int c = 0; c < CC; c++) a[c] = (v16){0};
+        for (int s = 0; s < 8; s++) {
+            if (!(present & (1u << s))) continue;
+            const v16 v = loadu(buf + OFF[s][t]);
+            const v16* g = gs + s * 64 + c0;
+            for (int c = 0; c < CC; c++) a[c] += g[c] * v;
+        }
+        v16* dst = acc + t * 64 + c0;
+        for (int c = 0; c < CC; c++) dst[c] += a[c];
+    }
+}
+
+extern "C" {
+
+/* x (nb, D, H, 32); w (C, 27); bias (C); out (nb, D/2, H/2, 16, C); idx same, 8 = ReLU inactive.
+   Only the pooled z slabs pz0 <= pz < pz1 are computed (to split one grid over threads). */
+void fused1_forward(const float* x, int nb, int D, int H, const float* w, const float* bias,
+                    int C, float* out, uint8_t* idx, int pz0, int pz1) {
+    init_off();
+    const int D2 = D / 2, H2 = H / 2;
+    float buf[32 * L + 16];
+    for (int b = 0; b < nb; b++) {
+        const float* xb = x + (long)b * D * H * W;
+        for (int pz = pz0; pz < pz1; pz++)
+        for (int py = 0; py < H2; py++) {
+            build_buf(xb, D, H, pz, py, buf);
+            const long base = (((long)b * D2 + pz) * H2 + py) * W2;
+            int c0 = 0;
+            for (; c0 + 10 <= C; c0 += 10) fwd_row<10>(buf, w, bias, C, c0, out, idx, base);
+            for (; c0 + 4 <= C; c0 += 4) fwd_row<4>(buf, w, bias, C, c0, out, idx, base);
+            for (; c0 < C; c0 += 1) fwd_row<1>(buf, w, bias, C, c0, out, idx, base);
+        }
+    }
+}
+
+/* g (nb, D/2, H/2, 16, C) gradient of out; adds into dw (C, 27) and db (C), doubles. C <= 64 */
+void fused1_backward(const float* x, int nb, int D, int H, const float* g, const uint8_t* idx,
+                     int C, double* dw, double* db) {
+    init_off();
+    const int D2 = D / 2, H2 = H / 2;
+    float buf[32 * L + 16];
+    static thread_local v16 acc[27 * 64], dbacc[64], gs[8 * 64];
+    static thread_local v16 gc[64];
+    static thread_local i16 ic[64];
+    for (int k = 0; k < 27 * 64; k++) acc[k] = (v16){0};
+    for (int c = 0; c < C; c++) dbacc[c] = (v16){0};
+    for (int b = 0; b < nb; b++) {
+        const float* xb = x + (long)b * D * H * W;
+        for (int pz = 0; pz < D2; pz++) {
+            for (int py = 0; py < H2; py++) {
+                const long base = (((long)b * D2 + pz) * H2 + py) * W2;
+                unsigned present = 0;
+                for (int p = 0; p < W2; p++)
+                    for (int c = 0; c < C; c++) {
+                        const int k = idx[(base + p) * C + c];
+                        ic[c][p] = k;
+                        gc[c][p] = g[(base + p) * C + c];
+                        present |= 1u << k;
+                    }
+                present &= 0xFFu;
+                if (!present) continue;
+                build_buf(xb, D, H, pz, py, buf);
+                for (int c = 0; c < C; c++) dbacc[c] += (ic[c] < 8) ? gc[c] : (v16){0};
+                for (int s = 0; s < 8; s++)
+                    for (int c = 0; c < C; c++) gs[s * 64 + c] = (ic[c] == s) ? gc[c] : (v16){0};
+                int c0 = 0;
+                for (; c0 + 10 <= C; c0 += 10) bwd_row<10>(buf, gs, acc, c0, present);
+                for (; c0 + 4 <= C; c0 += 4) bwd_row<4>(buf, gs, acc, c0, present);
+                for (; c0 < C; c0 += 1) bwd_row<1>(buf, gs, acc, c0, present);
+            }
+            /* flush the float partial sums to double once per z slab */
+            for (int t = 0; t < 27; t++)
+                for (int c = 0; c < C; c++) {
+                    double st = 0.0;
+                    for (int p = 0; p < W2; p++) st += acc[t * 64 + c][p];
+                    dw[c * 27 + t] += st;
+                    acc[t * 64 + c] = (v16){0};
+                }
+            for (int c = 0; c < C; c++) {
+                double sb = 0.0;
+                for (int p = 0; p < W2; p++) sb += dbacc[c][p];
+                db[c] += sb;
+                dbacc[c] = (v16){0};
+            }
+        }
+    }
+}
+
+}  // extern "C"

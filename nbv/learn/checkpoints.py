@@ -1,0 +1,55 @@
+"""Training checkpoints (``nbv-train-ckpt/1``, loaded with ``weights_only=True``), the hard-linked
+``best.pt``, and the fingerprint that decides whether a checkpoint may be resumed."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from ..io import NBVError, atomic_path
+
+CKPT_FORMAT = "nbv-train-ckpt/1"
+
+
+def save_checkpoint(path: Path, **state) -> None:
+    with atomic_path(path) as tmp:
+        torch.save({"format": CKPT_FORMAT, **state}, tmp)
+
+
+def publish(src: Path, dst: Path) -> None:
+    """Make ``dst`` a hard link to ``src`` (a copy where links are not possible), atomically."""
+    tmp = dst.with_name(f".{dst.name}.link-{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        import shutil
+
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise NBVError(f"checkpoint {path}: cannot be loaded ({type(e).__name__}: {e}); delete it "
+                       "to start over") from e
+    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
+        raise NBVError(f"checkpoint {path}: not a {CKPT_FORMAT} checkpoint")
+    return ck
+
+
+def _fingerprint(cfg: DictConfig) -> str:
+    """What must match to resume: the model and training settings except the epoch budget."""
+    t = OmegaConf.to_container(cfg.train, resolve=True)
+    for k in ("epochs", "progress", "stop_after", "checkpoint_every", "log_model", "resume",
+              "early_stopping", "threads", "device"):
+        t.pop(k, None)
+    return json.dumps({"model": OmegaConf.to_container(cfg.model, resolve=True), "train": t,
+                       "seed": cfg.seed}, sort_keys=True, default=str)

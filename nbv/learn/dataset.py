@@ -1,0 +1,58 @@
+"""PyTorch access to the shards: grids stay uint8 in memory and are converted per batch."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from ..io import NBVError
+from ..shards import GRID_SCALE, index_shard_paths, read_shard
+
+
+class NBVDataset(Dataset):
+    """Examples (grid, label) from a dataset index or a list of shard files.
+
+    ``self.grids`` is a uint8 tensor (N, R, R, R), ``self.labels`` int64 (N,), ``self.objects``
+    the object name of each example. ``dataset[i]`` gives (float32 (1, R, R, R) probabilities,
+    label); for speed, train with :meth:`batch` on index tensors instead of per-example access.
+    """
+
+    def __init__(self, source: str | os.PathLike | Sequence[str | os.PathLike],
+                 resolution: int | None = 32):
+        if isinstance(source, (str, os.PathLike)) and str(source).endswith(".json") \
+                and Path(source).name == "index.json":
+            paths = index_shard_paths(source)
+        elif isinstance(source, (str, os.PathLike)):
+            paths = [Path(source)]
+        else:
+            paths = [Path(p) for p in source]
+        if not paths:
+            raise NBVError(f"dataset {source}: no shards")
+        shards = [read_shard(p, resolution=resolution) for p in paths]
+        self.shards = shards
+        self.grids = torch.from_numpy(np.concatenate([s.grids for s in shards]))
+        self.labels = torch.from_numpy(np.concatenate([s.labels for s in shards]).astype(np.int64))
+        self.objects = np.concatenate([[s.meta["object"]] * s.n for s in shards]).astype(str) \
+            if shards else np.array([], dtype=str)
+        if len(self.labels) == 0:
+            raise NBVError(f"dataset {source}: the shards hold no examples")
+
+    def __len__(self) -> int:
+        return int(self.labels.shape[0])
+
+    def __getitem__(self, i: int):
+        return self.grids[i].unsqueeze(0).float() / GRID_SCALE, self.labels[i]
+
+    def batch(self, idx: torch.Tensor, device: torch.device | str = "cpu",
+              memory_format=torch.contiguous_format):
+        """A whole batch at once: (float32 (B, 1, R, R, R) on ``device``, int64 labels)."""
+        g = self.grids.index_select(0, idx).to(device, non_blocking=True)
+        x = g.unsqueeze(1).to(torch.float32).div_(GRID_SCALE)
+        if memory_format is not torch.contiguous_format:
+            x = x.contiguous(memory_format=memory_format)
+        return x, self.labels.index_select(0, idx).to(device, non_blocking=True)

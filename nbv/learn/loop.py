@@ -1,0 +1,186 @@
+"""The training loop's pieces: device and memory set-up, precision, the optimizer, one epoch,
+the test pass, and the model built from its config (``_target_`` of ``conf/model/``).
+
+``forward`` is the model's plain forward or its accelerated one (:func:`nbv.kernels.accelerate`):
+both read the same parameters. Shuffling and dropout of epoch e depend only on (seed, e).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import math
+import os
+
+import hydra
+import torch
+import torch.nn.functional as F
+from omegaconf import DictConfig, OmegaConf
+
+from .. import NUM_CLASSES, kernels
+from ..app import model_names
+from ..io import NBVError
+from .dataset import NBVDataset
+
+
+def retain_freed_memory() -> bool:
+    """Make glibc keep freed large blocks for reuse instead of unmapping them.
+
+    By default a block above the mmap threshold (32 MB at most) is ``mmap``-ed on allocation and
+    returned to the OS when freed, so every training step page-faults its big activations and
+    gradients in again (FC's 196 MB weight gradient, VoxNet's 70 MB activations): a third of an
+    FC step, a third of a VoxNet step here. Raising the mmap and trim thresholds makes freed
+    memory reusable at once; the process keeps its peak footprint. Returns whether it applied
+    (False off glibc)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(mallopt(M_MMAP_THRESHOLD, 1 << 30)) and bool(mallopt(M_TRIM_THRESHOLD, 2 ** 31 - 1))
+
+
+def select_device(name: str = "auto", threads: int | None = None) -> torch.device:
+    """CUDA when present (``auto``), else CPU with ``threads`` (default: the usable cores, <= 16)."""
+    if name == "auto":
+        dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    else:
+        dev = torch.device(name)
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise NBVError(f"train.device={name}: CUDA is not available here")
+    if dev.type == "cpu":
+        n = threads or min(16, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                           else (os.cpu_count() or 1))
+        torch.set_num_threads(int(n))
+    return dev
+
+
+def model_name(cfg: DictConfig) -> str:
+    m = cfg.get("model")
+    if m is None or "_target_" not in m:
+        raise NBVError(f"no model configured: pass model={'|'.join(model_names())}")
+    name = m.get("name")
+    if name not in model_names():
+        raise NBVError(f"model.name={name!r} is unknown: choose one of {', '.join(model_names())}")
+    return str(name)
+
+
+def build_model(cfg: DictConfig) -> torch.nn.Module:
+    """Instantiate ``cfg.model`` (its ``_target_``) without the bookkeeping key ``name``."""
+    model_name(cfg)
+    mcfg = OmegaConf.to_container(cfg.model, resolve=True)
+    mcfg.pop("name", None)
+    try:
+        return hydra.utils.instantiate(mcfg, _convert_="all")
+    except Exception as e:  # InstantiationException wraps a TypeError for a bad key
+        cause = e.__cause__ or e
+        if isinstance(cause, NBVError):
+            raise cause from None
+        raise NBVError(f"model {cfg.model.get('name')}: cannot be built from its config ({cause})") from e
+
+
+@contextlib.contextmanager
+def precision_ctx(precision: str, device: torch.device):
+    """``fp32`` (nothing), ``bf16`` (autocast), ``bf16_onednn`` (oneDNN bf16 fp32-precision for
+    convolutions and matmuls: the weights stay fp32, no re-cast per step)."""
+    if precision == "fp32":
+        yield
+    elif precision == "bf16":
+        with torch.autocast(device.type, dtype=torch.bfloat16):
+            yield
+    elif precision == "bf16_onednn":
+        mk = torch.backends.mkldnn
+        old = (mk.matmul.fp32_precision, mk.conv.fp32_precision)
+        mk.matmul.fp32_precision = mk.conv.fp32_precision = "bf16"
+        try:
+            yield
+        finally:
+            mk.matmul.fp32_precision, mk.conv.fp32_precision = old
+    else:
+        raise NBVError(f"train.precision={precision!r}: expected fp32, bf16 or bf16_onednn")
+
+
+def make_optimizer(model: torch.nn.Module, tcfg, fast: kernels.Accelerated | None) -> torch.optim.Optimizer:
+    """Adam (the paper's), from the plain model's parameters; the accelerated path's factory gives
+    the same update (under bf16 with a bfloat16 weight shadow, :mod:`nbv.kernels.optim`)."""
+    if tcfg.optimizer != "adam":
+        raise NBVError(f"train.optimizer={tcfg.optimizer!r}: only 'adam' (the paper's) is provided")
+    fused = tcfg.get("fused_adam", True)
+    kw = dict(lr=float(tcfg.lr), weight_decay=float(tcfg.get("weight_decay", 0.0)),
+              fused=bool(fused) or None)
+    if fast is not None:
+        return fast.optimizer(str(tcfg.get("precision", "fp32")), **kw)
+    return torch.optim.Adam(model.parameters(), **kw)
+
+
+def topk_correct(logits: torch.Tensor, labels: torch.Tensor) -> tuple[int, int]:
+    top3 = logits.topk(min(3, logits.shape[1]), dim=1).indices
+    hit = top3 == labels.unsqueeze(1)
+    return int(hit[:, 0].sum()), int(hit.any(1).sum())
+
+
+# ------------------------------------------------------------------------------ the loops
+
+def train_epoch(model, forward, opt, data: NBVDataset, idx: torch.Tensor, batch_size: int, seed: int,
+                epoch: int, device, memory_format, precision: str, progress: bool, desc: str):
+    """One epoch of ``forward`` (the model's plain or accelerated forward); shuffling and dropout
+    depend only on (seed, epoch)."""
+    model.train()
+    g = torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch)
+    torch.manual_seed(int(seed) * 1_000_033 + epoch)
+    if device.type == "cuda":
+        torch.cuda.manual_seed_all(int(seed) * 1_000_033 + epoch)
+    order = idx[torch.randperm(len(idx), generator=g)]
+    n_batches = math.ceil(len(order) / batch_size)
+    tot_loss, c1, c3 = torch.zeros((), dtype=torch.float64), 0, 0
+    bar = _bar(n_batches, desc, progress)
+    for b in range(n_batches):
+        x, y = data.batch(order[b * batch_size:(b + 1) * batch_size], device, memory_format)
+        opt.zero_grad(set_to_none=True)
+        with precision_ctx(precision, device):
+            logits = forward(x)
+        loss = F.cross_entropy(logits.float(), y)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            tot_loss += loss.detach().double().cpu() * len(y)
+            a1, a3 = topk_correct(logits.detach(), y)
+            c1, c3 = c1 + a1, c3 + a3
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.3f}")
+    if bar is not None:
+        bar.close()
+    n = len(order)
+    return {"train_loss": float(tot_loss) / n, "train_acc": c1 / n, "train_top3": c3 / n}
+
+
+@torch.no_grad()
+def evaluate(model, forward, data: NBVDataset, idx: torch.Tensor, batch_size: int, device, memory_format,
+             precision: str):
+    """Test loss, top-1, top-3 and the confusion matrix (rows: true class, columns: predicted)."""
+    model.eval()
+    tot_loss, c1, c3 = 0.0, 0, 0
+    conf = torch.zeros(NUM_CLASSES, NUM_CLASSES, dtype=torch.int64)
+    for b in range(0, len(idx), batch_size):
+        x, y = data.batch(idx[b:b + batch_size], device, memory_format)
+        with precision_ctx(precision, device):
+            logits = forward(x).float()
+        tot_loss += float(F.cross_entropy(logits, y, reduction="sum"))
+        a1, a3 = topk_correct(logits, y)
+        c1, c3 = c1 + a1, c3 + a3
+        pred = logits.argmax(1).cpu()
+        conf += torch.bincount(y.cpu() * NUM_CLASSES + pred, minlength=NUM_CLASSES ** 2).view(
+            NUM_CLASSES, NUM_CLASSES)
+    n = len(idx)
+    return {"test_loss": tot_loss / n, "test_acc": c1 / n, "test_top3": c3 / n}, conf
+
+
+def _bar(total: int, desc: str, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, leave=False, dynamic_ncols=True, mininterval=1.0)

@@ -1,0 +1,70 @@
+"""Train/test splits: the paper's 80/20 split of examples, and an object-level split.
+
+An example split of 14 objects puts grids of the same object (often from neighbouring initial
+views) on both sides, so it measures in-distribution accuracy only; the object split holds whole
+objects out and measures generalisation to unseen shapes. Both are fixed by ``split_seed``,
+independently of the training seed.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ..io import NBVError
+
+
+def example_split(n: int, test_fraction: float = 0.2, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random ``1 - test_fraction`` / ``test_fraction`` split of ``n`` examples (sorted indices)."""
+    if not 0.0 < test_fraction < 1.0:
+        raise NBVError(f"train.test_fraction={test_fraction}: must be between 0 and 1")
+    n_test = int(round(n * test_fraction))
+    if n_test < 1 or n_test >= n:
+        raise NBVError(f"example split: {n} examples cannot be split {1 - test_fraction:.0%}/"
+                       f"{test_fraction:.0%} (needs at least one example on each side)")
+    g = torch.Generator().manual_seed(int(seed))
+    perm = torch.randperm(n, generator=g)
+    return perm[n_test:].sort().values, perm[:n_test].sort().values
+
+
+def object_split(objects: Sequence[str] | np.ndarray, test_fraction: float = 0.2, seed: int = 0,
+                 test_objects: Sequence[str] | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+    """Hold whole objects out: ``test_objects`` if given, else ``round(test_fraction * K)`` (at
+    least one) of the K objects, drawn with ``seed``. Returns (train idx, test idx, test objects)."""
+    objects = np.asarray(objects).astype(str)
+    names = sorted(set(objects.tolist()))
+    if len(names) < 2:
+        raise NBVError(f"object split: needs at least two objects, the dataset has {names}")
+    if test_objects:
+        held = sorted({str(o) for o in test_objects})
+        unknown = [o for o in held if o not in names]
+        if unknown:
+            raise NBVError(f"train.test_objects: {unknown} not in the dataset (objects: {names})")
+        if len(held) == len(names):
+            raise NBVError("train.test_objects: holds every object out, nothing left to train on")
+    else:
+        k = min(max(1, int(round(len(names) * test_fraction))), len(names) - 1)
+        g = torch.Generator().manual_seed(int(seed))
+        perm = torch.randperm(len(names), generator=g).tolist()
+        held = sorted(names[i] for i in perm[:k])
+    is_test = torch.from_numpy(np.isin(objects, held))
+    idx = torch.arange(len(objects))
+    return idx[~is_test], idx[is_test], held
+
+
+def make_split(kind: str, objects, test_fraction: float = 0.2, seed: int = 0,
+               test_objects=None) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """``kind`` = ``example`` | ``object``: (train idx, test idx, description for metrics.json)."""
+    if kind == "example":
+        tr, te = example_split(len(objects), test_fraction, seed)
+        info = {"kind": "example", "test_fraction": test_fraction, "seed": seed}
+    elif kind == "object":
+        tr, te, held = object_split(objects, test_fraction, seed, test_objects)
+        info = {"kind": "object", "test_objects": held, "seed": seed}
+    else:
+        raise NBVError(f"train.split={kind!r}: expected 'example' or 'object'")
+    info.update(n_train=int(len(tr)), n_test=int(len(te)))
+    return tr, te, info

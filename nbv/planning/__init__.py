@@ -1,0 +1,56 @@
+"""Next-best-view planners behind one interface (:mod:`.base`): the networks (:mod:`.network`),
+the oracle and random (:mod:`.baselines`), and the classic utilities (:mod:`.utilities`).
+
+As search-based planners that know where they have been, the classic utilities score only the
+unvisited candidates (``exclude_visited``, on by default; all once every class is visited); the
+networks, as in the paper, choose among all 14 and a repeat ends a paper-protocol episode.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from ..io import NBVError
+from .base import Planner, State, Truth
+from .baselines import OraclePlanner, RandomPlanner
+from .network import NetworkPlanner, load_network
+from .utilities import CLASSIC, RayTable, UtilityPlanner, entropy
+
+log = logging.getLogger("nbv.planning")
+BASELINES = ("oracle", "oracle_free", "random")
+"""Planner names that need no model (with :data:`CLASSIC`); any other name is a network."""
+
+__all__ = ["Planner", "State", "Truth", "OraclePlanner", "RandomPlanner", "NetworkPlanner",
+           "load_network", "RayTable", "UtilityPlanner", "entropy", "CLASSIC", "BASELINES", "make_planners"]
+
+
+def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
+                  unknown_tol: float = 0.01, exclude_visited: bool = True,
+                  ig_unknown_occupancy: float = 0.2,
+                  use_kernels: bool | None = None) -> list[Planner]:
+    """Planners by name, in order; ``models`` maps a network name to its checkpoint / MLflow URI
+    (names of the list that are neither a known planner nor in ``models`` are skipped with a
+    warning); ``rays_factory()`` builds the shared :class:`RayTable` on first use."""
+    out: list[Planner] = []
+    rays = None
+    for n in names:
+        if n == "oracle":
+            out.append(OraclePlanner(True))
+        elif n == "oracle_free":
+            out.append(OraclePlanner(False))
+        elif n == "random":
+            out.append(RandomPlanner(n_classes, seed))
+        elif n in CLASSIC:
+            rays = rays or rays_factory()
+            out.append(UtilityPlanner(rays, n, unknown_tol, exclude_visited=exclude_visited,
+                                      unknown_occupancy=ig_unknown_occupancy))
+        elif models.get(n):
+            out.append(load_network(models[n], n, use_kernels=use_kernels))
+        else:
+            log.warning("planner %s: no model given (eval.models.%s=PATH); skipped", n, n)
+    for n, src in models.items():      # networks given but not listed
+        if src and n not in names:
+            out.append(load_network(src, n, use_kernels=use_kernels))
+    if not out:
+        raise NBVError("no planner to evaluate: check eval.planners and eval.models")
+    return out

@@ -1,0 +1,106 @@
+"""The network planner: argmax of a trained network's logits on the grid, quantised as in training.
+
+One forward path, fixed when the planner is made and recorded in ``path``: ``torch`` (the plain
+module of :mod:`nbv.models`, the reference) or, with the kernels on (:mod:`nbv.kernels`),
+``kernel``: for the stride-1 NBV-Net the one-grid C++ inference kernel, which quantises the
+probability grid while copying it in (bit-identical to ``dequantise(quantise(p))``), and for
+the other networks their accelerated forward.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .. import kernels
+from ..io import NBVError
+from ..shards import dequantise, quantise
+from .base import Planner, State
+
+
+class NetworkPlanner(Planner):
+    """argmax of a trained network's logits on the quantised grid (as in training)."""
+
+    kind = "network"
+
+    def __init__(self, model, name: str, source: str = "", use_kernels: bool | None = None):
+        import torch
+
+        self.model, self.name, self.source = model.eval(), name, source
+        self._torch = torch
+        on = kernels.enabled() if use_kernels is None else bool(use_kernels) and kernels.enabled()
+        self._packed = None
+        self._forward = model
+        self.path = "torch"
+        if on:
+            from ..kernels import infer
+
+            if type(model).__name__ == "NBVNet" and getattr(model, "stride", 1) == 1 \
+                    and infer.available():
+                self._packed = infer.packed_for(model)
+                self.path = "kernel"
+            else:
+                fast = kernels.accelerate(model)
+                if fast is not None:
+                    self._forward, self.path = fast, "kernel"
+
+    def scores(self, state: State) -> np.ndarray:
+        if self._packed is not None:
+            return self._packed.from_prob(state.prob).astype(np.float64)
+        x = dequantise(quantise(state.prob))
+        with self._torch.no_grad():
+            t = self._torch.from_numpy(np.ascontiguousarray(x, np.float32))[None, None]
+            return self._forward(t)[0].double().numpy()
+
+
+def load_model(source: str | Path, name: str | None = None):
+    """(model, name) from a training checkpoint (``best.pt``, loaded with weights_only=True) or
+    an MLflow model URI (``runs:/...``, ``models:/...``, or a local MLflow model folder)."""
+    import torch
+
+    from ..models import build
+
+    s = str(source)
+    p = Path(s)
+    if p.is_file():
+        try:
+            ck = torch.load(p, map_location="cpu", weights_only=True)
+        except Exception as e:
+            raise NBVError(f"checkpoint {p}: cannot be loaded ({type(e).__name__}: {e})") from e
+        if not isinstance(ck, dict) or "model" not in ck:
+            raise NBVError(f"checkpoint {p}: no 'model' state dict (not an nbv training checkpoint)")
+        mname = ck.get("model_name") or name
+        kw = {}
+        if ck.get("config"):
+            mc = dict(json.loads(ck["config"]).get("model") or {})
+            mname = mname or mc.get("name")
+            kw = {k: v for k, v in mc.items() if k not in ("_target_", "name")}
+        if not mname:
+            raise NBVError(f"checkpoint {p}: does not say which model it holds")
+        model = build(mname, **kw)
+        try:
+            model.load_state_dict(ck["model"])
+        except RuntimeError as e:
+            raise NBVError(f"checkpoint {p}: weights do not fit model {mname} ({e})") from e
+        return model, name or mname
+    if p.is_dir() or "://" in s or s.startswith(("runs:/", "models:/")):
+        import mlflow.pytorch
+
+        from .. import tracking
+
+        tracking._mlflow()
+        try:
+            model = mlflow.pytorch.load_model(s, map_location="cpu")
+        except Exception as e:
+            raise NBVError(f"MLflow model {s}: cannot be loaded ({type(e).__name__}: {e})") from e
+        return model, name or type(model).__name__.lower()
+    raise NBVError(f"model {s}: no such checkpoint file or MLflow model")
+
+
+def load_network(source: str | Path, name: str | None = None,
+                 use_kernels: bool | None = None) -> NetworkPlanner:
+    """A network planner from a checkpoint or MLflow model URI (see :func:`load_model`)."""
+    model, name = load_model(source, name)
+    return NetworkPlanner(model, name, source=str(source), use_kernels=use_kernels)

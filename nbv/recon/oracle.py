@@ -1,0 +1,166 @@
+"""Algorithm 1 of the paper (dataset generation with resolution-optimal next-best-views), fast.
+
+For each initial view: integrate z(v*) into P_acu (density-filtered, see :mod:`nbv.coverage`)
+and the grid M, search the 14 classes for the largest coverage gain among the candidates whose
+overlap with P_acu exceeds ``thresh_overlap`` and whose overlap holds at least ``min_keypoints``
+ISS keypoints, save (M, v*), and repeat while Coverage(P_acu) < S_cov and iter < max_iter.
+
+Deviations from the pseudo-code, both deliberate: where no candidate qualifies (or none gains
+anything), line 24 would save the stale v* as a wrong label; the reconstruction ends instead and
+nothing is saved for that state (counted as ``ended_no_candidate``). NARF features are replaced by
+Open3D ISS keypoints of the candidate perception z' (filtered), counted inside the overlap region
+(the part of z' within ``gap`` of P_acu). Ties in gain go to the lowest class index.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..geometry.mesh import o3d
+from ..shards import quantise
+from .coverage import ViewMasks, cell_centres, popcount
+from .grid import GridSpec, apply_update, probabilities
+
+
+@dataclass
+class OracleParams:
+    gap: float = 0.005
+    s_cov: float = 0.8
+    max_iter: int = 10
+    thresh_overlap: float = 0.5
+    min_keypoints: int = 3
+    leaf: float = 0.002
+    iss: dict = field(default_factory=lambda: dict(salient_radius=0.012, non_max_radius=0.012,
+                                                   gamma_21=0.975, gamma_32=0.975, min_neighbors=5))
+
+    @classmethod
+    def from_cfg(cls, c) -> "OracleParams":
+        return cls(float(c.gap), float(c.s_cov), int(c.max_iter), float(c.thresh_overlap),
+                   int(c.min_keypoints), float(c.leaf), dict(c.iss))
+
+
+def iss_keypoint_cells(cells: np.ndarray, p: OracleParams) -> np.ndarray:
+    """Lattice cells (subset of ``cells``) that are ISS keypoints of the filtered cloud."""
+    if len(cells) < 4:
+        return np.zeros((0, 3), np.int64)
+    O = o3d()
+    pcd = O.geometry.PointCloud(O.utility.Vector3dVector(cell_centres(cells, p.leaf)))
+    with O.utility.VerbosityContextManager(O.utility.VerbosityLevel.Error):
+        kp = O.geometry.keypoint.compute_iss_keypoints(pcd, **p.iss)
+    pts = np.asarray(kp.points)
+    if len(pts) == 0:
+        return np.zeros((0, 3), np.int64)
+    return np.unique(np.floor(pts / p.leaf).astype(np.int64), axis=0)
+
+
+@dataclass
+class Candidates:
+    """What the candidate test needs of the C class views (packed bit masks, :mod:`.coverage`):
+    ``seen`` (C, |W|/8) reference points each view sees (already AND the reference), ``cells``
+    (C, |U|/8) and ``n_cells`` (C,) its filtered points as lattice cells, ``kp`` (C, |U|/8) its
+    ISS keypoint cells."""
+
+    seen: np.ndarray
+    cells: np.ndarray
+    n_cells: np.ndarray
+    kp: np.ndarray
+
+    def gains(self, acc_seen: np.ndarray, covered: int) -> np.ndarray:
+        """(C,) reference points each view adds to P_acu, which covers ``covered`` of them:
+        Coverage(z' ∪ P_acu) − Coverage(P_acu) in points (Algorithm 1, line 15)."""
+        return popcount(self.seen | acc_seen, axis=1) - covered
+
+    def overlap(self, acc_near: np.ndarray) -> np.ndarray:
+        """(C,) overlap(z', P_acu, gap): the fraction of each view's cells within gap of P_acu
+        (``acc_near``: the lattice cells within gap of P_acu); 0 for a view that sees nothing."""
+        ov_n = popcount(self.cells & acc_near, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.n_cells > 0, ov_n / np.maximum(self.n_cells, 1), 0.0)
+
+    def keypoints(self, acc_near: np.ndarray) -> np.ndarray:
+        """(C,) |ISS(z') ∩ overlap region|: each view's keypoint cells within gap of P_acu."""
+        return popcount(self.kp & acc_near, axis=1)
+
+    def valid(self, acc_near: np.ndarray, p: "OracleParams") -> np.ndarray:
+        """(C,) the paper's constraints: overlap > thresh_overlap and >= min_keypoints keypoints."""
+        return (self.overlap(acc_near) > p.thresh_overlap) & \
+            (self.keypoints(acc_near) >= p.min_keypoints)
+
+
+@dataclass
+class Example:
+    grid: np.ndarray          # uint8 (R, R, R)
+    label: int
+    initial_view: int
+    iteration: int
+    coverage_before: float
+    coverage_after: float
+    gain: float
+    overlap: float
+    n_keypoints: int
+    visited: list[int]
+
+
+@dataclass
+class OracleResult:
+    examples: list[Example]
+    stats: dict
+    coverage_by_iteration: dict[int, list[float]]
+
+
+def run_oracle(masks: ViewMasks, ref_bits: np.ndarray, codes: np.ndarray, spec: GridSpec,
+               cand: Candidates, initial: list[int], p: OracleParams,
+               progress=None) -> OracleResult:
+    """Algorithm 1 over every initial view.
+
+    ``masks`` rows: the classes first (0..C-1), then the initial views; ``initial`` are row
+    indices of the initial views; ``codes`` int8 (V, R^3) grid updates per view; ``cand`` the
+    class views' candidate data; ``ref_bits`` the packed reference mask.
+    """
+    n_classes = len(cand.n_cells)
+    n_ref = int(popcount(ref_bits))
+    examples: list[Example] = []
+    stats = dict(reconstructions=0, ended_no_candidate=0, reached_s_cov=0, reached_max_iter=0,
+                 candidates_evaluated=0, rejected_overlap=0, rejected_keypoints=0, rejected_no_gain=0)
+    cov_it: dict[int, list[float]] = {}
+    for v0 in initial:
+        stats["reconstructions"] += 1
+        acc_seen = np.zeros_like(ref_bits)
+        acc_near = np.zeros(masks.cells.shape[1], dtype=np.uint8)
+        L = np.zeros(codes.shape[1], dtype=np.float64)
+        v, it, visited, cov = v0, 0, [], 0
+        ended = False
+        while cov < p.s_cov * n_ref and it < p.max_iter:
+            acc_seen |= masks.seen[v]
+            acc_near |= masks.near[v]
+            apply_update(spec, L, codes[v])
+            visited.append(v)
+            cov = int(popcount(acc_seen & ref_bits))
+            cov_it.setdefault(it, []).append(cov / n_ref)
+            ov = cand.overlap(acc_near)
+            kp = cand.keypoints(acc_near)
+            gain = cand.gains(acc_seen, cov)
+            ok_ov = ov > p.thresh_overlap
+            ok_kp = kp >= p.min_keypoints
+            ok = ok_ov & ok_kp & (gain > 0)
+            stats["candidates_evaluated"] += n_classes
+            stats["rejected_overlap"] += int((~ok_ov).sum())
+            stats["rejected_keypoints"] += int((ok_ov & ~ok_kp).sum())
+            stats["rejected_no_gain"] += int((ok_ov & ok_kp & (gain <= 0)).sum())
+            if not ok.any():
+                stats["ended_no_candidate"] += 1
+                ended = True
+                break
+            j = int(np.argmax(np.where(ok, gain, -1)))
+            examples.append(Example(quantise(probabilities(spec, L)), j, int(v0), it, cov / n_ref,
+                                    (cov + int(gain[j])) / n_ref, int(gain[j]) / n_ref, float(ov[j]),
+                                    int(kp[j]), list(visited)))
+            it += 1
+            v = j
+        if not ended:
+            stats["reached_s_cov" if cov >= p.s_cov * n_ref else "reached_max_iter"] += 1
+        if progress is not None:
+            progress.update(1)
+    return OracleResult(examples, stats, cov_it)

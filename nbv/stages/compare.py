@@ -1,0 +1,111 @@
+"""Compare trained networks: a table (CSV + Markdown) and the accuracy curves of the paper's Fig. 5.
+
+    python -m nbv.compare --out results/quick/train results/quick/train/*/metrics.json
+
+Writes ``comparison.csv``, ``comparison.md`` and ``curves.png`` (test accuracy solid, training
+accuracy dashed, one colour per network) into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ..io import NBVError, atomic_path, read_json, write_text
+
+COLUMNS = ["model", "split", "n_params", "epochs_run", "final_test_acc", "best_test_acc",
+           "best_epoch", "final_test_top3", "final_train_acc", "seconds_per_epoch"]
+LABELS = {"nbvnet": "NBV-Net", "nbvnet_stride2": "NBV-Net (stride 2)", "voxnet": "VoxNet",
+          "fc": "FC"}
+
+
+def load(paths: list[Path]) -> list[dict]:
+    rows = []
+    for p in paths:
+        m = read_json(p, what="training metrics")
+        if m.get("schema") != "nbv-train-metrics/1":
+            raise NBVError(f"{p}: not a training metrics file (schema {m.get('schema')!r})")
+        rows.append(m)
+    if not rows:
+        raise NBVError("nbv.compare: no metrics files given")
+    return rows
+
+
+def table(metrics: list[dict]) -> list[dict]:
+    out = []
+    for m in metrics:
+        out.append({
+            "model": m["model"], "split": m["split"]["kind"], "n_params": m["n_params"],
+            "epochs_run": m["epochs_run"], "final_test_acc": m["final"]["test_acc"],
+            "best_test_acc": m["best"]["test_acc"], "best_epoch": m["best"]["epoch"],
+            "final_test_top3": m["final"]["test_top3"], "final_train_acc": m["final"]["train_acc"],
+            "seconds_per_epoch": m["seconds_per_epoch"],
+        })
+    return out
+
+
+def _fmt(k: str, v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.2f}" if k == "seconds_per_epoch" else f"{v:.4f}"
+    return str(v)
+
+
+def write_tables(rows: list[dict], out: Path) -> None:
+    csv = [",".join(COLUMNS)] + [",".join(_fmt(k, r[k]) for k in COLUMNS) for r in rows]
+    write_text(out / "comparison.csv", "\n".join(csv) + "\n")
+    head = ["network", "split", "parameters", "epochs", "final test acc", "best test acc",
+            "epoch of best", "final test top-3", "final train acc", "s/epoch"]
+    md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [LABELS.get(r["model"], r["model"]), r["split"], f"{r['n_params']:,}",
+                 str(r["epochs_run"]), *(_fmt(k, r[k]) for k in COLUMNS[4:])]
+        md.append("| " + " | ".join(cells) + " |")
+    write_text(out / "comparison.md", "\n".join(md) + "\n")
+
+
+def plot_curves(metrics: list[dict], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for i, m in enumerate(metrics):
+        h, c = m["history"], f"C{i}"
+        label = LABELS.get(m["model"], m["model"])
+        ax.plot(h["epoch"], h["test_acc"], color=c, lw=1.6, label=f"{label} test")
+        ax.plot(h["epoch"], h["train_acc"], color=c, lw=1.0, ls="--", label=f"{label} train")
+    ax.set(xlabel="epoch", ylabel="accuracy (top-1)", ylim=(0, 1),
+           title="Training and test accuracy of the three networks")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout()
+    with atomic_path(out / "curves.png") as tmp:
+        fig.savefig(tmp, dpi=130, format="png")
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m nbv.compare", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True, type=Path, help="folder for comparison.* and curves.png")
+    ap.add_argument("metrics", nargs="+", type=Path, help="metrics.json of each trained network")
+    a = ap.parse_args(argv)
+    try:
+        metrics = load(a.metrics)
+        a.out.mkdir(parents=True, exist_ok=True)
+        write_tables(table(metrics), a.out)
+        # Fig. 5 shows one curve per network: the example split where there is one
+        ex = [m for m in metrics if m["split"]["kind"] == "example"] or metrics
+        plot_curves(ex, a.out)
+    except NBVError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print((a.out / "comparison.md").read_text(), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,63 @@
+"""Step 1, prepare an object: load, validate, clean and centre its mesh; sample W_obj.
+
+``python -m nbv.prepare object=NAME io.out=results/<preset>/objects/NAME [experiment=quick]``
+writes ``mesh.ply`` (canonical frame, metres), ``surface.npz`` (``points`` float32 (N, 3): the
+dense reference sample W_obj) and ``info.json``. A bad mesh fails with a message naming the file
+and nothing is written.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from .. import tracking
+from ..app import Timer, clean_errors, need, to_dict
+from ..io import atomic_path, save_npz, sha256_file, write_json
+from ..geometry.mesh import load_mesh, o3d, resolve_object, sample_surface
+
+
+def prepare(cfg: DictConfig) -> dict:
+    name = need(cfg, "object")
+    out = Path(need(cfg, "io.out"))
+    t = Timer()
+    src = resolve_object(name, cfg.objects.source, cfg.objects.dir)
+    with tracking.job_run("prepare", cfg.preset, to_dict(cfg), {"object": name},
+                          enabled=cfg.tracking) as run:
+        with t("load"):
+            mesh = load_mesh(src)
+        with t("sample"):
+            W = sample_surface(mesh, float(cfg.oracle.surface_spacing), seed=int(cfg.seed))
+        info = {"object": name, "source": str(src), "source_sha256": sha256_file(src),
+                "vertices": len(mesh.vertices), "triangles": len(mesh.triangles),
+                "watertight": mesh.watertight, "removed_components": mesh.removed_components,
+                "removed_faces": mesh.removed_faces, "extent_m": mesh.extent.round(6).tolist(),
+                "offset_m": mesh.offset.round(6).tolist(), "area_m2": round(mesh.area(), 8),
+                "surface_points": len(W), "surface_spacing_m": float(cfg.oracle.surface_spacing),
+                "frame": "bounding-box centre at the origin, metres, z up as in the file"}
+        with t("write"):
+            with atomic_path(out / "mesh.ply") as tmp:
+                if not o3d().io.write_triangle_mesh(str(tmp), mesh.to_o3d(), write_ascii=False):
+                    raise OSError(f"could not write {tmp}")
+            save_npz(out / "surface.npz", points=W)
+            write_json(out / "info.json", info)
+        if run:
+            run.metrics({"surface_points": len(W), "triangles": len(mesh.triangles),
+                         "watertight": float(mesh.watertight), "area_m2": info["area_m2"],
+                         **{f"seconds_{k}": v for k, v in t.seconds.items()}})
+            run.artifact(out / "info.json")
+    return info
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@clean_errors
+def main(cfg: DictConfig) -> None:
+    info = prepare(cfg)
+    print(f"prepared {info['object']}: {info['triangles']} faces, watertight={info['watertight']}, "
+          f"{info['surface_points']} surface points")
+
+
+if __name__ == "__main__":
+    main()

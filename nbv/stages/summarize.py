@@ -1,0 +1,143 @@
+"""Step 4, the dataset index and summary: examples per object, class histogram, coverage per
+iteration, iterations per reconstruction (CSV and Markdown), and figures.
+
+``python -m nbv.summarize io.shards=[a.npz,b.npz] io.out=results/<preset>/dataset``
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from omegaconf import DictConfig
+
+from .. import NUM_CLASSES, tracking
+from ..app import clean_errors, need, to_dict
+from ..figures import grid_panel, save
+from ..io import NBVError, write_text
+from ..shards import dequantise, read_shard, write_index
+
+PAPER = {"examples": 15364, "objects": 14, "initial_views": 263,
+         "iterations": "3 to 9 per reconstruction, mostly 3 to 5"}
+
+
+def tables(shards) -> dict[str, pd.DataFrame]:
+    per_obj, classes, cov_rows, iters = [], [], [], []
+    for s in shards:
+        st = s.meta["stats"]
+        obj = s.meta["object"]
+        n_per_recon = np.bincount(s.fields["initial_view"], minlength=1)
+        recon_lengths = n_per_recon[n_per_recon > 0]
+        per_obj.append({"object": obj, "examples": s.n, "reconstructions": st["reconstructions"],
+                        "mean_iterations": round(float(recon_lengths.mean()) if len(recon_lengths) else 0, 3),
+                        "ended_no_candidate": st["ended_no_candidate"],
+                        "reached_s_cov": st["reached_s_cov"], "reached_max_iter": st["reached_max_iter"],
+                        "rejected_overlap": st["rejected_overlap"],
+                        "rejected_keypoints": st["rejected_keypoints"],
+                        "observable_fraction": round(st["observable_fraction"], 4)})
+        classes.append(pd.Series(np.bincount(s.labels, minlength=NUM_CLASSES), name=obj))
+        for k, v in st["coverage_by_iteration"].items():
+            cov_rows.append({"object": obj, "iteration": int(k), "mean_coverage": round(v, 4)})
+        for L in recon_lengths:
+            iters.append({"object": obj, "iterations": int(L)})
+    per_object = pd.DataFrame(per_obj)
+    total = per_object.drop(columns=["object"]).sum(numeric_only=True)
+    total["mean_iterations"] = round(per_object["examples"].sum() / max(1, (pd.DataFrame(iters).shape[0])), 3)
+    total["observable_fraction"] = round(per_object["observable_fraction"].mean(), 4)
+    per_object = pd.concat([per_object, pd.DataFrame([{"object": "TOTAL", **total.to_dict()}])],
+                           ignore_index=True)
+    hist = pd.DataFrame(classes)
+    hist.loc["TOTAL"] = hist.sum()
+    hist.columns = [f"c{c}" for c in range(NUM_CLASSES)]
+    hist.index.name = "object"
+    cov = pd.DataFrame(cov_rows).pivot(index="object", columns="iteration", values="mean_coverage")
+    cov.columns = [f"iter{c}" for c in cov.columns]
+    it = pd.DataFrame(iters)
+    it_hist = it.groupby("iterations").size().rename("reconstructions").reset_index()
+    return {"examples_per_object": per_object, "class_histogram": hist.reset_index(),
+            "coverage_per_iteration": cov.reset_index(), "iterations_histogram": it_hist}
+
+
+def figures(shards, tabs, out: Path, n_grids: int = 4) -> list[Path]:
+    paths = []
+    hist = tabs["class_histogram"].set_index("object").drop(index="TOTAL")
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    bottom = np.zeros(NUM_CLASSES)
+    for obj, row in hist.iterrows():
+        ax.bar(range(NUM_CLASSES), row.values, bottom=bottom, label=obj)
+        bottom += row.values
+    ax.set_xlabel("NBV class")
+    ax.set_ylabel("examples")
+    ax.set_xticks(range(NUM_CLASSES))
+    ax.set_title("Oracle labels per class")
+    ax.legend(fontsize=6, ncol=2)
+    save(fig, out / "class_histogram.png")
+    paths.append(out / "class_histogram.png")
+    it = tabs["iterations_histogram"]
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.bar(it["iterations"], it["reconstructions"])
+    ax.set_xlabel("examples (iterations) per reconstruction")
+    ax.set_ylabel("reconstructions")
+    save(fig, out / "iterations_histogram.png")
+    paths.append(out / "iterations_histogram.png")
+    grids, titles = [], []
+    for s in shards:
+        if len(grids) >= n_grids:
+            break
+        for i in range(min(1, s.n)):
+            grids.append(dequantise(s.grids[i]))
+            titles.append(f"{s.meta['object']} it{s.fields['iteration'][i]} -> v*={s.labels[i]}")
+    if grids:
+        grid_panel(grids[:n_grids], titles[:n_grids], out / "grids.png")
+        paths.append(out / "grids.png")
+    return paths
+
+
+def markdown(tabs, n_total: int, n_objects: int, reference: str) -> str:
+    lines = ["# Dataset summary", "",
+             f"{n_total} examples from {n_objects} objects; coverage measured against the "
+             f"**{reference}** surface W_obj. The paper: {PAPER['examples']} examples from "
+             f"{PAPER['objects']} objects x {PAPER['initial_views']} initial views, "
+             f"{PAPER['iterations']}.", ""]
+    for name, df in tabs.items():
+        lines += [f"## {name.replace('_', ' ').capitalize()}", "", df.to_markdown(index=False), ""]
+    lines += ["![class histogram](class_histogram.png)", "",
+              "![iterations](iterations_histogram.png)", "", "![grids](grids.png)", ""]
+    return "\n".join(lines)
+
+
+@clean_errors
+def run(cfg: DictConfig) -> dict:
+    out = Path(need(cfg, "io.out"))
+    shard_paths = [Path(p) for p in need(cfg, "io.shards")]
+    if not shard_paths:
+        raise NBVError("io.shards: no shards to summarise")
+    with tracking.job_run("dataset_summary", cfg.preset, to_dict(cfg), enabled=cfg.tracking) as run_:
+        shards = [read_shard(p, resolution=int(cfg.grid.resolution)) for p in shard_paths]
+        tabs = tables(shards)
+        n_total = sum(s.n for s in shards)
+        for name, df in tabs.items():
+            write_text(out / f"{name}.csv", df.to_csv(index=False))
+            write_text(out / f"{name}.md", df.to_markdown(index=False) + "\n")
+        figs = figures(shards, tabs, out)
+        idx = write_index(out / "index.json", shard_paths, {"preset": cfg.preset,
+                          "reference": cfg.oracle.reference})
+        write_text(out / "summary.md", markdown(tabs, n_total, len(shards), cfg.oracle.reference))
+        if run_:
+            run_.metrics({"examples": n_total, "objects": len(shards)})
+            for f in [*(out / f"{n}.csv" for n in tabs), out / "summary.md", out / "index.json", *figs]:
+                run_.artifact(f, "dataset")
+    return idx
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+    idx = run(cfg)
+    print(f"dataset index: {idx['n_examples']} examples in {len(idx['shards'])} shards")
+
+
+if __name__ == "__main__":
+    main()

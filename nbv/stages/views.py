@@ -1,0 +1,53 @@
+"""Stage ``render_views``: render an object's view sphere once into its render cache.
+
+``python -m nbv.stages.views object=NAME io.mesh=.../mesh.ply io.out=results/<preset>/renders/NAME.npz``
+(the file format: :mod:`nbv.recon.renders`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig
+
+from .. import tracking
+from ..app import Timer, clean_errors, need, to_dict
+from ..geometry.mesh import load_mesh
+from ..io import save_npz
+from ..recon.renders import render_object
+
+
+@clean_errors
+def run(cfg: DictConfig) -> dict:
+    name = need(cfg, "object")
+    mesh_path = Path(need(cfg, "io.mesh"))
+    out = Path(need(cfg, "io.out"))
+    t = Timer()
+    with tracking.job_run("render", cfg.preset, to_dict(cfg), {"object": name},
+                          enabled=cfg.tracking) as run_:
+        with t("load"):
+            mesh = load_mesh(mesh_path)
+        arrays, dropped = render_object(mesh, cfg, name, timer=t)
+        with t("write"):
+            save_npz(out, **arrays)
+        n_pts = np.diff(arrays["offsets"])
+        summary = {"views": int(len(arrays["positions"])), "dropped_initial_views": dropped,
+                   "points_per_view_mean": float(n_pts.mean()), "points_total": int(n_pts.sum()),
+                   **{f"seconds_{k}": v for k, v in t.seconds.items()}}
+        if run_:
+            run_.metrics(summary)
+            run_.file_ref("renders", out)
+    return summary
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+    s = run(cfg)
+    print(f"rendered {cfg.object}: {s['views']} views, {s['points_per_view_mean']:.0f} points/view, "
+          f"raycast {s['seconds_raycast']:.2f}s, grid {s['seconds_grid_codes']:.2f}s")
+
+
+if __name__ == "__main__":
+    main()

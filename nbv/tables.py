@@ -1,0 +1,176 @@
+"""Result tables: the evaluation's per-step and per-episode CSV files and summary, and the
+report's tables (CSV + Markdown)."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+import numpy as np
+
+from .app import model_names
+from .io import NBVError, read_json, save_npz, write_json, write_text
+from .planning.utilities import CLASSIC
+
+STEP_FIELDS = ["object", "planner", "protocol", "episode", "step", "view", "coverage", "gain",
+               "decision_ms", "repeated", "grid_index"]
+EPISODE_FIELDS = ["object", "planner", "protocol", "episode", "initial_x", "initial_y",
+                  "initial_z", "initial_coverage", "final_coverage", "iterations", "stop_reason",
+                  "repeats", "median_decision_ms"]
+NETWORKS = model_names()
+
+
+def summarise(episodes: list, checkpoints=(3, 5, 10)) -> dict:
+    """Per planner: the paper protocol's mean / std final coverage (%) and mean iterations; the
+    budget protocol's mean coverage (%) after each number of views; median decision time."""
+    out: dict[str, dict] = {}
+    for name in dict.fromkeys(e.planner for e in episodes):
+        eps = [e for e in episodes if e.planner == name]
+        paper = [e for e in eps if e.protocol == "paper"]
+        bud = [e for e in eps if e.protocol == "budget"]
+        times = [t for e in eps for t in e.decision_ms]
+        s: dict = {"median_decision_ms": float(np.median(times)) if times else None,
+                   "decisions": len(times)}
+        if paper:
+            f = np.array([e.final_coverage for e in paper]) * 100
+            s["paper"] = {"coverage_mean": float(f.mean()), "coverage_std": float(f.std(ddof=1)) if len(f) > 1 else 0.0,
+                          "iterations_mean": float(np.mean([e.iterations for e in paper])),
+                          "initial_coverage_mean": float(np.mean([e.coverage[0] for e in paper]) * 100),
+                          "stop_reasons": {r: sum(e.stop_reason == r for e in paper)
+                                           for r in ("repeat", "no_gain", "max_steps")}}
+        if bud:
+            curves = np.array([e.coverage for e in bud]) * 100
+            s["budget"] = {"k": curves.shape[1] - 1, "coverage_mean": curves.mean(0).tolist(),
+                           "coverage_std": curves.std(0, ddof=1).tolist() if len(bud) > 1 else [0.0] * curves.shape[1],
+                           "repeats_mean": float(np.mean([sum(e.repeated) for e in bud])),
+                           **{f"coverage_at_{k}": float(curves[:, k].mean()) for k in checkpoints
+                              if k < curves.shape[1]}}
+        out[name] = s
+    return out
+
+
+def write_results(out: Path, name: str, episodes: list, world,
+                  extra: dict) -> dict:
+    """steps.csv, episodes.csv, grids.npz, summary.json (see the module doc)."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows, erows, grids = [], [], []
+    for e in episodes:
+        for s, (v, c) in enumerate(zip(e.views, e.coverage)):
+            gi = -1
+            if e.grids:
+                gi = len(grids)
+                grids.append(e.grids[s])
+            rows.append({"object": name, "planner": e.planner, "protocol": e.protocol,
+                         "episode": e.episode, "step": s, "view": v, "coverage": round(c, 6),
+                         "gain": round(c - (e.coverage[s - 1] if s else 0.0), 6),
+                         "decision_ms": round(e.decision_ms[s - 1], 4) if s else "",
+                         "repeated": int(e.repeated[s]), "grid_index": gi})
+        pos = world.positions[world.initial_row(e.episode)] if world is not None else [np.nan] * 3
+        erows.append({"object": name, "planner": e.planner, "protocol": e.protocol,
+                      "episode": e.episode, "initial_x": round(float(pos[0]), 5),
+                      "initial_y": round(float(pos[1]), 5), "initial_z": round(float(pos[2]), 5),
+                      "initial_coverage": round(e.coverage[0], 6),
+                      "final_coverage": round(e.final_coverage, 6), "iterations": e.iterations,
+                      "stop_reason": e.stop_reason, "repeats": sum(e.repeated),
+                      "median_decision_ms": round(float(np.median(e.decision_ms)), 4)
+                      if e.decision_ms else ""})
+    _write_csv(out / "steps.csv", STEP_FIELDS, rows)
+    _write_csv(out / "episodes.csv", EPISODE_FIELDS, erows)
+    if grids:
+        save_npz(out / "grids.npz", compress=True, grids=np.stack(grids))
+    summary = {"schema": "nbv-eval/1", "object": name, "planners": summarise(episodes), **extra}
+    write_json(out / "summary.json", summary)
+    return summary
+
+
+def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    write_text(path, buf.getvalue())
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def load_eval(d: Path) -> dict:
+    d = Path(d)
+    for f in ("steps.csv", "episodes.csv", "summary.json"):
+        if not (d / f).is_file():
+            raise NBVError(f"evaluation folder {d}: {f} missing (run nbv.stages.evaluate first)")
+    return {"dir": d, "summary": read_json(d / "summary.json", "evaluation summary"),
+            "steps": read_csv(d / "steps.csv"), "episodes": read_csv(d / "episodes.csv")}
+
+
+def curves(steps: list[dict], planner: str, protocol: str, pad: int | None = None) -> np.ndarray:
+    """(episodes, steps) coverage in %; paper-protocol episodes that stopped early are carried
+    forward at their final coverage up to ``pad`` steps."""
+    by_ep: dict[int, list[float]] = {}
+    for r in steps:
+        if r["planner"] == planner and r["protocol"] == protocol:
+            by_ep.setdefault(int(r["episode"]), []).append((int(r["step"]), float(r["coverage"])))
+    if not by_ep:
+        return np.zeros((0, 0))
+    seqs = [[c for _, c in sorted(v)] for _, v in sorted(by_ep.items())]
+    n = max(pad or 0, max(len(s) for s in seqs))
+    return np.array([s + [s[-1]] * (n - len(s)) for s in seqs]) * 100
+
+
+def _fmt(v, nd=2):
+    return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
+
+
+def table1_rows(evals: list[dict], planners: list[str]) -> list[dict]:
+    rows = []
+    for ev in evals:
+        obj = ev["summary"]["object"]
+        for p in planners:
+            s = ev["summary"]["planners"].get(p)
+            if not s:
+                continue
+            pa, bu = s.get("paper", {}), s.get("budget", {})
+            rows.append({"object": obj, "planner": p, "S_cov": pa.get("coverage_mean"),
+                         "sigma_s": pa.get("coverage_std"), "I": pa.get("iterations_mean"),
+                         "initial": pa.get("initial_coverage_mean"),
+                         "budget_3": bu.get("coverage_at_3"), "budget_5": bu.get("coverage_at_5"),
+                         "budget_10": bu.get("coverage_at_10"),
+                         "stops_repeat": (pa.get("stop_reasons") or {}).get("repeat"),
+                         "stops_no_gain": (pa.get("stop_reasons") or {}).get("no_gain"),
+                         "decision_ms": s.get("median_decision_ms")})
+    return rows
+
+
+def md_table(header: list[str], rows: list[list]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def write_table(base: Path, header: list[str], rows: list[list]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows(rows)
+    write_text(base.with_suffix(".csv"), buf.getvalue())
+    md = md_table(header, rows)
+    write_text(base.with_suffix(".md"), md)
+    return md
+
+
+def timing_rows(evals: list[dict], planners: list[str]) -> tuple[list[list], dict]:
+    """Median decision time per planner over every decision of every object (steps.csv)."""
+    med = {}
+    for p in planners:
+        t = [float(r["decision_ms"]) for ev in evals for r in ev["steps"]
+             if r["planner"] == p and r["decision_ms"] not in ("", None)]
+        if t:
+            med[p] = float(np.median(t))
+    rows = []
+    for p, m in med.items():
+        sp = [f"{med[c] / m:.0f}× vs {c}" for c in CLASSIC if c in med and p in NETWORKS]
+        rows.append([p, _fmt(m, 3), "; ".join(sp) or "–"])
+    return rows, med

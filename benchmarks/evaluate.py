@@ -14,9 +14,10 @@
   median and max wall time over the object's initial poses (11 renders each: the initial view
   and 10 next-best views, repeated poses rendered again, as a real sensor would).
 
-Networks: ``results/<preset>/train/<model>/best.pt`` when it exists, else a randomly initialised
+Networks: ``results/<preset>/train/example/<model>/best.pt`` when it exists, else a randomly initialised
 network of the same architecture (the time of a forward pass does not depend on the weights; the
-output says which). The last line is one JSON object of the figures.
+output says which). The figures go to ``benchmarks/results/evaluate.md`` (:mod:`record`); the last
+line printed is their JSON.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 
 def main() -> None:
@@ -47,11 +49,12 @@ def main() -> None:
     from hydra import compose, initialize_config_dir
 
     from nbv.app import CONF_DIR
-    from nbv.evaluate import Reconstruction, World, run_episode, set_threads
+    from nbv.recon.episode import Reconstruction, World
+    from nbv.stages.evaluate import set_threads
     from nbv.io import load_npz
-    from nbv.mesh import load_mesh
+    from nbv.geometry.mesh import load_mesh
     from nbv.models import build
-    from nbv.planners import NetworkPlanner, OraclePlanner, RandomPlanner, UtilityPlanner, load_network
+    from nbv.planning import NetworkPlanner, OraclePlanner, RandomPlanner, UtilityPlanner, load_network
 
     set_threads(a.threads)
     with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
@@ -71,7 +74,7 @@ def main() -> None:
 
     nets, sources = [], {}
     for n in ("nbvnet", "voxnet", "fc"):
-        ck = REPO / "results" / a.preset / "train" / n / "best.pt"
+        ck = REPO / "results" / a.preset / "train" / "example" / n / "best.pt"
         if ck.is_file():
             nets.append(load_network(ck, n))
             sources[n] = str(ck.relative_to(REPO))
@@ -109,7 +112,7 @@ def main() -> None:
     # whole episodes, every one of the 10 perceptions rendered live (a repeated pose too: the
     # sensor takes a new image; it is integrated like any other) + grid update + P_acu + decision
     from nbv.app import object_seed
-    from nbv.grid import update_codes
+    from nbv.recon.grid import update_codes
 
     nbv = nets[0]
     ep_s, parts = [], {"render": 0.0, "grid": 0.0, "decide": 0.0}
@@ -140,30 +143,40 @@ def main() -> None:
         load = os.getloadavg()[0]
     except OSError:
         pass
-    print(f"object {a.object} ({obj_dir.relative_to(REPO)}; {a.preset} preset, {cfg.sensor.width}x{cfg.sensor.height}), "
+    import record
+
+    lines: list[str] = []
+
+    def say(text: str) -> None:
+        print(text, flush=True)
+        lines.extend(text.split("\n"))
+
+    say(f"object {a.object} ({obj_dir.relative_to(REPO)}; {a.preset} preset, {cfg.sensor.width}x{cfg.sensor.height}), "
           f"{len(states)} states x {a.repeats} calls, {a.threads} thread(s), load avg {load}")
-    print(f"world (renders, masks, keypoints) built in {t_world:.2f} s; ray table "
+    say(f"world (renders, masks, keypoints) built in {t_world:.2f} s; ray table "
           f"{rays.idx.shape} (candidates, rays, voxels per ray)")
-    print("median decision time (p90):")
+    say("median decision time (p90):")
     for k in med:
         src = f"  [{sources[k]}]" if k in sources else ""
-        print(f"  {k:>15}: {med[k]:8.3f} ms  ({p90[k]:.3f}){src}")
+        say(f"  {k:>15}: {med[k]:8.3f} ms  ({p90[k]:.3f}){src}")
     for n in nets:
-        print(f"  {n.name} is {med['unknown_voxels'] / med[n.name]:.1f}x faster than unknown_voxels and "
+        say(f"  {n.name} is {med['unknown_voxels'] / med[n.name]:.1f}x faster than unknown_voxels and "
               f"{med['entropy_ig'] / med[n.name]:.1f}x faster than entropy_ig")
-    print(f"NBV-Net under 1 ms: {'yes' if med['nbvnet'] < 1.0 else 'NO'} ({med['nbvnet']:.3f} ms; "
-          f"forward by {nets[0].path}; load-time race, best of 15: {nets[0].timing})")
-    print(f"episode of {a.budget} next-best views with NBV-Net, rendering included: median "
+    say(f"NBV-Net under 1 ms: {'yes' if med['nbvnet'] < 1.0 else 'NO'} ({med['nbvnet']:.3f} ms; "
+          f"forward by the {nets[0].path} path, fixed by the kernels switch)")
+    say(f"episode of {a.budget} next-best views with NBV-Net, rendering included: median "
           f"{np.median(ep_s):.3f} s, max {np.max(ep_s):.3f} s over {len(ep_s)} initial poses "
           f"({a.budget + 1} renders each; per episode: render {parts['render']:.3f} s, grid + P_acu "
           f"{parts['grid']:.3f} s, decisions {parts['decide']:.3f} s); under 1 s: "
           f"{'yes' if np.max(ep_s) < 1.0 else 'NO'}")
-    print(json.dumps({"object": a.object, "preset": a.preset, "threads": a.threads,
+    figures = {"object": a.object, "preset": a.preset, "threads": a.threads,
                       "load_avg": load, "states": len(states), "repeats": a.repeats,
                       "median_decision_ms": med, "p90_decision_ms": p90, "speedup": speed,
                       "episode_s_median": float(np.median(ep_s)), "episode_s_max": float(np.max(ep_s)),
                       "episode_views": a.budget, "episode_parts_s": parts, "network_sources": sources,
-                      "nbvnet_forward": nets[0].path, "nbvnet_race_ms": nets[0].timing}, sort_keys=True))
+                      "nbvnet_forward": nets[0].path}
+    say(f"written to {record.write('evaluate', lines, figures)}")
+    print(json.dumps(figures, sort_keys=True))
 
 
 if __name__ == "__main__":

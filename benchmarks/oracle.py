@@ -20,15 +20,16 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 
 def core(n_objects: int, preset: str) -> dict:
     from hydra import compose, initialize_config_dir
 
     from nbv.app import CONF_DIR, Timer
-    from nbv.label import label_object
-    from nbv.mesh import load_mesh, resolve_object, sample_surface
-    from nbv.views import Renders, render_object
+    from nbv.stages.label import label_object
+    from nbv.geometry.mesh import load_mesh, resolve_object, sample_surface
+    from nbv.recon.renders import Renders, render_object
 
     with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
         cfg = compose("config", overrides=[f"experiment={preset}"])
@@ -40,8 +41,8 @@ def core(n_objects: int, preset: str) -> dict:
             mesh = load_mesh(resolve_object(name, "ycb", None))
             W = sample_surface(mesh, float(cfg.oracle.surface_spacing))
         a, _ = render_object(mesh, cfg, name, progress=False, timer=t)
-        from nbv.grid import GridSpec
-        from nbv.render import Camera
+        from nbv.recon.grid import GridSpec
+        from nbv.geometry.render import Camera
 
         r = Renders(a["positions"], a["rotations"], int(a["n_classes"]), a["initial_ids"], a["points"],
                     a["offsets"], a["codes"], GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), cfg.grid),
@@ -60,7 +61,7 @@ def workflow(preset: str, cores: int) -> dict:
     try:
         target = f"results/{preset}/dataset/index.json"
         t0 = time.perf_counter()
-        subprocess.run([str(REPO / ".venv/bin/snakemake"), "-s", str(REPO / "Snakefile"), "--directory",
+        subprocess.run([str(REPO / ".venv/bin/snakemake"), "-s", str(REPO / "workflow" / "Snakefile"), "--directory",
                         str(work), "--cores", str(cores), target], check=True,
                        env={**os.environ, "NBV_RESULTS": str(work / "results")})
         wall = time.perf_counter() - t0
@@ -78,17 +79,26 @@ def main() -> None:
     ap.add_argument("--workflow", action="store_true", help="also time the Snakemake data DAG")
     ap.add_argument("--cores", type=int, default=2)
     a = ap.parse_args()
+    import record
+
+    lines: list[str] = []
+
+    def say(text: str, flush: bool = True) -> None:
+        print(text, flush=True)
+        lines.append(text)
+
     out = {"preset": a.preset}
-    print(f"core data work, {a.objects} objects of the {a.preset} preset, one process:")
+    say(f"core data work, {a.objects} objects of the {a.preset} preset, one process:")
     out.update(core(a.objects, a.preset))
-    print(f"  {out['examples']} examples in {out['wall_s']} s = {out['examples_per_s']} examples/s")
+    say(f"  {out['examples']} examples in {out['wall_s']} s = {out['examples_per_s']} examples/s")
     for k, v in out["stage_s"].items():
-        print(f"  {k:>12}: {v:7.2f} s")
+        say(f"  {k:>12}: {v:7.2f} s")
     if a.workflow:
-        print(f"Snakemake data DAG ({a.preset}, --cores {a.cores}, MLflow on):", flush=True)
+        say(f"Snakemake data DAG ({a.preset}, --cores {a.cores}, MLflow on):", flush=True)
         out.update(workflow(a.preset, a.cores))
-        print(f"  {out['workflow_examples']} examples, {out['workflow_shards']} shards in "
+        say(f"  {out['workflow_examples']} examples, {out['workflow_shards']} shards in "
               f"{out['workflow_wall_s']} s wall")
+    say(f"written to {record.write('oracle', lines, out)}")
     print(json.dumps(out, sort_keys=True))
 
 

@@ -4,10 +4,12 @@
     .venv/bin/python benchmarks/train.py --precision bf16_onednn --models voxnet,fc
     .venv/bin/python benchmarks/train.py --baseline-steps 5    # also the naive fp32 reference
 
-One epoch per network through the training code itself (:func:`nbv.train.train_epoch`: uint8 grids
-converted per batch, fused Adam, the models' fast paths), on synthetic grids shaped like the real
+One epoch per network through the training code itself (:func:`nbv.learn.loop.train_epoch`: uint8
+grids converted per batch, fused Adam, the accelerated forward of :func:`nbv.kernels.accelerate`), on synthetic grids shaped like the real
 ones (0.5 background, occupied and free blobs). Then the latency of one prediction (a single grid ->
-class; median of many). The last line of output is one JSON object with every figure.
+class; median of many). Each epoch is also stated as a ratio to this machine's compute floor (the
+network's training FLOPs at the measured 2048^3 GEMM rate), measured in the same run. The figures
+go to ``benchmarks/results/train.md`` (:mod:`record`); the last line printed is their JSON.
 """
 
 from __future__ import annotations
@@ -22,16 +24,19 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from nbv.dataset import NBVDataset  # noqa: E402
+from nbv.learn.dataset import NBVDataset  # noqa: E402
 from nbv.models import FCNet, NBVNet, VoxNet, count_parameters  # noqa: E402
-from nbv.train import (make_optimizer, precision_ctx, retain_freed_memory,  # noqa: E402
-                       train_epoch)
+from nbv import kernels  # noqa: E402
+from nbv.learn.loop import (make_optimizer, precision_ctx, retain_freed_memory,  # noqa: E402
+                            train_epoch)
 
-TARGET_S = {"nbvnet": 30.0, "voxnet": 15.0, "fc": 12.0}
+import record  # noqa: E402
+
 BUILD = {"nbvnet": NBVNet, "nbvnet_stride2": lambda **k: NBVNet(stride=2, **k), "voxnet": VoxNet,
          "fc": FCNet}
 
@@ -54,14 +59,14 @@ def synthetic(n: int, seed: int = 0) -> NBVDataset:
     return ds
 
 
-def optimizer(model, precision: str, fused: bool = True):
+def optimizer(model, precision: str, fused: bool = True, fast=None):
     """The training code's optimizer (Adam, lr 1e-3; ShadowAdam for FC under bf16)."""
     from types import SimpleNamespace
 
     t = SimpleNamespace(optimizer="adam", lr=1e-3, weight_decay=0.0, fused_adam=fused,
                         precision=precision)
     t.get = lambda k, d=None: getattr(t, k, d)
-    return make_optimizer(model, t, torch.device("cpu"))
+    return make_optimizer(model, t, fast)
 
 
 def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast: bool = True,
@@ -70,23 +75,25 @@ def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast:
     CPU seconds are what the epoch costs when other processes share the cores; on an idle
     machine wall ~ CPU / threads."""
     torch.manual_seed(0)
-    model = BUILD[name](fast=fast)
-    opt = optimizer(model, precision, fused)
-    mem = torch.channels_last_3d if fast and name != "fc" else torch.contiguous_format
+    model = BUILD[name]()
+    acc = kernels.accelerate(model) if fast else None
+    opt = optimizer(model, precision, fused, acc)
+    mem = acc.memory_format if acc is not None else torch.contiguous_format
     dev = torch.device("cpu")
     n = len(data)
     idx = torch.arange(n)
     # warm-up: oneDNN primitive creation, first-touch of the optimiser state
-    train_epoch(model, opt, data, idx[:batch * 2], batch, 0, 0, dev, mem, precision, False, "")
+    train_epoch(model, acc or model, opt, data, idx[:batch * 2], batch, 0, 0, dev, mem, precision, False, "")
     scale = 1.0 if steps is None else n / (batch * steps)
     sub = idx if steps is None else idx[:batch * steps]
     t0, c0 = time.perf_counter(), time.process_time()
-    train_epoch(model, opt, data, sub, batch, 0, 1, dev, mem, precision, False, "")
+    train_epoch(model, acc or model, opt, data, sub, batch, 0, 1, dev, mem, precision, False, "")
     return (time.perf_counter() - t0) * scale, (time.process_time() - c0) * scale
 
 
 def one_step(model, opt, x: torch.Tensor, y: torch.Tensor, precision: str) -> float:
-    """One training step as :func:`nbv.train.train_epoch` takes it; returns the loss."""
+    """One training step of ``model`` (a forward callable) as :func:`nbv.learn.loop.train_epoch`
+    takes it; returns the loss."""
     import torch.nn.functional as F
 
     opt.zero_grad(set_to_none=True)
@@ -100,16 +107,18 @@ def one_step(model, opt, x: torch.Tensor, y: torch.Tensor, precision: str) -> fl
 
 def fastest_step_s(name: str, data: NBVDataset, batch: int, precision: str, steps: int) -> float:
     """The fastest of ``steps`` individually timed training steps (same operations as
-    :func:`nbv.train.train_epoch`). On shared cores it approximates an uncontended step."""
+    :func:`nbv.learn.loop.train_epoch`). On shared cores it approximates an uncontended step."""
     torch.manual_seed(0)
     model = BUILD[name]().train()
-    opt = optimizer(model, precision)
-    mem = torch.channels_last_3d if name != "fc" else torch.contiguous_format
+    acc = kernels.accelerate(model)
+    opt = optimizer(model, precision, fast=acc)
+    mem = acc.memory_format if acc is not None else torch.contiguous_format
+    fwd = acc or model
     best = float("inf")
     for i in range(steps + 1):
         t0 = time.perf_counter()
         x, y = data.batch(torch.arange(i * batch, (i + 1) * batch) % len(data), "cpu", mem)
-        one_step(model, opt, x, y, precision)
+        one_step(fwd, opt, x, y, precision)
         if i:                                   # the first step warms up
             best = min(best, time.perf_counter() - t0)
     return best
@@ -123,13 +132,14 @@ def loss_equivalence(name: str, data: NBVDataset, batch: int, precision: str,
     for prec in ("fp32", precision):
         torch.manual_seed(0)
         model = BUILD[name]()
-        opt = optimizer(model, prec)
-        mem = torch.channels_last_3d if name != "fc" else torch.contiguous_format
+        acc = kernels.accelerate(model)
+        opt = optimizer(model, prec, fast=acc)
+        mem = acc.memory_format if acc is not None else torch.contiguous_format
         losses = []
         for i in range(steps):
             x, y = data.batch(torch.arange(i * batch, (i + 1) * batch) % len(data), "cpu", mem)
             torch.manual_seed(1000 + i)
-            losses.append(round(one_step(model, opt, x, y, prec), 5))
+            losses.append(round(one_step(acc or model, opt, x, y, prec), 5))
         curves[prec] = losses
     diff = max(abs(a - b) for a, b in zip(curves["fp32"], curves[precision]))
     return {"steps": steps, "max_abs_loss_diff": round(diff, 5), "curves": curves}
@@ -137,7 +147,8 @@ def loss_equivalence(name: str, data: NBVDataset, batch: int, precision: str,
 
 def latency_ms(name: str, precision: str, runs: int, fast: bool = True) -> float:
     torch.manual_seed(0)
-    model = BUILD[name](fast=fast).eval()
+    net = BUILD[name]().eval()
+    model = (kernels.accelerate(net) if fast else None) or net
     x = torch.rand(1, 1, 32, 32, 32)
     dev = torch.device("cpu")
     with torch.no_grad(), precision_ctx(precision, dev):
@@ -155,7 +166,7 @@ def training_flops(name: str) -> float:
     """Floating-point operations of one training example (forward + backward) of the network's
     convolutions and linear layers: 2 x MACs for the forward, the weight gradient and the input
     gradient (none for the first layer, whose input is data). Counted with forward hooks."""
-    model = BUILD[name](fast=False).eval()
+    model = BUILD[name]().eval()
     macs: list[tuple[bool, float]] = []
 
     def hook(mod, inp, out):
@@ -195,7 +206,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None,
                     help="time only this many steps and scale to a full epoch (quicker)")
     ap.add_argument("--baseline-steps", type=int, default=0,
-                    help="also time the naive reference (fp32, stock layers, plain Adam) over "
+                    help="also time the plain reference (fp32, nbv.models as written, plain Adam) over "
                          "this many steps, scaled to an epoch")
     ap.add_argument("--latency-runs", type=int, default=300)
     ap.add_argument("--fastest-of", type=int, default=15,
@@ -208,8 +219,10 @@ def main() -> None:
                          "losses against fp32")
     ap.add_argument("--no-floor", action="store_true",
                     help="skip the GEMM-rate measurement and the compute floor per epoch")
+    ap.add_argument("--no-record", action="store_true",
+                    help="do not write benchmarks/results/train.md")
     ap.add_argument("--no-retain", action="store_true",
-                    help="leave glibc's malloc thresholds alone (what nbv.train changes)")
+                    help="leave glibc's malloc thresholds alone (what nbv.stages.train changes)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     retained = retain_freed_memory() if not a.no_retain else False
@@ -219,33 +232,38 @@ def main() -> None:
         prec.update(dict(kv.split("=") for kv in a.precision.split(",")))
     else:
         prec = {m: a.precision for m in models}
-    from nbv import train_kernels
+    from nbv.kernels import conv1
 
-    c_kernel = train_kernels.available()
-    print(f"torch {torch.__version__}, {a.threads} threads, {platform.processor() or platform.machine()}, "
-          f"NBV-Net C kernel: {'yes' if c_kernel else 'no (PyTorch fallback)'}")
+    c_kernel = conv1.available()
+    out_lines: list[str] = []
+
+    def say(text: str) -> None:
+        print(text, flush=True)
+        out_lines.extend(text.split("\n"))
+
+    say(f"torch {torch.__version__}, {a.threads} threads, {platform.processor() or platform.machine()}, "
+          f"kernels: {'on' if kernels.enabled() else 'off'}, C++ kernels built: {'yes' if c_kernel else 'no'}")
     data = synthetic(a.examples)
-    print(f"{a.examples} synthetic examples, batch {a.batch}, "
+    say(f"{a.examples} synthetic examples, batch {a.batch}, "
           f"{-(-a.examples // a.batch)} steps per epoch")
     res: dict = {"examples": a.examples, "batch": a.batch, "threads": a.threads,
                  "latency_threads": a.latency_threads or a.threads,
                  "torch": torch.__version__, "c_kernel": c_kernel, "precision": prec,
                  "epoch_s": {}, "epoch_extrapolated": bool(a.steps), "latency_ms": {},
-                 "params": {}, "target_epoch_s": TARGET_S, "baseline_epoch_s": {},
+                 "params": {}, "baseline_epoch_s": {}, "kernels": kernels.enabled(),
                  "load_avg_1min": os.getloadavg()[0], "retain_freed_memory": retained}
     if not a.no_floor:
         rates = {"fp32": gemm_gflops(torch.float32), "bf16": gemm_gflops(torch.bfloat16)}
         res["gemm_gflops"] = {k: round(v, 1) for k, v in rates.items()}
-        print(f"matrix product 2048^3 at {a.threads} threads: fp32 {rates['fp32']:.0f} GFLOP/s, "
+        say(f"matrix product 2048^3 at {a.threads} threads: fp32 {rates['fp32']:.0f} GFLOP/s, "
               f"bf16 {rates['bf16']:.0f} GFLOP/s")
         for m in models:
             f = training_flops(m) * a.examples
             fl = {k: round(f / (r * 1e9), 1) for k, r in rates.items()}
             res.setdefault("train_tflop_per_epoch", {})[m] = round(f / 1e12, 2)
             res.setdefault("floor_epoch_s", {})[m] = fl
-            print(f"  {m:13s} {f / 1e12:5.2f} TFLOP per epoch: no faster than {fl['fp32']:5.1f} s "
-                  f"in fp32, {fl['bf16']:5.1f} s in bf16 at those rates"
-                  f"{f' (target {TARGET_S[m]:.0f} s)' if m in TARGET_S else ''}", flush=True)
+            say(f"  {m:13s} {f / 1e12:5.2f} TFLOP per epoch: no faster than {fl['fp32']:5.1f} s "
+                f"in fp32, {fl['bf16']:5.1f} s in bf16 at those rates")
     for m in models:
         s, cpu = epoch_seconds(m, data, a.batch, prec[m], steps=a.steps)
         res.setdefault("epoch_cpu_s", {})[m] = round(cpu, 2)
@@ -258,19 +276,20 @@ def main() -> None:
         torch.set_num_threads(a.threads)
         res["epoch_s"][m], res["latency_ms"][m] = round(s, 2), round(lat, 3)
         res["params"][m] = count_parameters(BUILD[m]())
-        tgt = TARGET_S.get(m)
-        print(f"{m:15s} {s:7.1f} s/epoch{' (scaled)' if a.steps else ''}"
-              f"{f' (target {tgt:.0f} s)' if tgt else ''}, CPU {cpu:6.1f} s   prediction "
-              f"{lat:6.2f} ms  [{prec[m]}]"
-              + (f"\n{'':15s} {fs * steps_per_epoch:7.1f} s/epoch from the fastest of "
-                 f"{a.fastest_of} steps" if fs is not None else ""),
-              flush=True)
+        floor = (res.get("floor_epoch_s") or {}).get(m, {}).get("bf16" if prec[m] != "fp32" else "fp32")
+        ratio = f" = {s / floor:.2f} x the {('bf16' if prec[m] != 'fp32' else 'fp32')} compute floor" if floor else ""
+        if floor:
+            res.setdefault("epoch_over_floor", {})[m] = round(s / floor, 3)
+        say(f"{m:15s} {s:7.1f} s/epoch{' (scaled)' if a.steps else ''}{ratio}, CPU {cpu:6.1f} s"
+            f"   prediction {lat:6.2f} ms  [{prec[m]}]"
+            + (f"\n{'':15s} {fs * steps_per_epoch:7.1f} s/epoch from the fastest of "
+               f"{a.fastest_of} steps" if fs is not None else ""))
         if a.equivalence_steps and prec[m] != "fp32":
             eq = loss_equivalence(m, data, a.batch, prec[m], a.equivalence_steps)
             res.setdefault("equivalence", {})[m] = eq
-            print(f"  {m} {prec[m]} vs fp32 over {eq['steps']} steps: max |loss diff| "
-                  f"{eq['max_abs_loss_diff']:.4f} (fp32 {eq['curves']['fp32'][0]:.4f} -> "
-                  f"{eq['curves']['fp32'][-1]:.4f})", flush=True)
+            say(f"  {m} {prec[m]} vs fp32 over {eq['steps']} steps: max |loss diff| "
+                f"{eq['max_abs_loss_diff']:.4f} (fp32 {eq['curves']['fp32'][0]:.4f} -> "
+                f"{eq['curves']['fp32'][-1]:.4f})")
         if a.baseline_steps:
             b, bcpu = epoch_seconds(m, data, a.batch, "fp32", fast=False,
                                     steps=a.baseline_steps, fused=False)
@@ -278,10 +297,11 @@ def main() -> None:
             bl = latency_ms(m, "fp32", max(50, a.latency_runs // 3), fast=False)
             res["baseline_epoch_s"][m] = round(b, 2)
             res.setdefault("baseline_latency_ms", {})[m] = round(bl, 3)
-            print(f"{'  naive ' + m:15s} {b:7.1f} s/epoch (scaled from {a.baseline_steps} steps), "
-                  f"CPU {bcpu:6.1f} s"
-                  f"   prediction {bl:6.2f} ms", flush=True)
+            say(f"{'  plain ' + m:15s} {b:7.1f} s/epoch (scaled from {a.baseline_steps} steps), "
+                f"CPU {bcpu:6.1f} s   prediction {bl:6.2f} ms")
     res["load_avg_1min_end"] = os.getloadavg()[0]
+    if not a.no_record:
+        say(f"written to {record.write('train', out_lines, res)}")
     print(json.dumps(res, sort_keys=True))
 
 

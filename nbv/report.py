@@ -50,7 +50,7 @@ def comparison_lines(t1: list[dict]) -> list[str]:
 def _train_info(train_dir: Path) -> dict:
     info = {}
     for m in NETWORKS:
-        p = train_dir / m / "metrics.json"
+        p = train_dir / "example" / m / "metrics.json"
         if p.is_file():
             try:
                 j = json.loads(p.read_text())

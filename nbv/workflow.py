@@ -1,18 +1,33 @@
-"""Helpers the Snakemake workflow calls (kept out of the Snakefile): presets, object lists, paths."""
+"""Helpers the Snakemake workflow calls (kept out of the Snakefile): presets, results folders,
+object and model lists, paths.
+
+Vocabulary: a *preset* is what a results folder is computed with (``quick``, ``paper`` or
+``custom-<dir>`` for a user's folder of meshes); its *folder* is ``results/<folder>/`` and the
+MLflow experiment ``nbv-<folder>``. The folder is the preset's name when no extra Hydra overrides
+are given, ``<preset>-<8 hex>`` (see :func:`overrides_digest`) when ``--config hydra=[...]`` is,
+and ``--config name=NAME`` when the user names it, so that overrides that change the results never
+overwrite a preset's own results. ``--config epochs=N`` keeps the folder (REPORT.md says that the
+training was shortened).
+"""
 
 from __future__ import annotations
 
+import hashlib
+import os
 import re
+import sys
 from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 
-from .app import CONF_DIR
+from .app import CONF_DIR, model_names
 from .io import NBVError
 from .geometry.mesh import NAME_RE, list_mesh_dir, resolve_object
 
 PRESETS = ("quick", "paper")
-PRESET_RE = r"(quick|paper|custom-[A-Za-z0-9_-]+)"
+# Every results folder name: quick, paper, custom-<dir>, <preset>-<8 hex>, a `name=` folder.
+PRESET_RE = r"[A-Za-z0-9_-]+"
+SPLITS = ("example", "object")
 
 
 def custom_name(meshes: str) -> str:
@@ -20,33 +35,145 @@ def custom_name(meshes: str) -> str:
     return f"custom-{base}"
 
 
-def hydra_overrides(preset: str, config: dict) -> list[str]:
-    """Hydra overrides that every step of ``preset`` gets."""
-    if preset in PRESETS:
-        ov = [f"experiment={preset}"]
-    elif preset.startswith("custom-"):
-        meshes = config.get("meshes")
-        if not meshes:
-            raise NBVError(f"preset {preset}: needs --config meshes=DIR")
-        settings = config.get("settings", "quick")
-        ov = [f"experiment={settings}", "objects=dir", f"objects.dir={Path(meshes).resolve()}",
-              f"preset={preset}"]
-    else:
-        raise NBVError(f"preset {preset!r}: expected quick, paper or custom-<name>")
+def default_preset(config: dict) -> str:
+    """The preset of the default target `all`: the meshes folder's, else ``config['preset']``."""
+    return custom_name(config["meshes"]) if config.get("meshes") else config.get("preset", "quick")
+
+
+def extra_overrides(config: dict) -> list[str]:
+    """``--config hydra=[...]`` (a list, or one string of space-separated overrides)."""
     extra = config.get("hydra") or []
     if isinstance(extra, str):
         extra = extra.split()
-    return ov + [str(e) for e in extra]
+    extra = [str(e) for e in extra]
+    for e in extra:
+        if re.match(r"^[+~]*preset=", e):
+            raise NBVError(f"hydra: {e!r}: the results folder (and `preset`) is set by the workflow; "
+                           "use --config name=NAME to choose it")
+    return extra
+
+
+def overrides_digest(overrides: list[str]) -> str:
+    """First 8 hex digits of the SHA-256 of the sorted overrides, one per line."""
+    return hashlib.sha256("\n".join(sorted(overrides)).encode()).hexdigest()[:8]
+
+
+def check_name(name) -> str:
+    """``--config name=NAME``: a folder name of letters, digits, ``_`` and ``-``, not a preset's."""
+    name = str(name)
+    if not re.fullmatch(PRESET_RE, name):
+        raise NBVError(f"name: {name!r} must consist of letters, digits, '_' and '-'")
+    if name in PRESETS:
+        raise NBVError(f"name: {name!r} is the folder of the preset {name} itself; choose another name")
+    return name
+
+
+def folder_of(preset: str, config: dict) -> str:
+    """The results folder of ``preset`` under this workflow config."""
+    if config.get("name"):
+        name = check_name(config["name"])
+        if preset != default_preset(config):
+            raise NBVError(f"--config name={name} names the folder of the preset "
+                           f"{default_preset(config)}; to write {preset} there add preset={preset}"
+                           if preset in PRESETS else
+                           f"--config name={name} names the folder of {default_preset(config)}, "
+                           f"not of {preset}")
+        return name
+    extra = extra_overrides(config)
+    return f"{preset}-{overrides_digest(extra)}" if extra else preset
+
+
+def preset_of(folder: str, config: dict) -> str:
+    """The preset that results folder ``folder`` is computed with under this config (the inverse
+    of :func:`folder_of`); a folder of another config is refused, naming this config's folder."""
+    presets = list(dict.fromkeys([default_preset(config), *PRESETS]))
+    for p in presets:
+        try:
+            if folder_of(p, config) == folder:
+                return p
+        except NBVError:
+            continue
+    if folder.startswith("custom-") and not config.get("meshes"):
+        raise NBVError(f"preset {folder}: needs --config meshes=DIR")
+    valid = []
+    for p in presets:
+        try:
+            valid.append(f"results/{folder_of(p, config)}/")
+        except NBVError:
+            pass
+    raise NBVError(f"results/{folder}/ is no results folder of this --config (hydra="
+                   f"{extra_overrides(config)}, name={config.get('name')}): it writes "
+                   f"{' or '.join(valid)}")
+
+
+def is_custom(folder: str, config: dict) -> bool:
+    return preset_of(folder, config).startswith("custom-")
+
+
+def hydra_overrides(folder: str, config: dict) -> list[str]:
+    """Hydra overrides that every step writing ``results/<folder>/`` gets."""
+    preset = preset_of(folder, config)
+    if preset in PRESETS:
+        ov = [f"experiment={preset}"]
+    else:
+        settings = config.get("settings", "quick")
+        ov = [f"experiment={settings}", "objects=dir",
+              f"objects.dir={Path(config['meshes']).resolve()}"]
+    if folder != preset or preset not in PRESETS:
+        ov.append(f"preset={folder}")      # results/<folder>/ and the MLflow experiment nbv-<folder>
+    return ov + extra_overrides(config)
+
+
+def check_models(models) -> list[str]:
+    """``--config models=[...]``: networks the DAG trains and evaluates, each a conf/model/ name."""
+    known = model_names()
+    models = [str(m) for m in (models or [])]
+    if not models:
+        raise NBVError(f"models: empty; choose from {', '.join(known)}")
+    for m in models:
+        if m not in known:
+            raise NBVError(f"models: {m!r} is not a network of conf/model/ "
+                           f"(known: {', '.join(known)})")
+    if len(set(models)) != len(models):
+        raise NBVError(f"models: {models} lists a network twice")
+    return models
+
+
+def model_re() -> str:
+    """The ``{model}`` wildcard constraint: any network of conf/model/."""
+    return "|".join(re.escape(m) for m in model_names())
+
+
+def split_overrides(split: str) -> list[str]:
+    """Hydra overrides of a training split: ``example`` (the paper's 80/20 of examples; the model
+    is logged and registered) or ``object`` (whole objects held out; not logged as a model)."""
+    if split == "example":
+        return ["train.split=example"]
+    if split == "object":
+        return ["train.split=object", "train.log_model=false"]
+    raise NBVError(f"split {split!r}: expected one of {', '.join(SPLITS)}")
+
+
+def use_driver_python() -> None:
+    """Put the folder of the interpreter running Snakemake first on PATH, so that a rule's plain
+    ``python`` is this one (a `.venv/bin/snakemake` run without an activated venv works); under
+    ``--sdm conda`` Snakemake activates the rule's environment in front of it."""
+    bindir = os.path.dirname(sys.executable)
+    path = os.environ.get("PATH", "")
+    if path.split(os.pathsep)[0] != bindir:
+        os.environ["PATH"] = bindir + (os.pathsep + path if path else "")
 
 
 def compose_preset(preset: str, config: dict):
+    """The Hydra config of the jobs writing results folder ``preset``."""
     with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
         return compose("config", overrides=hydra_overrides(preset, config))
 
 
 def object_sets(preset: str, config: dict) -> tuple[list[str], list[str]]:
-    """(training objects, held-out test objects) of a preset; a user folder: all its meshes train."""
-    if preset.startswith("custom-"):
+    """(training objects, held-out test objects) of results folder ``preset``; a user's folder of
+    meshes: all its meshes train."""
+    if is_custom(preset, config):
         return sorted(list_mesh_dir(config["meshes"])), []
     cfg = compose_preset(preset, config)
     train = list(config.get("objects") or cfg.objects.train)
@@ -61,7 +188,7 @@ def mesh_source(preset: str, name: str, config: dict) -> list[str]:
     """The source mesh of an object as a Snakemake input, or [] when it cannot be found (the
     prepare job then fails for that object alone, with a message naming the problem)."""
     try:
-        if preset.startswith("custom-"):
+        if is_custom(preset, config):
             return [str(resolve_object(name, "dir", config["meshes"]))]
         return [str(resolve_object(name, "ycb", None))]
     except NBVError:

@@ -15,6 +15,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 SNAKEMAKE = str(BIN / "snakemake")
+SNAKEFILE = str(REPO / "workflow" / "Snakefile")
+# the results folder of these tests' runs: a user's folder `meshes` with extra Hydra overrides would
+# go to results/custom-meshes-<hash>/; smk_cmd names it `custom-meshes` (--config name=...)
+FOLDER = "custom-meshes"
 # 6 initial views at 160x120 (the same field of view as 640x480 at fx=525)
 SMALL = ["viewsphere.n_initial=6", "sensor.width=160", "sensor.height=120", "sensor.fx=131.25",
          "sensor.fy=131.25"]
@@ -52,13 +56,14 @@ def env_for(work: Path, **extra: str) -> dict[str, str]:
 
 def smk_cmd(work: Path, *args: str, meshes: Path | None = None, overrides: list[str] | None = None,
             cores: int | None = 2, config: tuple[str, ...] = ()) -> list[str]:
-    """snakemake ARGS (targets, options) --config meshes=... hydra=[...] CONFIG (last: --config
-    takes every following word)."""
-    cmd = [SNAKEMAKE, "-s", str(REPO / "Snakefile"), "--directory", str(work)]
+    """snakemake ARGS (targets, options) --config meshes=... hydra=[...] name=custom-meshes CONFIG
+    (last: --config takes every following word; a name=... in CONFIG replaces the name)."""
+    cmd = [SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work)]
     if cores:
         cmd += ["--cores", str(cores)]
+    name = [] if any(c.startswith("name=") for c in config) else [f"name={FOLDER}"]
     return cmd + list(args) + ["--config", f"meshes={meshes or work / 'meshes'}",
-                               hydra_list(overrides or SMALL), *config]
+                               hydra_list(overrides or SMALL), *name, *config]
 
 
 def smk(work: Path, *args: str, check: bool = True, timeout: float = 600, env=None,
@@ -175,7 +180,7 @@ def npz_complete(p: Path) -> bool:
 # ----------------------------------------------------------------------------- a reference run
 
 _REFERENCE: dict[str, Path] = {}
-REF_TARGETS = ("all", "results/custom-meshes/train/voxnet/metrics.json")
+REF_TARGETS = ("all", f"results/{FOLDER}/train/example/voxnet/metrics.json")
 REF_OVERRIDES = SMALL + TINY_TRAIN
 REF_CONFIG = ("threads_train=1",)
 
@@ -183,7 +188,7 @@ REF_CONFIG = ("threads_train=1",)
 def reference_run(tmp_path_factory) -> Path:
     """One uninterrupted run of the reduced DAG (2 meshes, 6 views at 160x120, a 2-epoch VoxNet;
     tracking on, embedded SQLite), shared by the tests of one pytest session; returns its work
-    folder (meshes in <work>/meshes, outputs in <work>/results/custom-meshes)."""
+    folder (meshes in <work>/meshes, outputs in <work>/results/custom-meshes, see FOLDER)."""
     if "work" not in _REFERENCE:
         work = tmp_path_factory.mktemp("reference")
         make_meshes(work / "meshes", 2)

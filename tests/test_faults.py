@@ -76,7 +76,7 @@ def test_kill9_dag_then_rerun_incomplete_is_identical(tmp_path_factory, tmp_path
     check_no_partial_outputs(out)
     a = output_digest(ref / "results" / "custom-meshes", ref, ref / "meshes")
     b = output_digest(out, work, ref / "meshes")
-    assert len(a) > 20 and any(k.startswith("shards/") for k in a) and "train/voxnet/best.pt" in a
+    assert len(a) > 20 and any(k.startswith("shards/") for k in a) and "train/example/voxnet/best.pt" in a
     assert not diff_digests(a, b), diff_digests(a, b)
     # the uninterrupted reference left no temporary files at all
     assert not no_temp_files(ref / "results")

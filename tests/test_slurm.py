@@ -66,7 +66,7 @@ def test_dag_through_slurm_executor(cluster, tmp_path, variant):
     targets = ["all"]
     extra = GROUPED if variant == "grouped" else []
     if variant != "grouped":
-        targets.append("results/custom-meshes/train/voxnet/metrics.json")
+        targets.append("results/custom-meshes/train/example/voxnet/metrics.json")
     cmd = ["timeout", "-k", "10", "400",
            *smk_cmd(work, *targets, "--workflow-profile", str(PROFILE), *FAST, *extra, cores=None,
                     overrides=SMALL + TINY_TRAIN, config=("threads_train=1",))]

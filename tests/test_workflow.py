@@ -1,5 +1,8 @@
-"""End to end: the Snakemake data DAG on a user's folder of two small meshes (plus a bad one)."""
+"""End to end: the Snakemake data DAG on a user's folder of two small meshes (plus a bad one); dry
+runs of the whole DAG: one training rule over both splits, results folders of overridden runs,
+`name=` and `models=` validation, the default workflow profile."""
 
+import hashlib
 import json
 import os
 import re
@@ -13,13 +16,25 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 SNAKEMAKE = str(Path(sys.executable).parent / "snakemake")
-SMALL = '["viewsphere.n_initial=6","sensor.width=160","sensor.height=120","sensor.fx=131.25","sensor.fy=131.25"]'
+SNAKEFILE = str(REPO / "workflow" / "Snakefile")
+SMALL_LIST = ["viewsphere.n_initial=6", "sensor.width=160", "sensor.height=120", "sensor.fx=131.25",
+              "sensor.fy=131.25"]
+SMALL = "[" + ",".join(f'"{o}"' for o in SMALL_LIST) + "]"
+
+
+def digest(overrides: list[str]) -> str:
+    """The results folder suffix of extra Hydra overrides: sha256 of the sorted ones, 8 hex."""
+    return hashlib.sha256("\n".join(sorted(overrides)).encode()).hexdigest()[:8]
+
+
+# the user's folder `meshes` with the SMALL overrides: results/custom-meshes-<digest>/
+FOLDER = f"custom-meshes-{digest(SMALL_LIST)}"
 
 
 def smk(work: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
     env = {**os.environ, "NBV_TRACKING": "on", "NBV_RESULTS": str(work / "results")}
     env.pop("MLFLOW_TRACKING_URI", None)
-    p = subprocess.run([SNAKEMAKE, "-s", str(REPO / "Snakefile"), "--directory", str(work), "--cores", "2",
+    p = subprocess.run([SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work), "--cores", "2",
                         "--config", f"meshes={work / 'meshes'}", f"hydra={SMALL}", *args],
                        capture_output=True, text=True, env=env, timeout=600)
     if check and p.returncode != 0:
@@ -40,8 +55,9 @@ def work(tmp_path_factory):
 
 
 def test_bad_mesh_fails_alone_then_the_dag_completes(work):
-    out = work / "results" / "custom-meshes"
+    out = work / "results" / FOLDER                           # overridden: not custom-meshes/
     p = smk(work, "--keep-going", check=False)
+    assert not (work / "results" / "custom-meshes").exists()
     assert p.returncode != 0
     log = (out / "logs" / "prepare" / "bad.log").read_text()
     assert "bad.obj" in log and "NaN" in log
@@ -70,7 +86,7 @@ def test_bad_mesh_fails_alone_then_the_dag_completes(work):
     import mlflow
 
     mlflow.set_tracking_uri(f"sqlite:///{work / 'results' / 'mlflow.db'}")
-    runs = mlflow.search_runs(experiment_names=["nbv-custom-meshes"])
+    runs = mlflow.search_runs(experiment_names=[f"nbv-{FOLDER}"])
     ok = runs[runs["status"] == "FINISHED"]
     last = ok[ok["tags.nbv.rule"] == "dataset_summary"]["tags.nbv.invocation"].iloc[0]
     mine = runs[runs["tags.nbv.invocation"] == last]
@@ -90,12 +106,115 @@ def test_bad_mesh_fails_alone_then_the_dag_completes(work):
     assert list(failed[failed["tags.nbv.rule"] == "prepare"]["tags.nbv.wildcard.object"]) == ["bad"]
 
 
+def dry(cwd: Path, *args: str, snakefile: str | None = SNAKEFILE, directory: Path | None = None,
+        ok: bool = True) -> subprocess.CompletedProcess:
+    """snakemake -n [-s SNAKEFILE] [--directory DIR] ARGS in ``cwd``, tracking off."""
+    cmd = [SNAKEMAKE] + (["-s", snakefile] if snakefile else [])
+    cmd += ["--directory", str(directory or cwd), "-n", "-p", *args]
+    env = {**os.environ, "NBV_TRACKING": "off", "NBV_RESULTS": str((directory or cwd) / "results")}
+    p = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=300, env=env)
+    if ok:
+        assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    else:
+        assert p.returncode != 0, p.stdout[-2000:]
+    return p
+
+
+def job_counts(stdout: str) -> dict[str, str]:
+    return dict(re.findall(r"^(\w+)\s+(\d+)\s*$", stdout, flags=re.M))
+
+
 def test_dry_run_of_reproduce_paper_lists_paper_scale_jobs(tmp_path):
-    p = subprocess.run([SNAKEMAKE, "-s", str(REPO / "Snakefile"), "--directory", str(tmp_path), "-n",
-                        "reproduce_paper"], capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
-    counts = dict(re.findall(r"^(\w+)\s+(\d+)\s*$", p.stdout, flags=re.M))
+    # no --cores: the default workflow profile next to workflow/Snakefile is used
+    p = dry(tmp_path, "reproduce_paper", "--config", "epochs=10")
+    assert "workflow/profiles/default" in p.stderr
+    counts = job_counts(p.stdout)
     assert counts["prepare_object"] == "17"       # 14 training + 3 held-out objects
     assert counts["render_views"] == "14" and counts["label_oracle"] == "14"
-    assert counts["train_model"] == "3"
+    # one training rule: 3 networks x 2 splits
+    assert counts["train_model"] == "6" and "train_model_object_split" not in p.stdout
+    for split in ("example", "object"):
+        for m in ("nbvnet", "voxnet", "fc"):
+            assert f"results/paper/train/{split}/{m}/metrics.json" in p.stdout
+            assert f"results/paper/logs/train/{split}/{m}.log" in p.stdout
+    assert "train.split=object train.log_model=false" in p.stdout
+    assert "train.split=example train.threads" in p.stdout
+    # evaluation uses the example split's checkpoints; epochs=N keeps the paper folder
+    assert "++eval.models.voxnet=results/paper/train/example/voxnet/best.pt" in p.stdout
+    assert "train.epochs=10" in p.stdout
     assert "results/paper/shards/077_rubiks_cube.npz" in p.stdout
+    assert "python -m nbv.stages.train" in p.stdout          # the environment's python
+
+
+def test_bare_snakemake_uses_the_default_profile(tmp_path):
+    # `snakemake` in the repository, no -s, no --cores: workflow/Snakefile and its profile (cores:
+    # all, rerun-incomplete). A real (not dry) run gets past the cores check to the DAG.
+    env = {**os.environ, "NBV_TRACKING": "off", "NBV_RESULTS": str(tmp_path / "results")}
+    cmd = [SNAKEMAKE, "--directory", str(tmp_path), "results/no/such/target.txt"]
+    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
+    out = p.stdout + p.stderr
+    assert "workflow specific profile workflow/profiles/default" in out, out[-2000:]
+    assert "cores have to be specified" not in out and "MissingRuleException" in out, out[-2000:]
+    p = subprocess.run(cmd + ["--workflow-profile", "none"], cwd=REPO, capture_output=True,
+                       text=True, timeout=300, env=env)
+    assert "cores have to be specified" in p.stdout + p.stderr       # what the profile prevents
+    prof = (REPO / "workflow" / "profiles" / "default" / "config.yaml").read_text()
+    assert re.search(r"^rerun-incomplete: true", prof, flags=re.M)
+    assert re.search(r"^cores: all", prof, flags=re.M)
+    p = dry(REPO, snakefile=None, directory=tmp_path)          # the quick preset, no --cores
+    assert job_counts(p.stdout)["train_model"] == "6" and "results/quick/REPORT.md" in p.stdout
+
+
+def test_hydra_overrides_write_to_their_own_folder(tmp_path):
+    ov = ["sensor.noise.base=0.0012", "oracle.gap=0.006"]
+    folder = f"quick-{digest(ov)}"
+    p = dry(tmp_path, "--config", "hydra=[" + ",".join(ov) + "]")
+    assert f"results/{folder}/REPORT.md" in p.stdout and "results/quick/" not in p.stdout
+    assert f"experiment=quick preset={folder} sensor.noise.base=0.0012" in p.stdout   # MLflow nbv-<folder>
+    # the order of the overrides does not matter
+    p2 = dry(tmp_path, "--config", "hydra=[" + ",".join(reversed(ov)) + "]")
+    assert f"results/{folder}/REPORT.md" in p2.stdout
+    # reproduce_paper with the same overrides: results/paper-<digest>/
+    p = dry(tmp_path, "reproduce_paper", "--config", f"hydra=[{ov[0]}]")
+    assert f"results/paper-{digest(ov[:1])}/REPORT.md" in p.stdout and "results/paper/" not in p.stdout
+    # the preset's own folder cannot be written with overrides
+    p = dry(tmp_path, "results/quick/dataset/index.json", "--config", f"hydra=[{ov[0]}]", ok=False)
+    assert f"results/quick-{digest(ov[:1])}/" in p.stdout + p.stderr
+    # the workflow chooses `preset`
+    p = dry(tmp_path, "--config", "hydra=[preset=quick]", ok=False)
+    assert "name=NAME" in p.stdout + p.stderr
+    # no overrides: the preset's folder
+    p = dry(tmp_path)
+    assert "results/quick/REPORT.md" in p.stdout and "experiment=quick preset=" not in p.stdout
+
+
+def test_name_chooses_the_folder_and_is_validated(tmp_path):
+    p = dry(tmp_path, "--config", "name=my_run-2", "hydra=[sensor.noise.base=0.0012]")
+    assert "results/my_run-2/REPORT.md" in p.stdout and "preset=my_run-2" in p.stdout
+    assert "results/quick" not in p.stdout
+    p = dry(tmp_path, "reproduce_paper", "--config", "name=mine", "preset=paper")
+    assert "results/mine/REPORT.md" in p.stdout and "experiment=paper preset=mine" in p.stdout
+    p = dry(tmp_path, "reproduce_paper", "--config", "name=mine", ok=False)   # mine is quick's
+    assert "preset=paper" in p.stdout + p.stderr
+    for bad, msg in (("quick", "folder of the preset quick"), ("paper", "folder of the preset paper"),
+                     ("a/b", "does not match"), ("x.y", "does not match")):
+        p = dry(tmp_path, "--config", f"name={bad}", ok=False)
+        assert msg in p.stdout + p.stderr, (bad, p.stderr[-2000:])
+    assert not (tmp_path / "results").exists()
+
+
+def test_models_come_from_conf_model(tmp_path):
+    from nbv.app import model_names
+
+    assert "nbvnet_stride2" in model_names()
+    p = dry(tmp_path, "--config", "models=[nbvnet,nbvnet_stride2]")
+    assert job_counts(p.stdout)["train_model"] == "4"
+    assert "results/quick/train/object/nbvnet_stride2/metrics.json" in p.stdout
+    assert "++eval.models.nbvnet_stride2=results/quick/train/example/nbvnet_stride2/best.pt" in p.stdout
+    assert "results/quick/train/example/voxnet" not in p.stdout
+    p = dry(tmp_path, "--config", "models=[nbvnet,resnet50]", ok=False)
+    err = p.stdout + p.stderr
+    assert "'resnet50' is not a network of conf/model/" in err and "nbvnet_stride2" in err
+    # a network outside conf/model/ matches no rule either
+    p = dry(tmp_path, "results/quick/train/example/resnet50/best.pt", ok=False)
+    assert "MissingRuleException" in p.stdout + p.stderr

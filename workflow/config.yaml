@@ -1,10 +1,15 @@
 # Snakemake configuration (validated against workflow/schemas/config.schema.yaml).
-# Override on the command line: snakemake --cores all --config meshes=DIR
+# Override on the command line: snakemake --config meshes=DIR (cores etc.: workflow/profiles/default)
 preset: quick      # preset of the default target `all`: quick | paper (reproduce_paper is always paper)
 meshes: null       # a folder of your own meshes (OBJ/PLY/STL/OFF, metres) -> results/custom-<folder>/
 settings: quick    # the preset whose settings a folder of meshes runs with
 objects: null      # optional list of object names replacing the preset's training objects
-hydra: []          # extra Hydra overrides for every step, e.g. ["sensor.noise.base=0.0012"]
-epochs: null       # training epochs, overriding the preset's (e.g. a shorter reproduce_paper)
+hydra: []          # extra Hydra overrides for every step, e.g. ["sensor.noise.base=0.0012"]; with
+                   # any, results go to results/<preset>-<8 hex of sha256 of the sorted overrides>/
+name: null         # results/<name>/ (and MLflow experiment nbv-<name>) instead: [A-Za-z0-9_-]+,
+                   # not quick/paper; it names the folder of `preset` (or of the meshes folder)
+models: [nbvnet, voxnet, fc]   # networks trained (both splits) and evaluated: names of conf/model/*.yaml
+epochs: null       # training epochs, overriding the preset's (e.g. a shorter reproduce_paper); keeps
+                   # the results folder, and REPORT.md says that the training was shortened
 threads_train: 2   # threads per training job
 gpus_train: 0      # GPUs per training job (portable `gpu` resource; see workflow/profiles/)

@@ -5,7 +5,7 @@
     python -m nbv.stages.train -m hparams_search=optuna model=nbvnet             # Optuna, maximises test acc
 
 Inputs/outputs: ``io.index`` (default ``${paths.out}/dataset/index.json``) and ``io.out``
-(default ``${paths.out}/train/<model>``), which receives ``best.pt``, ``last.pt``, ``metrics.json``,
+(default ``${paths.out}/train/<split>/<model>``), which receives ``best.pt``, ``last.pt``, ``metrics.json``,
 ``confusion.csv``/``confusion.png``. Every epoch logs train/test loss, top-1 and top-3 accuracy as
 MLflow step metrics; the best-on-test model is logged with ``mlflow.pytorch.log_model`` (signature
 and input example) and registered as ``nbv-<preset>-<model>``. Rerunning with ``last.pt`` present
@@ -57,11 +57,12 @@ def _multirun_output_dir() -> Path | None:
 
 def io_paths(cfg: DictConfig) -> tuple[Path, Path]:
     """Dataset index and output folder: ``io.index`` / ``io.out`` when given; else the preset's
-    dataset and ``<paths.out>/train/<model>``, or, under multirun, each job's own folder (so that
+    dataset and ``<paths.out>/train/<split>/<model>``, or, under multirun, each job's own folder (so that
     the jobs of a sweep neither overwrite nor resume each other)."""
     io = cfg.get("io") or {}
     index = Path(io.get("index") or Path(cfg.paths.out) / "dataset" / "index.json")
-    out = io.get("out") or _multirun_output_dir() or Path(cfg.paths.out) / "train" / model_name(cfg)
+    out = io.get("out") or _multirun_output_dir() or \
+        Path(cfg.paths.out) / "train" / str(cfg.train.split) / model_name(cfg)
     return index, Path(out)
 
 

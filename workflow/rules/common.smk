@@ -1,29 +1,39 @@
 # Helpers, paths and wildcard constraints shared by every rule. Logic lives in nbv.workflow.
 import os
-import sys
 import time
 
 from nbv import tracking
 from nbv import workflow as nw
 
-PY = sys.executable
+# Rules run `python`: the interpreter of the active software environment (a rule's conda env
+# under --sdm conda). Without one, the driver's interpreter folder comes first on PATH, so a
+# plain `.venv/bin/snakemake` runs the jobs with the venv's Python without activating it.
+nw.use_driver_python()
 # Results (and the embedded MLflow store) live under the working directory's results/.
 os.environ.setdefault("NBV_RESULTS", os.path.abspath("results"))
 # One id per workflow invocation groups its MLflow runs (inherited by jobs, also on SLURM).
 os.environ.setdefault(
     "NBV_INVOCATION", time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
 )
-DEFAULT = nw.custom_name(config["meshes"]) if config.get("meshes") else config["preset"]
+# The preset of the default target (quick, paper or custom-<meshes folder>); its results folder
+# is nw.folder_of(DEFAULT, config): the preset, <preset>-<hash of the hydra overrides> or name=.
+DEFAULT = nw.default_preset(config)
+if config.get("name"):
+    nw.check_name(config["name"])
+# The networks that the DAG trains and evaluates: names of conf/model/*.yaml (checked here).
+MODELS = nw.check_models(config["models"])
 
 
 wildcard_constraints:
     preset=nw.PRESET_RE,
     object=r"[A-Za-z0-9][A-Za-z0-9._-]*",
-    model=r"nbvnet|nbvnet_stride2|voxnet|fc",
+    model=nw.model_re(),
+    split=r"example|object",
 
 
 def hydra_args(wildcards):
-    """Hydra overrides of a job's preset (quick, paper or a user's folder of meshes)."""
+    """Hydra overrides of a job's results folder (quick, paper, a user's folder of meshes, each
+    possibly with --config hydra=[...], or a name= folder)."""
     return nw.quote(nw.hydra_overrides(wildcards.preset, config))
 
 
@@ -52,6 +62,11 @@ def preset_shards(wildcards):
     )
 
 
+def input_list(wildcards, input):
+    """The job's input files as one Hydra list: [a,b,...]."""
+    return "[" + ",".join(input) + "]"
+
+
 def data_targets(preset):
     return [
         f"results/{preset}/dataset/index.json",
@@ -64,14 +79,20 @@ def data_targets(preset):
 
 
 def targets(preset):
-    out = data_targets(preset)
-    if not preset.startswith("custom-"):
-        out += [t.format(preset=preset) for t in train_targets() + eval_targets()]
+    """Every output of ``preset`` (quick, paper or custom-<dir>), in its folder of this config."""
+    folder = nw.folder_of(preset, config)
+    out = data_targets(folder)
+    if not nw.is_custom(folder, config):
+        out += [t.format(preset=folder) for t in train_targets() + eval_targets()]
     return out
 
 
+def paper_targets(wildcards):
+    """Inputs of `reproduce_paper`, computed only when it is requested."""
+    return targets("paper")
+
+
 # --- training (rules in train.smk) ---
-TRAIN_MODELS = ["nbvnet", "voxnet", "fc"]
 
 # Minutes per training job (500 epochs on 2 CPU threads for `paper`; a few epochs for `quick`).
 _TRAIN_RUNTIME = {
@@ -81,13 +102,18 @@ _TRAIN_RUNTIME = {
 
 
 def _train_runtime(wildcards):
-    table = _TRAIN_RUNTIME.get(wildcards.preset, _TRAIN_RUNTIME["paper"])
-    return table[wildcards.model]
+    table = _TRAIN_RUNTIME.get(nw.preset_of(wildcards.preset, config), _TRAIN_RUNTIME["paper"])
+    return table.get(wildcards.model, max(table.values()))
 
 
 def _train_mem(wildcards):
     # FC: 50 M parameters + Adam moments + gradients ~0.8 GB, plus the uint8 dataset.
     return 6000 if wildcards.model == "fc" else 4000
+
+
+def train_split_args(wildcards):
+    """train.split=example, or train.split=object train.log_model=false (see nw.split_overrides)."""
+    return " ".join(nw.split_overrides(wildcards.split))
 
 
 def train_epochs_override(wildcards):
@@ -104,14 +130,30 @@ def train_targets():
     ]
 
 
+def train_metrics(wildcards):
+    """metrics.json of every network of MODELS, both splits (compare_models)."""
+    return expand(
+        "results/{preset}/train/{split}/{model}/metrics.json",
+        preset=wildcards.preset,
+        split=nw.SPLITS,
+        model=MODELS,
+    )
+
+
 # --- evaluation (rules in evaluate.smk) ---
-EVAL_MODELS = ["nbvnet", "voxnet", "fc"]
 
 
 def _eval_models(wildcards):
     return expand(
-        "results/{preset}/train/{model}/best.pt", preset=wildcards.preset, model=EVAL_MODELS
+        "results/{preset}/train/example/{model}/best.pt",
+        preset=wildcards.preset,
+        model=MODELS,
     )
+
+
+def eval_model_args(wildcards, input):
+    """`++eval.models.NAME=best.pt` for every network of MODELS."""
+    return " ".join(f"++eval.models.{m}={p}" for m, p in zip(MODELS, input.models))
 
 
 def _eval_dirs(wildcards):
@@ -120,6 +162,11 @@ def _eval_dirs(wildcards):
         preset=wildcards.preset,
         object=test_objects(wildcards.preset),
     )
+
+
+def eval_dir_list(wildcards, input):
+    """The evaluation folders of the job's summary.json inputs as one Hydra list."""
+    return "[" + ",".join(os.path.dirname(p) for p in input.evals) + "]"
 
 
 def eval_targets():

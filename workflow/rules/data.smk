@@ -13,7 +13,6 @@ rule prepare_object:
     benchmark:
         "results/{preset}/benchmarks/prepare/{object}.tsv"
     params:
-        py=PY,
         obj=object_arg,
         hydra=hydra_args,
         out=subpath(output.info, parent=True),
@@ -24,7 +23,7 @@ rule prepare_object:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.prepare {params.hydra} {params.obj} io.out={params.out} "
+        "python -m nbv.stages.prepare {params.hydra} {params.obj} io.out={params.out} "
         "> {log} 2>&1"
 
 
@@ -38,7 +37,6 @@ rule render_views:
     benchmark:
         "results/{preset}/benchmarks/render/{object}.tsv"
     params:
-        py=PY,
         obj=object_arg,
         hydra=hydra_args,
     threads: 1
@@ -48,7 +46,7 @@ rule render_views:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.views {params.hydra} {params.obj} io.mesh={input.mesh} "
+        "python -m nbv.stages.views {params.hydra} {params.obj} io.mesh={input.mesh} "
         "io.out={output} > {log} 2>&1"
 
 
@@ -64,7 +62,6 @@ rule label_oracle:
     benchmark:
         "results/{preset}/benchmarks/label/{object}.tsv"
     params:
-        py=PY,
         obj=object_arg,
         hydra=hydra_args,
     threads: 1
@@ -74,7 +71,7 @@ rule label_oracle:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.label {params.hydra} {params.obj} io.renders={input.renders} "
+        "python -m nbv.stages.label {params.hydra} {params.obj} io.renders={input.renders} "
         "io.surface={input.surface} io.out={output.shard} > {log} 2>&1"
 
 
@@ -89,10 +86,9 @@ rule dataset_summary:
     benchmark:
         "results/{preset}/benchmarks/dataset_summary.tsv"
     params:
-        py=PY,
         hydra=hydra_args,
         out=subpath(output.index, parent=True),
-        shards=lambda wc, input: "[" + ",".join(input) + "]",
+        shards=input_list,
     threads: 1
     resources:
         mem_mb=4000,
@@ -100,5 +96,5 @@ rule dataset_summary:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.summarize {params.hydra} 'io.shards={params.shards}' io.out={params.out} "
+        "python -m nbv.stages.summarize {params.hydra} 'io.shards={params.shards}' io.out={params.out} "
         "> {log} 2>&1"

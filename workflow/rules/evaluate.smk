@@ -1,5 +1,5 @@
 # Evaluation stages: reconstruct each held-out test object with every planner, then the report.
-# Uses PY, hydra_args, EVAL_MODELS and the input helpers from common.smk, and train.smk's outputs.
+# Uses hydra_args, MODELS and the input helpers from common.smk, and train.smk's outputs.
 
 rule evaluate_object:
     input:
@@ -17,13 +17,10 @@ rule evaluate_object:
     benchmark:
         "results/{preset}/benchmarks/evaluate/{object}.tsv"
     params:
-        py=PY,
         obj=object_arg,
         hydra=hydra_args,
         out=subpath(output.summary, parent=True),
-        models=lambda wc, input: " ".join(
-            f"eval.models.{m}={p}" for m, p in zip(EVAL_MODELS, input.models)
-        ),
+        models=eval_model_args,
     threads: 1
     resources:
         mem_mb=4000,
@@ -31,7 +28,7 @@ rule evaluate_object:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.evaluate {params.hydra} {params.obj} io.mesh={input.mesh} "
+        "python -m nbv.stages.evaluate {params.hydra} {params.obj} io.mesh={input.mesh} "
         "io.surface={input.surface} io.out={params.out} {params.models} eval.threads={threads} "
         "> {log} 2>&1"
 
@@ -51,11 +48,8 @@ rule build_report:
     benchmark:
         "results/{preset}/benchmarks/report.tsv"
     params:
-        py=PY,
         hydra=hydra_args,
-        inputs=lambda wc, input: "["
-        + ",".join(os.path.dirname(p) for p in input.evals)
-        + "]",
+        inputs=eval_dir_list,
     threads: 1
     resources:
         mem_mb=2000,
@@ -63,5 +57,5 @@ rule build_report:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.report {params.hydra} 'eval.inputs={params.inputs}' io.out={output.report} "
+        "python -m nbv.stages.report {params.hydra} 'eval.inputs={params.inputs}' io.out={output.report} "
         "> {log} 2>&1"

@@ -1,5 +1,8 @@
-# Training stages: one job per network on the preset's dataset, then the comparison table/figure.
-# Uses PY, hydra_args, TRAIN_MODELS and the resource helpers from common.smk.
+# Training stages: one job per network and split on the preset's dataset, then the comparison.
+# Uses hydra_args, MODELS, the split/epochs overrides and the resource helpers from common.smk.
+# {split}: `example` (the paper's 80/20 of examples; evaluated, logged and registered in MLflow)
+# or `object` (whole objects held out; compared only, not logged as a model).
+
 
 rule train_model:
     input:
@@ -8,18 +11,18 @@ rule train_model:
         # last.pt (and .best-state.pt, which best.pt is a hard link to) are deliberately not
         # outputs: Snakemake deletes a job's outputs before rerunning it, and the app resumes
         # from them after an interruption.
-        metrics="results/{preset}/train/{model}/metrics.json",
-        best="results/{preset}/train/{model}/best.pt",
-        confusion="results/{preset}/train/{model}/confusion.csv",
-        confusion_png="results/{preset}/train/{model}/confusion.png",
+        metrics="results/{preset}/train/{split}/{model}/metrics.json",
+        best="results/{preset}/train/{split}/{model}/best.pt",
+        confusion="results/{preset}/train/{split}/{model}/confusion.csv",
+        confusion_png="results/{preset}/train/{split}/{model}/confusion.png",
     log:
-        "results/{preset}/logs/train/{model}.log",
+        "results/{preset}/logs/train/{split}/{model}.log",
     benchmark:
-        "results/{preset}/benchmarks/train/{model}.tsv"
+        "results/{preset}/benchmarks/train/{split}/{model}.tsv"
     params:
-        py=PY,
         hydra=hydra_args,
         out=subpath(output.metrics, parent=True),
+        split=train_split_args,
         epochs=train_epochs_override,
     threads: config.get("threads_train", 2)
     resources:
@@ -29,47 +32,14 @@ rule train_model:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.train {params.hydra} model={wildcards.model} io.index={input.index} "
-        "io.out={params.out} train.threads={threads} train.progress=false {params.epochs} "
-        "> {log} 2>&1"
-
-
-rule train_model_object_split:
-    input:
-        index="results/{preset}/dataset/index.json",
-    output:
-        metrics="results/{preset}/train/object_split/{model}/metrics.json",
-        best="results/{preset}/train/object_split/{model}/best.pt",
-    log:
-        "results/{preset}/logs/train/object_split/{model}.log",
-    benchmark:
-        "results/{preset}/benchmarks/train/object_split/{model}.tsv"
-    params:
-        py=PY,
-        hydra=hydra_args,
-        out=subpath(output.metrics, parent=True),
-        epochs=train_epochs_override,
-    threads: config.get("threads_train", 2)
-    resources:
-        mem_mb=_train_mem,
-        runtime=_train_runtime,
-        gpu=config.get("gpus_train", 0),
-    conda:
-        "../envs/nbv.yaml"
-    shell:
-        "{params.py} -m nbv.train {params.hydra} model={wildcards.model} io.index={input.index} "
-        "io.out={params.out} train.split=object train.threads={threads} train.progress=false "
-        "train.log_model=false {params.epochs} > {log} 2>&1"
+        "python -m nbv.stages.train {params.hydra} model={wildcards.model} io.index={input.index} "
+        "io.out={params.out} {params.split} train.threads={threads} train.progress=false "
+        "{params.epochs} > {log} 2>&1"
 
 
 rule compare_models:
     input:
-        expand("results/{preset}/train/{model}/metrics.json", model=TRAIN_MODELS, allow_missing=True),
-        expand(
-            "results/{preset}/train/object_split/{model}/metrics.json",
-            model=TRAIN_MODELS,
-            allow_missing=True,
-        ),
+        train_metrics,
     output:
         csv="results/{preset}/train/comparison.csv",
         md="results/{preset}/train/comparison.md",
@@ -79,7 +49,6 @@ rule compare_models:
     benchmark:
         "results/{preset}/benchmarks/train/compare.tsv"
     params:
-        py=PY,
         out=subpath(output.csv, parent=True),
     threads: 1
     resources:
@@ -88,4 +57,4 @@ rule compare_models:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "{params.py} -m nbv.compare --out {params.out} {input} > {log} 2>&1"
+        "python -m nbv.stages.compare --out {params.out} {input} > {log} 2>&1"

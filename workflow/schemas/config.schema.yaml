@@ -19,6 +19,16 @@ properties:
     type: [array, string]
     items:
       type: string
+  name:
+    type: [string, "null"]
+    pattern: "^[A-Za-z0-9_-]+$"   # and not quick/paper (nbv.workflow.check_name)
+  models:
+    type: array
+    minItems: 1
+    uniqueItems: true
+    items:
+      type: string
+      pattern: "^[A-Za-z0-9_]+$"   # each a conf/model/ name (nbv.workflow.check_models)
   epochs:
     type: [integer, "null"]
     minimum: 1
@@ -28,5 +38,5 @@ properties:
   gpus_train:
     type: integer
     minimum: 0
-required: [preset]
+required: [preset, models]
 additionalProperties: false

@@ -1,0 +1,55 @@
+"""Write a benchmark's figures to ``benchmarks/results/<name>.md`` with date, commit and machine.
+
+Every benchmark script prints as it goes and ends by calling :func:`write`, which replaces the
+file with this run's figures: the text lines it printed and the JSON object of every figure.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def machine() -> str:
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{model}, {cores} usable cores, {platform.system()} {platform.release()}"
+
+
+def commit() -> str:
+    try:
+        c = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                           text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True).stdout.strip()
+        return c + ("+uncommitted changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def write(name: str, lines: list[str], figures: dict) -> Path:
+    out = REPO / "benchmarks" / "results" / f"{name}.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    cmd = " ".join([Path(sys.executable).name, *sys.argv])
+    text = [f"# benchmarks/{name}.py", "", f"- date: {now}", f"- commit: {commit()}",
+            f"- machine: {machine()}", f"- command: `{cmd}`", "", "```", *lines, "```", "",
+            "All figures:", "", "```json", json.dumps(figures, indent=1, sort_keys=True), "```", ""]
+    tmp = out.with_suffix(".md.tmp")
+    tmp.write_text("\n".join(text))
+    os.replace(tmp, out)
+    return out

@@ -49,6 +49,7 @@ def main() -> None:
     from hydra import compose, initialize_config_dir
 
     from nbv.app import CONF_DIR
+    from nbv.workflow import dag_models
     from nbv.recon.episode import Reconstruction, World
     from nbv.stages.evaluate import set_threads
     from nbv.io import load_npz
@@ -73,7 +74,7 @@ def main() -> None:
     rays = world.ray_table()
 
     nets, sources = [], {}
-    for n in ("nbvnet", "voxnet", "fc"):
+    for n in dag_models():
         ck = REPO / "results" / a.preset / "train" / "example" / n / "best.pt"
         if ck.is_file():
             nets.append(load_network(ck, n))

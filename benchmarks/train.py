@@ -15,6 +15,7 @@ go to ``benchmarks/results/train.md`` (:mod:`record`); the last line printed is 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -30,15 +31,16 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from nbv.learn.dataset import NBVDataset  # noqa: E402
-from nbv.models import FCNet, NBVNet, VoxNet, count_parameters  # noqa: E402
+from nbv.app import model_names  # noqa: E402
+from nbv.models import build, count_parameters  # noqa: E402
+from nbv.workflow import dag_models  # noqa: E402
 from nbv import kernels  # noqa: E402
 from nbv.learn.loop import (make_optimizer, precision_ctx, retain_freed_memory,  # noqa: E402
                             train_epoch)
 
 import record  # noqa: E402
 
-BUILD = {"nbvnet": NBVNet, "nbvnet_stride2": lambda **k: NBVNet(stride=2, **k), "voxnet": VoxNet,
-         "fc": FCNet}
+BUILD = {name: functools.partial(build, name) for name in model_names()}
 
 
 def synthetic(n: int, seed: int = 0) -> NBVDataset:
@@ -200,7 +202,8 @@ def main() -> None:
     ap.add_argument("--examples", type=int, default=15000)
     ap.add_argument("--batch", type=int, default=200)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--models", default="nbvnet,voxnet,fc")
+    ap.add_argument("--models", default=",".join(dag_models()),
+                    help="networks to time (default: the models: list of workflow/config.yaml)")
     ap.add_argument("--precision", default="fp32", help="fp32 | bf16 | bf16_onednn, or per model "
                     "as name=prec,... (e.g. voxnet=bf16,fc=bf16_onednn)")
     ap.add_argument("--steps", type=int, default=None,

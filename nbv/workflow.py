@@ -199,3 +199,12 @@ def quote(args: list[str]) -> str:
     import shlex
 
     return " ".join(shlex.quote(a) for a in args)
+
+
+def dag_models() -> list[str]:
+    """The networks the DAG trains and evaluates (``models:`` of ``workflow/config.yaml``), for
+    the benchmarks and anything else that measures what the workflow runs."""
+    import yaml
+
+    cfg = yaml.safe_load((Path(CONF_DIR).parent / "workflow" / "config.yaml").read_text())
+    return check_models(cfg.get("models"))

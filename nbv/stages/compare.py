@@ -1,6 +1,6 @@
 """Compare trained networks: a table (CSV + Markdown) and the accuracy curves of the paper's Fig. 5.
 
-    python -m nbv.compare --out results/quick/train results/quick/train/*/metrics.json
+    python -m nbv.stages.compare --out results/quick/train results/quick/train/*/*/metrics.json
 
 Writes ``comparison.csv``, ``comparison.md`` and ``curves.png`` (test accuracy solid, training
 accuracy dashed, one colour per network) into ``--out``.

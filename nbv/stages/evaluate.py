@@ -4,7 +4,7 @@
         io.mesh=results/quick/objects/006_mustard_bottle/mesh.ply \
         io.surface=results/quick/objects/006_mustard_bottle/surface.npz \
         io.out=results/quick/eval/006_mustard_bottle \
-        eval.models.nbvnet=results/quick/train/nbvnet/best.pt eval.models.voxnet=... eval.models.fc=...
+        eval.models.nbvnet=results/quick/train/example/nbvnet/best.pt eval.models.voxnet=... eval.models.fc=...
 
     # any trained model on your own folder of meshes (OBJ/PLY/STL/OFF, metres) -> OUT/REPORT.md
     python -m nbv.stages.evaluate eval.meshes=/path/to/meshes eval.models.mynet=/path/to/best.pt io.out=OUT

@@ -146,11 +146,8 @@ def main() -> None:
         pass
     import record
 
-    lines: list[str] = []
-
-    def say(text: str) -> None:
-        print(text, flush=True)
-        lines.extend(text.split("\n"))
+    log = record.Log()
+    say = log.say
 
     say(f"object {a.object} ({obj_dir.relative_to(REPO)}; {a.preset} preset, {cfg.sensor.width}x{cfg.sensor.height}), "
           f"{len(states)} states x {a.repeats} calls, {a.threads} thread(s), load avg {load}")
@@ -176,7 +173,7 @@ def main() -> None:
                       "episode_s_median": float(np.median(ep_s)), "episode_s_max": float(np.max(ep_s)),
                       "episode_views": a.budget, "episode_parts_s": parts, "network_sources": sources,
                       "nbvnet_forward": nets[0].path}
-    say(f"written to {record.write('evaluate', lines, figures)}")
+    say(f"written to {log.write('evaluate', figures)}")
     print(json.dumps(figures, sort_keys=True))
 
 

@@ -81,11 +81,8 @@ def main() -> None:
     a = ap.parse_args()
     import record
 
-    lines: list[str] = []
-
-    def say(text: str, flush: bool = True) -> None:
-        print(text, flush=True)
-        lines.append(text)
+    log = record.Log()
+    say = log.say
 
     out = {"preset": a.preset}
     say(f"core data work, {a.objects} objects of the {a.preset} preset, one process:")
@@ -98,7 +95,7 @@ def main() -> None:
         out.update(workflow(a.preset, a.cores))
         say(f"  {out['workflow_examples']} examples, {out['workflow_shards']} shards in "
               f"{out['workflow_wall_s']} s wall")
-    say(f"written to {record.write('oracle', lines, out)}")
+    say(f"written to {log.write('oracle', out)}")
     print(json.dumps(out, sort_keys=True))
 
 

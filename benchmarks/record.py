@@ -53,3 +53,17 @@ def write(name: str, lines: list[str], figures: dict) -> Path:
     tmp.write_text("\n".join(text))
     os.replace(tmp, out)
     return out
+
+
+class Log:
+    """Lines printed as a benchmark goes (``say``), kept for :func:`write`."""
+
+    def __init__(self):
+        self.lines: list[str] = []
+
+    def say(self, text: str) -> None:
+        print(text, flush=True)
+        self.lines.extend(text.split("\n"))
+
+    def write(self, name: str, figures: dict) -> Path:
+        return write(name, self.lines, figures)

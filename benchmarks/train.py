@@ -238,11 +238,8 @@ def main() -> None:
     from nbv.kernels import conv1
 
     c_kernel = conv1.available()
-    out_lines: list[str] = []
-
-    def say(text: str) -> None:
-        print(text, flush=True)
-        out_lines.extend(text.split("\n"))
+    log = record.Log()
+    say = log.say
 
     say(f"torch {torch.__version__}, {a.threads} threads, {platform.processor() or platform.machine()}, "
           f"kernels: {'on' if kernels.enabled() else 'off'}, C++ kernels built: {'yes' if c_kernel else 'no'}")
@@ -304,7 +301,7 @@ def main() -> None:
                 f"CPU {bcpu:6.1f} s   prediction {bl:6.2f} ms")
     res["load_avg_1min_end"] = os.getloadavg()[0]
     if not a.no_record:
-        say(f"written to {record.write('train', out_lines, res)}")
+        say(f"written to {log.write('train', res)}")
     print(json.dumps(res, sort_keys=True))
 
 

@@ -22,7 +22,7 @@ PY = sys.executable
 
 
 def app(mod: str, *args: str, env: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([PY, "-m", f"nbv.{mod}", *args], cwd=REPO, capture_output=True, text=True,
+    return subprocess.run([PY, "-m", f"nbv.stages.{mod}", *args], cwd=REPO, capture_output=True, text=True,
                           env=env or {**os.environ, "NBV_TRACKING": "off"}, timeout=timeout)
 
 

@@ -152,7 +152,7 @@ def _sweep_cmd(module: str, sweep: Path, *overrides: str) -> list[str]:
     """A Hydra multirun through hydra-submitit-launcher's local launcher: one process per job,
     all started at once. (`python -m nbv.X` defines main in __main__, which submitit's cloudpickle
     cannot send: import it instead; --config-path then names the config folder.)"""
-    return [sys.executable, "-c", f"from nbv.{module} import main; main()", "--config-path",
+    return [sys.executable, "-c", f"from nbv.stages.{module} import main; main()", "--config-path",
             str(REPO / "conf"), "-m", "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10",
             "hydra.launcher.cpus_per_task=1", f"hydra.job.name={module}", f"hydra.sweep.dir={sweep}",
             *overrides]

@@ -51,7 +51,7 @@ def main() -> None:
     from nbv.app import CONF_DIR
     from nbv.workflow import dag_models
     from nbv.recon.episode import Reconstruction, World
-    from nbv.stages.evaluate import set_threads
+    from nbv.recon.evaluation import set_threads
     from nbv.io import load_npz
     from nbv.geometry.mesh import load_mesh
     from nbv.models import build

@@ -27,7 +27,7 @@ def core(n_objects: int, preset: str) -> dict:
     from hydra import compose, initialize_config_dir
 
     from nbv.app import CONF_DIR, Timer
-    from nbv.stages.label import label_object
+    from nbv.recon.label import label_object
     from nbv.geometry.mesh import load_mesh, resolve_object, sample_surface
     from nbv.recon.renders import Renders, render_object
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from nbv.stages.label import label_object, shard_arrays
+from nbv.recon.label import label_object, shard_arrays
 from nbv.geometry.mesh import load_mesh, resolve_object
 from nbv.recon.oracle import OracleParams
 from nbv.recon.renders import load_renders, render_object

@@ -75,7 +75,7 @@ def train_cfg(index: Path, out: Path, model: str = "voxnet", epochs: int = 3, *e
 
 
 def run(cfg) -> float:
-    from nbv.stages.train import run_training
+    from nbv.learn.fit import run_training
 
     return run_training(cfg)
 

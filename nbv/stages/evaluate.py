@@ -29,74 +29,14 @@ from omegaconf import DictConfig
 from .. import tracking
 from ..app import Timer, clean_errors, need, to_dict, use_kernels
 from ..figures import plot_object_coverage
-from ..geometry.mesh import CleanMesh, list_mesh_dir, load_mesh, sample_surface
+from ..geometry.mesh import list_mesh_dir, load_mesh, sample_surface
 from ..io import load_npz
-from ..planning import Planner, make_planners
-from ..planning.network import load_model
-from ..recon.episode import World, run_episode
+from ..planning import Planner
+from ..recon.evaluation import evaluate_object, planner_meta, set_threads
 from ..report import build_report
 from ..tables import write_results
 
 log = logging.getLogger("nbv.evaluate")
-
-
-def set_threads(n: int) -> None:
-    import torch
-
-    torch.set_num_threads(max(1, int(n)))
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(max(1, int(n)))
-    except ImportError:
-        pass
-
-
-def evaluate_object(mesh: CleanMesh, W: np.ndarray, cfg, name: str,
-                    planners: list[Planner] | None = None, timer: Timer | None = None):
-    """Build the world and run every planner under every protocol; returns (episodes, world,
-    planners)."""
-    t = timer or Timer()
-    ev = cfg.eval
-    with t("world"):
-        world = World(mesh, W, cfg, name, timer=t)
-    if planners is None:
-        with t("planners"):
-            planners = make_planners(list(ev.planners), model_sources(cfg), world.ray_table,
-                                     world.n_classes, int(ev.seed), float(ev.unknown_tol),
-                                     bool(ev.classic_exclude_visited),
-                                     float(ev.ig_unknown_occupancy))
-    protocols = list(ev.protocols)
-    episodes = []
-    for pl in planners:
-        with t(f"plan_{pl.name}"):
-            for proto in protocols:
-                for e in range(world.n_episodes):
-                    episodes.append(run_episode(world, pl, e, proto, int(ev.budget),
-                                                int(ev.max_steps), keep_grids=bool(ev.save_grids)))
-    return episodes, world, planners
-
-
-def model_sources(cfg) -> dict:
-    """Network name -> checkpoint / MLflow URI from ``eval.models`` and ``io.checkpoint``."""
-    models = {k: v for k, v in dict(cfg.eval.models or {}).items() if v}
-    ck = cfg.io.get("checkpoint")
-    if ck:
-        models.setdefault(load_model(ck)[1], ck)
-    return models
-
-
-def _planner_meta(planners: list[Planner]) -> dict:
-    meta = {}
-    for p in planners:
-        m = {"kind": p.kind}
-        if getattr(p, "source", None):
-            m["source"] = str(p.source)
-            m["forward"] = getattr(p, "path", "torch")
-        if hasattr(p, "fallbacks"):
-            m["fallbacks"] = p.fallbacks
-        meta[p.name] = m
-    return meta
 
 
 def run_object(cfg: DictConfig, name: str, mesh_path: Path, surface: np.ndarray | None,
@@ -114,7 +54,7 @@ def run_object(cfg: DictConfig, name: str, mesh_path: Path, surface: np.ndarray 
                  "observable_fraction": world.observable_fraction,
                  "n_episodes": world.n_episodes, "budget": int(cfg.eval.budget),
                  "protocols": list(cfg.eval.protocols), "preset": cfg.preset,
-                 "planner_info": _planner_meta(planners),
+                 "planner_info": planner_meta(planners),
                  "initial_positions": world.positions[world.n_classes:world.n_classes + world.n_episodes].round(5).tolist(),
                  "seconds": {k: round(v, 4) for k, v in t.seconds.items()}}
         with t("write"):

@@ -1,0 +1,229 @@
+"""One training run from its config: checks, data, split, model, resume, the epochs, the best
+checkpoint, metrics and the confusion matrix, tracked in MLflow (what ``nbv.stages.train`` runs).
+
+Rerunning with ``last.pt`` present resumes the same MLflow run from the next epoch and gives the
+curves an uninterrupted run gives: the shuffling and dropout of epoch e depend only on (seed, e).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .. import NUM_CLASSES, kernels, tracking
+from ..app import use_kernels
+from ..figures import save_confusion
+from ..io import NBVError, write_json
+from ..models import count_parameters
+from .checkpoints import _fingerprint, load_checkpoint, publish, save_checkpoint
+from .dataset import NBVDataset
+from .loop import (build_model, evaluate, make_optimizer, model_name, precision_ctx,
+                   retain_freed_memory, select_device, train_epoch)
+from .runs import _ensure_parent_for_multirun, _log_model, _multirun_output_dir, io_paths, open_run
+from .splits import make_split
+
+log = logging.getLogger("nbv.train")
+
+
+HIST_KEYS = ["train_loss", "train_acc", "train_top3", "test_loss", "test_acc", "test_top3",
+             "epoch_seconds"]
+
+
+_INT_KEYS = {"batch_size": 1, "epochs": 1, "split_seed": None, "checkpoint_every": 1,
+             "eval_batch_size": 1}
+_OPT_INT_KEYS = {"early_stopping": 1, "threads": 1, "stop_after": 1}
+_CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"), "split": ("example", "object"),
+            "optimizer": ("adam",)}
+
+
+def check_train_config(tcfg: DictConfig) -> None:
+    """Refuse a bad ``train.*`` option by name before any file is read or written."""
+    def bad(key, val, want):
+        raise NBVError(f"train.{key}={val!r}: expected {want}")
+
+    for key, lo in _INT_KEYS.items():
+        v = tcfg.get(key)
+        if isinstance(v, bool) or not isinstance(v, int):
+            bad(key, v, "an integer")
+        if lo is not None and v < lo:
+            bad(key, v, f"an integer >= {lo}")
+    for key, lo in _OPT_INT_KEYS.items():
+        v = tcfg.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
+            bad(key, v, f"null or an integer >= {lo}")
+    for key in ("lr", "weight_decay", "test_fraction"):
+        v = tcfg.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or v < 0:
+            bad(key, v, "a non-negative number")
+    if not 0.0 < float(tcfg.test_fraction) < 1.0:
+        bad("test_fraction", tcfg.test_fraction, "a fraction strictly between 0 and 1")
+    for key, choices in _CHOICES.items():
+        v = tcfg.get(key)
+        if key in tcfg and str(v) not in choices:
+            bad(key, v, " | ".join(choices))
+
+
+def run_training(cfg: DictConfig) -> float:
+    """Train per ``cfg``; return the best test accuracy (what the Optuna sweeper maximises)."""
+    tcfg = cfg.train
+    check_train_config(tcfg)
+    use_kernels(cfg)
+    name = model_name(cfg)
+    retain_freed_memory()
+    index, out = io_paths(cfg)
+    # --- everything that can be wrong is checked before training starts
+    data = NBVDataset(index if str(index).endswith(".json") else [index], resolution=32)
+    bad = (data.labels < 0) | (data.labels >= NUM_CLASSES)
+    if bool(bad.any()):
+        raise NBVError(f"dataset {index}: labels outside 0..{NUM_CLASSES - 1}")
+    tr_idx, te_idx, split_info = make_split(str(tcfg.split), data.objects,
+                                            float(tcfg.test_fraction), int(tcfg.split_seed),
+                                            tcfg.get("test_objects"))
+    device = select_device(str(tcfg.device), tcfg.get("threads"))
+    torch.manual_seed(int(cfg.seed))
+    model = build_model(cfg).to(device)
+    precision = str(tcfg.precision)
+    with precision_ctx(precision, device):
+        pass
+    fast = kernels.accelerate(model)      # None with the kernels off: the plain module
+    forward = fast or model
+    mem = fast.memory_format if fast is not None else torch.contiguous_format
+    opt = make_optimizer(model, tcfg, fast)
+    n_params = count_parameters(model)
+    bs, epochs = int(tcfg.batch_size), int(tcfg.epochs)
+    if bs < 1 or epochs < 1:
+        raise NBVError(f"train.batch_size={bs}, train.epochs={epochs}: both must be >= 1")
+
+    # --- resume
+    out.mkdir(parents=True, exist_ok=True)
+    # best.pt is a hard link to .best-state.pt: a workflow that deletes its declared outputs
+    # before rerunning a job (Snakemake does) leaves the resume state intact.
+    last_p, best_p, best_state = out / "last.pt", out / "best.pt", out / ".best-state.pt"
+    hist = {k: [] for k in HIST_KEYS}
+    start, best, run_id, best_conf = 1, {"test_acc": -1.0, "epoch": 0}, None, None
+    fp = _fingerprint(cfg)
+    ck = load_checkpoint(last_p) if tcfg.get("resume", True) and last_p.exists() else None
+    if ck is not None and ck.get("fingerprint") != fp:
+        log.warning("%s was written with another model/training config: not resuming it, "
+                    "training from scratch", last_p)
+        ck = None
+    if ck is not None and int(ck["best"]["epoch"]) > 0 and not best_state.exists():
+        log.warning("%s lacks its best-model state %s: training from scratch", last_p, best_state)
+        ck = None
+    if ck is not None and int(ck["best"]["epoch"]) > 0 and not best_p.exists():
+        publish(best_state, best_p)
+    if ck is not None:
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        torch.set_rng_state(ck["rng"]["torch"])
+        hist = {k: list(ck["history"].get(k, [])) for k in HIST_KEYS}
+        start, best, run_id = int(ck["epoch"]) + 1, dict(ck["best"]), ck.get("mlflow_run_id")
+        best_conf = ck.get("best_confusion")
+        log.info("resuming %s from epoch %d (%s)", name, start, last_p)
+    elif last_p.exists():
+        last_p.unlink()
+
+    params = {"model": OmegaConf.to_container(cfg.model, resolve=True),
+              "train": OmegaConf.to_container(tcfg, resolve=True), "seed": cfg.seed,
+              "preset": cfg.preset, "index": str(index), "out": str(out),
+              "n_params": n_params, "device": str(device), "threads": torch.get_num_threads(),
+              "split_info": split_info, "kernels": fast is not None}
+    _ensure_parent_for_multirun(cfg)
+    patience = tcfg.get("early_stopping")
+    stop_after = tcfg.get("stop_after")
+    stopped_early = False
+    with open_run(cfg, name, run_id, params) as run:
+        if run is not None:
+            run_id = run.run_id
+            if start == 1:
+                run.tags({"nbv.model": name, "nbv.split": split_info["kind"]})
+        log.info("%s: %d params, %d train / %d test examples (%s split), %s, %d threads",
+                 name, n_params, len(tr_idx), len(te_idx), split_info["kind"], device,
+                 torch.get_num_threads())
+        for epoch in range(start, epochs + 1):
+            t0 = time.perf_counter()
+            m = train_epoch(model, forward, opt, data, tr_idx, bs, int(cfg.seed), epoch, device, mem,
+                            precision, bool(tcfg.progress), f"{name} epoch {epoch}/{epochs}")
+            secs = time.perf_counter() - t0
+            te, conf = evaluate(model, forward, data, te_idx, int(tcfg.eval_batch_size), device, mem,
+                                precision)
+            m.update(te)
+            m["epoch_seconds"] = secs
+            for k in HIST_KEYS:
+                hist[k].append(m[k])
+            log.info("%s epoch %d: train loss %.4f acc %.3f | test loss %.4f acc %.3f top3 %.3f "
+                     "| %.1f s", name, epoch, m["train_loss"], m["train_acc"], m["test_loss"],
+                     m["test_acc"], m["test_top3"], secs)
+            if run is not None:
+                run.metrics(m, step=epoch)
+            if m["test_acc"] > best["test_acc"]:
+                best = {"epoch": epoch, **{k: m[k] for k in HIST_KEYS if k != "epoch_seconds"}}
+                best_conf = conf
+                save_checkpoint(best_state, model=model.state_dict(), epoch=epoch, best=best,
+                                model_name=name, fingerprint=fp,
+                                config=json.dumps(params, default=str))
+                publish(best_state, best_p)
+            no_gain = epoch - int(best["epoch"])
+            stop = patience is not None and no_gain >= int(patience)
+            interrupted = stop_after is not None and epoch >= int(stop_after)
+            if epoch % int(tcfg.get("checkpoint_every", 1)) == 0 or stop or interrupted \
+                    or epoch == epochs:
+                save_checkpoint(last_p, model=model.state_dict(), optimizer=opt.state_dict(),
+                                epoch=epoch, history=hist, best=best, best_confusion=best_conf,
+                                rng={"torch": torch.get_rng_state()}, mlflow_run_id=run_id,
+                                model_name=name, fingerprint=fp,
+                                config=json.dumps(params, default=str))
+            if stop:
+                log.info("early stopping at epoch %d: no test-accuracy gain for %d epochs",
+                         epoch, no_gain)
+                stopped_early = True
+                break
+            if interrupted and epoch < epochs:
+                log.warning("train.stop_after=%s: stopping as if interrupted", stop_after)
+                return float(best["test_acc"])
+
+        done = len(hist["test_acc"])
+        final = {k: hist[k][-1] for k in HIST_KEYS if k != "epoch_seconds"}
+        final["epoch"] = done
+        secs = hist["epoch_seconds"]
+        metrics = {
+            "schema": "nbv-train-metrics/1", "model": name, "preset": cfg.preset,
+            "n_params": n_params, "split": split_info, "epochs_run": done,
+            "epochs_planned": epochs, "stopped_early": stopped_early,
+            "seconds_per_epoch": float(np.median(secs)) if secs else None,
+            "device": str(device), "threads": torch.get_num_threads(), "precision": precision,
+            "kernels": fast is not None,
+            "history": {"epoch": list(range(1, done + 1)), **hist}, "final": final, "best": best,
+            "mlflow_run_id": run_id, "checkpoints": {"best": str(best_p), "last": str(last_p)},
+        }
+        conf_np = (best_conf if best_conf is not None else conf).numpy()
+        save_confusion(out, conf_np, f"{name}: test set, epoch {best['epoch']} "
+                       f"(acc {best['test_acc']:.3f})")
+        if run is not None:
+            run.metrics({"best_test_acc": best["test_acc"], "best_epoch": best["epoch"],
+                         "final_test_acc": final["test_acc"],
+                         "seconds_per_epoch": metrics["seconds_per_epoch"]})
+            model_uri = None
+            if tcfg.get("log_model", True):
+                bestm = build_model(cfg)
+                bestm.load_state_dict(load_checkpoint(best_p)["model"])
+                model_uri = _log_model(run, bestm, cfg.preset, name,
+                                       register=_multirun_output_dir() is None)
+            metrics["mlflow_model_uri"] = model_uri
+            write_json(out / "metrics.json", metrics)
+            for f in ("metrics.json", "confusion.csv", "confusion.png"):
+                run.artifact(out / f)
+            run.file_ref("checkpoint_best", best_p)
+            run.file_ref("checkpoint_last", last_p)
+        else:
+            write_json(out / "metrics.json", metrics)
+    owned = os.environ.get("NBV_SWEEP_PARENT_OWNED")
+    if owned:
+        tracking.end_parent(owned, ok=True)
+    return float(best["test_acc"])

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .figures import plot_fig6, plot_fig7
 from .io import NBVError, write_text
-from .tables import NETWORKS, _fmt, load_eval, table1_rows, timing_rows, write_table
+from .tables import NETWORKS, _fmt, choice_rows, load_eval, table1_rows, timing_rows, write_table
 
 # The paper's Table 1 (NBV-Net and VoxNet, 10 reconstructions from random initial poses).
 PAPER_TABLE1 = {
@@ -106,6 +106,11 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
                                                 "paper S_cov ± σ", "paper I", "ours S_cov ± σ",
                                                 "ours I"], prow)
 
+    # how the networks choose: agreement with the oracle, collapse onto one class
+    mdc = write_table(rdir / "choices", ["object", "network", "protocol", "decisions",
+                                         "oracle's choice (%)", "most frequent class (share)"],
+                      choice_rows(evals))
+
     # decision times
     trows, med = timing_rows(evals, planners)
     mdt = write_table(rdir / "decision_time", ["planner", "median decision (ms)",
@@ -169,6 +174,13 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
               "increase or the planner returns a visited pose; I = next-best views moved to). "
               "budget@n: mean coverage after n next-best views under the fixed-budget protocol "
               "(repeats gain nothing). Tables: `report/table1.csv|md`.", "", md1,
+              "## How the networks choose", "",
+              "Per decision, whether the network chose what the oracle (under the paper's "
+              "constraints) chooses at the same state, and the share of its decisions that go to "
+              "its most frequent class (near 100 %: the network has collapsed onto one view). In "
+              "the fixed-budget protocol every planner takes its best unvisited class; in the "
+              "paper protocol a network's repeat ends the episode. Tables: `report/choices.csv|md`.",
+              "", mdc,
               "## The paper's Table 1 beside ours", "", mdp,
               "The paper's objects (a bottle, an iron, a telephone from its own set) are not in "
               "YCB; ours are the YCB mustard bottle, power drill and padlock, chosen as the "

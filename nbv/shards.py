@@ -1,6 +1,6 @@
 """Oracle-labelled dataset shards: one ``.npz`` per object plus a JSON sidecar with its checksum.
 
-Schema ``nbv-shard/1`` (NumPy/pandas alone read it; no pickle anywhere):
+Schema ``nbv-shard/2`` (NumPy/pandas alone read it; no pickle anywhere):
 
 ``<object>.npz`` arrays, N examples:
 
@@ -15,6 +15,13 @@ Schema ``nbv-shard/1`` (NumPy/pandas alone read it; no pickle anywhere):
 * ``n_keypoints`` int32 (N,), ISS keypoints of z(v*) inside the overlap.
 * ``visited`` int16 (N, max_iter), view ids visited before the decision, padded with -1; a view id
   is the class index 0..13, or 14 + k for initial view k.
+* What the oracle knew of every candidate at that state, (N, C) each: ``class_gain`` float32 (the
+  coverage each class view would add, a fraction of the reference), ``class_overlap`` float32
+  (overlap(z', P_acu)), ``class_keypoints`` int32 (ISS keypoints in the overlap), ``class_valid``
+  bool (the candidate passed the overlap and keypoint constraints and gains something); the label
+  is the valid class of largest gain (ties: lowest index).
+
+Schema ``nbv-shard/1`` (no per-class arrays) is refused with the command that rebuilds it.
 
 ``<object>.json`` sidecar: ``schema``, ``object``, ``n_examples``, ``resolution``, ``grid_scale``
 (254), ``grid_origin`` (world metres of the grid's min corner), ``voxel_size`` (metres),
@@ -33,7 +40,8 @@ import numpy as np
 from . import NUM_CLASSES
 from .io import NBVError, load_npz, read_json, save_npz, sha256_file, write_json
 
-SCHEMA = "nbv-shard/1"
+SCHEMA = "nbv-shard/2"
+OLD_SCHEMAS = ("nbv-shard/1",)
 GRID_SCALE = 254
 PER_EXAMPLE = {
     "labels": np.int64,
@@ -45,6 +53,13 @@ PER_EXAMPLE = {
     "overlap": np.float32,
     "n_keypoints": np.int32,
 }
+PER_CLASS = {
+    "class_gain": np.float32,
+    "class_overlap": np.float32,
+    "class_keypoints": np.int32,
+    "class_valid": np.bool_,
+}
+"""Per-example, per-candidate arrays (N, C) of schema /2."""
 
 
 def quantise(prob: np.ndarray) -> np.ndarray:
@@ -65,8 +80,9 @@ def write_shard(path: str | os.PathLike, grids: np.ndarray, fields: dict[str, np
                 visited: np.ndarray, meta: dict[str, Any]) -> dict[str, Any]:
     """Write a shard and its sidecar atomically; return the sidecar dict.
 
-    ``grids`` uint8 (N, R, R, R); ``fields`` the per-example arrays of :data:`PER_EXAMPLE`;
-    ``visited`` int (N, max_iter); ``meta`` goes into the sidecar (``object`` required).
+    ``grids`` uint8 (N, R, R, R); ``fields`` the per-example arrays of :data:`PER_EXAMPLE` and
+    :data:`PER_CLASS` ((N, C) each); ``visited`` int (N, max_iter); ``meta`` goes into the
+    sidecar (``object`` required).
     """
     grids = np.ascontiguousarray(grids, dtype=np.uint8)
     n = grids.shape[0]
@@ -77,6 +93,13 @@ def write_shard(path: str | os.PathLike, grids: np.ndarray, fields: dict[str, np
         a = np.asarray(fields[k], dtype=dt)
         if a.shape != (n,):
             raise NBVError(f"shard {path}: field {k!r} has shape {a.shape}, expected ({n},)")
+        arrays[k] = a
+    for k, dt in PER_CLASS.items():
+        a = np.asarray(fields[k], dtype=dt).reshape(n, -1) if n else \
+            np.zeros((0, NUM_CLASSES), dtype=dt)
+        if a.shape != (n, NUM_CLASSES):
+            raise NBVError(f"shard {path}: field {k!r} has shape {a.shape}, expected ({n}, "
+                           f"{NUM_CLASSES})")
         arrays[k] = a
     if n and (arrays["labels"].min() < 0 or arrays["labels"].max() >= NUM_CLASSES):
         raise NBVError(f"shard {path}: labels outside 0..{NUM_CLASSES - 1}")
@@ -112,6 +135,10 @@ def read_shard(path: str | os.PathLike, resolution: int | None = None,
     """
     path = Path(path)
     side = read_json(sidecar_path(path), what="shard sidecar")
+    if side.get("schema") in OLD_SCHEMAS:
+        raise NBVError(f"shard {path}: schema {side['schema']} lacks the per-class candidate data "
+                       f"of {SCHEMA}; rebuild it: delete it and its .json and rerun the workflow "
+                       "(snakemake regenerates it), or `python -m nbv.stages.label` for that object")
     if side.get("schema") != SCHEMA:
         raise NBVError(f"shard {path}: schema {side.get('schema')!r}, expected {SCHEMA!r}")
     if not path.is_file():
@@ -122,7 +149,7 @@ def read_shard(path: str | os.PathLike, resolution: int | None = None,
             raise NBVError(f"shard {path}: checksum mismatch (file {digest[:12]}…, sidecar "
                            f"{str(side.get('sha256'))[:12]}…): truncated or modified; regenerate it")
     z = load_npz(path, what="shard")
-    for k in ["grids", "visited", *PER_EXAMPLE]:
+    for k in ["grids", "visited", *PER_EXAMPLE, *PER_CLASS]:
         if k not in z:
             raise NBVError(f"shard {path}: array {k!r} missing")
     grids, labels = z["grids"], z["labels"]
@@ -136,7 +163,10 @@ def read_shard(path: str | os.PathLike, resolution: int | None = None,
                        f"0..{side.get('num_classes', NUM_CLASSES) - 1}")
     if n != side.get("n_examples"):
         raise NBVError(f"shard {path}: holds {n} examples, sidecar says {side.get('n_examples')}")
-    fields = {k: z[k] for k in PER_EXAMPLE if k != "labels"}
+    for k in PER_CLASS:
+        if z[k].shape != (n, side.get("num_classes", NUM_CLASSES)):
+            raise NBVError(f"shard {path}: {k} is {z[k].shape}, expected ({n}, C)")
+    fields = {k: z[k] for k in [*PER_EXAMPLE, *PER_CLASS] if k != "labels"}
     return Shard(path, side, grids, labels, fields, z["visited"])
 
 

@@ -23,7 +23,10 @@ NETWORKS = model_names()
 
 def summarise(episodes: list, checkpoints=(3, 5, 10)) -> dict:
     """Per planner: the paper protocol's mean / std final coverage (%) and mean iterations; the
-    budget protocol's mean coverage (%) after each number of views; median decision time."""
+    budget protocol's mean coverage (%) after each number of views; median decision time; for the
+    networks, ``choices``: the share of decisions that are the oracle's choice at the same state
+    (``oracle_agreement``) and the share that go to the most frequent class
+    (``top_class_share``; a collapse onto one class shows as a share near 1), per protocol."""
     out: dict[str, dict] = {}
     for name in dict.fromkeys(e.planner for e in episodes):
         eps = [e for e in episodes if e.planner == name]
@@ -46,6 +49,18 @@ def summarise(episodes: list, checkpoints=(3, 5, 10)) -> dict:
                            "repeats_mean": float(np.mean([sum(e.repeated) for e in bud])),
                            **{f"coverage_at_{k}": float(curves[:, k].mean()) for k in checkpoints
                               if k < curves.shape[1]}}
+        ch = {}
+        for proto, group in (("paper", paper), ("budget", bud)):
+            c = np.array([x for e in group for x in e.choices], dtype=np.int64)
+            o = np.array([x for e in group for x in e.oracle_choices], dtype=np.int64)
+            if len(c) and len(o) == len(c):
+                top = np.bincount(c)
+                ch[proto] = {"decisions": int(len(c)),
+                             "oracle_agreement": float((c == o).mean()),
+                             "top_class": int(top.argmax()),
+                             "top_class_share": float(top.max() / len(c))}
+        if ch:
+            s["choices"] = ch
         out[name] = s
     return out
 
@@ -174,3 +189,15 @@ def timing_rows(evals: list[dict], planners: list[str]) -> tuple[list[list], dic
         sp = [f"{med[c] / m:.0f}× vs {c}" for c in CLASSIC if c in med and p in NETWORKS]
         rows.append([p, _fmt(m, 3), "; ".join(sp) or "–"])
     return rows, med
+
+
+def choice_rows(evals: list[dict]) -> list[list]:
+    """Report rows: object, network, protocol, decisions, oracle agreement, top class (share)."""
+    rows = []
+    for ev in evals:
+        for p, sm in ev["summary"]["planners"].items():
+            for proto, c in (sm.get("choices") or {}).items():
+                rows.append([ev["summary"]["object"], p, proto, c["decisions"],
+                             _fmt(100 * c["oracle_agreement"], 1),
+                             f"{c['top_class']} ({_fmt(100 * c['top_class_share'], 1)} %)"])
+    return rows

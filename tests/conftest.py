@@ -43,3 +43,20 @@ def box_mesh(size=(0.1, 0.1, 0.1)):
 @pytest.fixture
 def repo() -> Path:
     return Path(__file__).resolve().parent.parent
+
+
+def class_fields(labels, seed: int = 0) -> dict:
+    """Per-class candidate arrays (schema nbv-shard/2) consistent with ``labels``: the label is
+    the valid candidate of largest gain."""
+    from nbv import NUM_CLASSES
+
+    labels = np.asarray(labels, np.int64)
+    rng = np.random.default_rng(seed)
+    n = len(labels)
+    gain = rng.random((n, NUM_CLASSES)) * 0.1
+    valid = rng.random((n, NUM_CLASSES)) < 0.5
+    ok = (labels >= 0) & (labels < NUM_CLASSES)       # (bad-label tests pass labels out of range)
+    valid[np.arange(n)[ok], labels[ok]] = True
+    gain[np.arange(n)[ok], labels[ok]] = 0.2
+    return {"class_gain": gain, "class_overlap": rng.random((n, NUM_CLASSES)),
+            "class_keypoints": rng.integers(0, 20, (n, NUM_CLASSES)), "class_valid": valid}

@@ -38,6 +38,7 @@ def direct_oracle(view_points: list[np.ndarray], W: np.ndarray, codes: np.ndarra
         ref = W[ref_mask]
     else:
         ref = W
+    snapped = [(np.floor(z / p.leaf) + 0.5) * p.leaf for z in view_points[:n_classes]]
     kp = []
     for j in range(n_classes):
         cells = np.floor(filtered[j] / p.leaf).astype(np.int64)
@@ -56,7 +57,8 @@ def direct_oracle(view_points: list[np.ndarray], W: np.ndarray, codes: np.ndarra
             c_now = cov_count(P)
             best, dmax = None, 0
             for j in range(n_classes):
-                z = filtered[j]
+                # overlap: every point of z' at its cell's centre (points) or one per cell (cells)
+                z = snapped[j] if p.overlap == "points" else filtered[j]
                 inside = covered(z, P, p.gap)
                 overlap = inside.sum() / len(z) if len(z) else 0.0
                 if overlap > p.thresh_overlap:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from .conftest import class_fields
 from .dagutil import REPO, SNAKEMAKE, env_for, make_meshes, smk
 
 PY = sys.executable
@@ -117,6 +118,7 @@ def _shards(folder: Path, labels=None):
     for name in ("a", "b"):
         n = 5
         fields = {k: rng.integers(0, 14, n) if k == "labels" else rng.random(n) for k in PER_EXAMPLE}
+        fields.update(class_fields(fields["labels"]))
         write_shard(folder / f"{name}.npz", quantise(rng.random((n, 32, 32, 32))), fields,
                     np.full((n, 10), -1), {"object": name})
         paths.append(folder / f"{name}.npz")
@@ -136,7 +138,8 @@ def _flip(p: Path):
 def _grid16(p: Path):
     from nbv.shards import PER_EXAMPLE, write_shard
 
-    write_shard(p, np.zeros((3, 16, 16, 16), np.uint8), {k: np.zeros(3, d) for k, d in PER_EXAMPLE.items()},
+    write_shard(p, np.zeros((3, 16, 16, 16), np.uint8),
+                {**{k: np.zeros(3, d) for k, d in PER_EXAMPLE.items()}, **class_fields(np.zeros(3))},
                 np.full((3, 10), -1), {"object": p.stem})
 
 

@@ -287,3 +287,28 @@ def test_evaluate_app_end_to_end(tmp_path, box_world):
     assert s["planners"]["oracle"]["budget"]["coverage_mean"][-1] >= \
         s["planners"]["random"]["budget"]["coverage_mean"][-1] - 1e-9
     assert (tmp_path / "out" / "coverage.png").is_file()
+
+
+def test_network_never_repeats_in_the_fixed_budget_protocol_while_views_remain(box_world):
+    """A network that always prefers the same classes: in the fixed-budget protocol it takes its
+    best-scoring unvisited class (no repeat until all 14 are visited); in the paper protocol its
+    repeat ends the episode. The oracle's choices are recorded beside its own."""
+    class Fixed(torch.nn.Module):
+        def forward(self, x):
+            return torch.arange(14, dtype=torch.float32).flip(0)[None].repeat(len(x), 1)
+
+    w = box_world
+    pl = NetworkPlanner(Fixed(), "fixed")
+    ref = OraclePlanner(True, name="ref")
+    e = run_episode(w, pl, 0, "budget", budget=10, reference=ref)
+    assert e.views[1:] == list(range(10)) and not any(e.repeated)
+    assert len(e.oracle_choices) == len(e.choices) == 10
+    long = run_episode(w, pl, 0, "budget", budget=16)
+    assert long.views[1:15] == list(range(14)) and long.repeated[15:] == [True, True]
+    p = run_episode(w, pl, 0, "paper")
+    assert p.stop_reason in ("repeat", "no_gain") and p.views[1:2] == [0]
+    if p.stop_reason == "repeat":
+        assert p.choices[-1] in p.views[1:]
+    s = summarise([e, run_episode(w, pl, 1, "budget", budget=10, reference=ref)])
+    c = s["fixed"]["choices"]["budget"]
+    assert c["decisions"] == 20 and 0 <= c["oracle_agreement"] <= 1 and c["top_class_share"] == 0.1

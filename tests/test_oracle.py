@@ -33,6 +33,8 @@ def mug(tmp_path_factory):
     ["oracle.reference=whole"],
     ["oracle.min_keypoints=8", "oracle.thresh_overlap=0.6"],   # constraints that bind
     ["oracle.s_cov=0.95", "oracle.max_iter=4"],
+    ["oracle.overlap=cells"],
+    ["oracle.overlap=cells", "oracle.min_keypoints=8", "oracle.thresh_overlap=0.6"],
 ])
 def test_fast_oracle_equals_direct(mug, overrides):
     mesh, r, W, _ = mug
@@ -52,6 +54,49 @@ def test_fast_oracle_equals_direct(mug, overrides):
         from nbv.shards import quantise
 
         np.testing.assert_array_equal(e.grid, quantise(probabilities(r.spec, s["logodds"])))
+
+
+@pytest.fixture(scope="module")
+def mug_fine(tmp_path_factory):
+    """The mug at the Kinect's 640x480: several pixels fall in one 2 mm cell."""
+    cfg = make_cfg("viewsphere.n_initial=2")
+    mesh = load_mesh(resolve_object("025_mug", "ycb", None))
+    arrays, _ = render_object(mesh, cfg, "025_mug", progress=False)
+    path = tmp_path_factory.mktemp("r") / "mug640.npz"
+    save_npz(path, **arrays)
+    from nbv.geometry.mesh import sample_surface
+
+    return load_renders(path), sample_surface(mesh, 0.0025)
+
+
+def test_points_and_cells_overlap_decide_differently_where_the_definitions_differ(mug_fine):
+    """The two overlap definitions on one state: by points a cell weighs its pixels, so views
+    whose overlap holds dense cells score higher; at a threshold between the two values the
+    definitions accept different candidates, and each agrees with the direct reference."""
+    from nbv.recon.label import view_cells
+    from nbv.recon.truth import build_truth
+
+    r, W = mug_fine
+    out = {}
+    for kind in ("points", "cells"):
+        p = OracleParams.from_cfg(make_cfg(f"oracle.overlap={kind}").oracle)
+        cells, counts = view_cells(r.view_points, r.n_views, p.leaf)
+        gt = build_truth(cells, W, r.n_classes, p, "observable", counts=counts)
+        v0 = r.n_classes                                 # the first initial view as P_acu
+        out[kind] = gt.candidates.overlap(gt.masks.near[v0])
+        # the direct form: points of z' (snapped, with multiplicity) within gap of P_acu's cells
+        from .direct_oracle import covered, downsize
+
+        P = downsize(r.view_points(v0), p.leaf)
+        for j in range(r.n_classes):
+            z = r.view_points(j)
+            z = (np.floor(z / p.leaf) + 0.5) * p.leaf if kind == "points" else downsize(z, p.leaf)
+            want = covered(z, P, p.gap).mean() if len(z) else 0.0
+            assert out[kind][j] == pytest.approx(want, abs=1e-12), (kind, j)
+    assert not np.allclose(out["points"], out["cells"])
+    j = int(np.argmax(np.abs(out["points"] - out["cells"])))
+    thresh = (out["points"][j] + out["cells"][j]) / 2
+    assert (out["points"][j] > thresh) != (out["cells"][j] > thresh)
 
 
 def test_oracle_examples_follow_algorithm_1(mug):

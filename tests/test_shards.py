@@ -4,9 +4,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from .conftest import class_fields
+
 from nbv.learn.dataset import NBVDataset
 from nbv.io import NBVError, sha256_file
-from nbv.shards import (PER_EXAMPLE, dequantise, quantise, read_index, read_shard, write_index,
+from nbv.shards import (PER_CLASS, PER_EXAMPLE, dequantise, quantise, read_index, read_shard, write_index,
                         write_shard)
 
 
@@ -16,6 +18,7 @@ def fake(n=5, r=32, seed=0, labels=None):
     fields = {k: rng.integers(0, 14, n) if k == "labels" else rng.random(n) for k in PER_EXAMPLE}
     if labels is not None:
         fields["labels"] = labels
+    fields.update(class_fields(fields["labels"], seed))
     return grids, fields, np.full((n, 10), -1)
 
 
@@ -40,6 +43,27 @@ def test_round_trip_and_same_bytes(tmp_path):
         df = pd.DataFrame({k: z[k] for k in PER_EXAMPLE})
     assert len(df) == 5
     assert not list(tmp_path.glob(".*tmp*"))
+    # schema /2: what the oracle knew of every candidate, (N, 14) each, round-tripped
+    for k, dt in PER_CLASS.items():
+        assert s.fields[k].shape == (5, 14) and s.fields[k].dtype == dt
+        np.testing.assert_array_equal(s.fields[k], np.asarray(f[k], dt))
+    assert side["schema"] == "nbv-shard/2"
+
+
+def test_schema_1_is_refused_with_how_to_rebuild(tmp_path):
+    import json
+
+    g, f, v = fake()
+    write_shard(tmp_path / "a.npz", g, f, v, {"object": "a"})
+    side = json.loads((tmp_path / "a.json").read_text())
+    side["schema"] = "nbv-shard/1"
+    (tmp_path / "a.json").write_text(json.dumps(side))
+    with pytest.raises(NBVError, match=r"a\.npz.*nbv-shard/1.*rebuild.*rerun"):
+        read_shard(tmp_path / "a.npz")
+    with pytest.raises(NBVError, match="class_gain"):
+        f2 = dict(f)
+        f2["class_gain"] = f["class_gain"][:, :7]
+        write_shard(tmp_path / "b.npz", g, f2, v, {"object": "b"})
 
 
 def test_refuses_truncated_corrupt_and_inconsistent(tmp_path):

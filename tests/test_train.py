@@ -18,6 +18,8 @@ from nbv.io import NBVError, save_npz
 from nbv.shards import PER_EXAMPLE, read_json, sidecar_path, write_index, write_shard
 from nbv.learn.splits import example_split, object_split
 
+from .conftest import class_fields
+
 REPO = Path(__file__).resolve().parent.parent
 CONF = str(REPO / "conf")
 
@@ -36,6 +38,7 @@ def make_dataset(root: Path, n_obj: int = 3, n: int = 40, seed: int = 0) -> Path
             grids[i, a * 8:a * 8 + 8, b * 8:b * 8 + 8, c * 8:c * 8 + 8] = 254
         fields = {k: np.zeros(n, dt) for k, dt in PER_EXAMPLE.items()}
         fields["labels"] = labels
+        fields.update(class_fields(labels, o))
         p = root / f"obj{o}.npz"
         write_shard(p, grids, fields, -np.ones((n, 3)), {"object": f"obj{o}"})
         paths.append(p)
@@ -289,6 +292,7 @@ def test_bad_shards_fail_before_training(dataset, results, tmp_path):
     idx = tmp_path / "small" / "index.json"
     q = idx.parent / "s.npz"
     fields = {k: np.zeros(4, dt) for k, dt in PER_EXAMPLE.items()}
+    fields.update(class_fields(np.zeros(4)))
     write_shard(q, np.zeros((4, 16, 16, 16), np.uint8), fields, -np.ones((4, 1)), {"object": "s"})
     write_index(idx, [q])
     with pytest.raises(NBVError, match="expected"):
@@ -392,3 +396,37 @@ def test_bf16_shadow_adam_matches_autocast_adam():
 
     gc.collect()
     assert nopt.shadow_of(w) is None                # no live optimizer: autocast's path again
+
+
+def test_soft_target_distribution_and_loss_by_hand():
+    """q_c = exp((g_c - g*) / (T g*)) over the valid candidates, normalised; the loss is the
+    cross-entropy against q, checked on numbers worked out by hand."""
+    import math
+
+    import torch.nn.functional as F
+
+    from nbv.learn.dataset import soft_targets
+
+    gain = np.zeros((1, 14))
+    gain[0, [2, 5, 9]] = [0.2, 0.15, 0.3]          # class 9 is valid but gains most: the label
+    valid = np.zeros((1, 14), bool)
+    valid[0, [2, 5, 9]] = True
+    gain[0, 0] = 0.9                                # large gain, invalid: weight 0
+    q = soft_targets(gain, valid, temperature=0.5)
+    # (g - g*) / (T g*) = (0.2-0.3)/0.15, (0.15-0.3)/0.15, 0 -> e^-2/3, e^-1, 1
+    w = np.array([math.exp(-2 / 3), math.exp(-1), 1.0])
+    np.testing.assert_allclose(q[0, [2, 5, 9]], w / w.sum(), rtol=1e-6)
+    assert q[0, 0] == 0 and q.sum() == pytest.approx(1) and int(q.argmax()) == 9
+    logits = torch.zeros(1, 14)
+    logits[0, 9] = math.log(2.0)                    # p_9 = 2/15, the others 1/15
+    loss = F.cross_entropy(logits, torch.from_numpy(q))
+    want = -(q[0, 9] * math.log(2 / 15) + (q[0, 2] + q[0, 5]) * math.log(1 / 15))
+    assert loss.item() == pytest.approx(want, rel=1e-6)
+    with pytest.raises(NBVError, match="no valid candidate"):
+        soft_targets(gain, np.zeros((1, 14), bool), 0.5)
+
+
+def test_soft_target_training_runs_and_is_recorded(dataset, results, tmp_path):
+    run(train_cfg(dataset, tmp_path / "soft", "fc", 2, "train.target=soft", "tracking=false"))
+    m = json.loads((tmp_path / "soft" / "metrics.json").read_text())
+    assert m["epochs_run"] == 2 and np.isfinite(m["history"]["train_loss"]).all()

@@ -6,6 +6,7 @@ thresh_overlap: 0.5     # overlap(z', P_acu) must exceed this
 min_keypoints: 3        # ISS keypoints of z' inside the overlap (the paper's NARF >= 3)
 reference: observable   # observable | whole: the W_obj that coverage is measured against
 leaf: 0.002             # metres: DownsizeFiltering lattice (each point snapped to its cell centre)
+overlap: points         # overlap(z', P_acu) counts every point (pixel) of z' (the paper) | cells (one per cell)
 surface_spacing: 0.0025 # metres: spacing of the dense W_obj surface sample (< voxel size)
 iss:                    # Open3D ISS keypoints (replace NARF); radii in metres
   salient_radius: 0.012

@@ -4,6 +4,9 @@ lr: 1.0e-3
 weight_decay: 0.0
 batch_size: 200
 epochs: 500
+target: hard            # hard: cross-entropy on the oracle label (the paper) | soft: on a
+                        # distribution over the valid candidates from their gains (docs/method.md)
+soft_temperature: 0.25  # soft: temperature relative to the best gain (q ~ exp(g / (T g*)))
 split: example          # example: 80/20 of examples (the paper) | object: whole objects held out
 test_fraction: 0.2
 test_objects: null      # object split: explicit list of held-out objects, else ~test_fraction of them

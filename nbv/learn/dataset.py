@@ -14,8 +14,29 @@ from ..io import NBVError
 from ..shards import GRID_SCALE, index_shard_paths, read_shard
 
 
+TARGETS = ("hard", "soft")
+
+
+def soft_targets(gain: np.ndarray, valid: np.ndarray, temperature: float) -> np.ndarray:
+    """Training distributions (N, C) over the valid candidates from their coverage gains:
+    q_c = exp(g_c / (T g*)) / sum_{valid j} exp(g_j / (T g*)) for valid c, 0 otherwise, with g* the
+    example's largest valid gain and T the temperature (relative to g*: a candidate gaining
+    (1 - T) g* weighs 1/e of the best). The label (the best valid candidate) has the largest q."""
+    g = np.asarray(gain, np.float64)
+    ok = np.asarray(valid, bool)
+    if not ok.any(axis=1).all():
+        raise NBVError("soft targets: an example has no valid candidate")
+    if not temperature > 0:
+        raise NBVError(f"train.soft_temperature={temperature}: must be > 0")
+    gmax = np.where(ok, g, -np.inf).max(axis=1, keepdims=True)
+    z = np.where(ok, (g - gmax) / (temperature * np.maximum(gmax, 1e-12)), -np.inf)
+    q = np.exp(z)
+    return (q / q.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
 class NBVDataset(Dataset):
-    """Examples (grid, label) from a dataset index or a list of shard files.
+    """Examples (grid, label) from a dataset index or a list of shard files; with
+    ``target="soft"``, also each example's distribution over the candidates (:func:`soft_targets`).
 
     ``self.grids`` is a uint8 tensor (N, R, R, R), ``self.labels`` int64 (N,), ``self.objects``
     the object name of each example. ``dataset[i]`` gives (float32 (1, R, R, R) probabilities,
@@ -23,7 +44,7 @@ class NBVDataset(Dataset):
     """
 
     def __init__(self, source: str | os.PathLike | Sequence[str | os.PathLike],
-                 resolution: int | None = 32):
+                 resolution: int | None = 32, target: str = "hard", temperature: float = 0.25):
         if isinstance(source, (str, os.PathLike)) and str(source).endswith(".json") \
                 and Path(source).name == "index.json":
             paths = index_shard_paths(source)
@@ -41,6 +62,13 @@ class NBVDataset(Dataset):
             if shards else np.array([], dtype=str)
         if len(self.labels) == 0:
             raise NBVError(f"dataset {source}: the shards hold no examples")
+        if target not in TARGETS:
+            raise NBVError(f"train.target={target!r}: expected {' or '.join(TARGETS)}")
+        self.soft = None          # (N, C) float32 training distributions for train.target=soft
+        if target == "soft":
+            self.soft = torch.from_numpy(soft_targets(
+                np.concatenate([s.fields["class_gain"] for s in shards]),
+                np.concatenate([s.fields["class_valid"] for s in shards]), temperature))
 
     def __len__(self) -> int:
         return int(self.labels.shape[0])
@@ -56,3 +84,9 @@ class NBVDataset(Dataset):
         if memory_format is not torch.contiguous_format:
             x = x.contiguous(memory_format=memory_format)
         return x, self.labels.index_select(0, idx).to(device, non_blocking=True)
+
+    def targets(self, idx: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """What the loss compares against: the labels (hard) or their soft distributions."""
+        if self.soft is None:
+            return labels
+        return self.soft.index_select(0, idx).to(labels.device, non_blocking=True)

@@ -39,6 +39,7 @@ _INT_KEYS = {"batch_size": 1, "epochs": 1, "split_seed": None, "checkpoint_every
              "eval_batch_size": 1}
 _OPT_INT_KEYS = {"early_stopping": 1, "threads": 1, "stop_after": 1}
 _CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"), "split": ("example", "object"),
+            "target": ("hard", "soft"),
             "optimizer": ("adam",)}
 
 
@@ -57,6 +58,9 @@ def check_train_config(tcfg: DictConfig) -> None:
         v = tcfg.get(key)
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
             bad(key, v, f"null or an integer >= {lo}")
+    t = tcfg.get("soft_temperature", 0.25)
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0:
+        bad("soft_temperature", t, "a number > 0")
     for key in ("lr", "weight_decay", "test_fraction"):
         v = tcfg.get(key)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or v < 0:
@@ -78,7 +82,9 @@ def run_training(cfg: DictConfig) -> float:
     retain_freed_memory()
     index, out = io_paths(cfg)
     # --- everything that can be wrong is checked before training starts
-    data = NBVDataset(index if str(index).endswith(".json") else [index], resolution=32)
+    data = NBVDataset(index if str(index).endswith(".json") else [index], resolution=32,
+                      target=str(tcfg.get("target", "hard")),
+                      temperature=float(tcfg.get("soft_temperature", 0.25)))
     bad = (data.labels < 0) | (data.labels >= NUM_CLASSES)
     if bool(bad.any()):
         raise NBVError(f"dataset {index}: labels outside 0..{NUM_CLASSES - 1}")

@@ -137,11 +137,12 @@ def train_epoch(model, forward, opt, data: NBVDataset, idx: torch.Tensor, batch_
     tot_loss, c1, c3 = torch.zeros((), dtype=torch.float64), 0, 0
     bar = _bar(n_batches, desc, progress)
     for b in range(n_batches):
-        x, y = data.batch(order[b * batch_size:(b + 1) * batch_size], device, memory_format)
+        bi = order[b * batch_size:(b + 1) * batch_size]
+        x, y = data.batch(bi, device, memory_format)
         opt.zero_grad(set_to_none=True)
         with precision_ctx(precision, device):
             logits = forward(x)
-        loss = F.cross_entropy(logits.float(), y)
+        loss = F.cross_entropy(logits.float(), data.targets(bi, y))
         loss.backward()
         opt.step()
         with torch.no_grad():

@@ -8,7 +8,9 @@ function of the state: the same state gives the same view. The state is
 * ``prob`` (R, R, R) occupancy probabilities of the grid M (0.5 = unknown, see :mod:`nbv.recon.grid`);
 * ``visited``: the class indices visited so far (the initial view is not a class);
 * ``episode``: the reconstruction's index (seeds ``random``);
-* ``truth``: the ground truth (:class:`Truth`), which only the oracle reads.
+* ``truth``: the ground truth (:class:`Truth`), which only the oracle reads;
+* ``unvisited_only``: the planner must choose an unvisited class while there is one (the
+  fixed-budget protocol; every planner honours it).
 """
 
 from __future__ import annotations
@@ -46,6 +48,16 @@ class State:
     visited: tuple[int, ...] = ()
     episode: int = 0
     truth: Truth | None = None
+    unvisited_only: bool = False
+
+
+def best_unvisited(scores: np.ndarray, visited) -> int:
+    """argmax of ``scores`` over the unvisited classes (all once every class is visited)."""
+    s = np.asarray(scores, np.float64)
+    if visited and len(set(visited)) < len(s):
+        s = s.copy()
+        s[list(visited)] = -np.inf
+    return int(np.argmax(s))
 
 
 class Planner:

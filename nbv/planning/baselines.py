@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..io import NBVError
-from .base import Planner, State
+from .base import Planner, State, best_unvisited
 
 
 class OraclePlanner(Planner):
@@ -42,7 +42,8 @@ class OraclePlanner(Planner):
         s = self.scores(state)
         if s.max() < 0:       # no candidate meets the constraints: best unconstrained gain
             self.fallbacks += 1
-            return int(np.argmax(state.truth.gains()))
+            g = state.truth.gains()
+            return best_unvisited(g, state.visited) if state.unvisited_only else int(np.argmax(g))
         return int(np.argmax(s))
 
 

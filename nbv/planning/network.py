@@ -1,4 +1,5 @@
-"""The network planner: argmax of a trained network's logits on the grid, quantised as in training.
+"""The network planner: argmax of a trained network's logits on the grid, quantised as in training
+(in the fixed-budget protocol, the best-scoring unvisited class, as every planner takes).
 
 One forward path, fixed when the planner is made and recorded in ``path``: ``torch`` (the plain
 module of :mod:`nbv.models`, the reference) or, with the kernels on (:mod:`nbv.kernels`),
@@ -17,7 +18,7 @@ import numpy as np
 from .. import kernels
 from ..io import NBVError
 from ..shards import dequantise, quantise
-from .base import Planner, State
+from .base import Planner, State, best_unvisited
 
 
 class NetworkPlanner(Planner):
@@ -45,6 +46,11 @@ class NetworkPlanner(Planner):
                 fast = kernels.accelerate(model)
                 if fast is not None:
                     self._forward, self.path = fast, "kernel"
+
+    def select(self, state: State) -> int:
+        """argmax of the logits; among the unvisited classes when ``state.unvisited_only``."""
+        s = self.scores(state)
+        return best_unvisited(s, state.visited) if state.unvisited_only else int(np.argmax(s))
 
     def scores(self, state: State) -> np.ndarray:
         if self._packed is not None:

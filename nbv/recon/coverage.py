@@ -8,14 +8,19 @@ Definitions (metres, world frame):
   perceptions and never depends on the order they arrived in. A point moves by at most
   ``leaf * sqrt(3) / 2``.
 * ``Coverage(A, W)`` = fraction of the reference points W with a point of A within ``gap``.
-* ``overlap(z', P_acu)`` = fraction of the (filtered) points of z' within ``gap`` of P_acu.
+* ``overlap(z', P_acu)`` = fraction of the points of z' within ``gap`` of P_acu, each point at its
+  lattice cell's centre: ``points`` counts every point (pixel) of the perception, the paper's
+  wording (a cell weighs as many points as fell in it); ``cells`` counts the filtered points (one
+  per cell).
 
 Fast form: let U be the union of all views' lattice cells. A view is a bit set over U. The
 relation "within gap" is precomputed once as two sparse matrices, W x U (``H``) and U x U
 (``G``), by KD-tree. Then ``seen_v = H S_v > 0`` (the W points covered by view v) and
 ``near_v = G S_v > 0`` (the cells within gap of view v) are bit masks, and for any set of
 visited views, Coverage = popcount(OR seen) / |W| and overlap(z_j) = popcount(S_j AND OR near)
-/ |S_j|, because "within gap of a union" is the OR of "within gap of each part".
+/ |S_j|, because "within gap of a union" is the OR of "within gap of each part". With point
+weights, view j's per-cell point counts n are stored as bit planes B_k (bit k of n), and
+overlap(z_j) = sum_k 2^k popcount(B_k AND OR near) / sum n: still exact integer arithmetic.
 """
 
 from __future__ import annotations
@@ -33,6 +38,15 @@ def snap(points: np.ndarray, leaf: float) -> np.ndarray:
         return np.zeros((0, 3), dtype=np.int64)
     c = np.floor(np.asarray(points, np.float64) / leaf).astype(np.int64)
     return _unkeys(np.unique(_keys(c)))
+
+
+def snap_counts(points: np.ndarray, leaf: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unique lattice cells (as :func:`snap`) and the number of points in each (int64)."""
+    if len(points) == 0:
+        return np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.int64)
+    c = np.floor(np.asarray(points, np.float64) / leaf).astype(np.int64)
+    k, n = np.unique(_keys(c), return_counts=True)
+    return _unkeys(k), n.astype(np.int64)
 
 
 def cell_centres(cells: np.ndarray, leaf: float) -> np.ndarray:
@@ -71,6 +85,16 @@ class ViewMasks:
         m = np.zeros(len(keys), dtype=bool)
         m[pos] = True
         return pack(m)
+
+    def weight_planes(self, cells: np.ndarray, counts: np.ndarray, n_planes: int) -> np.ndarray:
+        """(n_planes, |U|/8) bit planes of per-cell weights: plane k holds bit k of each given
+        cell's count (cells must be in U, counts < 2^n_planes)."""
+        keys = _keys(self.union_cells)
+        pos = np.searchsorted(keys, _keys(cells))
+        out = np.zeros((n_planes, len(keys)), dtype=bool)
+        for k in range(n_planes):
+            out[k, pos] = (np.asarray(counts) >> k) & 1
+        return pack(out)
 
 
 _OFF, _MASK = 1 << 20, (1 << 21) - 1

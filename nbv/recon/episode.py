@@ -10,8 +10,8 @@ Protocols
 * ``paper``: stop when the planner returns an already visited pose (the move is not made) or when
   the new view did not increase the coverage (the move is made and counted), at most
   ``eval.max_steps`` next-best views. Iterations I = next-best views moved to.
-* ``budget``: exactly ``eval.budget`` next-best views; a repeated view gains nothing (the sensor is
-  already there, the noise-free perception is identical, so neither P_acu nor M change).
+* ``budget``: exactly ``eval.budget`` next-best views, each planner taking its best unvisited
+  class while one remains; a repeated view (only once all are visited) gains nothing.
 
 Coverage is measured against the object's surface sample W_obj, restricted to what any view of the
 sphere (classes, the configured spiral of initial views and the episodes' initial views) observes
@@ -21,7 +21,7 @@ sphere (classes, the configured spiral of initial views and the episodes' initia
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -33,7 +33,7 @@ from ..io import NBVError
 from ..planning.base import Planner, State, Truth
 from ..planning.utilities import RayTable
 from ..shards import quantise
-from .coverage import popcount, snap
+from .coverage import popcount, snap_counts
 from .grid import GridSpec, apply_update, probabilities, update_codes
 from .oracle import OracleParams
 from .truth import build_truth
@@ -71,13 +71,16 @@ class World:
         centres = self.spec.centres
         V = len(self.positions)
         self.codes = np.zeros((V, self.spec.resolution ** 3), np.int8)
-        cells = []
+        cells, counts = [], []
         for v in range(V):
             per = self.perceive(v, t)
             with t("grid_codes"):
                 self.codes[v] = update_codes(self.spec, self.camera, per, centres)
-            cells.append(snap(per.points, self.params.leaf))
-        self.truth = build_truth(cells, W, self.n_classes, self.params, ref_kind, timer=t)
+            c, n = snap_counts(per.points, self.params.leaf)
+            cells.append(c)
+            counts.append(n)
+        self.truth = build_truth(cells, W, self.n_classes, self.params, ref_kind, timer=t,
+                                 counts=counts)
         self.masks, self.ref = self.truth.masks, self.truth.ref
         self.n_ref = self.truth.n_ref
         if self.n_ref == 0:
@@ -110,6 +113,8 @@ class Episode:
     repeated: list[bool]
     grids: list[np.ndarray]     # uint8 grid after each perception
     stop_reason: str
+    choices: list[int] = field(default_factory=list)         # every decision's class
+    oracle_choices: list[int] = field(default_factory=list)  # the oracle's at the same states
 
     @property
     def iterations(self) -> int:
@@ -146,18 +151,20 @@ class Reconstruction:
     def prob(self) -> np.ndarray:
         return probabilities(self.w.spec, self.L)
 
-    def state(self, episode: int, with_truth: bool) -> State:
+    def state(self, episode: int, with_truth: bool, unvisited_only: bool = False) -> State:
         truth = None
         if with_truth:
             truth = Truth(self.w.truth.candidates, self.acc_seen, self.acc_near, self.w.params)
-        return State(self.prob, tuple(self.visited), episode, truth)
+        return State(self.prob, tuple(self.visited), episode, truth, unvisited_only)
 
 
 def run_episode(world: World, planner: Planner, episode: int, protocol: str, budget: int = 10,
-                max_steps: int = 14, live: bool = False, keep_grids: bool = True) -> Episode:
+                max_steps: int = 14, live: bool = False, keep_grids: bool = True,
+                reference: Planner | None = None) -> Episode:
     """One reconstruction from the episode's initial view (see the module doc for the protocols).
     ``live``: render every perception now (and recompute its grid update) instead of reading the
-    world's cache; the result is the same, only the timing differs."""
+    world's cache; the result is the same, only the timing differs. ``reference`` (the oracle):
+    its choice at every state the planner decides in is recorded beside the planner's."""
     if protocol not in ("paper", "budget"):
         raise NBVError(f"protocol {protocol!r}: expected paper or budget")
     rec = Reconstruction(world)
@@ -173,11 +180,16 @@ def run_episode(world: World, planner: Planner, episode: int, protocol: str, bud
     grids = [quantise(rec.prob)] if keep_grids else []
     limit = budget if protocol == "budget" else max_steps
     stop = "budget" if protocol == "budget" else "max_steps"
+    choices, oracle = [], []
     for _ in range(limit):
-        st = rec.state(episode, planner.needs_truth)
+        st = rec.state(episode, planner.needs_truth or reference is not None,
+                       unvisited_only=protocol == "budget")
         t0 = time.perf_counter()
         a = int(planner.select(st))
         times.append((time.perf_counter() - t0) * 1e3)
+        choices.append(a)
+        if reference is not None:
+            oracle.append(int(reference.select(st)))
         if not 0 <= a < world.n_classes:
             raise NBVError(f"planner {planner.name} returned class {a} (expected 0..{world.n_classes - 1})")
         repeated = a in rec.visited
@@ -195,4 +207,5 @@ def run_episode(world: World, planner: Planner, episode: int, protocol: str, bud
         if protocol == "paper" and rec.coverage <= before:
             stop = "no_gain"
             break
-    return Episode(planner.name, protocol, episode, views, cov, times, rep, grids, stop)
+    return Episode(planner.name, protocol, episode, views, cov, times, rep, grids, stop, choices,
+                   oracle)

@@ -7,7 +7,7 @@ import numpy as np
 
 from ..app import Timer
 from ..geometry.mesh import CleanMesh
-from ..planning import Planner, make_planners
+from ..planning import OraclePlanner, Planner, make_planners
 from ..planning.network import load_model
 from .episode import World, run_episode
 
@@ -41,11 +41,14 @@ def evaluate_object(mesh: CleanMesh, W: np.ndarray, cfg, name: str,
     protocols = list(ev.protocols)
     episodes = []
     for pl in planners:
+        # the networks' choices are compared with the oracle's at the same states
+        ref = OraclePlanner(True, name="oracle_reference") if pl.kind == "network" else None
         with t(f"plan_{pl.name}"):
             for proto in protocols:
                 for e in range(world.n_episodes):
                     episodes.append(run_episode(world, pl, e, proto, int(ev.budget),
-                                                int(ev.max_steps), keep_grids=bool(ev.save_grids)))
+                                                int(ev.max_steps), keep_grids=bool(ev.save_grids),
+                                                reference=ref))
     return episodes, world, planners
 
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from tqdm import tqdm
 
@@ -19,18 +21,47 @@ def label_object(r: Renders, W: np.ndarray, cfg, timer: Timer | None = None,
     t = timer or Timer()
     p = OracleParams.from_cfg(cfg.oracle)
     with t("snap"):
-        cells = view_cells(r.view_points, r.n_views, p.leaf)
-    gt = build_truth(cells, W, r.n_classes, p, str(cfg.oracle.reference), timer=t)
+        cells, counts = view_cells(r.view_points, r.n_views, p.leaf)
+    reference = str(cfg.oracle.reference)
+    gt = build_truth(cells, W, r.n_classes, p, reference, timer=t, counts=counts)
+    other = replace(p, overlap="cells" if p.overlap == "points" else "points")
+    alt = build_truth(cells, W, r.n_classes, other, reference, counts=counts, masks=gt.masks,
+                      kp=gt.candidates.kp)
     initial = list(range(r.n_classes, r.n_views))
     with t("oracle"):
         bar = tqdm(total=len(initial), desc="oracle", unit="recon", disable=not progress, mininterval=2.0)
-        res = run_oracle(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p, progress=bar)
+        res = run_oracle(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p, progress=bar,
+                         alt=alt.candidates)
         bar.close()
+    with t("variants"):
+        # the same object labelled under the other overlap definition and the other reference
+        whole = "whole" if reference == "observable" else "observable"
+        gt_w = build_truth(cells, W, r.n_classes, p, whole, counts=counts, masks=gt.masks,
+                           kp=gt.candidates.kp)
+        variants = {
+            f"overlap={p.overlap}, reference={reference}": res,
+            f"overlap={other.overlap}, reference={reference}": run_oracle(
+                alt.masks, alt.ref, r.codes, r.spec, alt.candidates, initial, other),
+            f"overlap={p.overlap}, reference={whole}": run_oracle(
+                gt_w.masks, gt_w.ref, r.codes, r.spec, gt_w.candidates, initial, p)}
     extra = {"observable_fraction": gt.observable_fraction,
              "union_cells": int(len(gt.masks.union_cells)), "reference_points": gt.n_ref,
              "surface_points": int(gt.masks.n_ref),
-             "keypoints_per_class_view": popcount(gt.candidates.kp, axis=1).tolist()}
+             "keypoints_per_class_view": popcount(gt.candidates.kp, axis=1).tolist(),
+             "labels_differ_under_other_overlap": res.stats["alt_disagree"],
+             "variants": {k: sequence_lengths(v) for k, v in variants.items()}}
     return res, extra
+
+
+def sequence_lengths(res: OracleResult) -> dict:
+    """Examples and the histogram of examples per reconstruction (its number of NBVs)."""
+    per = {}
+    for e in res.examples:
+        per[e.initial_view] = per.get(e.initial_view, 0) + 1
+    n = list(per.values()) + [0] * (res.stats["reconstructions"] - len(per))
+    hist = np.bincount(np.asarray(n, dtype=np.int64), minlength=1).tolist() if n else [0]
+    return {"examples": len(res.examples), "reconstructions": res.stats["reconstructions"],
+            "length_histogram": hist}
 
 
 def shard_arrays(res: OracleResult, n_classes: int, initial_ids: np.ndarray, max_iter: int):
@@ -49,5 +80,7 @@ def shard_arrays(res: OracleResult, n_classes: int, initial_ids: np.ndarray, max
         "coverage_after": [e.coverage_after for e in ex],
         "gain": [e.gain for e in ex], "overlap": [e.overlap for e in ex],
         "n_keypoints": [e.n_keypoints for e in ex],
+        **{k: np.stack([getattr(e, k) for e in ex]) if ex else np.zeros((0, n_classes))
+           for k in ("class_gain", "class_overlap", "class_keypoints", "class_valid")},
     }
     return grids, fields, visited

@@ -19,9 +19,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..geometry.mesh import o3d
+from ..io import NBVError
 from ..shards import quantise
 from .coverage import ViewMasks, cell_centres, popcount
 from .grid import GridSpec, apply_update, probabilities
+
+
+OVERLAPS = ("points", "cells")
+"""What overlap(z', P_acu) counts: every point (pixel) of z' (the paper's wording) or its cells."""
 
 
 @dataclass
@@ -32,13 +37,17 @@ class OracleParams:
     thresh_overlap: float = 0.5
     min_keypoints: int = 3
     leaf: float = 0.002
+    overlap: str = "points"
     iss: dict = field(default_factory=lambda: dict(salient_radius=0.012, non_max_radius=0.012,
                                                    gamma_21=0.975, gamma_32=0.975, min_neighbors=5))
 
     @classmethod
     def from_cfg(cls, c) -> "OracleParams":
-        return cls(float(c.gap), float(c.s_cov), int(c.max_iter), float(c.thresh_overlap),
-                   int(c.min_keypoints), float(c.leaf), dict(c.iss))
+        p = cls(float(c.gap), float(c.s_cov), int(c.max_iter), float(c.thresh_overlap),
+                int(c.min_keypoints), float(c.leaf), str(c.get("overlap", "points")), dict(c.iss))
+        if p.overlap not in OVERLAPS:
+            raise NBVError(f"oracle.overlap={p.overlap!r}: expected {' or '.join(OVERLAPS)}")
+        return p
 
 
 def iss_keypoint_cells(cells: np.ndarray, p: OracleParams) -> np.ndarray:
@@ -60,12 +69,15 @@ class Candidates:
     """What the candidate test needs of the C class views (packed bit masks, :mod:`.coverage`):
     ``seen`` (C, |W|/8) reference points each view sees (already AND the reference), ``cells``
     (C, |U|/8) and ``n_cells`` (C,) its filtered points as lattice cells, ``kp`` (C, |U|/8) its
-    ISS keypoint cells."""
+    ISS keypoint cells; for ``overlap: points``, ``planes`` (P, C, |U|/8) the bit planes of each
+    view's per-cell point counts and ``n_points`` (C,) its points."""
 
     seen: np.ndarray
     cells: np.ndarray
     n_cells: np.ndarray
     kp: np.ndarray
+    planes: np.ndarray | None = None
+    n_points: np.ndarray | None = None
 
     def gains(self, acc_seen: np.ndarray, covered: int) -> np.ndarray:
         """(C,) reference points each view adds to P_acu, which covers ``covered`` of them:
@@ -73,11 +85,16 @@ class Candidates:
         return popcount(self.seen | acc_seen, axis=1) - covered
 
     def overlap(self, acc_near: np.ndarray) -> np.ndarray:
-        """(C,) overlap(z', P_acu, gap): the fraction of each view's cells within gap of P_acu
-        (``acc_near``: the lattice cells within gap of P_acu); 0 for a view that sees nothing."""
-        ov_n = popcount(self.cells & acc_near, axis=1)
+        """(C,) overlap(z', P_acu, gap): the fraction of each view's points (``planes`` given) or
+        cells within gap of P_acu (``acc_near``: the lattice cells within gap of P_acu); 0 for a
+        view that sees nothing."""
+        if self.planes is not None:
+            ov_n = sum(popcount(b & acc_near, axis=1) << k for k, b in enumerate(self.planes))
+            n = self.n_points
+        else:
+            ov_n, n = popcount(self.cells & acc_near, axis=1), self.n_cells
         with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(self.n_cells > 0, ov_n / np.maximum(self.n_cells, 1), 0.0)
+            return np.where(n > 0, ov_n / np.maximum(n, 1), 0.0)
 
     def keypoints(self, acc_near: np.ndarray) -> np.ndarray:
         """(C,) |ISS(z') ∩ overlap region|: each view's keypoint cells within gap of P_acu."""
@@ -101,6 +118,10 @@ class Example:
     overlap: float
     n_keypoints: int
     visited: list[int]
+    class_gain: np.ndarray      # (C,) every candidate's gain, a fraction of the reference
+    class_overlap: np.ndarray   # (C,)
+    class_keypoints: np.ndarray  # (C,)
+    class_valid: np.ndarray     # (C,) bool: passes the constraints and gains something
 
 
 @dataclass
@@ -110,20 +131,30 @@ class OracleResult:
     coverage_by_iteration: dict[int, list[float]]
 
 
+def choose(ov: np.ndarray, kp: np.ndarray, gain: np.ndarray, p: OracleParams):
+    """Algorithm 1's choice at one state: (valid (C,), the valid class of largest gain or None)."""
+    ok = (ov > p.thresh_overlap) & (kp >= p.min_keypoints) & (gain > 0)
+    return ok, (int(np.argmax(np.where(ok, gain, -1))) if ok.any() else None)
+
+
 def run_oracle(masks: ViewMasks, ref_bits: np.ndarray, codes: np.ndarray, spec: GridSpec,
                cand: Candidates, initial: list[int], p: OracleParams,
-               progress=None) -> OracleResult:
+               progress=None, alt: Candidates | None = None) -> OracleResult:
     """Algorithm 1 over every initial view.
 
     ``masks`` rows: the classes first (0..C-1), then the initial views; ``initial`` are row
     indices of the initial views; ``codes`` int8 (V, R^3) grid updates per view; ``cand`` the
-    class views' candidate data; ``ref_bits`` the packed reference mask.
+    class views' candidate data; ``ref_bits`` the packed reference mask. ``alt``: candidate data
+    under another overlap definition; ``stats["alt_disagree"]`` counts the saved states at which
+    it would choose another label (or none).
     """
     n_classes = len(cand.n_cells)
     n_ref = int(popcount(ref_bits))
     examples: list[Example] = []
     stats = dict(reconstructions=0, ended_no_candidate=0, reached_s_cov=0, reached_max_iter=0,
                  candidates_evaluated=0, rejected_overlap=0, rejected_keypoints=0, rejected_no_gain=0)
+    if alt is not None:
+        stats["alt_disagree"] = 0
     cov_it: dict[int, list[float]] = {}
     for v0 in initial:
         stats["reconstructions"] += 1
@@ -144,19 +175,22 @@ def run_oracle(masks: ViewMasks, ref_bits: np.ndarray, codes: np.ndarray, spec: 
             gain = cand.gains(acc_seen, cov)
             ok_ov = ov > p.thresh_overlap
             ok_kp = kp >= p.min_keypoints
-            ok = ok_ov & ok_kp & (gain > 0)
+            ok, j = choose(ov, kp, gain, p)
             stats["candidates_evaluated"] += n_classes
             stats["rejected_overlap"] += int((~ok_ov).sum())
             stats["rejected_keypoints"] += int((ok_ov & ~ok_kp).sum())
             stats["rejected_no_gain"] += int((ok_ov & ok_kp & (gain <= 0)).sum())
-            if not ok.any():
+            if j is None:
                 stats["ended_no_candidate"] += 1
                 ended = True
                 break
-            j = int(np.argmax(np.where(ok, gain, -1)))
+            if alt is not None:
+                _, ja = choose(alt.overlap(acc_near), alt.keypoints(acc_near), gain, p)
+                stats["alt_disagree"] += int(ja != j)
             examples.append(Example(quantise(probabilities(spec, L)), j, int(v0), it, cov / n_ref,
                                     (cov + int(gain[j])) / n_ref, int(gain[j]) / n_ref, float(ov[j]),
-                                    int(kp[j]), list(visited)))
+                                    int(kp[j]), list(visited), (gain / n_ref).astype(np.float32),
+                                    ov.astype(np.float32), kp.astype(np.int32), ok))
             it += 1
             v = j
         if not ended:

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..app import Timer
 from ..io import NBVError
-from .coverage import ViewMasks, pack, popcount, snap, view_masks
+from .coverage import ViewMasks, pack, popcount, snap_counts, view_masks
 from .oracle import Candidates, OracleParams, iss_keypoint_cells
 
 REFERENCES = ("observable", "whole")
@@ -51,22 +51,40 @@ class GroundTruth:
         return float(popcount(np.bitwise_or.reduce(self.masks.seen, axis=0))) / self.masks.n_ref
 
 
-def view_cells(points_of: Callable[[int], np.ndarray], n_views: int, leaf: float) -> list[np.ndarray]:
-    """Each view's points (``points_of(v)``) snapped to the ``leaf`` lattice."""
-    return [snap(points_of(v), leaf) for v in range(n_views)]
+def view_cells(points_of: Callable[[int], np.ndarray], n_views: int,
+               leaf: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Each view's points (``points_of(v)``) snapped to the ``leaf`` lattice: (cells, counts)."""
+    out = [snap_counts(points_of(v), leaf) for v in range(n_views)]
+    return [c for c, _ in out], [n for _, n in out]
 
 
 def build_truth(cells: list[np.ndarray], W: np.ndarray, n_classes: int, p: OracleParams,
-                reference: str, timer: Timer | None = None) -> GroundTruth:
-    """The ground truth from each view's lattice cells (:func:`view_cells`, class views first)."""
+                reference: str, timer: Timer | None = None,
+                counts: list[np.ndarray] | None = None, masks: ViewMasks | None = None,
+                kp: np.ndarray | None = None) -> GroundTruth:
+    """The ground truth from each view's lattice cells (:func:`view_cells`, class views first)
+    and, for ``p.overlap == "points"``, the class views' per-cell point counts. ``masks`` and
+    ``kp`` (the keypoint bits) of an earlier call on the same cells may be passed to reuse them."""
     t = timer or Timer()
     if not 0 < p.leaf < p.gap:
         raise NBVError(f"oracle.leaf={p.leaf}: must be in (0, gap={p.gap})")
-    with t("masks"):
-        masks = view_masks(cells, W, p.leaf, p.gap)
-    with t("keypoints"):
-        kp = np.stack([masks.cell_bits(iss_keypoint_cells(cells[j], p)) for j in range(n_classes)])
+    if masks is None:
+        with t("masks"):
+            masks = view_masks(cells, W, p.leaf, p.gap)
+    if kp is None:
+        with t("keypoints"):
+            kp = np.stack([masks.cell_bits(iss_keypoint_cells(cells[j], p))
+                           for j in range(n_classes)])
     ref = reference_bits(masks, reference)
+    planes = n_points = None
+    if p.overlap == "points":
+        if counts is None:
+            raise NBVError("oracle.overlap=points needs each view's point counts")
+        n_planes = max(1, int(max((int(n.max()) for n in counts[:n_classes] if len(n)),
+                                  default=1)).bit_length())
+        planes = np.stack([masks.weight_planes(cells[j], counts[j], n_planes)
+                           for j in range(n_classes)], axis=1)
+        n_points = np.array([int(n.sum()) for n in counts[:n_classes]], dtype=np.int64)
     cand = Candidates(masks.seen[:n_classes] & ref, masks.cells[:n_classes],
-                      masks.n_cells[:n_classes], kp)
+                      masks.n_cells[:n_classes], kp, planes, n_points)
     return GroundTruth(masks, ref, cand, n_classes)

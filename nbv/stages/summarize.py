@@ -58,7 +58,35 @@ def tables(shards) -> dict[str, pd.DataFrame]:
     it = pd.DataFrame(iters)
     it_hist = it.groupby("iterations").size().rename("reconstructions").reset_index()
     return {"examples_per_object": per_object, "class_histogram": hist.reset_index(),
-            "coverage_per_iteration": cov.reset_index(), "iterations_histogram": it_hist}
+            "coverage_per_iteration": cov.reset_index(), "iterations_histogram": it_hist,
+            "labelling_settings": settings_table(shards)}
+
+
+def settings_table(shards) -> pd.DataFrame:
+    """The dataset under each overlap definition and reference (every shard labels its object
+    under all three settings): examples, NBVs per reconstruction, and the share of
+    reconstructions in the paper's 3-9 range; the labels the other overlap definition would give
+    differently at the same states."""
+    agg: dict[str, np.ndarray] = {}
+    for s in shards:
+        for name, v in (s.meta["stats"].get("variants") or {}).items():
+            h = np.asarray(v["length_histogram"], dtype=np.int64)
+            a = agg.get(name, np.zeros(0, np.int64))
+            n = max(len(a), len(h))
+            agg[name] = np.pad(a, (0, n - len(a))) + np.pad(h, (0, n - len(h)))
+    differ = sum(int(s.meta["stats"].get("labels_differ_under_other_overlap", 0)) for s in shards)
+    rows = []
+    for i, (name, h) in enumerate(agg.items()):
+        lengths = np.arange(len(h))
+        n_rec, n_ex = int(h.sum()), int((h * lengths).sum())
+        rows.append({"setting": name + (" (this dataset)" if i == 0 else ""), "examples": n_ex,
+                     "reconstructions": n_rec,
+                     "mean_NBVs": round(n_ex / max(n_rec, 1), 3),
+                     "share_3_to_9": round(float(h[3:10].sum()) / max(n_rec, 1), 3),
+                     "lengths (count of reconstructions by NBVs)": ", ".join(
+                         f"{L}: {int(c)}" for L, c in enumerate(h) if c),
+                     "labels differing at the same states": differ if i == 0 else ""})
+    return pd.DataFrame(rows)
 
 
 def figures(shards, tabs, out: Path, n_grids: int = 4) -> list[Path]:
@@ -104,6 +132,13 @@ def markdown(tabs, n_total: int, n_objects: int, reference: str) -> str:
              f"{PAPER['iterations']}.", ""]
     for name, df in tabs.items():
         lines += [f"## {name.replace('_', ' ').capitalize()}", "", df.to_markdown(index=False), ""]
+        if name == "labelling_settings" and len(df):
+            best = df.loc[df["share_3_to_9"].idxmax()]
+            lines += [f"Closest to the paper's 3-9 NBVs per reconstruction: {best['setting']} "
+                      f"({100 * best['share_3_to_9']:.0f} % of its reconstructions, mean "
+                      f"{best['mean_NBVs']:.2f} NBVs). The first row's last column counts the "
+                      "saved states at which the other overlap definition would choose another "
+                      "view (docs/method.md explains the settings).", ""]
     lines += ["![class histogram](class_histogram.png)", "",
               "![iterations](iterations_histogram.png)", "", "![grids](grids.png)", ""]
     return "\n".join(lines)

@@ -175,9 +175,10 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
               "budget@n: mean coverage after n next-best views under the fixed-budget protocol "
               "(repeats gain nothing). Tables: `report/table1.csv|md`.", "", md1,
               "## How the networks choose", "",
-              "Per decision, whether the network chose what the oracle (under the paper's "
-              "constraints) chooses at the same state, and the share of its decisions that go to "
-              "its most frequent class (near 100 %: the network has collapsed onto one view). In "
+              "Per decision, whether the network's first choice (its argmax, before the fixed "
+              "budget's unvisited rule) is what the oracle (under the paper's constraints) "
+              "chooses at the same state, and the share of its first choices that go to its most "
+              "frequent class (near 100 %: the network has collapsed onto one view). In "
               "the fixed-budget protocol every planner takes its best unvisited class; in the "
               "paper protocol a network's repeat ends the episode. Tables: `report/choices.csv|md`.",
               "", mdc,

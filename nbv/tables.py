@@ -24,8 +24,9 @@ NETWORKS = model_names()
 def summarise(episodes: list, checkpoints=(3, 5, 10)) -> dict:
     """Per planner: the paper protocol's mean / std final coverage (%) and mean iterations; the
     budget protocol's mean coverage (%) after each number of views; median decision time; for the
-    networks, ``choices``: the share of decisions that are the oracle's choice at the same state
-    (``oracle_agreement``) and the share that go to the most frequent class
+    networks, ``choices``: the share of decisions whose first choice (the network's argmax, before
+    the fixed budget's unvisited rule) is the oracle's choice at the same state
+    (``oracle_agreement``) and the share of first choices that go to the most frequent class
     (``top_class_share``; a collapse onto one class shows as a share near 1), per protocol."""
     out: dict[str, dict] = {}
     for name in dict.fromkeys(e.planner for e in episodes):

@@ -311,4 +311,5 @@ def test_network_never_repeats_in_the_fixed_budget_protocol_while_views_remain(b
         assert p.choices[-1] in p.views[1:]
     s = summarise([e, run_episode(w, pl, 1, "budget", budget=10, reference=ref)])
     c = s["fixed"]["choices"]["budget"]
-    assert c["decisions"] == 20 and 0 <= c["oracle_agreement"] <= 1 and c["top_class_share"] == 0.1
+    assert c["decisions"] == 20 and 0 <= c["oracle_agreement"] <= 1
+    assert c["top_class"] == 0 and c["top_class_share"] == 1.0      # its own pick never moves

@@ -48,8 +48,10 @@ class NetworkPlanner(Planner):
                     self._forward, self.path = fast, "kernel"
 
     def select(self, state: State) -> int:
-        """argmax of the logits; among the unvisited classes when ``state.unvisited_only``."""
+        """argmax of the logits; among the unvisited classes when ``state.unvisited_only``.
+        ``first_choice`` keeps the unconstrained argmax of this call (the network's own pick)."""
         s = self.scores(state)
+        self.first_choice = int(np.argmax(s))
         return best_unvisited(s, state.visited) if state.unvisited_only else int(np.argmax(s))
 
     def scores(self, state: State) -> np.ndarray:

@@ -113,7 +113,7 @@ class Episode:
     repeated: list[bool]
     grids: list[np.ndarray]     # uint8 grid after each perception
     stop_reason: str
-    choices: list[int] = field(default_factory=list)         # every decision's class
+    choices: list[int] = field(default_factory=list)         # every decision's own first choice
     oracle_choices: list[int] = field(default_factory=list)  # the oracle's at the same states
 
     @property
@@ -187,7 +187,7 @@ def run_episode(world: World, planner: Planner, episode: int, protocol: str, bud
         t0 = time.perf_counter()
         a = int(planner.select(st))
         times.append((time.perf_counter() - t0) * 1e3)
-        choices.append(a)
+        choices.append(int(getattr(planner, "first_choice", a)))   # before the unvisited rule
         if reference is not None:
             oracle.append(int(reference.select(st)))
         if not 0 <= a < world.n_classes:

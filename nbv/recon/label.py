@@ -38,8 +38,9 @@ def label_object(r: Renders, W: np.ndarray, cfg, timer: Timer | None = None,
         whole = "whole" if reference == "observable" else "observable"
         gt_w = build_truth(cells, W, r.n_classes, p, whole, counts=counts, masks=gt.masks,
                            kp=gt.candidates.kp)
+        setting = f"overlap={p.overlap}, reference={reference}"
         variants = {
-            f"overlap={p.overlap}, reference={reference}": res,
+            setting: res,
             f"overlap={other.overlap}, reference={reference}": run_oracle(
                 alt.masks, alt.ref, r.codes, r.spec, alt.candidates, initial, other),
             f"overlap={p.overlap}, reference={whole}": run_oracle(
@@ -48,7 +49,7 @@ def label_object(r: Renders, W: np.ndarray, cfg, timer: Timer | None = None,
              "union_cells": int(len(gt.masks.union_cells)), "reference_points": gt.n_ref,
              "surface_points": int(gt.masks.n_ref),
              "keypoints_per_class_view": popcount(gt.candidates.kp, axis=1).tolist(),
-             "labels_differ_under_other_overlap": res.stats["alt_disagree"],
+             "labels_differ_under_other_overlap": res.stats["alt_disagree"], "setting": setting,
              "variants": {k: sequence_lengths(v) for k, v in variants.items()}}
     return res, extra
 

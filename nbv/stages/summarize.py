@@ -68,6 +68,9 @@ def settings_table(shards) -> pd.DataFrame:
     reconstructions in the paper's 3-9 range; the labels the other overlap definition would give
     differently at the same states."""
     agg: dict[str, np.ndarray] = {}
+    main = next((s.meta["stats"].get("setting") for s in shards), None)
+    if main:
+        agg[main] = np.zeros(0, np.int64)          # this dataset's own setting first
     for s in shards:
         for name, v in (s.meta["stats"].get("variants") or {}).items():
             h = np.asarray(v["length_histogram"], dtype=np.int64)
@@ -76,16 +79,16 @@ def settings_table(shards) -> pd.DataFrame:
             agg[name] = np.pad(a, (0, n - len(a))) + np.pad(h, (0, n - len(h)))
     differ = sum(int(s.meta["stats"].get("labels_differ_under_other_overlap", 0)) for s in shards)
     rows = []
-    for i, (name, h) in enumerate(agg.items()):
+    for name, h in agg.items():
         lengths = np.arange(len(h))
         n_rec, n_ex = int(h.sum()), int((h * lengths).sum())
-        rows.append({"setting": name + (" (this dataset)" if i == 0 else ""), "examples": n_ex,
+        rows.append({"setting": name + (" (this dataset)" if name == main else ""), "examples": n_ex,
                      "reconstructions": n_rec,
                      "mean_NBVs": round(n_ex / max(n_rec, 1), 3),
                      "share_3_to_9": round(float(h[3:10].sum()) / max(n_rec, 1), 3),
                      "lengths (count of reconstructions by NBVs)": ", ".join(
                          f"{L}: {int(c)}" for L, c in enumerate(h) if c),
-                     "labels differing at the same states": differ if i == 0 else ""})
+                     "labels differing at the same states": differ if name == main else ""})
     return pd.DataFrame(rows)
 
 

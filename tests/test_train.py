@@ -430,3 +430,29 @@ def test_soft_target_training_runs_and_is_recorded(dataset, results, tmp_path):
     run(train_cfg(dataset, tmp_path / "soft", "fc", 2, "train.target=soft", "tracking=false"))
     m = json.loads((tmp_path / "soft" / "metrics.json").read_text())
     assert m["epochs_run"] == 2 and np.isfinite(m["history"]["train_loss"]).all()
+
+
+def test_checkpoint_chosen_on_validation_objects(dataset, results, tmp_path):
+    """train.val_objects keeps whole objects out of training and testing; the checkpoint is chosen
+    on them, and the best-on-test epoch is reported beside it."""
+    from nbv.learn.splits import make_split
+
+    objs = np.array(["a"] * 5 + ["b"] * 5 + ["c"] * 5 + ["d"] * 5)
+    tr, te, va, info = make_split("example", objs, 0.2, 0, val_objects=["c"])
+    assert set(objs[va.numpy()]) == {"c"} and "c" not in set(objs[tr.numpy()]) | set(objs[te.numpy()])
+    assert len(tr) + len(te) + len(va) == 20 and info["val_objects"] == ["c"]
+    tr, te, va, info = make_split("object", objs, 0.25, 0, val_fraction=0.3)
+    assert len(info["test_objects"]) == 1 and len(info["val_objects"]) == 1
+    assert not set(info["val_objects"]) & set(info["test_objects"])
+    tr0, te0, va0, _ = make_split("example", objs, 0.2, 0)          # off: the paper's split
+    assert len(va0) == 0 and len(tr0) + len(te0) == 20
+    with pytest.raises(NBVError, match="val_objects"):
+        make_split("example", objs, 0.2, 0, val_objects=["zzz"])
+    out = tmp_path / "val"
+    run(train_cfg(dataset, out, "fc", 3, "train.val_objects=[obj2]", "tracking=false"))
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["selected_on"] == "validation objects" and m["split"]["val_objects"] == ["obj2"]
+    h = m["history"]
+    assert len(h["val_acc"]) == 3 and m["best"]["val_acc"] == max(h["val_acc"])
+    assert m["best_on_test"]["test_acc"] == max(h["test_acc"])
+    assert m["split"]["n_train"] + m["split"]["n_test"] == 80 and m["split"]["n_val"] == 40

@@ -10,6 +10,8 @@ soft_temperature: 0.25  # soft: temperature relative to the best gain (q ~ exp(g
 split: example          # example: 80/20 of examples (the paper) | object: whole objects held out
 test_fraction: 0.2
 test_objects: null      # object split: explicit list of held-out objects, else ~test_fraction of them
+val_fraction: 0.0       # whole objects kept out of training and testing, to choose the checkpoint
+val_objects: null       # (and a sweep's hyperparameters) on unseen shapes; 0 / null: choose on test
 split_seed: 0           # fixed split, independent of the training seed
 early_stopping: null    # patience in epochs on test accuracy (null: off)
 precision: fp32         # fp32 | bf16 (autocast + oneDNN bf16 matmul/conv; check it stays equivalent)

@@ -31,6 +31,7 @@ from .splits import make_split
 log = logging.getLogger("nbv.train")
 
 
+VAL_KEYS = ["val_loss", "val_acc", "val_top3"]
 HIST_KEYS = ["train_loss", "train_acc", "train_top3", "test_loss", "test_acc", "test_top3",
              "epoch_seconds"]
 
@@ -61,6 +62,9 @@ def check_train_config(tcfg: DictConfig) -> None:
     t = tcfg.get("soft_temperature", 0.25)
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0:
         bad("soft_temperature", t, "a number > 0")
+    vf = tcfg.get("val_fraction") or 0.0
+    if isinstance(vf, bool) or not isinstance(vf, (int, float)) or not 0.0 <= vf < 1.0:
+        bad("val_fraction", vf, "a fraction in [0, 1)")
     for key in ("lr", "weight_decay", "test_fraction"):
         v = tcfg.get(key)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or v < 0:
@@ -74,7 +78,9 @@ def check_train_config(tcfg: DictConfig) -> None:
 
 
 def run_training(cfg: DictConfig) -> float:
-    """Train per ``cfg``; return the best test accuracy (what the Optuna sweeper maximises)."""
+    """Train per ``cfg``; return the selection accuracy of the chosen checkpoint (validation
+    objects when ``train.val_fraction``/``val_objects`` hold some out, else test): what the
+    Optuna sweeper maximises."""
     tcfg = cfg.train
     check_train_config(tcfg)
     use_kernels(cfg)
@@ -88,9 +94,13 @@ def run_training(cfg: DictConfig) -> float:
     bad = (data.labels < 0) | (data.labels >= NUM_CLASSES)
     if bool(bad.any()):
         raise NBVError(f"dataset {index}: labels outside 0..{NUM_CLASSES - 1}")
-    tr_idx, te_idx, split_info = make_split(str(tcfg.split), data.objects,
-                                            float(tcfg.test_fraction), int(tcfg.split_seed),
-                                            tcfg.get("test_objects"))
+    tr_idx, te_idx, va_idx, split_info = make_split(
+        str(tcfg.split), data.objects, float(tcfg.test_fraction), int(tcfg.split_seed),
+        tcfg.get("test_objects"), float(tcfg.get("val_fraction") or 0.0), tcfg.get("val_objects"))
+    # checkpoints (and a sweep's objective) are chosen on the validation objects when there are
+    # any, else on the test set (the paper's practice)
+    select = "val_acc" if len(va_idx) else "test_acc"
+    keys = HIST_KEYS + (VAL_KEYS if len(va_idx) else [])
     device = select_device(str(tcfg.device), tcfg.get("threads"))
     torch.manual_seed(int(cfg.seed))
     model = build_model(cfg).to(device)
@@ -111,8 +121,9 @@ def run_training(cfg: DictConfig) -> float:
     # best.pt is a hard link to .best-state.pt: a workflow that deletes its declared outputs
     # before rerunning a job (Snakemake does) leaves the resume state intact.
     last_p, best_p, best_state = out / "last.pt", out / "best.pt", out / ".best-state.pt"
-    hist = {k: [] for k in HIST_KEYS}
-    start, best, run_id, best_conf = 1, {"test_acc": -1.0, "epoch": 0}, None, None
+    hist = {k: [] for k in keys}
+    start, best, run_id, best_conf = 1, {select: -1.0, "epoch": 0}, None, None
+    best_test = {"test_acc": -1.0, "epoch": 0}
     fp = _fingerprint(cfg)
     ck = load_checkpoint(last_p) if tcfg.get("resume", True) and last_p.exists() else None
     if ck is not None and ck.get("fingerprint") != fp:
@@ -128,8 +139,9 @@ def run_training(cfg: DictConfig) -> float:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         torch.set_rng_state(ck["rng"]["torch"])
-        hist = {k: list(ck["history"].get(k, [])) for k in HIST_KEYS}
+        hist = {k: list(ck["history"].get(k, [])) for k in keys}
         start, best, run_id = int(ck["epoch"]) + 1, dict(ck["best"]), ck.get("mlflow_run_id")
+        best_test = dict(ck.get("best_on_test") or best_test)
         best_conf = ck.get("best_confusion")
         log.info("resuming %s from epoch %d (%s)", name, start, last_p)
     elif last_p.exists():
@@ -160,16 +172,22 @@ def run_training(cfg: DictConfig) -> float:
             te, conf = evaluate(model, forward, data, te_idx, int(tcfg.eval_batch_size), device, mem,
                                 precision)
             m.update(te)
+            if len(va_idx):
+                va, _ = evaluate(model, forward, data, va_idx, int(tcfg.eval_batch_size), device,
+                                 mem, precision)
+                m.update({k.replace("test_", "val_"): v for k, v in va.items()})
             m["epoch_seconds"] = secs
-            for k in HIST_KEYS:
+            for k in keys:
                 hist[k].append(m[k])
             log.info("%s epoch %d: train loss %.4f acc %.3f | test loss %.4f acc %.3f top3 %.3f "
                      "| %.1f s", name, epoch, m["train_loss"], m["train_acc"], m["test_loss"],
                      m["test_acc"], m["test_top3"], secs)
             if run is not None:
                 run.metrics(m, step=epoch)
-            if m["test_acc"] > best["test_acc"]:
-                best = {"epoch": epoch, **{k: m[k] for k in HIST_KEYS if k != "epoch_seconds"}}
+            if m["test_acc"] > best_test["test_acc"]:
+                best_test = {"epoch": epoch, **{k: m[k] for k in keys if k != "epoch_seconds"}}
+            if m[select] > best[select]:
+                best = {"epoch": epoch, **{k: m[k] for k in keys if k != "epoch_seconds"}}
                 best_conf = conf
                 save_checkpoint(best_state, model=model.state_dict(), epoch=epoch, best=best,
                                 model_name=name, fingerprint=fp,
@@ -182,20 +200,21 @@ def run_training(cfg: DictConfig) -> float:
                     or epoch == epochs:
                 save_checkpoint(last_p, model=model.state_dict(), optimizer=opt.state_dict(),
                                 epoch=epoch, history=hist, best=best, best_confusion=best_conf,
+                                best_on_test=best_test,
                                 rng={"torch": torch.get_rng_state()}, mlflow_run_id=run_id,
                                 model_name=name, fingerprint=fp,
                                 config=json.dumps(params, default=str))
             if stop:
-                log.info("early stopping at epoch %d: no test-accuracy gain for %d epochs",
-                         epoch, no_gain)
+                log.info("early stopping at epoch %d: no %s gain for %d epochs", epoch,
+                         select.replace("_", " "), no_gain)
                 stopped_early = True
                 break
             if interrupted and epoch < epochs:
                 log.warning("train.stop_after=%s: stopping as if interrupted", stop_after)
-                return float(best["test_acc"])
+                return float(best[select])
 
         done = len(hist["test_acc"])
-        final = {k: hist[k][-1] for k in HIST_KEYS if k != "epoch_seconds"}
+        final = {k: hist[k][-1] for k in keys if k != "epoch_seconds"}
         final["epoch"] = done
         secs = hist["epoch_seconds"]
         metrics = {
@@ -205,14 +224,17 @@ def run_training(cfg: DictConfig) -> float:
             "seconds_per_epoch": float(np.median(secs)) if secs else None,
             "device": str(device), "threads": torch.get_num_threads(), "precision": precision,
             "kernels": fast is not None,
-            "history": {"epoch": list(range(1, done + 1)), **hist}, "final": final, "best": best,
+            "history": {"epoch": list(range(1, done + 1)), **hist}, "final": final,
+            "selected_on": "validation objects" if select == "val_acc" else "test set",
+            "best": best, "best_on_test": best_test,
             "mlflow_run_id": run_id, "checkpoints": {"best": str(best_p), "last": str(last_p)},
         }
         conf_np = (best_conf if best_conf is not None else conf).numpy()
-        save_confusion(out, conf_np, f"{name}: test set, epoch {best['epoch']} "
-                       f"(acc {best['test_acc']:.3f})")
+        save_confusion(out, conf_np, f"{name}: {split_info['kind']}-split test set, epoch "
+                       f"{best['epoch']} (acc {best['test_acc']:.3f})")
         if run is not None:
             run.metrics({"best_test_acc": best["test_acc"], "best_epoch": best["epoch"],
+                         **({"best_val_acc": best["val_acc"]} if select == "val_acc" else {}),
                          "final_test_acc": final["test_acc"],
                          "seconds_per_epoch": metrics["seconds_per_epoch"]})
             model_uri = None
@@ -232,4 +254,4 @@ def run_training(cfg: DictConfig) -> float:
     owned = os.environ.get("NBV_SWEEP_PARENT_OWNED")
     if owned:
         tracking.end_parent(owned, ok=True)
-    return float(best["test_acc"])
+    return float(best[select])

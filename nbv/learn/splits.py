@@ -55,16 +55,52 @@ def object_split(objects: Sequence[str] | np.ndarray, test_fraction: float = 0.2
     return idx[~is_test], idx[is_test], held
 
 
+def pick_objects(names: list[str], fraction: float, seed: int, explicit=None,
+                 what: str = "train.val_objects") -> list[str]:
+    """``explicit`` (checked against ``names``) or ``round(fraction * K)`` of the K ``names`` (at
+    least one when the fraction is > 0, never all), drawn with ``seed``."""
+    if explicit:
+        held = sorted({str(o) for o in explicit})
+        unknown = [o for o in held if o not in names]
+        if unknown:
+            raise NBVError(f"{what}: {unknown} not among the objects left for it ({names})")
+    elif fraction > 0:
+        k = min(max(1, int(round(len(names) * fraction))), len(names) - 1)
+        perm = torch.randperm(len(names), generator=torch.Generator().manual_seed(int(seed))).tolist()
+        held = sorted(names[i] for i in perm[:k])
+    else:
+        return []
+    if len(held) >= len(names):
+        raise NBVError(f"{what}: would hold every object out, nothing left to train on")
+    return held
+
+
 def make_split(kind: str, objects, test_fraction: float = 0.2, seed: int = 0,
-               test_objects=None) -> tuple[torch.Tensor, torch.Tensor, dict]:
-    """``kind`` = ``example`` | ``object``: (train idx, test idx, description for metrics.json)."""
-    if kind == "example":
-        tr, te = example_split(len(objects), test_fraction, seed)
-        info = {"kind": "example", "test_fraction": test_fraction, "seed": seed}
-    elif kind == "object":
+               test_objects=None, val_fraction: float = 0.0, val_objects=None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+    """``kind`` = ``example`` | ``object``: (train idx, test idx, validation idx, description for
+    metrics.json). The validation set holds whole objects out of training and testing
+    (``val_objects``, else ``round(val_fraction * K)`` of the objects the test split leaves), for
+    choosing checkpoints and hyperparameters on shapes the network never trained on."""
+    objects = np.asarray(objects).astype(str)
+    idx = torch.arange(len(objects))
+    if kind == "object":
         tr, te, held = object_split(objects, test_fraction, seed, test_objects)
         info = {"kind": "object", "test_objects": held, "seed": seed}
-    else:
+    elif kind != "example":
         raise NBVError(f"train.split={kind!r}: expected 'example' or 'object'")
-    info.update(n_train=int(len(tr)), n_test=int(len(te)))
-    return tr, te, info
+    else:
+        info = {"kind": "example", "test_fraction": test_fraction, "seed": seed}
+        held = []
+    left = sorted(set(objects.tolist()) - set(held))
+    val = pick_objects(left, float(val_fraction), int(seed) + 1, val_objects)
+    is_val = torch.from_numpy(np.isin(objects, val))
+    va = idx[is_val]
+    if kind == "example":
+        rest = idx[~is_val]
+        a, b = example_split(len(rest), test_fraction, seed)
+        tr, te = rest[a], rest[b]
+    else:
+        tr = tr[~is_val[tr]]
+    info.update(n_train=int(len(tr)), n_test=int(len(te)), val_objects=val, n_val=int(len(va)))
+    return tr, te, va, info

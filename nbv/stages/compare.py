@@ -15,7 +15,8 @@ from pathlib import Path
 from ..io import NBVError, atomic_path, read_json, write_text
 
 COLUMNS = ["model", "split", "n_params", "epochs_run", "final_test_acc", "best_test_acc",
-           "best_epoch", "final_test_top3", "final_train_acc", "seconds_per_epoch"]
+           "best_epoch", "final_test_top3", "final_train_acc", "seconds_per_epoch", "selected_on",
+           "val_acc", "max_test_acc"]
 LABELS = {"nbvnet": "NBV-Net", "nbvnet_stride2": "NBV-Net (stride 2)", "voxnet": "VoxNet",
           "fc": "FC"}
 
@@ -41,6 +42,9 @@ def table(metrics: list[dict]) -> list[dict]:
             "best_test_acc": m["best"]["test_acc"], "best_epoch": m["best"]["epoch"],
             "final_test_top3": m["final"]["test_top3"], "final_train_acc": m["final"]["train_acc"],
             "seconds_per_epoch": m["seconds_per_epoch"],
+            "selected_on": "val" if m.get("selected_on") == "validation objects" else "test",
+            "val_acc": m["best"].get("val_acc"),
+            "max_test_acc": (m.get("best_on_test") or m["best"])["test_acc"],
         })
     return out
 
@@ -56,8 +60,9 @@ def _fmt(k: str, v) -> str:
 def write_tables(rows: list[dict], out: Path) -> None:
     csv = [",".join(COLUMNS)] + [",".join(_fmt(k, r[k]) for k in COLUMNS) for r in rows]
     write_text(out / "comparison.csv", "\n".join(csv) + "\n")
-    head = ["network", "split", "parameters", "epochs", "final test acc", "best test acc",
-            "epoch of best", "final test top-3", "final train acc", "s/epoch"]
+    head = ["network", "split", "parameters", "epochs", "final test acc", "test acc (chosen)",
+            "chosen epoch", "final test top-3", "final train acc", "s/epoch", "chosen on",
+            "val acc (chosen)", "best test acc (any epoch)"]
     md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [LABELS.get(r["model"], r["model"]), r["split"], f"{r['n_params']:,}",

@@ -23,6 +23,7 @@ from hydra import compose, initialize_config_dir
 from .app import CONF_DIR, model_names
 from .io import NBVError
 from .geometry.mesh import NAME_RE, list_mesh_dir, resolve_object
+from .geometry.poses import base_name, instances
 
 PRESETS = ("quick", "paper")
 # Every results folder name: quick, paper, custom-<dir>, <preset>-<8 hex>, a `name=` folder.
@@ -178,6 +179,7 @@ def object_sets(preset: str, config: dict) -> tuple[list[str], list[str]]:
     cfg = compose_preset(preset, config)
     train = list(config.get("objects") or cfg.objects.train)
     test = list(cfg.objects.test)
+    train = instances(train, int(cfg.objects.get("poses", 1)))     # objects.poses: N instances
     for n in train + test:
         if not NAME_RE.match(str(n)):
             raise NBVError(f"objects: {n!r} is not a valid object name")
@@ -189,8 +191,8 @@ def mesh_source(preset: str, name: str, config: dict) -> list[str]:
     prepare job then fails for that object alone, with a message naming the problem)."""
     try:
         if is_custom(preset, config):
-            return [str(resolve_object(name, "dir", config["meshes"]))]
-        return [str(resolve_object(name, "ycb", None))]
+            return [str(resolve_object(base_name(name), "dir", config["meshes"]))]
+        return [str(resolve_object(base_name(name), "ycb", None))]
     except NBVError:
         return []
 

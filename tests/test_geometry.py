@@ -136,3 +136,34 @@ def test_colliding_class_views_are_refused(cfg_factory):
                       "sensor.height=48", "sensor.fx=52.5", "sensor.fy=52.5")
     with pytest.raises(NBVError, match="collide with the object"):
         render_object(box_mesh((0.2, 0.2, 0.2)), cfg, "box", progress=False)
+
+
+def test_pose_instances_rotations_and_grouping():
+    """objects.poses: instance names, seeded proper rotations (yaw about z; with faces, another
+    face down), the mesh rotated about its centre, and splits keeping every pose together."""
+    from nbv.geometry.poses import base_name, instances, pose_rotation, posed, split_pose
+    from nbv.learn.splits import make_split
+
+    from .conftest import box_mesh
+
+    assert instances(["a", "b"], 3) == ["a", "a.pose1", "a.pose2", "b", "b.pose1", "b.pose2"]
+    assert split_pose("025_mug.pose12") == ("025_mug", 12) and split_pose("x.y") == ("x.y", 0)
+    assert base_name("a.pose2") == "a"
+    assert np.array_equal(pose_rotation("a", 0), np.eye(3))
+    for faces in (False, True):
+        R = pose_rotation("025_mug.pose2", 0, faces)
+        assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+        assert np.array_equal(R, pose_rotation("025_mug.pose2", 0, faces))      # seeded
+        assert not np.allclose(R, pose_rotation("025_mug.pose3", 0, faces))
+    assert np.allclose(pose_rotation("a.pose1", 0)[2], [0, 0, 1])               # yaw keeps z up
+    mesh = box_mesh((0.2, 0.1, 0.05))
+    m2, shift = posed(mesh, pose_rotation("box.pose1", 0))
+    assert np.allclose(m2.vertices.max(0) + m2.vertices.min(0), 0)             # re-centred
+    assert np.isclose(m2.extent[2], 0.05) and not np.allclose(m2.extent[:2], [0.2, 0.1])
+    objs = np.array([o for o in instances(["a", "b", "c", "d", "e"], 3) for _ in range(4)])
+    tr, te, va, info = make_split("object", objs, 0.2, 0, val_fraction=0.2)
+    for part in (tr, te, va):
+        bases = {base_name(o) for o in objs[part.numpy()]}
+        for other in (tr, te, va):
+            if other is not part:
+                assert not bases & {base_name(o) for o in objs[other.numpy()]}

@@ -13,6 +13,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..geometry.poses import base_name
 from ..io import NBVError
 
 
@@ -82,7 +83,8 @@ def make_split(kind: str, objects, test_fraction: float = 0.2, seed: int = 0,
     metrics.json). The validation set holds whole objects out of training and testing
     (``val_objects``, else ``round(val_fraction * K)`` of the objects the test split leaves), for
     choosing checkpoints and hyperparameters on shapes the network never trained on."""
-    objects = np.asarray(objects).astype(str)
+    # every pose of an object (``<object>.pose<k>``) stays on its object's side
+    objects = np.array([base_name(o) for o in np.asarray(objects).astype(str)], dtype=str)
     idx = torch.arange(len(objects))
     if kind == "object":
         tr, te, held = object_split(objects, test_fraction, seed, test_objects)

@@ -17,17 +17,22 @@ from .. import tracking
 from ..app import Timer, clean_errors, need, to_dict
 from ..io import atomic_path, save_npz, sha256_file, write_json
 from ..geometry.mesh import load_mesh, o3d, resolve_object, sample_surface
+from ..geometry.poses import pose_rotation, posed, split_pose
 
 
 def prepare(cfg: DictConfig) -> dict:
     name = need(cfg, "object")
     out = Path(need(cfg, "io.out"))
     t = Timer()
-    src = resolve_object(name, cfg.objects.source, cfg.objects.dir)
+    base, pose = split_pose(name)
+    src = resolve_object(base, cfg.objects.source, cfg.objects.dir)
     with tracking.job_run("prepare", cfg.preset, to_dict(cfg), {"object": name},
                           enabled=cfg.tracking) as run:
         with t("load"):
             mesh = load_mesh(src)
+            rot = pose_rotation(name, int(cfg.seed), bool(cfg.objects.get("pose_faces", False)))
+            if pose:
+                mesh, shift = posed(mesh, rot)
         with t("sample"):
             W = sample_surface(mesh, float(cfg.oracle.surface_spacing), seed=int(cfg.seed))
         info = {"object": name, "source": str(src), "source_sha256": sha256_file(src),
@@ -36,7 +41,9 @@ def prepare(cfg: DictConfig) -> dict:
                 "removed_faces": mesh.removed_faces, "extent_m": mesh.extent.round(6).tolist(),
                 "offset_m": mesh.offset.round(6).tolist(), "area_m2": round(mesh.area(), 8),
                 "surface_points": len(W), "surface_spacing_m": float(cfg.oracle.surface_spacing),
-                "frame": "bounding-box centre at the origin, metres, z up as in the file"}
+                "frame": "bounding-box centre at the origin, metres, z up as in the file"
+                         + (f"; pose {pose}: rotated by pose_rotation" if pose else ""),
+                "object_base": base, "pose": pose, "pose_rotation": rot.round(9).tolist()}
         with t("write"):
             with atomic_path(out / "mesh.ply") as tmp:
                 if not o3d().io.write_triangle_mesh(str(tmp), mesh.to_o3d(), write_ascii=False):

@@ -88,7 +88,9 @@ def write_shard(path: str | os.PathLike, grids: np.ndarray, fields: dict[str, np
     n = grids.shape[0]
     if grids.ndim != 4 or len(set(grids.shape[1:])) != 1:
         raise NBVError(f"shard {path}: grids must be (N, R, R, R), got {grids.shape}")
-    arrays = {"grids": grids, "visited": np.asarray(visited, dtype=np.int16).reshape(n, -1)}
+    v = np.asarray(visited, dtype=np.int16)
+    arrays = {"grids": grids, "visited": v.reshape(n, -1) if n else v.reshape(0, v.shape[-1] if
+                                                                            v.ndim == 2 else 0)}
     for k, dt in PER_EXAMPLE.items():
         a = np.asarray(fields[k], dtype=dt)
         if a.shape != (n,):

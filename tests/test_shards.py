@@ -111,3 +111,16 @@ def test_index_and_dataset(tmp_path):
     xb, yb = ds.batch(torch.tensor([0, 4]))
     assert xb.shape == (2, 1, 32, 32, 32)
     assert torch.equal(xb[1], x) and int(yb[1]) == int(y)
+
+
+def test_a_shard_with_no_examples_round_trips(tmp_path):
+    """An object whose every reconstruction ends at once gives an empty shard, not a traceback."""
+    from nbv import NUM_CLASSES
+
+    fields = {k: np.zeros(0) for k in PER_EXAMPLE}
+    fields.update({k: np.zeros((0, NUM_CLASSES)) for k in PER_CLASS})
+    side = write_shard(tmp_path / "e.npz", np.zeros((0, 32, 32, 32), np.uint8), fields,
+                       np.full((0, 10), -1), {"object": "e"})
+    assert side["n_examples"] == 0
+    s = read_shard(tmp_path / "e.npz", resolution=None)
+    assert s.n == 0 and s.visited.shape == (0, 10)

@@ -252,7 +252,7 @@ def test_object_split_training(dataset, results, tmp_path):
                   "tracking=false", "train.log_model=false"))
     m = json.loads((out / "metrics.json").read_text())
     assert m["split"] == {"kind": "object", "test_objects": ["obj1"], "seed": 0,
-                          "n_train": 80, "n_test": 40}
+                          "n_train": 80, "n_test": 40, "val_objects": [], "n_val": 0}
 
 
 # ------------------------------------------------------------------------------ bad input

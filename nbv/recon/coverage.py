@@ -78,20 +78,21 @@ class ViewMasks:
     union_cells: np.ndarray   # (K, 3) int64 lattice cells of U
     n_ref: int
 
+    def _positions(self, cells: np.ndarray) -> np.ndarray:
+        """Indices in U of the given lattice cells (which must be in U)."""
+        return np.searchsorted(_keys(self.union_cells), _keys(cells))
+
     def cell_bits(self, cells: np.ndarray) -> np.ndarray:
         """Packed mask over U of the given lattice cells (which must be in U)."""
-        keys = _keys(self.union_cells)
-        pos = np.searchsorted(keys, _keys(cells))
-        m = np.zeros(len(keys), dtype=bool)
-        m[pos] = True
+        m = np.zeros(len(self.union_cells), dtype=bool)
+        m[self._positions(cells)] = True
         return pack(m)
 
     def weight_planes(self, cells: np.ndarray, counts: np.ndarray, n_planes: int) -> np.ndarray:
         """(n_planes, |U|/8) bit planes of per-cell weights: plane k holds bit k of each given
         cell's count (cells must be in U, counts < 2^n_planes)."""
-        keys = _keys(self.union_cells)
-        pos = np.searchsorted(keys, _keys(cells))
-        out = np.zeros((n_planes, len(keys)), dtype=bool)
+        pos = self._positions(cells)
+        out = np.zeros((n_planes, len(self.union_cells)), dtype=bool)
         for k in range(n_planes):
             out[k, pos] = (np.asarray(counts) >> k) & 1
         return pack(out)

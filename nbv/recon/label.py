@@ -12,7 +12,7 @@ from ..app import Timer
 from .coverage import popcount
 from .oracle import OracleParams, OracleResult, run_oracle
 from .renders import Renders
-from .truth import build_truth, view_cells
+from .truth import build_truth, view_cells, with_reference
 
 
 def label_object(r: Renders, W: np.ndarray, cfg, timer: Timer | None = None,
@@ -36,8 +36,7 @@ def label_object(r: Renders, W: np.ndarray, cfg, timer: Timer | None = None,
     with t("variants"):
         # the same object labelled under the other overlap definition and the other reference
         whole = "whole" if reference == "observable" else "observable"
-        gt_w = build_truth(cells, W, r.n_classes, p, whole, counts=counts, masks=gt.masks,
-                           kp=gt.candidates.kp)
+        gt_w = with_reference(gt, whole)
         setting = f"overlap={p.overlap}, reference={reference}"
         variants = {
             setting: res,

@@ -9,7 +9,7 @@ as lattice cells (the density filter), its coverage and "within gap" bit masks
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -49,6 +49,14 @@ class GroundTruth:
     def observable_fraction(self) -> float:
         """Fraction of W_obj that any view sees."""
         return float(popcount(np.bitwise_or.reduce(self.masks.seen, axis=0))) / self.masks.n_ref
+
+
+def with_reference(gt: GroundTruth, reference: str) -> GroundTruth:
+    """The same ground truth measured against another reference (only ``ref`` and the
+    candidates' seen masks change; masks, keypoints and point weights are reused)."""
+    ref = reference_bits(gt.masks, reference)
+    cand = replace(gt.candidates, seen=gt.masks.seen[:gt.n_classes] & ref)
+    return GroundTruth(gt.masks, ref, cand, gt.n_classes)
 
 
 def view_cells(points_of: Callable[[int], np.ndarray], n_views: int,

@@ -165,10 +165,39 @@ def use_driver_python() -> None:
         os.environ["PATH"] = bindir + (os.pathsep + path if path else "")
 
 
+_COMPOSED: dict = {}
+
+# config keys no stage's results depend on (paths, per-job inputs, switches of speed or logging)
+_NOT_RESULTS = ("io", "object", "tracking", "kernels", "paths", "hydra", "preset", "hparams_search")
+# what each stage's results do not depend on either
+_STAGE_SKIPS = {"data": ("train", "model", "eval"), "train": ("eval",), "eval": ()}
+
+
 def compose_preset(preset: str, config: dict):
-    """The Hydra config of the jobs writing results folder ``preset``."""
-    with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
-        return compose("config", overrides=hydra_overrides(preset, config))
+    """The Hydra config of the jobs writing results folder ``preset`` (composed once per set of
+    overrides; treat it as read-only)."""
+    overrides = hydra_overrides(preset, config)
+    key = "\n".join(overrides)
+    if key not in _COMPOSED:
+        with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
+            _COMPOSED[key] = compose("config", overrides=overrides)
+    return _COMPOSED[key]
+
+
+def config_digest(preset: str, config: dict, stage: str) -> str:
+    """16 hex digits of the composed config that a ``stage`` (``data`` | ``train`` | ``eval``)
+    of results folder ``preset`` reads. A rule's param: Snakemake reruns a job when it changes,
+    e.g. after an edit of ``conf/oracle/paper.yaml``, not only after a new ``--config hydra=``."""
+    from omegaconf import OmegaConf
+
+    cfg = compose_preset(preset, config)
+    skip = set(_NOT_RESULTS) | set(_STAGE_SKIPS[stage])
+    keep = {k: OmegaConf.to_container(cfg[k], resolve=True) if OmegaConf.is_config(cfg[k])
+            else cfg[k] for k in cfg if k not in skip}
+    for k in ("train", "test"):      # each job's objects are its wildcards and inputs
+        keep.get("objects", {}).pop(k, None)
+    text = OmegaConf.to_yaml(OmegaConf.create(keep), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def object_sets(preset: str, config: dict) -> tuple[list[str], list[str]]:
@@ -184,6 +213,19 @@ def object_sets(preset: str, config: dict) -> tuple[list[str], list[str]]:
         if not NAME_RE.match(str(n)):
             raise NBVError(f"objects: {n!r} is not a valid object name")
     return train, test
+
+
+def train_splits(preset: str, config: dict) -> list[str]:
+    """The splits the DAG trains every network on in results folder ``preset``
+    (``train.dag_splits`` of its Hydra config; the example split is always first: it is the one
+    evaluated)."""
+    cfg = compose_preset(preset, config)
+    splits = list(cfg.train.get("dag_splits") or SPLITS)
+    bad = [s for s in splits if s not in SPLITS]
+    if bad or "example" not in splits:
+        raise NBVError(f"train.dag_splits={splits}: expected a list of {', '.join(SPLITS)} that "
+                       "holds 'example' (the split that is evaluated)")
+    return ["example"] + [s for s in splits if s != "example"]
 
 
 def mesh_source(preset: str, name: str, config: dict) -> list[str]:
@@ -203,10 +245,28 @@ def quote(args: list[str]) -> str:
     return " ".join(shlex.quote(a) for a in args)
 
 
+def preset_models(preset: str, config: dict) -> list[str]:
+    """The networks the DAG trains and evaluates in results folder ``preset``: ``--config
+    models=[...]`` when given, else the preset's ``train.dag_models``."""
+    if config.get("models"):
+        return check_models(config["models"])
+    return check_models(list(compose_preset(preset, config).train.get("dag_models") or []))
+
+
+def planners_override(preset: str, config: dict, models: list[str]) -> str:
+    """``eval.planners=[...]``: the preset's planners without the networks it does not train
+    (so that an evaluation job does not warn about a network it was never meant to have)."""
+    known = set(model_names())
+    planners = [p for p in compose_preset(preset, config).eval.planners
+                if p not in known or p in models]
+    return f"eval.planners=[{','.join(planners)}]"
+
+
 def dag_models() -> list[str]:
-    """The networks the DAG trains and evaluates (``models:`` of ``workflow/config.yaml``), for
-    the benchmarks and anything else that measures what the workflow runs."""
+    """The networks the paper preset's DAG trains and evaluates (``models:`` of
+    ``workflow/config.yaml``, else ``train.dag_models``), for the benchmarks and anything else that
+    measures what the workflow runs."""
     import yaml
 
     cfg = yaml.safe_load((Path(CONF_DIR).parent / "workflow" / "config.yaml").read_text())
-    return check_models(cfg.get("models"))
+    return preset_models("paper", {**cfg, "preset": "paper", "meshes": None, "hydra": []})

@@ -104,7 +104,12 @@ def test_compose_train_presets_and_search():
     assert paper.train.split == "example" and paper.train.test_fraction == 0.2
     assert paper.model.dropout == 0.3 and paper.model.init == "trunc_normal"
     quick = make_cfg(["experiment=quick"])
-    assert quick.preset == "quick" and quick.train.epochs == 30 and quick.train.lr == 1e-3
+    assert quick.preset == "quick" and quick.train.epochs == 25 and quick.train.lr == 1e-3
+    assert quick.train.batch_size == 32 and list(quick.train.dag_splits) == ["example"]
+    assert len(quick.objects.train) == 12 and not set(quick.objects.train) & set(quick.objects.test)
+    # checkpoints are chosen on whole validation objects by default (2 of 14, 2 of 12)
+    assert paper.train.val_fraction == quick.train.val_fraction == 0.15
+    assert list(paper.train.dag_splits) == ["example", "object"]
     prefix = "" if has_hparams_default() else "+"
     with initialize_config_dir(version_base="1.3", config_dir=CONF):
         s = compose(config_name="config", overrides=[f"{prefix}hparams_search=optuna"],

@@ -162,7 +162,7 @@ def test_bare_snakemake_uses_the_default_profile(tmp_path):
     assert re.search(r"^rerun-incomplete: true", prof, flags=re.M)
     assert re.search(r"^cores: all", prof, flags=re.M)
     p = dry(REPO, snakefile=None, directory=tmp_path)          # the quick preset, no --cores
-    assert job_counts(p.stdout)["train_model"] == "6" and "results/quick/REPORT.md" in p.stdout
+    assert job_counts(p.stdout)["train_model"] == "2" and "results/quick/REPORT.md" in p.stdout
 
 
 def test_hydra_overrides_write_to_their_own_folder(tmp_path):
@@ -208,13 +208,55 @@ def test_models_come_from_conf_model(tmp_path):
 
     assert "nbvnet_stride2" in model_names()
     p = dry(tmp_path, "--config", "models=[nbvnet,nbvnet_stride2]")
-    assert job_counts(p.stdout)["train_model"] == "4"
-    assert "results/quick/train/object/nbvnet_stride2/metrics.json" in p.stdout
+    assert job_counts(p.stdout)["train_model"] == "2"      # quick: train.dag_splits=[example]
+    assert "results/quick/train/example/nbvnet_stride2/metrics.json" in p.stdout
+    assert "results/quick/train/object/" not in p.stdout
     assert "++eval.models.nbvnet_stride2=results/quick/train/example/nbvnet_stride2/best.pt" in p.stdout
     assert "results/quick/train/example/voxnet" not in p.stdout
+    p = dry(tmp_path, "--config", "models=[nbvnet,nbvnet_stride2]",
+            'hydra=["train.dag_splits=[example,object]"]')
+    assert job_counts(p.stdout)["train_model"] == "4"
+    assert "/train/object/nbvnet_stride2/metrics.json" in p.stdout
+    # by default each preset trains its train.dag_models: quick NBV-Net and VoxNet, the paper all
+    p = dry(tmp_path)
+    assert "results/quick/train/example/voxnet/best.pt" in p.stdout
+    assert "results/quick/train/example/fc/" not in p.stdout
+    assert "'eval.planners=[nbvnet,voxnet,oracle,oracle_free,random,unknown_voxels,entropy_ig]'" \
+        in p.stdout
+    p = dry(tmp_path, "--config", "models=[nbvnet,fc]")
+    assert "results/quick/train/example/fc/best.pt" in p.stdout and "/voxnet/" not in p.stdout
+    assert "'eval.planners=[nbvnet,fc,oracle," in p.stdout
+    p = dry(tmp_path, "--config", 'hydra=["train.dag_splits=[object]"]', ok=False)
+    assert "train.dag_splits=['object']" in p.stdout + p.stderr
     p = dry(tmp_path, "--config", "models=[nbvnet,resnet50]", ok=False)
     err = p.stdout + p.stderr
     assert "'resnet50' is not a network of conf/model/" in err and "nbvnet_stride2" in err
     # a network outside conf/model/ matches no rule either
     p = dry(tmp_path, "results/quick/train/example/resnet50/best.pt", ok=False)
     assert "MissingRuleException" in p.stdout + p.stderr
+
+
+def test_config_digest_follows_what_each_stage_reads():
+    # a rule's `config` param: Snakemake reruns a job when the composed config its stage reads
+    # changes (an edit under conf/ as much as a --config hydra= override)
+    from nbv.workflow import config_digest, folder_of
+
+    base = {"preset": "quick", "hydra": [], "meshes": None, "models": None}
+
+    def digests(*ov):
+        cfg = {**base, "hydra": list(ov)}
+        folder = folder_of("quick", cfg)
+        return {s: config_digest(folder, cfg, s) for s in ("data", "train", "eval")}
+
+    ref = digests()
+    assert len(set(ref.values())) == 3 and all(len(d) == 16 for d in ref.values())
+    lr = digests("train.lr=0.002")
+    assert lr["data"] == ref["data"] and lr["train"] != ref["train"] and lr["eval"] != ref["eval"]
+    cov = digests("oracle.s_cov=0.9")
+    assert cov["data"] != ref["data"]
+    budget = digests("eval.budget=5")
+    assert budget["data"] == ref["data"] and budget["train"] == ref["train"]
+    assert budget["eval"] != ref["eval"]
+    # switches of speed and logging, and the object lists (the jobs' wildcards), are not results
+    assert digests("kernels=false", "tracking=false") == ref
+    assert digests("objects.train=[025_mug]")["data"] == ref["data"]

@@ -8,7 +8,8 @@ hydra: []          # extra Hydra overrides for every step, e.g. ["sensor.noise.b
                    # any, results go to results/<preset>-<8 hex of sha256 of the sorted overrides>/
 name: null         # results/<name>/ (and MLflow experiment nbv-<name>) instead: [A-Za-z0-9_-]+,
                    # not quick/paper; it names the folder of `preset` (or of the meshes folder)
-models: [nbvnet, voxnet, fc]   # networks trained (both splits) and evaluated: names of conf/model/*.yaml
+models: null       # networks trained and evaluated (conf/model/ names); null: the preset's
+                   # train.dag_models (quick: nbvnet, voxnet; paper: nbvnet, voxnet, fc)
 epochs: null       # training epochs, overriding the preset's (e.g. a shorter reproduce_paper); keeps
                    # the results folder, and REPORT.md says that the training was shortened
 threads_train: 2   # threads per training job

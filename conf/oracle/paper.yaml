@@ -1,6 +1,6 @@
 # Algorithm 1 (resolution-optimal NBV) settings.
 gap: 0.005              # metres: correspondence distance for coverage and overlap
-s_cov: 0.8              # stop coverage
+s_cov: 0.95             # stop coverage (the paper gives no value; 0.95 gives its 3-9 NBVs, mostly 3-5)
 max_iter: 10
 thresh_overlap: 0.5     # overlap(z', P_acu) must exceed this
 min_keypoints: 3        # ISS keypoints of z' inside the overlap (the paper's NARF >= 3)

@@ -7,11 +7,14 @@ epochs: 500
 target: hard            # hard: cross-entropy on the oracle label (the paper) | soft: on a
                         # distribution over the valid candidates from their gains (docs/method.md)
 soft_temperature: 0.25  # soft: temperature relative to the best gain (q ~ exp(g / (T g*)))
+dag_models: [nbvnet, voxnet, fc]  # the networks the Snakemake DAG trains and evaluates
+dag_splits: [example, object]  # the splits the Snakemake DAG trains every network on
 split: example          # example: 80/20 of examples (the paper) | object: whole objects held out
 test_fraction: 0.2
 test_objects: null      # object split: explicit list of held-out objects, else ~test_fraction of them
-val_fraction: 0.0       # whole objects kept out of training and testing, to choose the checkpoint
-val_objects: null       # (and a sweep's hyperparameters) on unseen shapes; 0 / null: choose on test
+val_fraction: 0.15      # whole objects kept out of training and testing, to choose the checkpoint
+val_objects: null       # (and a sweep's hyperparameters) on unseen shapes (0.15: 2 of 14 paper
+                        # objects, 2 of the quick preset's 12); 0 / null: choose on the test set
 split_seed: 0           # fixed split, independent of the training seed
 early_stopping: null    # patience in epochs on test accuracy (null: off)
 precision: fp32         # fp32 | bf16 (autocast + oneDNN bf16 matmul/conv; check it stays equivalent)

@@ -21,7 +21,13 @@ DEFAULT = nw.default_preset(config)
 if config.get("name"):
     nw.check_name(config["name"])
 # The networks that the DAG trains and evaluates: names of conf/model/*.yaml (checked here).
-MODELS = nw.check_models(config["models"])
+if config.get("models") is not None:
+    nw.check_models(config["models"])   # a bad list fails before any job
+
+
+def models_of(preset):
+    """The networks trained and evaluated in results/<preset>/ (nw.preset_models)."""
+    return nw.preset_models(preset, config)
 
 
 wildcard_constraints:
@@ -35,6 +41,11 @@ def hydra_args(wildcards):
     """Hydra overrides of a job's results folder (quick, paper, a user's folder of meshes, each
     possibly with --config hydra=[...], or a name= folder)."""
     return nw.quote(nw.hydra_overrides(wildcards.preset, config))
+
+
+def config_of(stage):
+    """A param that changes when the composed config a stage reads changes (nw.config_digest)."""
+    return lambda wildcards: nw.config_digest(wildcards.preset, config, stage)
 
 
 def object_arg(wildcards):
@@ -131,12 +142,13 @@ def train_targets():
 
 
 def train_metrics(wildcards):
-    """metrics.json of every network of MODELS, both splits (compare_models)."""
+    """metrics.json of every network of the preset on every split of the preset's train.dag_splits
+    (compare_models)."""
     return expand(
         "results/{preset}/train/{split}/{model}/metrics.json",
         preset=wildcards.preset,
-        split=nw.SPLITS,
-        model=MODELS,
+        split=nw.train_splits(wildcards.preset, config),
+        model=models_of(wildcards.preset),
     )
 
 
@@ -147,13 +159,16 @@ def _eval_models(wildcards):
     return expand(
         "results/{preset}/train/example/{model}/best.pt",
         preset=wildcards.preset,
-        model=MODELS,
+        model=models_of(wildcards.preset),
     )
 
 
 def eval_model_args(wildcards, input):
-    """`++eval.models.NAME=best.pt` for every network of MODELS."""
-    return " ".join(f"++eval.models.{m}={p}" for m, p in zip(MODELS, input.models))
+    """`++eval.models.NAME=best.pt` for every network of the preset, and `eval.planners` without
+    the networks it does not train."""
+    models = models_of(wildcards.preset)
+    args = [f"++eval.models.{m}={p}" for m, p in zip(models, input.models)]
+    return " ".join(args + [nw.quote([nw.planners_override(wildcards.preset, config, models)])])
 
 
 def _eval_dirs(wildcards):

@@ -15,6 +15,7 @@ rule prepare_object:
     params:
         obj=object_arg,
         hydra=hydra_args,
+        config=config_of("data"),
         out=subpath(output.info, parent=True),
     threads: 1
     resources:
@@ -39,6 +40,7 @@ rule render_views:
     params:
         obj=object_arg,
         hydra=hydra_args,
+        config=config_of("data"),
     threads: 1
     resources:
         mem_mb=3000,
@@ -64,6 +66,7 @@ rule label_oracle:
     params:
         obj=object_arg,
         hydra=hydra_args,
+        config=config_of("data"),
     threads: 1
     resources:
         mem_mb=4000,
@@ -87,6 +90,7 @@ rule dataset_summary:
         "results/{preset}/benchmarks/dataset_summary.tsv"
     params:
         hydra=hydra_args,
+        config=config_of("data"),
         out=subpath(output.index, parent=True),
         shards=input_list,
     threads: 1

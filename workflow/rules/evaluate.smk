@@ -19,6 +19,7 @@ rule evaluate_object:
     params:
         obj=object_arg,
         hydra=hydra_args,
+        config=config_of("eval"),
         out=subpath(output.summary, parent=True),
         models=eval_model_args,
     threads: 1
@@ -49,6 +50,7 @@ rule build_report:
         "results/{preset}/benchmarks/report.tsv"
     params:
         hydra=hydra_args,
+        config=config_of("eval"),
         inputs=eval_dir_list,
     threads: 1
     resources:

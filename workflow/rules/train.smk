@@ -21,6 +21,7 @@ rule train_model:
         "results/{preset}/benchmarks/train/{split}/{model}.tsv"
     params:
         hydra=hydra_args,
+        config=config_of("train"),
         out=subpath(output.metrics, parent=True),
         split=train_split_args,
         epochs=train_epochs_override,

@@ -23,7 +23,7 @@ properties:
     type: [string, "null"]
     pattern: "^[A-Za-z0-9_-]+$"   # and not quick/paper (nbv.workflow.check_name)
   models:
-    type: array
+    type: [array, "null"]
     minItems: 1
     uniqueItems: true
     items:

@@ -1,0 +1,171 @@
+"""`nbv plan` / `nbv reconstruct` and nbv.plan: grid files, clouds integrated as the simulator
+does, the shipped model, and the errors for bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nbv.cli import main
+from nbv.io import NBVError
+from nbv.plan import SHIPPED_MODEL, Cube, depth_image, grid_from_clouds, read_grid
+
+from .conftest import box_mesh, make_cfg
+
+SMALL = ["sensor.width=160", "sensor.height=120", "sensor.fx=131.25", "sensor.fy=131.25"]
+
+
+def test_read_grid_forms_and_errors(tmp_path):
+    rng = np.random.default_rng(0)
+    p = rng.random((32, 32, 32)).astype(np.float32)
+    np.save(tmp_path / "p.npy", p)
+    got, vis = read_grid(tmp_path / "p.npy")
+    assert np.array_equal(got, p) and vis == []
+    q = np.rint(p * 254).astype(np.uint8)
+    np.save(tmp_path / "q.npy", q)
+    assert np.allclose(read_grid(tmp_path / "q.npy")[0], q / 254.0, atol=1e-7)
+    visited = np.array([[14, -1, -1], [14, 3, 7]], np.int16)
+    np.savez(tmp_path / "s.npz", grids=np.stack([q, q[::-1]]), visited=visited)
+    g1, v1 = read_grid(tmp_path / "s.npz", index=1)
+    assert np.allclose(g1, q[::-1] / 254.0) and v1 == [14, 3, 7]
+    for bad, msg in ((np.zeros((16, 16, 16), np.float32), "expected (32, 32, 32)"),
+                     (np.full((32, 32, 32), 1.5, np.float32), "in [0, 1]"),
+                     (np.full((32, 32, 32), 255, np.uint8), "codes above 254")):
+        np.save(tmp_path / "bad.npy", bad)
+        with pytest.raises(NBVError, match=msg.replace("(", r"\(").replace(")", r"\)")
+                           .replace("[", r"\[").replace("]", r"\]")):
+            read_grid(tmp_path / "bad.npy")
+    with pytest.raises(NBVError, match="out of range"):
+        read_grid(tmp_path / "s.npz", index=5)
+    with pytest.raises(NBVError, match="no such file"):
+        read_grid(tmp_path / "none.npy")
+
+
+def test_clouds_give_the_simulators_grid(tmp_path):
+    """Clouds of rendered views, integrated by nbv.plan, give the grid the simulator builds from
+    the same renders (depth images recovered from the points themselves)."""
+    from nbv.geometry.render import Camera, Renderer
+    from nbv.geometry.viewsphere import look_at
+    from nbv.recon.grid import GridSpec, integrate, probabilities, update_codes
+
+    cfg = make_cfg("experiment=quick", *SMALL)
+    mesh = box_mesh((0.12, 0.08, 0.06))
+    cam = Camera.from_cfg(cfg.sensor)
+    ren = Renderer(mesh, cam)
+    spec = GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), cfg.grid)
+    cube = Cube(np.asarray(spec.origin), spec.voxel_size * spec.resolution)
+    pos = [np.array([0.3, 0.1, 0.25]), np.array([-0.25, -0.2, 0.2])]
+    pers = [ren.render(p, look_at(p)) for p in pos]
+    # the depth image comes back from the points alone
+    d = depth_image(pers[0].points.astype(np.float64), pos[0], look_at(pos[0]), cam)
+    hit = np.isfinite(pers[0].depth)
+    assert np.array_equal(np.isfinite(d), hit)
+    assert np.allclose(d[hit], pers[0].depth[hit], atol=1e-5)
+    want = probabilities(spec, integrate(spec, [update_codes(spec, cam, p) for p in pers]))
+    got, _ = grid_from_clouds([p.points.astype(np.float64) for p in pers], pos, cfg, cube)
+    assert (np.abs(got - want) < 1e-6).mean() > 0.999
+    # the default cube is the clouds' extent with the margin; points outside a given cube fail
+    got2, cube2 = grid_from_clouds([p.points.astype(np.float64) for p in pers], pos, cfg)
+    assert cube2.side > 0 and got2.shape == (32, 32, 32)
+    with pytest.raises(NBVError, match="points lie outside the grid cube"):
+        grid_from_clouds([pers[0].points.astype(np.float64)], pos[:1], cfg,
+                         Cube(np.array([0.5, 0.5, 0.5]), 0.1))
+    with pytest.raises(NBVError, match="one sensor position per cloud"):
+        grid_from_clouds([pers[0].points.astype(np.float64)], pos, cfg)
+
+
+def test_plan_cli_for_a_grid_and_a_cloud(tmp_path, capsys):
+    import open3d as o3d
+
+    from nbv.geometry.render import Camera, Renderer
+    from nbv.geometry.viewsphere import look_at
+
+    # a grid: the shipped NBV-Net answers with a class, a pose looking at the centre, 14 scores
+    g = np.full((32, 32, 32), 0.5, np.float32)
+    g[10:22, 10:22, 10:14] = 0.9
+    np.save(tmp_path / "g.npy", g)
+    assert main(["plan", str(tmp_path / "g.npy"), "--visited", "3", "--out",
+                 str(tmp_path / "plan.json")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out == json.loads((tmp_path / "plan.json").read_text())
+    assert 0 <= out["class"] < 14 and out["class"] != 3 and len(out["scores"]) == 14
+    R, p = np.array(out["rotation_camera_to_world"]), np.array(out["position_m"])
+    assert np.allclose(R.T @ R, np.eye(3), atol=1e-5)
+    assert np.allclose(R[:, 2], -p / np.linalg.norm(p), atol=1e-5)    # looks at the centre
+    assert np.isclose(np.linalg.norm(p), 0.4, atol=1e-5)              # on the view sphere
+    # a cloud with its sensor position; a classic utility needs (and gets) the cube
+    mesh = box_mesh()
+    pos = np.array([0.3, 0.1, 0.25])
+    per = Renderer(mesh, Camera.from_cfg(make_cfg("experiment=paper").sensor)).render(pos, look_at(pos))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(per.points.astype(np.float64)))
+    o3d.io.write_point_cloud(str(tmp_path / "v0.ply"), pc)
+    for planner in ("nbvnet", "unknown_voxels"):
+        assert main(["plan", "--cloud", str(tmp_path / "v0.ply"), "--sensor", "0.3,0.1,0.25",
+                     "--planner", planner]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert 0 <= out["class"] < 14 and out["cube"]["side_m"] > 0.1
+    # errors: one line naming the option or file
+    for args, msg in ((["plan", str(tmp_path / "g.npy"), "--planner", "resnet"], "--planner 'resnet'"),
+                      (["plan", "--cloud", str(tmp_path / "v0.ply")], "1 --cloud but 0 --sensor"),
+                      (["plan", "--cloud", str(tmp_path / "v0.ply"), "--sensor", "0.3,0.1",
+                        "--planner", "random"], "expected 3 comma-separated numbers"),
+                      (["plan", "--cloud", str(tmp_path / "v0.ply"), "--sensor", "0.3,0.1,0.25",
+                        "--cube=1,1,1,0.1"], "lie outside the grid cube"),
+                      (["plan", str(tmp_path / "g.npy"), "--planner", "unknown_voxels"], "--cube"),
+                      (["plan", str(tmp_path / "g.npy"), "--visited", "20"], "not in 0..13")):
+        assert main(args) == 1, args
+        err = capsys.readouterr().err
+        assert err.startswith("nbv error:") and msg in err, (args, err)
+
+
+def test_reconstruct_cli_on_a_user_mesh(tmp_path, capsys):
+    import trimesh
+
+    trimesh.creation.box(extents=(0.12, 0.08, 0.1)).export(tmp_path / "crate.stl")
+    out = tmp_path / "rec"
+    assert main(["reconstruct", str(tmp_path / "crate.stl"), "--planner", "unknown_voxels",
+                 "--budget", "3", "--preset", "quick", "--out", str(out), "--quiet",
+                 "--set", *SMALL, "viewsphere.n_initial=12"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["episodes"] == 1 and len(s["views"][0]) == 4
+    cov = np.loadtxt(out / "coverage.csv", delimiter=",", skiprows=1)[:, 3]
+    assert np.all(np.diff(cov) >= 0) and cov[-1] > cov[0] and cov[-1] > 0.8
+    assert (out / "coverage.png").stat().st_size > 0 and (out / "grids.png").stat().st_size > 0
+    assert np.load(out / "grids.npz")["grids"].shape == (4, 32, 32, 32)
+    assert main(["reconstruct", str(tmp_path / "crate.stl"), "--planner", "foo"]) == 1
+    assert "--planner 'foo'" in capsys.readouterr().err
+
+
+def test_shipped_model_loads_and_keeps_its_recorded_choices(repo):
+    """The committed NBV-Net: a state dict that loads with weights_only=True, and its choices on
+    the stored grids are the recorded ones (tests/data/shipped_choices.npz)."""
+    import torch
+
+    from nbv.planning.base import State
+    from nbv.planning.network import load_network
+
+    ck = torch.load(SHIPPED_MODEL, map_location="cpu", weights_only=True)
+    assert set(ck["model"]) and all(isinstance(v, torch.Tensor) for v in ck["model"].values())
+    rec = np.load(repo / "tests" / "data" / "shipped_choices.npz")
+    for use_kernels in (False, True):
+        net = load_network(SHIPPED_MODEL, "nbvnet", use_kernels=use_kernels)
+        got = [int(np.argmax(net.scores(State(g / 254.0, (), 0, None, False))))
+               for g in rec["grids"]]
+        assert got == rec["choices"].tolist()
+        s = net.scores(State(rec["grids"][0] / 254.0, (), 0, None, False))
+        assert np.allclose(s, rec["scores0"], atol=1e-3)
+    card = (SHIPPED_MODEL.parent / "MODEL_CARD.md").read_text()
+    for word in ("commit", "epochs", "accuracy", "snakemake reproduce_paper"):
+        assert word in card
+
+
+def test_console_script_is_declared(repo):
+    import tomllib
+
+    py = tomllib.loads((repo / "pyproject.toml").read_text())
+    assert py["project"]["scripts"]["nbv"] == "nbv.cli:main"
+    assert not any("==" in d for d in py["project"]["dependencies"])      # pins: requirements.lock
+    p = subprocess.run([sys.executable, "-m", "nbv.cli", "--help"], capture_output=True, text=True)
+    assert p.returncode == 0 and "reconstruct" in p.stdout

@@ -101,7 +101,8 @@ def test_kill9_training_mid_epoch_resumes_to_the_same_metrics(tmp_path, monkeypa
     def cmd(out: Path) -> list[str]:
         return [sys.executable, "-m", "nbv.stages.train", "experiment=quick", "model=nbvnet",
                 f"io.index={index}", f"io.out={out}", "train.epochs=4", "train.batch_size=20",
-                "train.threads=1", "train.progress=false", "train.log_model=false"]
+                "train.threads=1", "train.progress=false", "train.log_model=false",
+                "train.checkpoint_every=1"]
 
     a, b = tmp_path / "a", tmp_path / "b"
     r = subprocess.run(cmd(a), cwd=REPO, env=env, capture_output=True, text=True, timeout=300)

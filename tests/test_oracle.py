@@ -117,7 +117,7 @@ def test_oracle_examples_follow_algorithm_1(mug):
         its = [e.iteration for e in seq]
         assert its == list(range(len(seq)))
         # the loop runs while the coverage before integrating v* is below S_cov
-        assert all(e.coverage_before < 0.8 for e in seq[:-1])
+        assert all(e.coverage_before < float(cfg.oracle.s_cov) for e in seq[:-1])
         for a, b in zip(seq, seq[1:]):
             assert b.visited == a.visited + [a.label]
             assert b.coverage_before == pytest.approx(a.coverage_after)

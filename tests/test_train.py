@@ -74,7 +74,7 @@ def make_cfg(overrides: list[str]):
 def train_cfg(index: Path, out: Path, model: str = "voxnet", epochs: int = 3, *extra: str):
     return make_cfg(["experiment=quick", f"model={model}", f"io.index={index}", f"io.out={out}",
                      f"train.epochs={epochs}", "train.batch_size=40", "train.threads=2",
-                     "train.progress=false", *extra])
+                     "train.progress=false", "train.val_fraction=0", *extra])
 
 
 def run(cfg) -> float:

@@ -461,3 +461,27 @@ def test_checkpoint_chosen_on_validation_objects(dataset, results, tmp_path):
     assert len(h["val_acc"]) == 3 and m["best"]["val_acc"] == max(h["val_acc"])
     assert m["best_on_test"]["test_acc"] == max(h["test_acc"])
     assert m["split"]["n_train"] + m["split"]["n_test"] == 80 and m["split"]["n_val"] == 40
+
+
+def test_gain_share_by_hand():
+    """evaluate()'s gain share: mean of min(1, g(pred) / g(label)) over the examples."""
+    from nbv.learn.loop import evaluate
+
+    class Data:
+        gains = torch.tensor([[0.2, 0.1] + [0.0] * 12, [0.05, 0.1] + [0.0] * 12,
+                              [0.3, 0.2] + [0.0] * 12])
+        labels = torch.tensor([0, 1, 1])
+
+        def batch(self, idx, device, memory_format):
+            return torch.zeros(len(idx), 1, 2, 2, 2), self.labels.index_select(0, idx)
+
+    def always_class0(x):
+        out = torch.zeros(len(x), 14)
+        out[:, 0] = 1.0
+        return out
+
+    m, conf = evaluate(torch.nn.Identity(), always_class0, Data(), torch.arange(3), 2, "cpu",
+                       torch.contiguous_format, "fp32")
+    # example 0: label 0 (1.0); example 1: 0.05 / 0.1 = 0.5; example 2: min(1, 0.3 / 0.2) = 1
+    assert m["test_gain"] == pytest.approx((1.0 + 0.5 + 1.0) / 3)
+    assert m["test_acc"] == pytest.approx(1 / 3) and int(conf.sum()) == 3

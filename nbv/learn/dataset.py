@@ -64,6 +64,9 @@ class NBVDataset(Dataset):
             raise NBVError(f"dataset {source}: the shards hold no examples")
         if target not in TARGETS:
             raise NBVError(f"train.target={target!r}: expected {' or '.join(TARGETS)}")
+        # (N, C) float32 coverage gain of every candidate (schema /2): what choosing it would add
+        self.gains = torch.from_numpy(np.concatenate([s.fields["class_gain"] for s in shards])
+                                      .astype(np.float32))
         self.soft = None          # (N, C) float32 training distributions for train.target=soft
         if target == "soft":
             self.soft = torch.from_numpy(soft_targets(

@@ -31,8 +31,9 @@ from .splits import make_split
 log = logging.getLogger("nbv.train")
 
 
-VAL_KEYS = ["val_loss", "val_acc", "val_top3"]
+VAL_KEYS = ["val_loss", "val_acc", "val_top3", "val_gain"]
 HIST_KEYS = ["train_loss", "train_acc", "train_top3", "test_loss", "test_acc", "test_top3",
+             "test_gain",
              "epoch_seconds"]
 
 
@@ -99,7 +100,13 @@ def run_training(cfg: DictConfig) -> float:
         tcfg.get("test_objects"), float(tcfg.get("val_fraction") or 0.0), tcfg.get("val_objects"))
     # checkpoints (and a sweep's objective) are chosen on the validation objects when there are
     # any, else on the test set (the paper's practice)
-    select = "val_acc" if len(va_idx) else "test_acc"
+    # (on the validation objects by train.select_metric: gain share by default, since top-1 on a
+    # few unseen shapes is near chance and noisy; a degenerate object like the bowl, whose views
+    # are nearly all as good, has a low top-1 but a high gain share)
+    metric = str(tcfg.get("select_metric") or "gain")
+    if metric not in ("gain", "acc"):
+        raise NBVError(f"train.select_metric={metric!r}: expected gain or acc")
+    select = f"val_{metric}" if len(va_idx) else "test_acc"
     keys = HIST_KEYS + (VAL_KEYS if len(va_idx) else [])
     device = select_device(str(tcfg.device), tcfg.get("threads"))
     torch.manual_seed(int(cfg.seed))
@@ -225,7 +232,8 @@ def run_training(cfg: DictConfig) -> float:
             "device": str(device), "threads": torch.get_num_threads(), "precision": precision,
             "kernels": fast is not None,
             "history": {"epoch": list(range(1, done + 1)), **hist}, "final": final,
-            "selected_on": "validation objects" if select == "val_acc" else "test set",
+            "selected_on": "validation objects" if select.startswith("val") else "test set",
+            "selected_by": select,
             "best": best, "best_on_test": best_test,
             "mlflow_run_id": run_id, "checkpoints": {"best": str(best_p), "last": str(last_p)},
         }
@@ -234,7 +242,8 @@ def run_training(cfg: DictConfig) -> float:
                        f"{best['epoch']} (acc {best['test_acc']:.3f})")
         if run is not None:
             run.metrics({"best_test_acc": best["test_acc"], "best_epoch": best["epoch"],
-                         **({"best_val_acc": best["val_acc"]} if select == "val_acc" else {}),
+                         **({"best_val_acc": best["val_acc"], "best_val_gain": best["val_gain"]}
+                            if select.startswith("val") else {}),
                          "final_test_acc": final["test_acc"],
                          "seconds_per_epoch": metrics["seconds_per_epoch"]})
             model_uri = None

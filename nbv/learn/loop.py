@@ -161,9 +161,12 @@ def train_epoch(model, forward, opt, data: NBVDataset, idx: torch.Tensor, batch_
 @torch.no_grad()
 def evaluate(model, forward, data: NBVDataset, idx: torch.Tensor, batch_size: int, device, memory_format,
              precision: str):
-    """Test loss, top-1, top-3 and the confusion matrix (rows: true class, columns: predicted)."""
+    """Test loss, top-1, top-3, gain share and the confusion matrix (rows: true class, columns:
+    predicted). The gain share is the mean of min(1, g(predicted) / g(label)): how much of the
+    oracle's coverage gain the network's choice would give (1: as good as the label; near-ties
+    between good views count as nearly right, unlike top-1)."""
     model.eval()
-    tot_loss, c1, c3 = 0.0, 0, 0
+    tot_loss, c1, c3, share = 0.0, 0, 0, 0.0
     conf = torch.zeros(NUM_CLASSES, NUM_CLASSES, dtype=torch.int64)
     for b in range(0, len(idx), batch_size):
         x, y = data.batch(idx[b:b + batch_size], device, memory_format)
@@ -173,10 +176,15 @@ def evaluate(model, forward, data: NBVDataset, idx: torch.Tensor, batch_size: in
         a1, a3 = topk_correct(logits, y)
         c1, c3 = c1 + a1, c3 + a3
         pred = logits.argmax(1).cpu()
+        g = data.gains.index_select(0, idx[b:b + batch_size])
+        gy = g.gather(1, y.cpu()[:, None])[:, 0]
+        gp = g.gather(1, pred[:, None])[:, 0]
+        share += float(torch.clamp(gp / torch.clamp(gy, min=1e-12), max=1.0).sum())
         conf += torch.bincount(y.cpu() * NUM_CLASSES + pred, minlength=NUM_CLASSES ** 2).view(
             NUM_CLASSES, NUM_CLASSES)
     n = len(idx)
-    return {"test_loss": tot_loss / n, "test_acc": c1 / n, "test_top3": c3 / n}, conf
+    return {"test_loss": tot_loss / n, "test_acc": c1 / n, "test_top3": c3 / n,
+            "test_gain": share / n}, conf
 
 
 def _bar(total: int, desc: str, enabled: bool):

@@ -193,7 +193,8 @@ def cmd_reconstruct(a) -> dict:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="nbv", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="nbv", description="Plan a next-best view from your own "
+                                 "data (a grid or point clouds), or reconstruct a mesh in simulation.")
     sub = ap.add_subparsers(dest="cmd", required=True)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--planner", default="nbvnet",

@@ -16,7 +16,7 @@ from ..io import NBVError, atomic_path, read_json, write_text
 
 COLUMNS = ["model", "split", "n_params", "epochs_run", "final_test_acc", "best_test_acc",
            "best_epoch", "final_test_top3", "final_train_acc", "seconds_per_epoch", "selected_on",
-           "val_acc", "max_test_acc"]
+           "val_acc", "test_gain", "val_gain", "max_test_acc"]
 LABELS = {"nbvnet": "NBV-Net", "nbvnet_stride2": "NBV-Net (stride 2)", "voxnet": "VoxNet",
           "fc": "FC"}
 
@@ -44,6 +44,7 @@ def table(metrics: list[dict]) -> list[dict]:
             "seconds_per_epoch": m["seconds_per_epoch"],
             "selected_on": "val" if m.get("selected_on") == "validation objects" else "test",
             "val_acc": m["best"].get("val_acc"),
+            "test_gain": m["best"].get("test_gain"), "val_gain": m["best"].get("val_gain"),
             "max_test_acc": (m.get("best_on_test") or m["best"])["test_acc"],
         })
     return out
@@ -62,7 +63,8 @@ def write_tables(rows: list[dict], out: Path) -> None:
     write_text(out / "comparison.csv", "\n".join(csv) + "\n")
     head = ["network", "split", "parameters", "epochs", "final test acc", "test acc (chosen)",
             "chosen epoch", "final test top-3", "final train acc", "s/epoch", "chosen on",
-            "val acc (chosen)", "best test acc (any epoch)"]
+            "val acc (chosen)", "test gain share (chosen)", "val gain share (chosen)",
+            "best test acc (any epoch)"]
     md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [LABELS.get(r["model"], r["model"]), r["split"], f"{r['n_params']:,}",

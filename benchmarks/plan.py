@@ -1,0 +1,90 @@
+"""Benchmark of `nbv plan`: wall time of the whole command (start-up, imports, model load, one
+decision) for a stored grid and for point clouds, with the shipped model.
+
+    python benchmarks/plan.py [--runs 5] [--grid results/quick/shards/025_mug.npz]
+
+The clouds are rendered here from a box at the paper preset's sensor (two views). As the floor it
+also times a bare `python -c "import torch"` on the same machine: start-up nothing can avoid.
+Writes benchmarks/results/plan.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from record import Log  # noqa: E402
+
+
+def wall(cmd: list[str], runs: int) -> list[float]:
+    out = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+        out.append(time.perf_counter() - t0)
+        if p.returncode != 0:
+            raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+    return out
+
+
+def clouds(folder: Path) -> list[str]:
+    import numpy as np
+    import open3d as o3d
+
+    from nbv.geometry.mesh import CleanMesh
+    from nbv.geometry.render import Camera, Renderer
+    from nbv.geometry.viewsphere import look_at
+    from nbv.workflow import compose_preset
+
+    m = o3d.geometry.TriangleMesh.create_box(0.12, 0.08, 0.1)
+    v = np.asarray(m.vertices) - np.array([0.06, 0.04, 0.05])
+    mesh = CleanMesh(v, np.asarray(m.triangles), True, 0, 0, np.zeros(3))
+    cfg = compose_preset("paper", {"preset": "paper", "hydra": [], "meshes": None})
+    ren = Renderer(mesh, Camera.from_cfg(cfg.sensor))
+    args = []
+    for i, p in enumerate([np.array([0.3, 0.1, 0.25]), np.array([-0.2, -0.3, 0.1])]):
+        per = ren.render(p, look_at(p))
+        path = folder / f"v{i}.ply"
+        o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(
+            o3d.utility.Vector3dVector(per.points.astype(float))))
+        args += ["--cloud", str(path), f"--sensor={p[0]},{p[1]},{p[2]}"]
+    return args
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--grid", default="results/quick/shards/025_mug.npz")
+    a = ap.parse_args()
+    log = Log()
+    nbv = [sys.executable, "-m", "nbv.cli", "plan"]
+    figs = {}
+    floor = wall([sys.executable, "-c", "import torch"], a.runs)
+    figs["import_torch_s"] = statistics.median(floor)
+    cases = {}
+    if (REPO / a.grid).exists():
+        cases["grid"] = nbv + [a.grid, "--index", "5"]
+    else:
+        log.say(f"(no {a.grid}: run the quick preset first for the grid case)")
+    with tempfile.TemporaryDirectory() as d:
+        cases["clouds"] = nbv + clouds(Path(d))
+        for name, cmd in cases.items():
+            w = wall(cmd, a.runs)
+            figs[f"{name}_s"] = statistics.median(w)
+            log.say(f"nbv plan, {name:6s}: median {statistics.median(w):.2f} s wall over {a.runs} "
+                    f"runs (min {min(w):.2f} s) = {statistics.median(w) / figs['import_torch_s']:.1f}"
+                    f" x the bare `import torch` ({figs['import_torch_s']:.2f} s)")
+    log.write("plan", figs)
+
+
+if __name__ == "__main__":
+    main()

@@ -458,8 +458,20 @@ def test_checkpoint_chosen_on_validation_objects(dataset, results, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["selected_on"] == "validation objects" and m["split"]["val_objects"] == ["obj2"]
     h = m["history"]
-    assert len(h["val_acc"]) == 3 and m["best"]["val_acc"] == max(h["val_acc"])
+    # chosen by the gain share on the validation objects (train.select_metric=gain, the default)
+    assert m["selected_by"] == "val_gain" and len(h["val_gain"]) == 3
+    assert m["best"]["val_gain"] == max(h["val_gain"])
+    assert m["best"]["epoch"] == 1 + h["val_gain"].index(max(h["val_gain"]))
     assert m["best_on_test"]["test_acc"] == max(h["test_acc"])
+    out2 = tmp_path / "val_acc"
+    run(train_cfg(dataset, out2, "fc", 3, "train.val_objects=[obj2]", "tracking=false",
+                  "train.select_metric=acc"))
+    m2 = json.loads((out2 / "metrics.json").read_text())
+    assert m2["selected_by"] == "val_acc"
+    assert m2["best"]["val_acc"] == max(m2["history"]["val_acc"])
+    with pytest.raises(NBVError, match="select_metric"):
+        run(train_cfg(dataset, tmp_path / "x", "fc", 1, "train.val_objects=[obj2]",
+                      "tracking=false", "train.select_metric=top5"))
     assert m["split"]["n_train"] + m["split"]["n_test"] == 80 and m["split"]["n_val"] == 40
 
 

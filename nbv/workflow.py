@@ -196,6 +196,8 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
             else cfg[k] for k in cfg if k not in skip}
     for k in ("train", "test"):      # each job's objects are its wildcards and inputs
         keep.get("objects", {}).pop(k, None)
+    for k in ("dag_models", "dag_splits"):   # which jobs exist, not what any one of them computes
+        keep.get("train", {}).pop(k, None)
     text = OmegaConf.to_yaml(OmegaConf.create(keep), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

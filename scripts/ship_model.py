@@ -43,6 +43,9 @@ def main() -> None:
     ck = torch.load(folder / "best.pt", map_location="cpu", weights_only=True)
     m = json.loads((folder / "metrics.json").read_text())
     keep = {k: ck[k] for k in ("format", "model", "model_name", "config", "epoch") if k in ck}
+    # float16 on disk (half the size; load_state_dict casts back to the float32 parameters); the
+    # recorded choices below are those of these rounded weights
+    keep["model"] = {k: v.half() if v.is_floating_point() else v for k, v in keep["model"].items()}
     SHIPPED_MODEL.parent.mkdir(parents=True, exist_ok=True)
     tmp = SHIPPED_MODEL.with_suffix(".tmp")
     torch.save(keep, tmp)
@@ -75,8 +78,8 @@ def main() -> None:
                            ).oracle.s_cov if m["preset"] in ("quick", "paper") else "see conf/"
     card = f"""# Model card: the shipped NBV-Net (`nbv/data/nbvnet_paper.pt`)
 
-The planner `nbv plan` and `nbv reconstruct` use when no `--model` is given. A state dict with
-its model config (`torch.load(path, weights_only=True)`; `nbv.planning.network.load_network`).
+The planner `nbv plan` and `nbv reconstruct` use when no `--model` is given. A state dict (weights
+stored in float16, rounded from the float32 training; loaded into float32) with its model config (`torch.load(path, weights_only=True)`; `nbv.planning.network.load_network`).
 
 - **Network**: NBV-Net (`conf/model/nbvnet.yaml`), {m.get("n_params", 0):,} parameters; input a
   32³ occupancy-probability grid of the object's cube, output scores of the 14 views of the

@@ -17,10 +17,13 @@ from .shards import dequantise  # noqa: E402
 from .tables import curves, read_csv  # noqa: E402
 
 OCCUPIED = (0.12, 0.35, 0.85, 0.9)   # blue, as in the paper's figures
-UNKNOWN = (0.98, 0.80, 0.10, 0.10)   # yellow, translucent
+UNKNOWN = (0.93, 0.62, 0.0, 0.35)    # orange, translucent
 COLORS = {"nbvnet": "#1f5fd9", "voxnet": "#e07b00", "fc": "#7a7a7a", "oracle": "#111111",
           "oracle_free": "#6b3fa0", "random": "#c9b400", "unknown_voxels": "#2a9d3a",
           "entropy_ig": "#d62728", "nbvnet_stride2": "#5fa8ff"}
+# the networks are drawn last, thicker and with markers, so that one equal to a baseline (or to
+# another network) stays visible
+MARKERS = {"nbvnet": "o", "voxnet": "s", "fc": "^", "nbvnet_stride2": "D"}
 
 
 def save(fig, path) -> None:
@@ -37,7 +40,8 @@ def draw_grid(ax, prob: np.ndarray, title: str = "", unknown_tol: float = 0.01) 
     # occupied voxels as cubes; unknown ones (many, interior) as translucent markers at their centres
     ax.voxels(occ, facecolors=OCCUPIED, edgecolor=(0.05, 0.15, 0.4, 0.6), linewidth=0.2)
     u = np.argwhere(unk) + 0.5
-    ax.scatter(u[:, 0], u[:, 1], u[:, 2], s=3, c=[UNKNOWN[:3]], alpha=0.2, marker="s", linewidths=0)
+    ax.scatter(u[:, 0], u[:, 1], u[:, 2], s=5, c=[UNKNOWN[:3]], alpha=UNKNOWN[3], marker="s",
+               linewidths=0)
     r = prob.shape[0]
     ax.set_xlim(0, r)
     ax.set_ylim(0, r)
@@ -47,29 +51,58 @@ def draw_grid(ax, prob: np.ndarray, title: str = "", unknown_tol: float = 0.01) 
     ax.view_init(elev=25, azim=-60)
 
 
-def grid_panel(grids: list[np.ndarray], titles: list[str], path, cols: int = 4) -> None:
+def grid_legend(fig) -> None:
+    """The figure-level legend of :func:`draw_grid`'s colours (free voxels are not drawn)."""
+    from matplotlib.patches import Patch
+
+    fig.legend(handles=[Patch(facecolor=OCCUPIED, edgecolor=(0.05, 0.15, 0.4), label="occupied (p > 0.5)"),
+                        Patch(facecolor=UNKNOWN[:3], alpha=0.6, label="unknown (p = 0.5)"),
+                        Patch(facecolor="white", edgecolor="0.6", label="free (not drawn)")],
+               loc="lower center", ncol=3, fontsize=8, frameon=False)
+
+
+def grid_panel(grids: list[np.ndarray], titles: list[str], path, cols: int = 4,
+               suptitle: str | None = None) -> None:
+    """Occupancy grids [x, y, z] (32^3 voxels over the object's cube) side by side, with the
+    colour legend and an optional figure title."""
     rows = int(np.ceil(len(grids) / cols))
-    fig = plt.figure(figsize=(3 * cols, 3 * rows))
+    fig = plt.figure(figsize=(3 * cols, 3 * rows + 0.7))
     for i, (g, t) in enumerate(zip(grids, titles)):
         draw_grid(fig.add_subplot(rows, cols, i + 1, projection="3d"), g, t)
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10)
+    grid_legend(fig)
     save(fig, path)
 
 
 def _draw_curves(ax, steps, planners, protocol, title, pad=None):
-    for p in planners:
+    """Mean coverage (%) +- one standard deviation against the views taken, one line per planner;
+    the x axis ends at the protocol's longest episode (the budget, or the paper protocol's
+    longest run)."""
+    from matplotlib.ticker import MaxNLocator
+
+    order = [p for p in planners if p not in MARKERS] + [p for p in planners if p in MARKERS]
+    n = 0
+    for k, p in enumerate(order):
         c = curves(steps, p, protocol, pad)
         if c.size == 0:
             continue
+        n = max(n, c.shape[1])
         x = np.arange(c.shape[1])
         m, s = c.mean(0), c.std(0)
         col = COLORS.get(p)
         ls = "--" if p.startswith("oracle") else ("-." if p in CLASSIC else "-")
-        ax.plot(x, m, ls, color=col, label=p, lw=1.6)
-        ax.fill_between(x, np.clip(m - s, 0, 100), np.clip(m + s, 0, 100), color=col, alpha=0.12)
-    ax.set(title=title, xlabel="iteration (next-best views after the initial view)",
-           ylabel="coverage (%)")
+        net = p in MARKERS
+        ax.plot(x, m, ls, color=col, label=p, lw=2.0 if net else 1.4, zorder=3 + k,
+                marker=MARKERS.get(p), ms=4, markevery=1, markerfacecolor="white" if net else None)
+        ax.fill_between(x, np.clip(m - s, 0, 100), np.clip(m + s, 0, 100), color=col, alpha=0.10,
+                        zorder=1)
+    ax.set(title=title, xlabel="next-best views after the initial view", ylabel="coverage (%)")
     ax.grid(alpha=0.3)
     ax.set_ylim(0, 100)
+    if n > 1:
+        ax.set_xlim(-0.3, n - 1 + 0.3)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
 
 
 def plot_object_coverage(steps_csv: Path, out: Path, name: str) -> None:
@@ -77,30 +110,57 @@ def plot_object_coverage(steps_csv: Path, out: Path, name: str) -> None:
     steps = read_csv(steps_csv)
     planners = list(dict.fromkeys(r["planner"] for r in steps))
     protos = [p for p in ("budget", "paper") if any(r["protocol"] == p for r in steps)]
-    fig, axes = plt.subplots(1, len(protos), figsize=(5.5 * len(protos), 4), squeeze=False)
-    pad = max((int(r["step"]) for r in steps), default=0) + 1
+    fig, axes = plt.subplots(1, len(protos), figsize=(5.5 * len(protos), 4.6), squeeze=False)
     for ax, proto in zip(axes[0], protos):
-        _draw_curves(ax, steps, planners, proto, f"{name}: {proto} protocol", pad)
-    axes[0][-1].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+        pad = _protocol_pad(steps, proto)
+        label = PROTOCOLS.get(proto, proto)
+        _draw_curves(ax, steps, planners, proto, f"{name}: {label}", pad)
+    _shared_legend(fig, axes)
     save(fig, out)
 
 
-def plot_fig6(evals: list[dict], planners: list[str], out: Path) -> None:
+PROTOCOLS = {"budget": "fixed budget (best unvisited view)",
+             "paper": "paper protocol (stop on a repeat, carried forward)"}
+
+
+def _protocol_pad(steps, protocol: str) -> int:
+    """Points per curve of ``protocol``: its longest episode + 1."""
+    return max((int(r["step"]) for r in steps if r["protocol"] == protocol), default=0) + 1
+
+
+def _shared_legend(fig, axes) -> None:
+    """One legend for every panel, below them."""
+    handles, labels = {}, []
+    for ax in np.ravel(axes):
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in handles:
+                handles[lab] = h
+                labels.append(lab)
+    fig.tight_layout(rect=(0, 0.07, 1, 0.95))
+    fig.legend([handles[lab] for lab in labels], labels, loc="lower center",
+               ncol=min(len(labels), 8), fontsize=8, frameon=False)
+
+
+def plot_fig6(evals: list[dict], planners: list[str], out: Path, preset: str | None = None,
+              split: str = "example") -> None:
+    """The paper's Fig. 6: coverage of each held-out object against the views taken, every
+    planner; top row the fixed budget, bottom row the paper protocol."""
     n = len(evals)
-    fig, axes = plt.subplots(2, n, figsize=(4.6 * n, 7.6), squeeze=False)
+    fig, axes = plt.subplots(2, n, figsize=(4.6 * n, 8.4), squeeze=False)
     for j, ev in enumerate(evals):
-        pad = max((int(r["step"]) for r in ev["steps"]), default=0) + 1
         name = ev["summary"]["object"]
-        _draw_curves(axes[0][j], ev["steps"], planners, "budget", f"{name}\nfixed budget", pad)
-        _draw_curves(axes[1][j], ev["steps"], planners, "paper", f"{name}\npaper protocol "
-                     "(carried forward after the stop)", pad)
-    axes[0][-1].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+        for i, proto in enumerate(("budget", "paper")):
+            _draw_curves(axes[i][j], ev["steps"], planners, proto,
+                         f"{name}\n{PROTOCOLS[proto]}", _protocol_pad(ev["steps"], proto))
+    where = f"{preset} preset, " if preset else ""
+    fig.suptitle(f"Coverage of the held-out objects ({where}networks trained on the {split} "
+                 "split; mean ± s.d. over the episodes)", fontsize=11)
+    _shared_legend(fig, axes)
     save(fig, out)
 
 
-def plot_fig7(ev: dict, planner: str, protocol: str, episode: int, out: Path) -> str | None:
+def plot_fig7(ev: dict, planner: str, protocol: str, episode: int, out: Path,
+              preset: str | None = None) -> str | None:
     rows = [r for r in ev["steps"] if r["planner"] == planner and r["protocol"] == protocol
             and int(r["episode"]) == episode]
     gpath = ev["dir"] / "grids.npz"
@@ -115,9 +175,11 @@ def plot_fig7(ev: dict, planner: str, protocol: str, episode: int, out: Path) ->
             return None
         gs.append(dequantise(grids[gi]))
         v = "initial" if int(r["view"]) < 0 else f"class {r['view']}"
-        titles.append(f"iter {r['step']} ({v}): {100 * float(r['coverage']):.1f}%")
-    grid_panel(gs, titles, out, cols=min(4, len(gs)))
-    return f"{ev['summary']['object']}, {planner}, {protocol} protocol, episode {episode}"
+        titles.append(f"view {r['step']} ({v}): coverage {100 * float(r['coverage']):.1f}%")
+    what = f"{ev['summary']['object']}, {planner}, {protocol} protocol, episode {episode}"
+    grid_panel(gs, titles, out, cols=min(4, len(gs)), suptitle=f"Reconstruction of {what}"
+               f"{' (' + preset + ' preset)' if preset else ''}: the grid after each view")
+    return what
 
 
 def save_confusion(out: Path, conf: np.ndarray, title: str) -> None:

@@ -117,7 +117,7 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
                                                "network speed-up over classic utilities"], trows)
 
     # figures
-    plot_fig6(evals, planners, rdir / "fig6_coverage.png")
+    plot_fig6(evals, planners, rdir / "fig6_coverage.png", preset=preset)
     snap = cfg.eval.snapshot if cfg is not None else {"planner": "nbvnet", "episode": 0,
                                                       "protocol": "paper"}
     proto7 = str(snap["protocol"])
@@ -133,7 +133,7 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
         eps7 = [r for r in eps_all if r["planner"] == snap_pl]
         ep7 = int(max(eps7, key=lambda r: (int(r["iterations"]), -int(r["episode"])))["episode"]) \
             if eps7 else 0
-    f7 = plot_fig7(evals[0], snap_pl, proto7, int(ep7), rdir / "fig7_grids.png")
+    f7 = plot_fig7(evals[0], snap_pl, proto7, int(ep7), rdir / "fig7_grids.png", preset=preset)
 
     train_dir = root / "train"
     tinfo = _train_info(train_dir)

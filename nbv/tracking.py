@@ -153,6 +153,47 @@ def experiment_name(preset: str) -> str:
     return f"nbv-{preset}"
 
 
+# MLflow 3's UI opens an experiment without this tag on its GenAI overview ("Send your first
+# trace"); with it, on the runs table
+EXPERIMENT_TAGS = {"mlflow.experimentKind": "custom_model_development"}
+
+
+def experiment_note(name: str) -> str:
+    return (f"nbv results folder `{name[4:] if name.startswith('nbv-') else name}`: one run per "
+            "workflow job (prepare, render, label, dataset_summary, train, compare, evaluate, "
+            "report), grouped under the run of the `snakemake` invocation that ran them. "
+            "Filter with `tags.nbv.rule = 'train'`; models are registered as "
+            "`nbv-<preset>-<network>` (example split) and `nbv-<preset>-<network>-object`.")
+
+
+# the config groups each stage reads: its run logs only these as params (the whole composed
+# config is 100+ keys, most of them another stage's)
+STAGE_GROUPS = {
+    "prepare": ("objects", "oracle"),
+    "render": ("sensor", "viewsphere"),
+    "label": ("sensor", "viewsphere", "grid", "oracle"),
+    "dataset_summary": ("viewsphere", "grid", "oracle"),
+    "evaluate": ("sensor", "viewsphere", "grid", "oracle", "eval"),
+    "report": ("eval",),
+}
+
+
+def stage_params(stage: str, cfg: dict[str, Any]) -> dict[str, Any]:
+    """The part of a job's composed config (a plain dict) that ``stage`` reads, with the seed
+    and the job's object; a stage not in :data:`STAGE_GROUPS` gets ``cfg`` unchanged."""
+    groups = STAGE_GROUPS.get(stage)
+    if groups is None:
+        return cfg
+    out = {k: cfg[k] for k in ("seed", "object") if cfg.get(k) is not None}
+    out.update({g: cfg[g] for g in groups if g in cfg})
+    # user overrides outside the known groups (e.g. ``+db.password=...``) are still logged
+    known = set(groups) | {"seed", "object", "io", "paths", "hydra", "preset", "tracking",
+                           "kernels", "objects", "sensor", "viewsphere", "grid", "oracle",
+                           "model", "train", "eval", "hparams_search"}
+    out.update({k: v for k, v in cfg.items() if k not in known})
+    return out
+
+
 def ensure_experiment(name: str) -> str:
     """Get or create an experiment (artifacts under ``<results>/mlartifacts`` for SQLite)."""
     _mlflow()
@@ -163,12 +204,16 @@ def ensure_experiment(name: str) -> str:
     def get_or_create() -> str:
         exp = client.get_experiment_by_name(name)
         if exp is not None:
+            for k, v in EXPERIMENT_TAGS.items():      # a store made before the tag existed
+                if exp.tags.get(k) != v:
+                    client.set_experiment_tag(exp.experiment_id, k, v)
             return exp.experiment_id
         art = None
         if tracking_uri().startswith("sqlite:"):
             art = (results_root() / "mlartifacts" / name).as_uri()
         try:
-            return client.create_experiment(name, artifact_location=art)
+            return client.create_experiment(name, artifact_location=art, tags={
+                **EXPERIMENT_TAGS, "mlflow.note.content": experiment_note(name)})
         except Exception:
             exp = client.get_experiment_by_name(name)  # created concurrently
             if exp is None:
@@ -357,7 +402,7 @@ def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
     ok = False
     try:
         if cfg:
-            r.params(cfg)
+            r.params(stage_params(stage, cfg))
         yield r
         ok = True
     finally:

@@ -222,10 +222,8 @@ def test_random_planner_avoids_visited_and_is_seeded_by_state():
 
 # ------------------------------------------------------------------ report
 
-def test_report_on_a_tiny_fake_result_set(tmp_path):
-    from nbv.report import build_report
-
-    cfg = cfg_small()
+def fake_eval_dirs(root) -> list:
+    """Evaluation folders of two objects under ``root/eval`` with hand-made episodes."""
     g = np.full((32, 32, 32), 127, np.uint8)
     dirs = []
     for obj, covs in (("006_mustard_bottle", (0.6, 0.8)), ("toy", (0.5, 0.5))):
@@ -237,10 +235,18 @@ def test_report_on_a_tiny_fake_result_set(tmp_path):
                                [0.5, 0.7, 0.9], [False, False, False, True], [g] * 4, "budget"))
             eps.append(Episode("unknown_voxels", "paper", e, [-1, 2], [0.3, 0.9], [10.0, 10.0],
                                [False] * 2, [g] * 2, "no_gain"))
-        d = tmp_path / "eval" / obj
+        d = root / "eval" / obj
         write_results(d, obj, eps, None, {"reference": "observable", "n_episodes": 2, "budget": 3,
                                           "reference_points": 100})
         dirs.append(d)
+    return dirs
+
+
+def test_report_on_a_tiny_fake_result_set(tmp_path):
+    from nbv.report import build_report
+
+    cfg = cfg_small()
+    dirs = fake_eval_dirs(tmp_path)
     text = build_report(cfg, dirs, tmp_path / "REPORT.md")
     assert (tmp_path / "REPORT.md").read_text() == text
     assert "| 006_mustard_bottle | nbvnet | 70.00 | 14.14 | 2.0 | 30.00 | 70.00 |" in text

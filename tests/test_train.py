@@ -342,6 +342,9 @@ def test_hydra_multirun_two_jobs_one_parent(dataset, results, tmp_path):
     assert len(parents) == 1 and None not in parents
     parent = client.get_run(parents.pop())
     assert parent.info.status == "FINISHED"
+    # run names say network, split and trial
+    assert [client.get_run(i).info.run_name for i in ids] == [
+        "train/fc/example/trial-0", "train/voxnet/example/trial-1"]
     del tracking
 
 

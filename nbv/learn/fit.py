@@ -238,7 +238,8 @@ def run_training(cfg: DictConfig) -> float:
             "mlflow_run_id": run_id, "checkpoints": {"best": str(best_p), "last": str(last_p)},
         }
         conf_np = (best_conf if best_conf is not None else conf).numpy()
-        save_confusion(out, conf_np, f"{name}: {split_info['kind']}-split test set, epoch "
+        save_confusion(out, conf_np, f"{name} ({cfg.preset} preset): {split_info['kind']}-split "
+                       f"test set, epoch "
                        f"{best['epoch']} (acc {best['test_acc']:.3f})")
         if run is not None:
             run.metrics({"best_test_acc": best["test_acc"], "best_epoch": best["epoch"],
@@ -251,7 +252,8 @@ def run_training(cfg: DictConfig) -> float:
                 bestm = build_model(cfg)
                 bestm.load_state_dict(load_checkpoint(best_p)["model"])
                 model_uri = _log_model(run, bestm, cfg.preset, name,
-                                       register=_multirun_output_dir() is None)
+                                       register=_multirun_output_dir() is None,
+                                       split=split_info["kind"])
             metrics["mlflow_model_uri"] = model_uri
             write_json(out / "metrics.json", metrics)
             for f in ("metrics.json", "confusion.csv", "confusion.png"):

@@ -41,13 +41,36 @@ def io_paths(cfg: DictConfig) -> tuple[Path, Path]:
     return index, Path(out)
 
 
+def _trial_number() -> int | None:
+    """The job number of a Hydra multirun (sweep trial), else None."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        hc = HydraConfig.get()
+        if hc.mode == RunMode.MULTIRUN:
+            return int(hc.job.num)
+    except Exception:
+        pass
+    return None
+
+
+def train_run_name(name: str, split: str, trial: int | None = None) -> str:
+    """``train/<network>/<split>``, with ``/trial-<n>`` for the jobs of a sweep."""
+    return f"train/{name}/{split}" + (f"/trial-{trial}" if trial is not None else "")
+
+
 @contextlib.contextmanager
 def open_run(cfg: DictConfig, name: str, run_id: str | None, params: dict):
     """A new job run (``tracking.job_run``) or, on resume, the same run reopened."""
     enabled = bool(cfg.get("tracking", True))
     if run_id is None or not enabled or os.environ.get("NBV_TRACKING", "on").lower() in (
             "off", "0", "false"):
-        with tracking.job_run("train", cfg.preset, cfg=params, wildcards={"model": name},
+        split = str(cfg.train.split)
+        trial = _trial_number()
+        wc = {"model": name, "split": split, **({"trial": str(trial)} if trial is not None else {})}
+        with tracking.job_run("train", cfg.preset, cfg=params, wildcards=wc,
+                              run_name=train_run_name(name, split, trial),
                               enabled=enabled) as run:
             yield run
         return
@@ -91,7 +114,14 @@ def _ensure_parent_for_multirun(cfg: DictConfig) -> None:
     os.environ["NBV_SWEEP_PARENT_OWNED"] = run_id
 
 
-def _log_model(run, model: torch.nn.Module, preset: str, name: str, register: bool) -> str | None:
+def registered_name(preset: str, name: str, split: str) -> str:
+    """The registry name of a network trained in results folder ``preset``:
+    ``nbv-<preset>-<network>`` for the example split (the paper's), ``...-object`` for the other."""
+    return f"nbv-{preset}-{name}" + ("" if split == "example" else f"-{split}")
+
+
+def _log_model(run, model: torch.nn.Module, preset: str, name: str, register: bool,
+               split: str = "example") -> str | None:
     import mlflow.pytorch
     from mlflow.models import infer_signature
 
@@ -100,9 +130,9 @@ def _log_model(run, model: torch.nn.Module, preset: str, name: str, register: bo
     with torch.no_grad():
         out = model(torch.from_numpy(example)).numpy()
     sig = infer_signature(example, out)
-    reg = f"nbv-{preset}-{name}" if register else None
+    reg = registered_name(preset, name, split) if register else None
     info = tracking.retry(lambda: mlflow.pytorch.log_model(
-        model, name="model", signature=sig, input_example=example, registered_model_name=reg,
+        model, name=f"{name}-{preset}-{split}", signature=sig, input_example=example, registered_model_name=reg,
         serialization_format="pickle",
         pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"]))
     return info.model_uri

@@ -1,9 +1,12 @@
 """Compare trained networks: a table (CSV + Markdown) and the accuracy curves of the paper's Fig. 5.
 
-    python -m nbv.stages.compare --out results/quick/train results/quick/train/*/*/metrics.json
+    python -m nbv.stages.compare --preset quick --out results/quick/train \
+        results/quick/train/*/*/metrics.json
 
 Writes ``comparison.csv``, ``comparison.md`` and ``curves.png`` (test accuracy solid, training
-accuracy dashed, one colour per network) into ``--out``.
+accuracy dashed, one colour per network) into ``--out``. With ``--preset`` the job logs an MLflow run
+``compare`` in ``nbv-<preset>`` with the three files as artifacts, each network's accuracy curves
+as step metrics (``<network>.<split>.test_acc`` ...) and its chosen figures as metrics.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from .. import tracking
 from ..io import NBVError, atomic_path, read_json, write_text
 
 COLUMNS = ["model", "split", "n_params", "epochs_run", "final_test_acc", "best_test_acc",
@@ -73,7 +77,7 @@ def write_tables(rows: list[dict], out: Path) -> None:
     write_text(out / "comparison.md", "\n".join(md) + "\n")
 
 
-def plot_curves(metrics: list[dict], out: Path) -> None:
+def plot_curves(metrics: list[dict], out: Path, preset: str | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -85,8 +89,10 @@ def plot_curves(metrics: list[dict], out: Path) -> None:
         label = LABELS.get(m["model"], m["model"])
         ax.plot(h["epoch"], h["test_acc"], color=c, lw=1.6, label=f"{label} test")
         ax.plot(h["epoch"], h["train_acc"], color=c, lw=1.0, ls="--", label=f"{label} train")
+    splits = sorted({m["split"]["kind"] for m in metrics})
+    where = f"{preset} preset, " if preset else ""
     ax.set(xlabel="epoch", ylabel="accuracy (top-1)", ylim=(0, 1),
-           title="Training and test accuracy of the three networks")
+           title=f"Training and test accuracy ({where}{'/'.join(splits)} split)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
@@ -95,18 +101,41 @@ def plot_curves(metrics: list[dict], out: Path) -> None:
     plt.close(fig)
 
 
+def log_comparison(run, metrics: list[dict], rows: list[dict], out: Path) -> None:
+    """The compare job's MLflow run: the tables and Fig. 5 as artifacts, every network's curves as
+    step metrics and its chosen figures as metrics, keyed ``<network>.<split>.<metric>``."""
+    for f in ("comparison.csv", "comparison.md", "curves.png"):
+        run.artifact(out / f)
+    for m in metrics:
+        key = f"{m['model']}.{m['split']['kind']}"
+        h = m["history"]
+        for i, ep in enumerate(h["epoch"]):
+            run.metrics({f"{key}.{k}": h[k][i] for k in ("train_acc", "test_acc", "val_gain")
+                         if k in h and i < len(h[k])}, step=int(ep))
+    run.metrics({f"{r['model']}.{r['split']}.{k}": r[k] for r in rows
+                 for k in ("best_test_acc", "max_test_acc", "test_gain", "val_gain")
+                 if r.get(k) is not None})
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m nbv.compare", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m nbv.stages.compare",
+                                 description=__doc__.split("\n")[0])
     ap.add_argument("--out", required=True, type=Path, help="folder for comparison.* and curves.png")
+    ap.add_argument("--preset", default=None,
+                    help="results folder: log the comparison as an MLflow run of nbv-<preset>")
     ap.add_argument("metrics", nargs="+", type=Path, help="metrics.json of each trained network")
     a = ap.parse_args(argv)
     try:
         metrics = load(a.metrics)
         a.out.mkdir(parents=True, exist_ok=True)
-        write_tables(table(metrics), a.out)
+        rows = table(metrics)
+        write_tables(rows, a.out)
         # Fig. 5 shows one curve per network: the example split where there is one
         ex = [m for m in metrics if m["split"]["kind"] == "example"] or metrics
-        plot_curves(ex, a.out)
+        plot_curves(ex, a.out, preset=a.preset)
+        with tracking.job_run("compare", a.preset or "", enabled=a.preset is not None) as run:
+            if run is not None:
+                log_comparison(run, metrics, rows, a.out)
     except NBVError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import hydra
@@ -30,10 +31,36 @@ def run(cfg: DictConfig) -> str:
     with tracking.job_run("report", cfg.preset, to_dict(cfg), {}, enabled=cfg.tracking) as run_:
         text = build_report(cfg, inputs, out)
         if run_:
-            run_.artifact(out)
-            for f in sorted((out.parent / "report").glob("*")):
-                run_.artifact(f, "report")
+            log_report(run_, out)
     return text
+
+
+LINK_RE = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def linked_files(report: Path) -> list[Path]:
+    """The local files REPORT.md links (images and tables), relative to its folder."""
+    out = []
+    for target in LINK_RE.findall(report.read_text()):
+        if "://" in target or target.startswith("#"):
+            continue
+        p = Path(target)
+        if not p.is_absolute() and ".." not in p.parts and (report.parent / p).is_file() \
+                and p not in out:
+            out.append(p)
+    return out
+
+
+def log_report(run_, out: Path) -> None:
+    """REPORT.md, every file it links at the same relative path (so that its links resolve in
+    the MLflow artifact view), and the tables and figures of ``report/``."""
+    run_.artifact(out)
+    linked = linked_files(out)
+    for rel in linked:
+        run_.artifact(out.parent / rel, str(rel.parent) if str(rel.parent) != "." else None)
+    for f in sorted((out.parent / "report").glob("*")):
+        if f.is_file() and Path("report") / f.name not in linked:
+            run_.artifact(f, "report")
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="config")

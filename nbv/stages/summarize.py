@@ -92,26 +92,33 @@ def settings_table(shards) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def figures(shards, tabs, out: Path, n_grids: int = 4) -> list[Path]:
+def figures(shards, tabs, out: Path, n_grids: int = 4, preset: str = "") -> list[Path]:
     paths = []
     hist = tabs["class_histogram"].set_index("object").drop(index="TOTAL")
     fig, ax = plt.subplots(figsize=(8, 3.5))
     bottom = np.zeros(NUM_CLASSES)
-    for obj, row in hist.iterrows():
-        ax.bar(range(NUM_CLASSES), row.values, bottom=bottom, label=obj)
+    cmap = plt.get_cmap("tab20" if len(hist) > 10 else "tab10")
+    for k, (obj, row) in enumerate(hist.iterrows()):
+        ax.bar(range(NUM_CLASSES), row.values, bottom=bottom, label=obj, color=cmap(k % cmap.N))
         bottom += row.values
-    ax.set_xlabel("NBV class")
+    ax.set_xlabel("NBV class (oracle label)")
     ax.set_ylabel("examples")
     ax.set_xticks(range(NUM_CLASSES))
-    ax.set_title("Oracle labels per class")
-    ax.legend(fontsize=6, ncol=2)
+    ax.set_title(f"Oracle labels per class, stacked by object ({preset} preset)")
+    ax.legend(fontsize=6, ncol=2, title="object", title_fontsize=7, loc="upper left",
+              bbox_to_anchor=(1.01, 1.0))
     save(fig, out / "class_histogram.png")
     paths.append(out / "class_histogram.png")
     it = tabs["iterations_histogram"]
     fig, ax = plt.subplots(figsize=(5, 3))
     ax.bar(it["iterations"], it["reconstructions"])
-    ax.set_xlabel("examples (iterations) per reconstruction")
+    ax.set_xlabel("next-best views per reconstruction (examples it gives)")
     ax.set_ylabel("reconstructions")
+    ax.set_title(f"Oracle reconstruction lengths ({preset} preset)", fontsize=9)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     save(fig, out / "iterations_histogram.png")
     paths.append(out / "iterations_histogram.png")
     grids, titles = [], []
@@ -122,7 +129,9 @@ def figures(shards, tabs, out: Path, n_grids: int = 4) -> list[Path]:
             grids.append(dequantise(s.grids[i]))
             titles.append(f"{s.meta['object']} it{s.fields['iteration'][i]} -> v*={s.labels[i]}")
     if grids:
-        grid_panel(grids[:n_grids], titles[:n_grids], out / "grids.png")
+        grid_panel(grids[:n_grids], titles[:n_grids], out / "grids.png",
+                   suptitle=f"First example of {min(n_grids, len(grids))} objects ({preset} "
+                   "preset): the grid after the initial view, v* the oracle's label")
         paths.append(out / "grids.png")
     return paths
 
@@ -160,7 +169,7 @@ def run(cfg: DictConfig) -> dict:
         for name, df in tabs.items():
             write_text(out / f"{name}.csv", df.to_csv(index=False))
             write_text(out / f"{name}.md", df.to_markdown(index=False) + "\n")
-        figs = figures(shards, tabs, out)
+        figs = figures(shards, tabs, out, preset=str(cfg.preset))
         idx = write_index(out / "index.json", shard_paths, {"preset": cfg.preset,
                           "reference": cfg.oracle.reference})
         write_text(out / "summary.md", markdown(tabs, n_total, len(shards), cfg.oracle.reference))

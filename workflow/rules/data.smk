@@ -84,6 +84,30 @@ rule dataset_summary:
     output:
         index="results/{preset}/dataset/index.json",
         summary="results/{preset}/dataset/summary.md",
+        per_object=report(
+            "results/{preset}/dataset/examples_per_object.csv",
+            caption="../report/examples_per_object.rst",
+            category="1. Dataset",
+            labels={"figure": "examples per object"},
+        ),
+        classes=report(
+            "results/{preset}/dataset/class_histogram.png",
+            caption="../report/class_histogram.rst",
+            category="1. Dataset",
+            labels={"figure": "class histogram"},
+        ),
+        iterations=report(
+            "results/{preset}/dataset/iterations_histogram.png",
+            caption="../report/iterations_histogram.rst",
+            category="1. Dataset",
+            labels={"figure": "iterations histogram"},
+        ),
+        grids=report(
+            "results/{preset}/dataset/grids.png",
+            caption="../report/grids.rst",
+            category="1. Dataset",
+            labels={"figure": "example grids"},
+        ),
     log:
         "results/{preset}/logs/dataset_summary.log",
     benchmark:

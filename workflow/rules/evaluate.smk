@@ -11,7 +11,13 @@ rule evaluate_object:
         episodes="results/{preset}/eval/{object}/episodes.csv",
         summary="results/{preset}/eval/{object}/summary.json",
         grids="results/{preset}/eval/{object}/grids.npz",
-        figure="results/{preset}/eval/{object}/coverage.png",
+        figure=report(
+            "results/{preset}/eval/{object}/coverage.png",
+            caption="../report/coverage.rst",
+            category="3. Evaluation",
+            subcategory="Per object",
+            labels={"object": "{object}", "figure": "coverage curves"},
+        ),
     log:
         "results/{preset}/logs/evaluate/{object}.log",
     benchmark:
@@ -41,9 +47,35 @@ rule build_report:
         curves="results/{preset}/train/curves.png",
     output:
         report="results/{preset}/REPORT.md",
-        table1="results/{preset}/report/table1.csv",
+        table1=report(
+            "results/{preset}/report/table1.csv",
+            caption="../report/table1.rst",
+            category="3. Evaluation",
+            subcategory="Summary",
+            labels={"object": "all", "figure": "Table 1"},
+        ),
         table1_md="results/{preset}/report/table1.md",
-        fig6="results/{preset}/report/fig6_coverage.png",
+        choices=report(
+            "results/{preset}/report/choices.csv",
+            caption="../report/choices.rst",
+            category="3. Evaluation",
+            subcategory="Summary",
+            labels={"object": "all", "figure": "network choices"},
+        ),
+        fig6=report(
+            "results/{preset}/report/fig6_coverage.png",
+            caption="../report/fig6.rst",
+            category="3. Evaluation",
+            subcategory="Summary",
+            labels={"object": "all", "figure": "Fig. 6"},
+        ),
+        fig7=report(
+            "results/{preset}/report/fig7_grids.png",
+            caption="../report/fig7.rst",
+            category="3. Evaluation",
+            subcategory="Summary",
+            labels={"object": "first", "figure": "Fig. 7"},
+        ),
     log:
         "results/{preset}/logs/report.log",
     benchmark:

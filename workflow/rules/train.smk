@@ -42,9 +42,19 @@ rule compare_models:
     input:
         train_metrics,
     output:
-        csv="results/{preset}/train/comparison.csv",
+        csv=report(
+            "results/{preset}/train/comparison.csv",
+            caption="../report/comparison.rst",
+            category="2. Training",
+            labels={"figure": "comparison table"},
+        ),
         md="results/{preset}/train/comparison.md",
-        png="results/{preset}/train/curves.png",
+        png=report(
+            "results/{preset}/train/curves.png",
+            caption="../report/fig5.rst",
+            category="2. Training",
+            labels={"figure": "Fig. 5"},
+        ),
     log:
         "results/{preset}/logs/train/compare.log",
     benchmark:
@@ -58,4 +68,5 @@ rule compare_models:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "python -m nbv.stages.compare --out {params.out} {input} > {log} 2>&1"
+        "python -m nbv.stages.compare --preset {wildcards.preset} --out {params.out} {input} "
+        "> {log} 2>&1"

@@ -1,0 +1,172 @@
+"""What the MLflow UI shows, read back through a real ``mlflow server``'s REST API: the experiment
+opens on its runs (``mlflow.experimentKind``), run names say stage, network, split and trial,
+logged and registered models carry network, preset and split, a stage logs only the config groups
+it reads, ``compare`` logs Fig. 5 and the tables, and the report run holds REPORT.md with every
+file it links."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from .dagutil import BIN, kill_group
+from .test_mlflow_server import free_port
+from .test_train import make_cfg, make_dataset, run, train_cfg
+
+
+def rest(url: str, endpoint: str, body: dict | None = None, **query) -> dict:
+    full = url + "/api/2.0/mlflow/" + endpoint + ("?" + urllib.parse.urlencode(query) if query else "")
+    data = json.dumps(body).encode() if body is not None else None
+    req = urllib.request.Request(full, data=data, headers={"Content-Type": "application/json"},
+                                 method="POST" if body is not None else "GET")
+    with urllib.request.urlopen(req, timeout=30) as r:
+        return json.loads(r.read())
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """A results folder whose embedded store holds: two training runs (example and object split)
+    and a two-trial sweep's worth of names, the compare run, a label-stage run and a report run."""
+    root = tmp_path_factory.mktemp("ui")
+    res = root / "results"
+    env = {"NBV_RESULTS": str(res)}
+    old = {k: os.environ.get(k) for k in ("NBV_RESULTS", "MLFLOW_TRACKING_URI", "NBV_PARENT_RUN_ID",
+                                          "NBV_TRACKING", "NBV_INVOCATION")}
+    for k in old:
+        os.environ.pop(k, None)
+    os.environ.update(env)
+    try:
+        index = make_dataset(root / "data", n_obj=3, n=20)
+        outs = []
+        for split in ("example", "object"):
+            out = root / "train" / split / "voxnet"
+            run(train_cfg(index, out, "voxnet", 1, f"train.split={split}",
+                          "train.test_objects=[obj2]" if split == "object" else "train.split_seed=0"))
+            outs.append(out / "metrics.json")
+        from nbv.stages import compare
+
+        assert compare.main(["--preset", "quick", "--out", str(root / "train"),
+                             *map(str, outs)]) == 0
+        from nbv import tracking
+        from nbv.app import to_dict
+
+        with tracking.job_run("label", "quick", to_dict(make_cfg(["experiment=quick"])),
+                              {"object": "obj0"}):
+            pass
+        # the report, on a tiny fake result set, beside the comparison (REPORT.md links it)
+        from .test_evaluate import cfg_small, fake_eval_dirs
+        from nbv.stages.report import run as report_run
+
+        dirs = fake_eval_dirs(root)
+        cfg = cfg_small("preset=quick", f"io.out={root / 'REPORT.md'}",
+                        "eval.inputs=[" + ",".join(map(str, dirs)) + "]", "tracking=true")
+        report_run(cfg)
+    finally:
+        for k, v in old.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+
+    port = free_port()
+    cmd = [str(BIN / "mlflow"), "server", "--backend-store-uri", f"sqlite:///{res / 'mlflow.db'}",
+           "--default-artifact-root", str(res / "mlartifacts"), "--host", "127.0.0.1",
+           "--port", str(port), "--workers", "1"]
+    log = open(root / "server.log", "w")
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                            env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 120
+        while True:
+            try:
+                with urllib.request.urlopen(url + "/health", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                pass
+            assert proc.poll() is None, (root / "server.log").read_text()[-3000:]
+            assert time.time() < deadline, "mlflow server did not start in 120 s"
+            time.sleep(0.5)
+        yield url, root
+    finally:
+        kill_group(proc)
+        log.close()
+
+
+def runs_by_name(url: str) -> tuple[str, dict[str, dict]]:
+    exp = rest(url, "experiments/get-by-name", experiment_name="nbv-quick")["experiment"]
+    runs = rest(url, "runs/search", {"experiment_ids": [exp["experiment_id"]],
+                                     "max_results": 1000})["runs"]
+    named: dict[str, list] = {}
+    for r in runs:
+        named.setdefault(r["info"]["run_name"], []).append(r)
+    return exp, named
+
+
+def test_experiment_opens_on_its_runs_and_run_names_are_distinct(store):
+    url, _ = store
+    exp, named = runs_by_name(url)
+    tags = {t["key"]: t["value"] for t in exp.get("tags", [])}
+    assert tags["mlflow.experimentKind"] == "custom_model_development"
+    assert "nbv-<preset>-<network>" in tags["mlflow.note.content"]
+    assert {"train/voxnet/example", "train/voxnet/object", "compare", "label/obj0",
+            "report"} <= set(named)
+    job_runs = {n: rs for n, rs in named.items() if not n.startswith("workflow")}
+    assert all(len(rs) == 1 for rs in job_runs.values()), {n: len(r) for n, r in job_runs.items()}
+
+
+def test_models_are_named_after_network_preset_and_split(store):
+    url, _ = store
+    reg = rest(url, "registered-models/search", max_results=100)["registered_models"]
+    assert {m["name"] for m in reg} == {"nbv-quick-voxnet", "nbv-quick-voxnet-object"}
+    exp, named = runs_by_name(url)
+    found = rest(url, "logged-models/search",
+                 {"experiment_ids": [exp["experiment_id"]]}).get("models", [])
+    assert {m["info"]["name"] for m in found} == {"voxnet-quick-example", "voxnet-quick-object"}
+
+
+def test_a_stage_logs_only_the_config_groups_it_reads(store):
+    url, _ = store
+    _, named = runs_by_name(url)
+    keys = {p["key"] for p in named["label/obj0"][0]["data"].get("params", [])}
+    assert {k.split(".")[0] for k in keys} <= {"seed", "object", "sensor", "viewsphere", "grid",
+                                               "oracle"}
+    assert "oracle.s_cov" in keys and "sensor.width" in keys
+    assert not any(k.startswith(("train.", "model.", "eval.", "paths.", "hydra.")) for k in keys)
+
+
+def _artifacts(url: str, run_id: str, path: str = "") -> set[str]:
+    out = set()
+    files = rest(url, "artifacts/list", run_id=run_id, path=path).get("files", [])
+    for f in files:
+        out |= _artifacts(url, run_id, f["path"]) if f["is_dir"] else {f["path"]}
+    return out
+
+
+def test_compare_and_report_runs_carry_their_figures(store):
+    url, root = store
+    _, named = runs_by_name(url)
+    comp = named["compare"][0]
+    assert {"comparison.csv", "comparison.md", "curves.png"} <= _artifacts(url, comp["info"]["run_id"])
+    metrics = {m["key"]: m["value"] for m in comp["data"]["metrics"]}
+    m = json.loads((root / "train" / "example" / "voxnet" / "metrics.json").read_text())
+    assert metrics["voxnet.example.best_test_acc"] == pytest.approx(m["best"]["test_acc"])
+    hist = rest(url, "metrics/get-history", run_id=comp["info"]["run_id"],
+                metric_key="voxnet.object.test_acc")["metrics"]
+    assert [h["step"] for h in hist] == [1]
+
+    rep = named["report"][0]
+    arts = _artifacts(url, rep["info"]["run_id"])
+    from nbv.stages.report import linked_files
+
+    linked = {str(p) for p in linked_files(root / "REPORT.md")}
+    assert {"report/fig6_coverage.png", "report/fig7_grids.png", "train/curves.png"} <= linked
+    assert {"REPORT.md", *linked} <= arts
+    assert "report/table1.csv" in arts
+    assert np.isfinite(rep["data"]["metrics"][0]["value"])

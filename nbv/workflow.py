@@ -38,7 +38,40 @@ def custom_name(meshes: str) -> str:
 
 def default_preset(config: dict) -> str:
     """The preset of the default target `all`: the meshes folder's, else ``config['preset']``."""
-    return custom_name(config["meshes"]) if config.get("meshes") else config.get("preset", "quick")
+    m = config.get("meshes")
+    if m is not None and not str(m).strip():
+        raise NBVError("meshes: empty; pass --config meshes=/path/to/folder (or leave it out for "
+                       "the quick preset)")
+    return custom_name(m) if m else config.get("preset", "quick")
+
+
+def check_config_args(args: list[str]) -> None:
+    """Refuse ``--config KEY=`` with an empty value for the keys where empty would silently mean
+    the default (``meshes=`` would run the quick preset; ``objects=`` its own objects)."""
+    for a in args:
+        key, _, val = str(a).partition("=")
+        if key in ("meshes", "objects", "name", "models", "settings") and not val.strip():
+            raise NBVError(f"--config {key}=: empty value; give one (e.g. meshes=/path/to/folder) "
+                           "or leave the key out for the default")
+
+
+def check_folder_source(folder: str, meshes: str | None, results: Path = Path("results")) -> None:
+    """Refuse a user's mesh folder whose results folder already holds another folder's objects
+    (``a/hidden3`` and ``b/hidden3`` both map to ``results/custom-hidden3/``)."""
+    import json
+
+    if not meshes:
+        return
+    here = Path(meshes).resolve()
+    for info in sorted((results / folder / "objects").glob("*/info.json")):
+        try:
+            src = Path(json.loads(info.read_text())["source"]).parent.resolve()
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if src != here:
+            raise NBVError(f"results/{folder}/ holds the objects of {src}, not of meshes={here}: "
+                           "two folders of one name; pass --config name=NAME to give this one "
+                           "its own results folder")
 
 
 def extra_overrides(config: dict) -> list[str]:
@@ -179,8 +212,17 @@ def compose_preset(preset: str, config: dict):
     overrides = hydra_overrides(preset, config)
     key = "\n".join(overrides)
     if key not in _COMPOSED:
+        from .checks import check_config
+
         with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
-            _COMPOSED[key] = compose("config", overrides=overrides)
+            cfg = compose("config", overrides=overrides)
+        # every option a job of this folder will read is checked now, when the DAG is built:
+        # before Snakemake deletes any job's old outputs
+        try:
+            check_config(cfg)
+        except NBVError as e:
+            raise NBVError(f"results/{preset}/: {e}") from None
+        _COMPOSED[key] = cfg
     return _COMPOSED[key]
 
 
@@ -198,6 +240,7 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
         keep.get("objects", {}).pop(k, None)
     for k in ("dag_models", "dag_splits"):   # which jobs exist, not what any one of them computes
         keep.get("train", {}).pop(k, None)
+    keep.get("eval", {}).pop("progress", None)     # a progress bar changes no result
     text = OmegaConf.to_yaml(OmegaConf.create(keep), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -206,10 +249,24 @@ def object_sets(preset: str, config: dict) -> tuple[list[str], list[str]]:
     """(training objects, held-out test objects) of results folder ``preset``; a user's folder of
     meshes: all its meshes train."""
     if is_custom(preset, config):
+        check_folder_source(preset, config["meshes"])
         return sorted(list_mesh_dir(config["meshes"])), []
     cfg = compose_preset(preset, config)
-    train = list(config.get("objects") or cfg.objects.train)
+    given = config.get("objects")
+    if given is not None and not isinstance(given, (list, tuple)):
+        raise NBVError(f"objects={given!r}: expected a list, e.g. --config 'objects=[025_mug]'")
+    if given is not None and len(given) == 0:
+        raise NBVError("objects=[]: empty; name at least one training object (or leave it out "
+                       "for the preset's own)")
+    train = list(given) if given is not None else list(cfg.objects.train)
     test = list(cfg.objects.test)
+    dup = sorted({str(n) for n in train if train.count(n) > 1})
+    if dup:
+        raise NBVError(f"objects: {', '.join(dup)} listed more than once")
+    leak = sorted(set(map(str, train)) & set(map(str, test)))
+    if leak:
+        raise NBVError(f"objects: {', '.join(leak)} is a held-out test object of results/{preset}/ "
+                       "(objects.test): training on it would leak into the evaluation")
     train = instances(train, int(cfg.objects.get("poses", 1)))     # objects.poses: N instances
     for n in train + test:
         if not NAME_RE.match(str(n)):

@@ -27,6 +27,7 @@ ig_unknown_occupancy: 0.2       # entropy_ig: occupancy assumed for unknown voxe
                                 # product (0.5: the literal prior; see nbv/planning/utilities.py)
 unknown_tol: 0.01    # |p - 0.5| <= tol: unknown; p > 0.5 + tol: occupied
 save_grids: true     # store every step's grid (uint8 p*254) in grids.npz
+progress: true       # tqdm bar over the episodes (planners x protocols x n_episodes)
 meshes: null         # a folder of your own meshes: evaluate every mesh in it (see docs/evaluation.md)
 inputs: null         # report: per-object evaluation folders (default: every folder of <out>/eval)
 snapshot: {planner: null, episode: null, protocol: paper}   # report: Fig. 7 (null: the network

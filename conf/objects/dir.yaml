@@ -4,3 +4,6 @@ source: dir
 dir: ???
 train: []     # filled from the folder's file stems
 test: []
+scale: null        # null: the files are in metres | a factor (file units -> metres: 0.001 for mm,
+                   # 0.0254 for inches) | auto: largest extent scaled to auto_extent (in info.json)
+auto_extent: 0.166 # metres: the median largest extent of the paper's 14 training objects

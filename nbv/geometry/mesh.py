@@ -8,6 +8,7 @@ Supported formats: OBJ, PLY, STL, OFF (read with Open3D).
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +38,8 @@ class CleanMesh:
     watertight: bool
     removed_components: int
     removed_faces: int
-    offset: np.ndarray        # translation applied (file frame -> canonical), metres
+    offset: np.ndarray        # translation applied after ``scale`` (file -> canonical), metres
+    scale: float = 1.0        # factor applied (file units -> metres)
 
     @property
     def extent(self) -> np.ndarray:
@@ -69,22 +71,43 @@ def ycb_mesh_dir() -> Path:
     return d
 
 
-def list_mesh_dir(d: str | Path) -> dict[str, Path]:
-    """Object name (file stem) -> mesh path for every supported mesh file in ``d``."""
+def list_mesh_dir(d: str | Path, warn=None) -> dict[str, Path]:
+    """Object name (file stem) -> mesh path for every supported mesh file in ``d`` (not in its
+    subfolders). A file that cannot be an object (a dangling link, a name with characters other
+    than letters, digits, ``.``, ``_``, ``-``) is skipped with a warning naming it (``warn``,
+    default: stderr); a folder with no mesh says where its subfolders hold some."""
+    import sys
+
     d = Path(d)
     if not d.is_dir():
         raise NBVError(f"meshes={d}: not a folder")
+    say = warn or (lambda msg: print(f"nbv warning: {msg}", file=sys.stderr))
     found: dict[str, Path] = {}
     for p in sorted(d.iterdir()):
-        if p.suffix.lower() in MESH_EXTENSIONS and p.is_file():
-            if not NAME_RE.match(p.stem):
-                raise NBVError(f"meshes={d}: file name {p.name!r} is not a valid object name "
-                               "(letters, digits, '.', '_', '-')")
-            if p.stem in found:
-                raise NBVError(f"meshes={d}: two meshes named {p.stem!r} ({found[p.stem].name}, {p.name})")
-            found[p.stem] = p
+        if p.suffix.lower() not in MESH_EXTENSIONS:
+            continue
+        if p.is_symlink() and not p.exists():
+            say(f"meshes={d}: {p.name} is a link to {os.readlink(p)}, which does not exist: skipped")
+            continue
+        if not p.is_file():
+            continue
+        if not NAME_RE.match(p.stem):
+            say(f"meshes={d}: file name {p.name!r} is not a valid object name (letters, digits, "
+                "'.', '_', '-'; it names folders and MLflow runs): skipped; rename it to include it")
+            continue
+        if p.stem in found:
+            raise NBVError(f"meshes={d}: two meshes named {p.stem!r} ({found[p.stem].name}, {p.name})")
+        found[p.stem] = p
     if not found:
-        raise NBVError(f"meshes={d}: no mesh files ({', '.join(MESH_EXTENSIONS)}) in the folder")
+        nested = sorted(q for q in d.rglob("*") if q.suffix.lower() in MESH_EXTENSIONS)
+        hint = ""
+        if nested:
+            subs = sorted({str(q.parent.relative_to(d)) for q in nested})
+            hint = (f"; subfolders are not searched, and {len(nested)} mesh file(s) lie in "
+                    f"{', '.join(subs[:3])}{' ...' if len(subs) > 3 else ''}: point meshes= at "
+                    "the folder that holds them")
+        raise NBVError(f"meshes={d}: no mesh files ({', '.join(MESH_EXTENSIONS)}) in the "
+                       f"folder{hint}")
     return found
 
 
@@ -105,15 +128,81 @@ def resolve_object(name: str, source: str, folder: str | None) -> Path:
     raise NBVError(f"objects.source={source!r}: expected 'ycb' or 'dir'")
 
 
+# units a mesh's largest extent may be in, with the factor to metres; an extent that lands in
+# PLAUSIBLE_M (metres) after the factor suggests that unit
+UNITS = (("millimetres", 0.001), ("centimetres", 0.01), ("inches", 0.0254))
+PLAUSIBLE_M = (0.03, 0.5)
+# float32 keeps a coordinate to this fraction of the object's extent or better, else the file's
+# coordinates are too far from the origin for its precision
+FLOAT32_REL = 1e-3
+
+
+def unit_hint(extent: float) -> str:
+    """What a largest extent (file units) suggests, with the ``objects.scale`` that fixes it."""
+    hits = [f"{u} (objects.scale={f})" for u, f in UNITS
+            if PLAUSIBLE_M[0] <= extent * f <= PLAUSIBLE_M[1]]
+    if 0.5 < extent <= 2.5:
+        hits.append("a mesh normalised to a unit box or sphere (objects.scale=auto)")
+    if not hits:
+        return "pass objects.scale=FACTOR (file units to metres) or objects.scale=auto"
+    return "it looks like " + " or ".join(hits)
+
+
+def _obj_vertices_f64(path: Path, n: int) -> np.ndarray | None:
+    """The ``v`` lines of a text OBJ in float64 (Open3D reads them as float32), or None when they
+    do not match the ``n`` vertices Open3D read."""
+    rows = []
+    try:
+        with open(path, "rb") as f:
+            for line in f:
+                if line.startswith(b"v ") or line.startswith(b"v\t"):
+                    rows.append([float(x) for x in line.split()[1:4]])
+    except (OSError, ValueError):
+        return None
+    if len(rows) != n:
+        return None
+    return np.asarray(rows, dtype=np.float64)
+
+
+def _read_obj_f64(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertices (float64) and triangles of a text OBJ (``v`` and ``f`` lines; polygons fanned,
+    ``v/vt/vn`` and negative indices understood), or None if it cannot be parsed. Used where
+    Open3D's float32 reading would lose the shape (coordinates far from the origin)."""
+    verts, tris = [], []
+    try:
+        with open(path, "rb") as f:
+            for line in f:
+                parts = line.split()
+                if not parts:
+                    continue
+                if parts[0] == b"v":
+                    verts.append([float(x) for x in parts[1:4]])
+                elif parts[0] == b"f":
+                    idx = []
+                    for tok in parts[1:]:
+                        i = int(tok.split(b"/")[0])
+                        idx.append(i - 1 if i > 0 else len(verts) + i)
+                    tris += [[idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1)]
+    except (OSError, ValueError, IndexError):
+        return None
+    if not verts or not tris:
+        return None
+    return np.asarray(verts, dtype=np.float64), np.asarray(tris, dtype=np.int64)
+
+
 def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float = 0.005,
-              max_extent: float = 2.0) -> CleanMesh:
-    """Read, validate, clean and centre a mesh.
+              max_extent: float = 2.0, scale: float | str | None = None,
+              auto_extent: float = 0.166) -> CleanMesh:
+    """Read, validate, clean, scale and centre a mesh.
 
     Cleaning: merge duplicate vertices, drop degenerate/duplicate triangles and unreferenced
     vertices, drop connected components of fewer than ``min_component_faces`` faces (but
-    never the largest). Raises
-    :class:`NBVError` naming the file for a missing, empty, non-mesh, NaN, zero-area or
-    absurdly scaled (largest extent outside [min_extent, max_extent] metres) input.
+    never the largest). Scale: ``None`` (the file is in metres), a factor (file units -> metres)
+    or ``"auto"`` (largest extent -> ``auto_extent`` metres). Text OBJ coordinates are read in
+    float64 and the mesh is recentred before anything is rounded to float32. Raises
+    :class:`NBVError` naming the file for a missing, empty, non-mesh, NaN, zero-area,
+    too-far-from-the-origin (float32 files) or absurdly scaled (largest extent outside
+    [min_extent, max_extent] metres after ``scale``) input, with the unit its extent suggests.
     """
     path = Path(path)
     if not path.is_file():
@@ -129,10 +218,41 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
     t = np.asarray(m.triangles, dtype=np.int64)
     if len(v) == 0 or len(t) == 0:
         raise NBVError(f"mesh {path}: no triangles could be read (not a mesh, or an empty one)")
+    exact64 = False
+    if path.suffix.lower() == ".obj":
+        v64 = _obj_vertices_f64(path, len(v))
+        if v64 is not None and np.allclose(v64, v, rtol=1e-6, atol=0, equal_nan=True):
+            v, exact64 = v64, True
+        elif np.isfinite(v).all() and len(v):
+            ext32 = float((v.max(0) - v.min(0)).max())
+            if ext32 > 0 and np.spacing(np.float32(np.abs(v).max())) > FLOAT32_REL * ext32:
+                # far from the origin Open3D's float32 reading merges and moves vertices: read
+                # the text in float64 instead
+                vt = _read_obj_f64(path)
+                if vt is not None:
+                    v, t = vt
+                    exact64 = True
+                    m = o3d().geometry.TriangleMesh()
+                    m.triangles = o3d().utility.Vector3iVector(t.astype(np.int32))
     if not np.isfinite(v).all():
         raise NBVError(f"mesh {path}: {int((~np.isfinite(v)).any(1).sum())} vertices are NaN or infinite")
     if t.min() < 0 or t.max() >= len(v):
         raise NBVError(f"mesh {path}: triangle indices out of range")
+    # recentre in float64 first: Open3D's cleaning below and every later step may work in float32
+    centre = (v.max(0) + v.min(0)) / 2
+    ext0 = float((v.max(0) - v.min(0)).max())
+    far = float(np.abs(v).max())
+    if not exact64:
+        # the coordinates came through float32 (STL is float32 by definition; Open3D's other
+        # readers too): they are only as exact as float32 is at their distance from the origin
+        step = float(np.spacing(np.float32(far)))
+        if ext0 > 0 and step > FLOAT32_REL * ext0:
+            raise NBVError(f"mesh {path}: coordinates up to {far:.4g} from the origin for an object "
+                           f"{ext0:.4g} across; at that distance the file's float32 values are "
+                           f"{step:.3g} apart, which distorts the shape. Recentre the mesh near "
+                           "the origin (or save it as a text OBJ, read in float64)")
+    v = v - centre
+    m.vertices = o3d().utility.Vector3dVector(v)
     n_faces0 = len(t)
     m.remove_duplicated_vertices()
     m.remove_degenerate_triangles()
@@ -153,15 +273,45 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
     if not area.sum() > 0:
         raise NBVError(f"mesh {path}: zero surface area")
     ext = v.max(0) - v.min(0)
+    factor = 1.0
+    if scale == "auto":
+        factor = float(auto_extent) / float(ext.max())
+    elif scale is not None:
+        factor = float(scale)
+    if factor != 1.0:
+        v, ext, area = v * factor, ext * factor, area * factor ** 2
     if ext.max() > max_extent or ext.max() < min_extent:
-        raise NBVError(f"mesh {path}: absurd scale, largest extent {ext.max():.4g} (expected metres, "
-                       f"{min_extent}..{max_extent}); convert the file to metres")
+        unit = "metres" if factor == 1.0 else f"metres after objects.scale={scale}"
+        raise NBVError(f"mesh {path}: absurd scale, largest extent {ext.max():.4g} (expected "
+                       f"{unit}, {min_extent}..{max_extent}); {unit_hint(ext.max() / factor)}")
     if (ext < 1e-9).sum() >= 1 and area.sum() < 1e-12:
         raise NBVError(f"mesh {path}: degenerate geometry (flat with no area)")
     offset = -(v.max(0) + v.min(0)) / 2
     v = v + offset
     watertight = bool(m.is_watertight())
-    return CleanMesh(v, t, watertight, int(len(small)), int(n_faces0 - len(t)), offset)
+    out = CleanMesh(v, t, watertight, int(len(small)), int(n_faces0 - len(t)),
+                    (offset - centre * factor))
+    out.scale = factor
+    return out
+
+
+def check_fits_viewsphere(mesh: CleanMesh, path, radius: float, min_clearance: float,
+                          scale=None) -> float:
+    """Refuse an object that reaches the cameras: every view sits on a sphere of ``radius``
+    metres about the object's centre, and a vertex farther than ``radius - min_clearance`` from
+    it would put views inside the object or touching it (the collision test measures unsigned
+    distance and cannot tell inside from outside). Returns the object's bounding radius."""
+    reach = float(np.linalg.norm(mesh.vertices, axis=1).max())
+    if reach > radius - min_clearance:
+        ext = float(mesh.extent.max())
+        file_ext = ext / getattr(mesh, "scale", 1.0)
+        hint = unit_hint(file_ext) if scale is None else "choose a smaller objects.scale"
+        raise NBVError(f"mesh {path}: reaches {reach:.3g} m from its centre (largest extent "
+                       f"{ext:.3g} m), but the cameras are {radius} m from it "
+                       f"(viewsphere.radius, {min_clearance} m clearance): the object would "
+                       f"enclose or touch the view sphere. If the file is not in metres, {hint}; "
+                       "else raise viewsphere.radius")
+    return reach
 
 
 def sample_surface(mesh: CleanMesh, spacing: float, seed: int = 0) -> np.ndarray:

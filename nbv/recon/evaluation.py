@@ -40,15 +40,23 @@ def evaluate_object(mesh: CleanMesh, W: np.ndarray, cfg, name: str,
                                      float(ev.ig_unknown_occupancy))
     protocols = list(ev.protocols)
     episodes = []
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(planners) * len(protocols) * world.n_episodes, unit="episode",
+               desc=f"evaluate {name}", disable=not bool(ev.get("progress", True)),
+               mininterval=2.0)
     for pl in planners:
         # the networks' choices are compared with the oracle's at the same states
         ref = OraclePlanner(True, name="oracle_reference") if pl.kind == "network" else None
+        bar.set_postfix_str(pl.name)
         with t(f"plan_{pl.name}"):
             for proto in protocols:
                 for e in range(world.n_episodes):
                     episodes.append(run_episode(world, pl, e, proto, int(ev.budget),
                                                 int(ev.max_steps), keep_grids=bool(ev.save_grids),
                                                 reference=ref))
+                    bar.update(1)
+    bar.close()
     return episodes, world, planners
 
 

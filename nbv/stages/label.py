@@ -13,16 +13,18 @@ from omegaconf import DictConfig
 
 from .. import tracking
 from ..app import Timer, clean_errors, need, to_dict
-from ..io import load_npz
+from ..io import NBVError, load_npz
 from ..recon.label import label_object, shard_arrays
 from ..recon.renders import load_renders
 from ..shards import write_shard
+from ..checks import check_data_config
 
 
 @clean_errors
 def run(cfg: DictConfig) -> dict:
     name = need(cfg, "object")
     out = Path(need(cfg, "io.out"))
+    check_data_config(cfg)
     t = Timer()
     with tracking.job_run("label", cfg.preset, to_dict(cfg), {"object": name},
                           enabled=cfg.tracking) as run_:
@@ -31,6 +33,14 @@ def run(cfg: DictConfig) -> dict:
             W = load_npz(need(cfg, "io.surface"), what="surface sample")["points"]
         res, extra = label_object(r, W, cfg, timer=t)
         grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, int(cfg.oracle.max_iter))
+        if len(grids) == 0:
+            o = cfg.oracle
+            raise NBVError(f"object {name}: the oracle labelled no example: every one of its "
+                           f"{len(r.initial_ids)} reconstructions ended before a next-best view "
+                           f"(oracle.max_iter={o.max_iter}, s_cov={o.s_cov}, thresh_overlap="
+                           f"{o.thresh_overlap}, min_keypoints={o.min_keypoints}: no candidate "
+                           "passed, or the initial view already covers s_cov); relax these "
+                           "options or leave the object out. Nothing was written")
         cov_it = {str(k): float(np.mean(v)) for k, v in sorted(res.coverage_by_iteration.items())}
         meta = {"object": name, "reference": cfg.oracle.reference, "grid_origin": list(r.spec.origin),
                 "voxel_size": r.spec.voxel_size, "n_initial_views": int(len(r.initial_ids)),

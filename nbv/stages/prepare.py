@@ -16,23 +16,31 @@ from omegaconf import DictConfig
 from .. import tracking
 from ..app import Timer, clean_errors, need, to_dict
 from ..io import atomic_path, save_npz, sha256_file, write_json
-from ..geometry.mesh import load_mesh, o3d, resolve_object, sample_surface
+from ..checks import check_data_config, check_objects
+from ..geometry.mesh import check_fits_viewsphere, load_mesh, o3d, resolve_object, sample_surface
 from ..geometry.poses import pose_rotation, posed, split_pose
 
 
 def prepare(cfg: DictConfig) -> dict:
     name = need(cfg, "object")
     out = Path(need(cfg, "io.out"))
+    check_objects(cfg)
+    check_data_config(cfg)
     t = Timer()
     base, pose = split_pose(name)
     src = resolve_object(base, cfg.objects.source, cfg.objects.dir)
     with tracking.job_run("prepare", cfg.preset, to_dict(cfg), {"object": name},
                           enabled=cfg.tracking) as run:
         with t("load"):
-            mesh = load_mesh(src)
+            scale = cfg.objects.get("scale")
+            mesh = load_mesh(src, scale=scale,
+                             auto_extent=float(cfg.objects.get("auto_extent") or 0.166))
+            factor = mesh.scale
             rot = pose_rotation(name, int(cfg.seed), bool(cfg.objects.get("pose_faces", False)))
             if pose:
                 mesh, shift = posed(mesh, rot)
+            reach = check_fits_viewsphere(mesh, src, float(cfg.viewsphere.radius),
+                                          float(cfg.viewsphere.min_clearance), scale)
         with t("sample"):
             W = sample_surface(mesh, float(cfg.oracle.surface_spacing), seed=int(cfg.seed))
         info = {"object": name, "source": str(src), "source_sha256": sha256_file(src),
@@ -43,7 +51,8 @@ def prepare(cfg: DictConfig) -> dict:
                 "surface_points": len(W), "surface_spacing_m": float(cfg.oracle.surface_spacing),
                 "frame": "bounding-box centre at the origin, metres, z up as in the file"
                          + (f"; pose {pose}: rotated by pose_rotation" if pose else ""),
-                "object_base": base, "pose": pose, "pose_rotation": rot.round(9).tolist()}
+                "object_base": base, "pose": pose, "pose_rotation": rot.round(9).tolist(),
+                "scale": factor, "scale_option": scale, "bounding_radius_m": round(reach, 6)}
         with t("write"):
             with atomic_path(out / "mesh.ply") as tmp:
                 if not o3d().io.write_triangle_mesh(str(tmp), mesh.to_o3d(), write_ascii=False):

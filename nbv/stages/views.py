@@ -15,6 +15,7 @@ from omegaconf import DictConfig
 from .. import tracking
 from ..app import Timer, clean_errors, need, to_dict
 from ..geometry.mesh import load_mesh
+from ..checks import check_data_config
 from ..io import save_npz
 from ..recon.renders import render_object
 
@@ -24,6 +25,7 @@ def run(cfg: DictConfig) -> dict:
     name = need(cfg, "object")
     mesh_path = Path(need(cfg, "io.mesh"))
     out = Path(need(cfg, "io.out"))
+    check_data_config(cfg)
     t = Timer()
     with tracking.job_run("render", cfg.preset, to_dict(cfg), {"object": name},
                           enabled=cfg.tracking) as run_:

@@ -17,6 +17,8 @@ os.environ.setdefault(
 )
 # The preset of the default target (quick, paper or custom-<meshes folder>); its results folder
 # is nw.folder_of(DEFAULT, config): the preset, <preset>-<hash of the hydra overrides> or name=.
+# (`--config meshes=` arrives as None, like no meshes at all: the raw arguments tell them apart)
+nw.check_config_args(workflow.config_settings.config_args or [])
 DEFAULT = nw.default_preset(config)
 if config.get("name"):
     nw.check_name(config["name"])

@@ -1,0 +1,131 @@
+"""Checks of a composed config, run before any job starts (the workflow composes every preset's
+config when it builds the DAG) and again by each stage: a bad option is refused by name, with what
+is expected, before any output is touched (Snakemake deletes a job's outputs before running it)."""
+
+from __future__ import annotations
+
+from omegaconf import DictConfig, OmegaConf
+
+from . import NUM_CLASSES
+from .io import NBVError
+
+GRID_RESOLUTION = 32      # the networks take 32^3 grids (the paper)
+
+
+def _num(cfg, key: str, lo: float | None = None, hi: float | None = None, *, strict_lo=False,
+         integer=False, optional=False):
+    v = OmegaConf.select(cfg, key, default=None)
+    if v is None and optional:
+        return None
+    want = "an integer" if integer else "a number"
+    if isinstance(v, bool) or not isinstance(v, int if integer else (int, float)) or v != v:
+        raise NBVError(f"{key}={v!r}: expected {want}")
+    if lo is not None and (v <= lo if strict_lo else v < lo):
+        raise NBVError(f"{key}={v!r}: expected {want} {'>' if strict_lo else '>='} {lo}")
+    if hi is not None and v > hi:
+        raise NBVError(f"{key}={v!r}: expected {want} <= {hi}")
+    return v
+
+
+def _choice(cfg, key: str, choices: tuple[str, ...]):
+    v = OmegaConf.select(cfg, key, default=None)
+    if str(v) not in choices:
+        raise NBVError(f"{key}={v!r}: expected {' | '.join(choices)}")
+    return v
+
+
+def check_objects(cfg: DictConfig) -> None:
+    """``objects.*``: no duplicate or empty training list, no held-out test object among the
+    training objects (it would leak into the evaluation), a valid ``scale`` and ``poses``."""
+    o = cfg.objects
+    train = list(o.get("train") or [])
+    test = list(o.get("test") or [])
+    if o.get("source") == "ycb" and not train:
+        raise NBVError("objects.train: empty (at least one training object is needed)")
+    dup = sorted({n for n in train if train.count(n) > 1})
+    if dup:
+        raise NBVError(f"objects.train: {', '.join(map(str, dup))} listed more than once")
+    leak = sorted(set(map(str, train)) & set(map(str, test)))
+    if leak:
+        raise NBVError(f"objects: {', '.join(leak)} is both a training object and a held-out test "
+                       "object (objects.test): the evaluation would measure objects the networks "
+                       "saw; remove it from the training objects")
+    _num(cfg, "objects.poses", 1, integer=True, optional=True)
+    s = o.get("scale")
+    if s is not None and s != "auto":
+        if isinstance(s, bool) or not isinstance(s, (int, float)) or not s > 0:
+            raise NBVError(f"objects.scale={s!r}: expected null (the file is in metres), a factor "
+                           "> 0 (0.001 for millimetres, 0.0254 for inches) or auto")
+    _num(cfg, "objects.auto_extent", 0.0, strict_lo=True, optional=True)
+
+
+def check_data_config(cfg: DictConfig) -> None:
+    """The sensor, view sphere, grid and oracle options the data stages read."""
+    for k in ("width", "height"):
+        _num(cfg, f"sensor.{k}", 1, integer=True)
+    for k in ("fx", "fy"):
+        _num(cfg, f"sensor.{k}", 0.0, strict_lo=True)
+    for k in ("cx", "cy"):
+        _num(cfg, f"sensor.{k}", optional=True)
+    near = _num(cfg, "sensor.near", 0.0, strict_lo=True)
+    far = _num(cfg, "sensor.far", 0.0, strict_lo=True)
+    if far <= near:
+        raise NBVError(f"sensor.far={far}: must be greater than sensor.near={near}")
+    for k in ("base", "quad"):
+        _num(cfg, f"sensor.noise.{k}", 0.0)
+    vs = cfg.viewsphere
+    _num(cfg, "viewsphere.radius", 0.0, strict_lo=True)
+    n = _num(cfg, "viewsphere.n_classes", 1, integer=True)
+    if n != NUM_CLASSES:
+        raise NBVError(f"viewsphere.n_classes={n}: the networks, shards and planners have "
+                       f"{NUM_CLASSES} classes (the paper's view sphere); only {NUM_CLASSES} "
+                       "is supported")
+    _choice(cfg, "viewsphere.classes", ("even", "authors"))
+    _num(cfg, "viewsphere.n_initial", 1, integer=True)
+    _num(cfg, "viewsphere.min_clearance", 0.0)
+    if float(vs.min_clearance) >= float(vs.radius):
+        raise NBVError(f"viewsphere.min_clearance={vs.min_clearance}: must be smaller than "
+                       f"viewsphere.radius={vs.radius}")
+    r = _num(cfg, "grid.resolution", 1, integer=True)
+    if r != GRID_RESOLUTION:
+        raise NBVError(f"grid.resolution={r}: the networks take {GRID_RESOLUTION}^3 grids (the "
+                       f"paper); only {GRID_RESOLUTION} is supported")
+    _num(cfg, "grid.margin", 0.0)
+    for k in ("p_hit", "p_miss", "p_min", "p_max"):
+        _num(cfg, f"grid.{k}", 0.0, 1.0, strict_lo=True)
+    g = cfg.grid
+    if not (float(g.p_min) < 0.5 < float(g.p_max)) or not float(g.p_miss) < 0.5 < float(g.p_hit):
+        raise NBVError(f"grid: expected p_min < 0.5 < p_max and p_miss < 0.5 < p_hit (got p_min="
+                       f"{g.p_min}, p_max={g.p_max}, p_miss={g.p_miss}, p_hit={g.p_hit})")
+    _num(cfg, "oracle.gap", 0.0, strict_lo=True)
+    _num(cfg, "oracle.s_cov", 0.0, 1.0, strict_lo=True)
+    _num(cfg, "oracle.max_iter", 1, integer=True)
+    _num(cfg, "oracle.thresh_overlap", 0.0, 1.0)
+    _num(cfg, "oracle.min_keypoints", 0, integer=True)
+    _choice(cfg, "oracle.reference", ("observable", "whole"))
+    _choice(cfg, "oracle.overlap", ("points", "cells"))
+    _num(cfg, "oracle.leaf", 0.0, strict_lo=True)
+    _num(cfg, "oracle.surface_spacing", 0.0, strict_lo=True)
+
+
+def check_eval_config(cfg: DictConfig) -> None:
+    _num(cfg, "eval.n_episodes", 1, integer=True)
+    _num(cfg, "eval.budget", 1, integer=True)
+    _num(cfg, "eval.max_steps", 1, integer=True)
+    bad = [p for p in (cfg.eval.protocols or []) if p not in ("paper", "budget")]
+    if bad or not cfg.eval.protocols:
+        raise NBVError(f"eval.protocols={list(cfg.eval.protocols or [])}: expected a non-empty "
+                       "list of paper | budget")
+
+
+def check_config(cfg: DictConfig, stages: tuple[str, ...] = ("data", "train", "eval")) -> None:
+    """Every check of the stages ``stages`` reads (all by default: what the workflow runs)."""
+    check_objects(cfg)
+    if "data" in stages:
+        check_data_config(cfg)
+    if "train" in stages:
+        from .learn.fit import check_train_config
+
+        check_train_config(cfg.train)
+    if "eval" in stages:
+        check_eval_config(cfg)

@@ -1,0 +1,206 @@
+"""Trust at the edges (docs/faults.md, "Edge cases"): meshes in other units or enclosing the
+cameras, far coordinates, configs refused while the DAG is built (before Snakemake deletes
+anything), two mesh folders of one name, empty values, zero examples, odd folders."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nbv.geometry.mesh import list_mesh_dir, load_mesh
+from nbv.io import NBVError
+
+from .dagutil import REPO, SMALL, SNAKEMAKE, env_for, hydra_list, make_meshes
+from .test_bad_input import app, box, no_output, refused
+
+SNAKEFILE = str(REPO / "workflow" / "Snakefile")
+
+
+def sphere(path: Path, radius: float, offset=(0.0, 0.0, 0.0)) -> Path:
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh.create_sphere(radius, resolution=20)
+    m.translate(offset)
+    assert o3d.io.write_triangle_mesh(str(path), m)
+    return path
+
+
+def teapot_like(path: Path, shift=(0.0, 0.0, 0.0)) -> Path:
+    """A text OBJ of an asymmetric 0.235 x 0.145 x 0.112 m shape (a box and a sphere), written
+    with 17 significant digits, optionally translated far from the origin."""
+    import open3d as o3d
+
+    a = o3d.geometry.TriangleMesh.create_box(0.16, 0.145, 0.112).subdivide_midpoint(2)
+    b = o3d.geometry.TriangleMesh.create_sphere(0.04, resolution=16)
+    b.translate((0.195, 0.0725, 0.056))
+    m = a + b
+    v = np.asarray(m.vertices) + np.asarray(shift, dtype=np.float64)
+    t = np.asarray(m.triangles) + 1
+    with open(path, "w") as f:
+        f.writelines(f"v {x:.17g} {y:.17g} {z:.17g}\n" for x, y, z in v)
+        f.writelines(f"f {i} {j} {k}\n" for i, j, k in t)
+    return path
+
+
+def prepare(folder: Path, name: str, out: Path, *extra: str):
+    return app("prepare", "objects=dir", f"objects.dir={folder}", f"object={name}",
+               f"io.out={out}", *extra)
+
+
+# ---------------------------------------------------------------- silently wrong data: meshes
+
+def test_an_object_that_encloses_the_cameras_is_refused(tmp_path):
+    """Case 1: a ball of radius 0.45 m around cameras at 0.4 m; a 1.2 m object likewise."""
+    d = tmp_path / "m"
+    d.mkdir()
+    sphere(d / "ball.ply", 0.45)
+    box(d / "bigbox.ply", 1.2)
+    for name in ("ball", "bigbox"):
+        p = prepare(d, name, tmp_path / "out" / name)
+        refused(p, f"{name}.ply.*reaches .* m from its centre.*viewsphere.radius")
+        assert "Traceback" not in p.stderr
+    no_output(tmp_path / "out")
+
+
+def test_meshes_in_other_units_get_a_hint_and_objects_scale(tmp_path):
+    """Case 2: a unit-box mesh and a millimetre mesh are refused with the unit their extent
+    suggests; objects.scale=auto / a factor prepares them, recorded in info.json."""
+    d = tmp_path / "m"
+    d.mkdir()
+    box(d / "unit.ply", 1.0)
+    box(d / "mm.ply", 150.0)
+    refused(prepare(d, "unit", tmp_path / "o1"), r"unit box or sphere \(objects.scale=auto\)")
+    refused(prepare(d, "mm", tmp_path / "o2"), r"millimetres \(objects.scale=0.001\)")
+    no_output(tmp_path / "o1")
+    no_output(tmp_path / "o2")
+    p = prepare(d, "unit", tmp_path / "o3", "objects.scale=auto")
+    assert p.returncode == 0, p.stderr[-2000:]
+    info = json.loads((tmp_path / "o3" / "info.json").read_text())
+    assert max(info["extent_m"]) == pytest.approx(0.166, abs=1e-6)
+    assert info["scale"] == pytest.approx(0.166) and info["scale_option"] == "auto"
+    p = prepare(d, "mm", tmp_path / "o4", "objects.scale=0.001")
+    assert p.returncode == 0, p.stderr[-2000:]
+    info = json.loads((tmp_path / "o4" / "info.json").read_text())
+    assert info["extent_m"] == pytest.approx([0.15, 0.15, 0.15], abs=1e-9)
+    refused(prepare(d, "mm", tmp_path / "o5", "objects.scale=-2"), "objects.scale=-2")
+
+
+def test_far_coordinates_keep_their_shape_or_are_refused(tmp_path):
+    """Case 3: a double-precision text OBJ translated by (1e6, 2e6, 300) m comes back with the
+    untranslated shape (float64, recentred first); a float32 STL of it is refused."""
+    near = load_mesh(teapot_like(tmp_path / "near.obj"))
+    far = load_mesh(teapot_like(tmp_path / "far.obj", (1e6, 2e6, 300.0)))
+    assert far.extent == pytest.approx([0.235, 0.145, 0.112], abs=1e-6)
+    assert len(far.triangles) == len(near.triangles)
+    key = lambda v: v[np.lexsort(np.round(v, 7).T)]      # the same points, in any order
+    assert np.abs(key(far.vertices) - key(near.vertices)).max() < 1e-6
+    assert far.area() == pytest.approx(near.area(), rel=1e-6)
+    import open3d as o3d
+
+    m = o3d.io.read_triangle_mesh(str(tmp_path / "far.obj"))
+    m.compute_triangle_normals()
+    o3d.io.write_triangle_mesh(str(tmp_path / "far.stl"), m)
+    with pytest.raises(NBVError, match=r"far.stl: coordinates up to .* float32 .* Recentre"):
+        load_mesh(tmp_path / "far.stl")
+
+
+# ---------------------------------------------------------------- configs refused up front
+
+def dry(work: Path, *config: str, check=False) -> subprocess.CompletedProcess:
+    return subprocess.run([SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work), "--cores", "1",
+                           "--config", *config], capture_output=True, text=True,
+                          env=env_for(work, NBV_TRACKING="off"), timeout=300)
+
+
+@pytest.mark.parametrize("config,match", [
+    (("objects=[025_mug,025_mug]",), "025_mug listed more than once"),
+    (("objects=[006_mustard_bottle,025_mug]",), "006_mustard_bottle is a held-out test object"),
+    (("objects=[]",), r"objects=\[\]: empty"),
+    (("meshes=",), "meshes=: empty value"),
+    ((hydra_list(["sensor.width=-5"]),), r"sensor.width=-5: expected an integer >= 1"),
+    ((hydra_list(["grid.resolution=33"]),), "grid.resolution=33: .*only 32"),
+    ((hydra_list(["viewsphere.n_classes=7"]),), "viewsphere.n_classes=7: .*only 14"),
+    ((hydra_list(["sensor.noise.base=-1"]),), r"sensor.noise.base=-1: expected a number >= 0"),
+    ((hydra_list(["oracle.max_iter=0"]),), r"oracle.max_iter=0: expected an integer >= 1"),
+    ((hydra_list(["objects.scale=big"]),), r"objects.scale='big'"),
+])
+def test_bad_configs_are_refused_before_any_job_and_nothing_is_deleted(tmp_path, config, match):
+    """Cases 4-7: refused while the DAG is built, so the outputs of an earlier run stay."""
+    work = tmp_path / "w"
+    old = work / "results" / "quick" / "dataset"
+    old.mkdir(parents=True)
+    (old / "index.json").write_text("{}")
+    (old / "summary.md").write_text("old")
+    p = dry(work, *config)
+    msg = refused(p, match)
+    assert (old / "index.json").read_text() == "{}" and (old / "summary.md").read_text() == "old"
+    assert not (work / "results" / "quick" / "logs").exists()       # no job started
+
+
+def test_a_stage_refuses_n_classes_other_than_14(tmp_path):
+    """Case 4 through the app (a job run by hand): label and render refuse it by name."""
+    p = app("views", "experiment=quick", "object=box", f"io.mesh={tmp_path / 'm.ply'}",
+            f"io.out={tmp_path / 'r.npz'}", "viewsphere.n_classes=7")
+    refused(p, "viewsphere.n_classes=7")
+    assert not (tmp_path / "r.npz").exists()
+
+
+def test_two_mesh_folders_of_one_name_do_not_share_results(tmp_path):
+    """Case 7: a/hidden3 and b/hidden3 both map to results/custom-hidden3/: the second is refused
+    (naming both folders and --config name=), the first's results stay."""
+    work = tmp_path / "w"
+    a, b = make_meshes(tmp_path / "a" / "hidden3", 1), make_meshes(tmp_path / "b" / "hidden3", 1)
+    base = [SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work), "--cores", "1"]
+    target = "results/custom-hidden3/objects/box0/info.json"
+    env = env_for(work, NBV_TRACKING="off")
+    p = subprocess.run(base + [target, "--config", f"meshes={a}"], capture_output=True,
+                       text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    before = (work / target).read_bytes()
+    p = subprocess.run(base + [target, "--config", f"meshes={b}"], capture_output=True,
+                       text=True, env=env, timeout=300)
+    refused(p, f"holds the objects of {a}.*not of meshes={b}.*--config name=NAME")
+    assert (work / target).read_bytes() == before
+    p = subprocess.run(base + ["-n", "--config", f"meshes={b}", "name=hidden3-b"],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+
+
+# ---------------------------------------------------------------- clear errors, odd folders
+
+def test_zero_examples_is_a_clear_error(tmp_path):
+    """Case 10: min_keypoints=1000 leaves no candidate: the label job says so, writes nothing."""
+    work = tmp_path / "w"
+    make_meshes(work / "meshes", 1)
+    p = subprocess.run([SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work), "--cores", "1",
+                        "results/z/shards/box0.npz", "--config", f"meshes={work / 'meshes'}",
+                        "name=z", hydra_list(SMALL + ["oracle.min_keypoints=1000"])],
+                       capture_output=True, text=True, env=env_for(work, NBV_TRACKING="off"),
+                       timeout=300)
+    assert p.returncode != 0
+    log = (work / "results" / "z" / "logs" / "label" / "box0.log").read_text()
+    assert "box0: the oracle labelled no example" in log and "min_keypoints=1000" in log, log
+    assert "Traceback" not in log
+    assert not (work / "results" / "z" / "shards" / "box0.npz").exists()
+
+
+def test_odd_mesh_folders(tmp_path):
+    """Case 13: a dangling link and a file name with shell characters are skipped with a warning
+    naming them (the other meshes stay); a nested layout says that subfolders are not searched."""
+    d = tmp_path / "m"
+    make_meshes(d, 2)
+    (d / "gone.ply").symlink_to(tmp_path / "nowhere.ply")
+    box(d / "evil;rm -rf.ply", 0.1)
+    said = []
+    found = list_mesh_dir(d, warn=said.append)
+    assert sorted(found) == ["ball1", "box0"]
+    assert any("gone.ply" in s and "does not exist" in s for s in said)
+    assert any("evil;rm -rf.ply" in s and "skipped" in s for s in said)
+    nest = tmp_path / "nested"
+    make_meshes(nest / "set1", 1)
+    with pytest.raises(NBVError, match="subfolders are not searched.*set1"):
+        list_mesh_dir(nest)

@@ -23,6 +23,7 @@ def clean_errors(fn: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]
 
     @functools.wraps(fn)
     def wrapper(cfg: DictConfig):
+        watch_driver()
         try:
             return fn(cfg)
         except NBVError as e:
@@ -86,3 +87,70 @@ def use_kernels(cfg: DictConfig) -> bool:
         raise NBVError(f"kernels={v!r}: expected true, false or null")
     kernels.set_enabled(v)
     return kernels.enabled()
+
+
+# ----------------------------------------------------------------------------- processes
+
+def process_start(pid: int) -> str | None:
+    """The start time of process ``pid`` (clock ticks since boot, from /proc), or None when no
+    such process runs: with the pid it names one process even after the pid is reused."""
+    try:
+        with open(f"/proc/{int(pid)}/stat", "rb") as f:
+            stat = f.read()
+    except OSError:
+        return None
+    return stat.rsplit(b")", 1)[1].split()[19].decode()
+
+
+def process_alive(pid: int, start: str | None = None) -> bool:
+    """Whether process ``pid`` runs (and, given ``start``, is the one that started then)."""
+    now = process_start(pid)
+    return now is not None and (start is None or now == str(start))
+
+
+def driver_env() -> dict[str, str]:
+    """What a workflow exports to its jobs so that they can tell when it is gone."""
+    import os
+    import socket
+
+    return {"NBV_DRIVER_PID": str(os.getpid()), "NBV_DRIVER_START": process_start(os.getpid()) or "",
+            "NBV_DRIVER_HOST": socket.gethostname()}
+
+
+def watch_driver(interval: float = 1.0) -> bool:
+    """In a job started by a workflow on this host (``NBV_DRIVER_*``), a daemon thread that ends
+    the job when the Snakemake process that started it is gone (``kill -9`` of Snakemake alone
+    would leave it writing into its output folder). Outputs are written atomically and training
+    resumes from its last checkpoint, so stopping at any moment loses at most the current epoch.
+    Off under SLURM (the driver runs on another node) and outside a workflow; returns whether it
+    watches."""
+    import os
+    import socket
+    import threading
+
+    global _WATCHING
+    if _WATCHING:
+        return True
+    pid, start = os.environ.get("NBV_DRIVER_PID"), os.environ.get("NBV_DRIVER_START")
+    if not pid or os.environ.get("SLURM_JOB_ID") or \
+            os.environ.get("NBV_DRIVER_HOST") != socket.gethostname():
+        return False
+    if not process_alive(int(pid), start or None):
+        print(f"nbv error: the workflow that started this job (pid {pid}) is gone", file=sys.stderr,
+              flush=True)
+        os._exit(70)
+
+    def loop():
+        while True:
+            time.sleep(interval)
+            if not process_alive(int(pid), start or None):
+                print(f"nbv: the workflow that started this job (pid {pid}) is gone: stopping",
+                      file=sys.stderr, flush=True)
+                os._exit(70)
+
+    threading.Thread(target=loop, name="nbv-watch-driver", daemon=True).start()
+    _WATCHING = True
+    return True
+
+
+_WATCHING = False

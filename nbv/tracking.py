@@ -17,6 +17,7 @@ import os
 import random
 import re
 import subprocess
+import sys
 import time
 import urllib.parse
 import urllib.request
@@ -128,7 +129,14 @@ def _init_sqlite_store(uri: str) -> None:
             finally:
                 for left in (tmp, tmp.with_name(tmp.name + "-journal")):
                     left.unlink(missing_ok=True)
-        retry(lambda: MlflowClient(uri).search_experiments(max_results=1))
+        try:
+            retry(lambda: MlflowClient(uri).search_experiments(max_results=1))
+        except Exception as e:
+            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            raise NBVError(f"MLflow store {db} cannot be read ({type(e).__name__}: {first}): it "
+                           f"is damaged or not an MLflow database. Move it away (mv {db} "
+                           f"{db}.bad) and rerun to start a new store, or run with "
+                           "NBV_TRACKING=off") from None
 
 
 def _mlflow():
@@ -257,11 +265,19 @@ def safe_params(params: dict[str, Any]) -> dict[str, str]:
     return out
 
 
+def tracking_enabled() -> bool:
+    return os.environ.get("NBV_TRACKING", "on").lower() not in ("off", "0", "false")
+
+
 def scheduler_tags() -> dict[str, str]:
-    """Where the job ran: host, and the SLURM job (id, cluster, partition) when under SLURM."""
+    """Where the job ran: host and process (pid and its start time, so that a later invocation
+    can tell a run whose process was killed), and the SLURM job (id, cluster, partition)."""
     import socket
 
-    tags = {"nbv.host": socket.gethostname()}
+    from .app import process_start
+
+    tags = {"nbv.host": socket.gethostname(), "nbv.pid": str(os.getpid()),
+            "nbv.pid_start": process_start(os.getpid()) or ""}
     for env, tag in (("SLURM_JOB_ID", "nbv.slurm.job_id"), ("SLURM_CLUSTER_NAME", "nbv.slurm.cluster"),
                      ("SLURM_JOB_PARTITION", "nbv.slurm.partition")):
         if os.environ.get(env):
@@ -304,8 +320,13 @@ def _invocation_parent(exp_id: str, invocation: str, preset: str, targets: str |
         found = retry(lambda: client.search_runs([exp_id], filter_string=flt, max_results=1))
         if found:
             return found[0].info.run_id
+        import socket
+
         tags = {"nbv.invocation": invocation, "nbv.preset": preset, "nbv.rule": "workflow",
-                "nbv.git_commit": git_commit()}
+                "nbv.git_commit": git_commit(), "nbv.host": socket.gethostname()}
+        if os.environ.get("NBV_DRIVER_PID"):       # the Snakemake process of the invocation
+            tags["nbv.pid"] = os.environ["NBV_DRIVER_PID"]
+            tags["nbv.pid_start"] = os.environ.get("NBV_DRIVER_START", "")
         if targets:
             tags["nbv.targets"] = targets
         run = retry(lambda: client.create_run(exp_id, run_name=" ".join(
@@ -313,13 +334,49 @@ def _invocation_parent(exp_id: str, invocation: str, preset: str, targets: str |
         return run.info.run_id
 
 
-def workflow_start() -> str:
-    """Snakemake ``onstart``: fail fast on an unreachable store, create the store and the
-    experiments once (parallel jobs must not race on them); return the invocation id."""
+def workflow_start() -> str | None:
+    """Snakemake ``onstart``: fail fast on an unreachable or unreadable store, create the store
+    and the experiments once (parallel jobs must not race on them), mark the runs of killed
+    processes KILLED; return the invocation id (None with tracking off: nothing is opened)."""
+    if not tracking_enabled():
+        return None
     check_tracking()
     for p in ("quick", "paper"):
         ensure_experiment(experiment_name(p))
+    mark_killed_runs()
     return os.environ["NBV_INVOCATION"]
+
+
+def mark_killed_runs() -> list[str]:
+    """Runs of this host still RUNNING whose process (tags ``nbv.pid``, ``nbv.pid_start``) is
+    gone: a job or a Snakemake killed with ``kill -9`` never closed them. Ended as KILLED; returns
+    their ids. (Runs of other hosts are left alone: their processes cannot be seen from here.)"""
+    import socket
+
+    from mlflow.tracking import MlflowClient
+
+    from .app import process_alive
+
+    _mlflow()
+    client = MlflowClient()
+    exps = [e.experiment_id for e in retry(lambda: client.search_experiments())
+            if e.name.startswith("nbv-")]
+    if not exps:
+        return []
+    host = socket.gethostname()
+    flt = f"attributes.status = 'RUNNING' and tags.`nbv.host` = '{host}'"
+    killed = []
+    for r in retry(lambda: client.search_runs(exps, filter_string=flt, max_results=5000)):
+        pid = r.data.tags.get("nbv.pid")
+        if not pid or not pid.isdigit():
+            continue
+        if not process_alive(int(pid), r.data.tags.get("nbv.pid_start") or None):
+            retry(lambda: client.set_terminated(r.info.run_id, "KILLED"))
+            killed.append(r.info.run_id)
+    if killed:
+        print(f"nbv: {len(killed)} MLflow run(s) of killed processes marked KILLED",
+              file=sys.stderr)
+    return killed
 
 
 def workflow_end(ok: bool) -> None:

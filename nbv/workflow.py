@@ -20,7 +20,7 @@ from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 
-from .app import CONF_DIR, model_names
+from .app import CONF_DIR, driver_env, model_names  # noqa: F401 (driver_env: common.smk)
 from .io import NBVError
 from .geometry.mesh import NAME_RE, list_mesh_dir, resolve_object
 from .geometry.poses import base_name, instances
@@ -43,6 +43,50 @@ def default_preset(config: dict) -> str:
         raise NBVError("meshes: empty; pass --config meshes=/path/to/folder (or leave it out for "
                        "the quick preset)")
     return custom_name(m) if m else config.get("preset", "quick")
+
+
+def other_snakemake_here(workdir: Path) -> list[int]:
+    """Pids of other Snakemake processes whose working directory is ``workdir`` (this process
+    and its ancestors excluded)."""
+    mine = {os.getpid()}
+    p = os.getpid()
+    while p > 1:                                   # ancestors: a wrapper script, a shell
+        try:
+            with open(f"/proc/{p}/stat", "rb") as f:
+                p = int(f.read().rsplit(b")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            break
+        mine.add(p)
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) in mine:
+            continue
+        try:
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+            if not any(Path(a.decode(errors="replace")).name.startswith("snakemake")
+                       for a in argv[:3]):
+                continue
+            if Path(os.readlink(d / "cwd")).resolve() == workdir:
+                found.append(int(d.name))
+        except OSError:
+            continue
+    return found
+
+
+def clear_stale_locks(workdir: str | Path = ".") -> int:
+    """Remove Snakemake's locks of ``workdir`` when no other Snakemake process runs there: they
+    are left by a killed run (``kill -9``, a power cut) and would make the same command fail
+    with "Directory cannot be locked" until ``snakemake --unlock``. Returns how many it removed."""
+    workdir = Path(workdir).resolve()
+    locks = workdir / ".snakemake" / "locks"
+    files = sorted(locks.glob("*.lock")) if locks.is_dir() else []
+    if not files or other_snakemake_here(workdir):
+        return 0
+    for f in files:
+        f.unlink(missing_ok=True)
+    print(f"nbv: removed {len(files)} stale Snakemake lock(s) of {workdir} (no other snakemake "
+          "runs there: left by a killed run)", file=sys.stderr)
+    return len(files)
 
 
 def check_config_args(args: list[str]) -> None:

@@ -5,6 +5,7 @@ anything), two mesh folders of one name, empty values, zero examples, odd folder
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -204,3 +205,134 @@ def test_odd_mesh_folders(tmp_path):
     make_meshes(nest / "set1", 1)
     with pytest.raises(NBVError, match="subfolders are not searched.*set1"):
         list_mesh_dir(nest)
+
+
+# ---------------------------------------------------------------- resume and faults (case 8)
+
+def _procs_with(text: str) -> list[int]:
+    """Pids of processes whose command line contains ``text``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text.encode() in (d / "cmdline").read_bytes():
+                    out.append(int(d.name))
+            except OSError:
+                pass
+    return out
+
+
+def _cwd(pid: int) -> Path | None:
+    try:
+        return Path(os.readlink(f"/proc/{pid}/cwd")).resolve()
+    except OSError:
+        return None
+
+
+def _start_training_dag(work: Path, epochs: int):
+    """The DAG of one mesh up to a VoxNet trained for ``epochs`` epochs (tracking on), started in
+    its own process group; returns (process, command) once the training job has begun."""
+    import os
+    import time
+
+    from .dagutil import smk_cmd
+
+    make_meshes(work / "meshes", 2)
+    target = "results/custom-meshes/train/example/voxnet/metrics.json"
+    cmd = smk_cmd(work, target, overrides=SMALL + [f"train.epochs={epochs}", "train.batch_size=4",
+                                                   "train.log_model=false", "train.val_fraction=0"],
+                  config=("threads_train=1",))
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=env_for(work), start_new_session=True)
+    log = work / "results" / "custom-meshes" / "logs" / "train" / "example" / "voxnet.log"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if log.is_file() and "epoch 1:" in log.read_text(errors="replace"):
+            return proc, cmd
+        time.sleep(0.2)
+    raise AssertionError(f"training did not start (rc {proc.poll()})")
+
+
+def test_kill9_then_the_same_command_resumes_and_marks_killed_runs(tmp_path):
+    """kill -9 of the whole process group during training; the same command (no --unlock, no
+    --rerun-incomplete on the command line) finishes, and no MLflow run stays RUNNING."""
+    import mlflow
+
+    from .dagutil import kill_group
+
+    work = tmp_path / "k"
+    proc, cmd = _start_training_dag(work, 60)
+    kill_group(proc)
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env_for(work), timeout=600)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    m = json.loads((work / "results" / "custom-meshes" / "train" / "example" / "voxnet" /
+                    "metrics.json").read_text())
+    assert m["epochs_run"] == 60
+    runs = mlflow.MlflowClient(f"sqlite:///{work / 'results' / 'mlflow.db'}").search_runs(
+        [e.experiment_id for e in mlflow.MlflowClient(
+            f"sqlite:///{work / 'results' / 'mlflow.db'}").search_experiments()])
+    status = [r.info.status for r in runs]
+    assert "RUNNING" not in status and "KILLED" in status, status
+
+
+def test_a_job_dies_with_its_snakemake_and_two_trainers_never_share_a_folder(tmp_path):
+    """kill -9 of the Snakemake process alone: its training job stops within seconds instead of
+    writing on as an orphan. A second trainer on a folder in use is refused, naming the first."""
+
+    work = tmp_path / "o"
+    proc, _ = _start_training_dag(work, 400)
+    try:
+        _orphan_checks(work, proc, tmp_path)
+    finally:
+        from .dagutil import kill_group
+
+        kill_group(proc)
+        for p in _procs_with("nbv.stages.train"):
+            if _cwd(p) == work.resolve():
+                os.kill(p, 9)
+
+
+def _orphan_checks(work, proc, tmp_path):
+    import signal
+    import sys
+    import time
+
+    out = work / "results" / "custom-meshes" / "train" / "example" / "voxnet"
+    from .test_train import make_dataset
+
+    index = make_dataset(tmp_path / "data", n_obj=2, n=10)
+    second = subprocess.run([sys.executable, "-m", "nbv.stages.train", "experiment=quick",
+                             "model=voxnet", f"io.index={index}", f"io.out={out}",
+                             "train.epochs=1", "train.progress=false", "tracking=false"],
+                            cwd=REPO, capture_output=True, text=True, timeout=300)
+    refused(second, r"voxnet: pid \d+ is training into this folder")
+    trainers = [p for p in _procs_with("nbv.stages.train") if _cwd(p) == work.resolve()]
+    assert trainers
+    os.kill(proc.pid, signal.SIGKILL)                 # Snakemake alone, not its group
+    proc.wait()
+    deadline = time.time() + 20
+    while time.time() < deadline and any(Path(f"/proc/{p}").exists() for p in trainers):
+        time.sleep(0.2)
+    left = [p for p in trainers if Path(f"/proc/{p}").exists()
+            and b"zombie" not in Path(f"/proc/{p}/status").read_bytes().lower()]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, "the training job outlived its Snakemake process"
+
+
+def test_a_corrupt_mlflow_store_is_named_and_tracking_off_gets_past_it(tmp_path):
+    """Case 11: a truncated mlflow.db: one line naming the file and what to do; with
+    NBV_TRACKING=off the workflow runs without touching it."""
+    work = tmp_path / "c"
+    make_meshes(work / "meshes", 1)
+    db = work / "results" / "mlflow.db"
+    db.parent.mkdir(parents=True)
+    db.write_bytes(b"SQLite format 3\0" + b"\x07" * 3000)
+    base = [SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work), "--cores", "1",
+            "results/c/objects/box0/info.json", "--config", f"meshes={work / 'meshes'}", "name=c"]
+    p = subprocess.run(base, capture_output=True, text=True, env=env_for(work), timeout=300)
+    refused(p, f"MLflow store {db} cannot be read.*NBV_TRACKING=off")
+    p = subprocess.run(base, capture_output=True, text=True,
+                       env=env_for(work, NBV_TRACKING="off"), timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert (work / "results" / "c" / "objects" / "box0" / "info.json").is_file()

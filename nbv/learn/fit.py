@@ -78,7 +78,40 @@ def check_train_config(tcfg: DictConfig) -> None:
             bad(key, v, " | ".join(choices))
 
 
+_HELD: list = []
+
+
+def hold_folder(out) -> None:
+    """Take the training folder for this process (an exclusive lock on ``out/.train.lock``, held
+    until it exits): two trainers never write one folder's checkpoints at once."""
+    import fcntl
+
+    f = open(out / ".train.lock", "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        who = f.read().strip() or "another process"
+        f.close()
+        raise NBVError(f"{out}: {who} is training into this folder; wait for it to finish or "
+                       "stop it (two trainers must not share a folder)") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"pid {os.getpid()}")
+    f.flush()
+    _HELD.append(f)
+
+
 def run_training(cfg: DictConfig) -> float:
+    """Train per ``cfg`` (see :func:`_run_training`), holding the output folder meanwhile."""
+    try:
+        return _run_training(cfg)
+    finally:
+        while _HELD:
+            _HELD.pop().close()
+
+
+def _run_training(cfg: DictConfig) -> float:
     """Train per ``cfg``; return the selection accuracy of the chosen checkpoint (validation
     objects when ``train.val_fraction``/``val_objects`` hold some out, else test): what the
     Optuna sweeper maximises."""
@@ -125,6 +158,7 @@ def run_training(cfg: DictConfig) -> float:
 
     # --- resume
     out.mkdir(parents=True, exist_ok=True)
+    hold_folder(out)
     # best.pt is a hard link to .best-state.pt: a workflow that deletes its declared outputs
     # before rerunning a job (Snakemake does) leaves the resume state intact.
     last_p, best_p, best_state = out / "last.pt", out / "best.pt", out / ".best-state.pt"

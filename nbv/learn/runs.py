@@ -83,7 +83,7 @@ def open_run(cfg: DictConfig, name: str, run_id: str | None, params: dict):
                        f"{tracking.redact_uri(tracking.tracking_uri())} ({e}); delete last.pt to "
                        "start over") from e
     run = tracking.Run(mlflow, active)
-    run.tags({"nbv.resumed": "true"})
+    run.tags({"nbv.resumed": "true", **tracking.scheduler_tags()})   # this process now
     ok = False
     try:
         yield run

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from .. import tracking
+from ..app import watch_driver
 from ..io import NBVError, atomic_path, read_json, write_text
 
 COLUMNS = ["model", "split", "n_params", "epochs_run", "final_test_acc", "best_test_acc",
@@ -125,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="results folder: log the comparison as an MLflow run of nbv-<preset>")
     ap.add_argument("metrics", nargs="+", type=Path, help="metrics.json of each trained network")
     a = ap.parse_args(argv)
+    watch_driver()
     try:
         metrics = load(a.metrics)
         a.out.mkdir(parents=True, exist_ok=True)

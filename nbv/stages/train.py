@@ -18,6 +18,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
+from ..app import watch_driver
 from ..io import NBVError
 from ..learn.fit import run_training
 
@@ -26,6 +27,7 @@ __all__ = ["main", "run_training"]
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
 def main(cfg: DictConfig) -> float:
+    watch_driver()
     try:
         return run_training(cfg)
     except NBVError as e:

@@ -11,6 +11,10 @@ from nbv import workflow as nw
 nw.use_driver_python()
 # Results (and the embedded MLflow store) live under the working directory's results/.
 os.environ.setdefault("NBV_RESULTS", os.path.abspath("results"))
+# Jobs stop when this Snakemake process is gone (nbv.app.watch_driver), and locks left by a
+# killed run are removed when no other Snakemake runs here (the same command then resumes).
+os.environ.update(nw.driver_env())
+nw.clear_stale_locks()
 # One id per workflow invocation groups its MLflow runs (inherited by jobs, also on SLURM).
 os.environ.setdefault(
     "NBV_INVOCATION", time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"

@@ -34,6 +34,7 @@ io:
   index: null      # dataset index.json (train, summarize)
   shards: null     # list of shard files (summarize)
   checkpoint: null # trained model (evaluate)
+  screen: null     # screen.json of a user's folder of meshes (summarize names its refused meshes)
 
 hydra:
   run:

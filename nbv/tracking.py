@@ -178,6 +178,7 @@ def experiment_note(name: str) -> str:
 # config is 100+ keys, most of them another stage's)
 STAGE_GROUPS = {
     "prepare": ("objects", "oracle"),
+    "screen": ("objects", "viewsphere"),
     "render": ("sensor", "viewsphere"),
     "label": ("sensor", "viewsphere", "grid", "oracle"),
     "dataset_summary": ("viewsphere", "grid", "oracle"),

@@ -89,6 +89,54 @@ def clear_stale_locks(workdir: str | Path = ".") -> int:
     return len(files)
 
 
+def accepted_objects(screen_json) -> list[str]:
+    """The meshes a ``screen_meshes`` job accepted."""
+    import json
+
+    return list(json.loads(Path(screen_json).read_text())["accepted"])
+
+
+def folder_mesh_files(preset: str, config: dict) -> list[str]:
+    """The mesh files of the user's folder behind results folder ``preset`` (valid names only;
+    the screening names the others)."""
+    if not is_custom(preset, config):
+        raise NBVError(f"results/{preset}/: screen_meshes is for a user's folder of meshes")
+    check_folder_source(preset, config["meshes"])
+    return [str(p) for p in list_mesh_dir(config["meshes"], warn=lambda *_: None).values()]
+
+
+def drop_corrupt_shards(paths) -> list[str]:
+    """Remove every existing shard (with its sidecar and its folder's dataset index) whose bytes
+    no longer match the checksum of its sidecar, saying so; the workflow then labels those
+    objects again and rebuilds the dataset. Returns the removed shards."""
+    import json
+
+    from .io import sha256_file
+    from .shards import sidecar_path
+
+    gone = []
+    for p in map(Path, paths):
+        side = sidecar_path(p)
+        if not p.is_file() or not side.is_file():
+            continue
+        try:
+            want = json.loads(side.read_text()).get("sha256")
+        except (OSError, ValueError):
+            want = None
+        if want and sha256_file(p) == want:
+            continue
+        index = p.parent.parent / "dataset" / "index.json"
+        p.unlink(missing_ok=True)
+        side.unlink(missing_ok=True)
+        # the index lists the damaged shard: without it Snakemake would not relabel the object
+        # (a missing intermediate of an up-to-date output is left alone)
+        index.unlink(missing_ok=True)
+        gone.append(str(p))
+        print(f"nbv: {p} does not match the checksum in {side.name} (damaged): removed with "
+              f"{index}; the object is labelled again and the dataset rebuilt", file=sys.stderr)
+    return gone
+
+
 def check_config_args(args: list[str]) -> None:
     """Refuse ``--config KEY=`` with an empty value for the keys where empty would silently mean
     the default (``meshes=`` would run the quick preset; ``objects=`` its own objects)."""

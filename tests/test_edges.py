@@ -197,7 +197,7 @@ def test_odd_mesh_folders(tmp_path):
     (d / "gone.ply").symlink_to(tmp_path / "nowhere.ply")
     box(d / "evil;rm -rf.ply", 0.1)
     said = []
-    found = list_mesh_dir(d, warn=said.append)
+    found = list_mesh_dir(d, warn=lambda _name, msg: said.append(msg))
     assert sorted(found) == ["ball1", "box0"]
     assert any("gone.ply" in s and "does not exist" in s for s in said)
     assert any("evil;rm -rf.ply" in s and "skipped" in s for s in said)
@@ -336,3 +336,47 @@ def test_a_corrupt_mlflow_store_is_named_and_tracking_off_gets_past_it(tmp_path)
                        env=env_for(work, NBV_TRACKING="off"), timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     assert (work / "results" / "c" / "objects" / "box0" / "info.json").is_file()
+
+
+# ---------------------------------------------------------------- a folder with one bad mesh
+
+def test_a_refused_mesh_does_not_block_the_others_and_a_damaged_shard_is_rebuilt(tmp_path):
+    """Cases 9 and 12: three good meshes and one normalised to a unit box: the dataset holds the
+    three and its summary names the refused one; with objects.scale=auto it holds all four. A
+    shard with a flipped byte is removed when the DAG is built and labelled again (same bytes)."""
+    import open3d as o3d
+
+    work = tmp_path / "u"
+    meshes = make_meshes(work / "meshes", 3)
+    assert o3d.io.write_triangle_mesh(str(meshes / "unit.ply"),
+                                      o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 1.0))
+
+    def run(name: str, extra: list[str]) -> Path:
+        p = subprocess.run([SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work), "--cores", "2",
+                            "--config", f"meshes={meshes}", f"name={name}",
+                            hydra_list(SMALL + extra)], capture_output=True, text=True,
+                           env=env_for(work, NBV_TRACKING="off"), timeout=600)
+        assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+        return work / "results" / name / "dataset"
+
+    d = run("plain", [])
+    idx = json.loads((d / "index.json").read_text())
+    assert sorted(s["object"] for s in idx["shards"]) == ["ball1", "box0", "box2"]
+    assert "unit" in idx["refused_meshes"] and "objects.scale=auto" in idx["refused_meshes"]["unit"]
+    assert "## Refused meshes" in (d / "summary.md").read_text()
+    assert not (work / "results" / "plain" / "objects" / "unit").exists()
+
+    shard = work / "results" / "plain" / "shards" / "box0.npz"
+    good = shard.read_bytes()
+    b = bytearray(good)
+    b[len(b) // 2] ^= 0xFF
+    shard.write_bytes(bytes(b))
+    run("plain", [])
+    assert shard.read_bytes() == good
+
+    d = run("auto", ["objects.scale=auto"])
+    idx = json.loads((d / "index.json").read_text())
+    assert sorted(s["object"] for s in idx["shards"]) == ["ball1", "box0", "box2", "unit"]
+    assert idx["refused_meshes"] == {}
+    info = json.loads((work / "results" / "auto" / "objects" / "unit" / "info.json").read_text())
+    assert max(info["extent_m"]) == pytest.approx(0.166, abs=1e-6)

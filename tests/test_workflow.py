@@ -54,19 +54,22 @@ def work(tmp_path_factory):
     return w
 
 
-def test_bad_mesh_fails_alone_then_the_dag_completes(work):
+def test_a_bad_mesh_is_refused_and_the_dag_completes_with_the_others(work):
     out = work / "results" / FOLDER                           # overridden: not custom-meshes/
-    p = smk(work, "--keep-going", check=False)
+    smk(work)                                                 # no --keep-going needed
     assert not (work / "results" / "custom-meshes").exists()
-    assert p.returncode != 0
-    log = (out / "logs" / "prepare" / "bad.log").read_text()
+    log = (out / "logs" / "screen.log").read_text()
     assert "bad.obj" in log and "NaN" in log
     assert not (out / "objects" / "bad").exists()              # nothing written for it
-    for name in ("box", "1e3"):                               # the others still ran
+    for name in ("box", "1e3"):                               # the others ran
         assert (out / "shards" / f"{name}.npz").is_file()
-    (work / "meshes" / "bad.obj").unlink()
+    idx = json.loads((out / "dataset" / "index.json").read_text())
+    assert list(idx["refused_meshes"]) == ["bad"] and "NaN" in idx["refused_meshes"]["bad"]
+    assert "`bad`" in (out / "dataset" / "summary.md").read_text()
+    (work / "meshes" / "bad.obj").unlink()                    # the folder changed: screened again
     smk(work)
     idx = json.loads((out / "dataset" / "index.json").read_text())
+    assert idx["refused_meshes"] == {}
     assert sorted(s["object"] for s in idx["shards"]) == ["1e3", "box"]
     assert idx["n_examples"] > 0
     from nbv.shards import read_shard
@@ -94,16 +97,16 @@ def test_bad_mesh_fails_alone_then_the_dag_completes(work):
     assert len(parent) == 1 and parent["status"].iloc[0] == "FINISHED"
     children = mine[mine["tags.nbv.rule"] != "workflow"]
     assert (children["tags.mlflow.parentRunId"] == parent["run_id"].iloc[0]).all()
-    # the second invocation re-ran only what the failure left undone: the summary
-    assert sorted(children["tags.nbv.rule"]) == ["dataset_summary"]
+    # the second invocation re-ran only what the folder's change touched: screen and summary
+    assert sorted(children["tags.nbv.rule"]) == ["dataset_summary", "screen"]
     labels = ok[ok["tags.nbv.rule"] == "label"]
     assert sorted(labels["tags.nbv.wildcard.object"]) == ["1e3", "box"]
     assert (labels["metrics.examples"] > 0).all()
     assert labels["params.oracle.gap"].astype(float).eq(0.005).all()
     assert labels["tags.output.shard.sha256"].str.len().eq(64).all()
-    failed = runs[runs["status"] == "FAILED"]
-    assert sorted(failed["tags.nbv.rule"]) == ["prepare", "workflow"]   # the job and its invocation
-    assert list(failed[failed["tags.nbv.rule"] == "prepare"]["tags.nbv.wildcard.object"]) == ["bad"]
+    assert not (runs["status"] == "FAILED").any()             # a refused mesh fails no job
+    screens = ok[ok["tags.nbv.rule"] == "screen"].sort_values("start_time")
+    assert list(screens["metrics.refused"]) == [1.0, 0.0]
 
 
 def dry(cwd: Path, *args: str, snakefile: str | None = SNAKEFILE, directory: Path | None = None,

@@ -74,25 +74,25 @@ def ycb_mesh_dir() -> Path:
 def list_mesh_dir(d: str | Path, warn=None) -> dict[str, Path]:
     """Object name (file stem) -> mesh path for every supported mesh file in ``d`` (not in its
     subfolders). A file that cannot be an object (a dangling link, a name with characters other
-    than letters, digits, ``.``, ``_``, ``-``) is skipped with a warning naming it (``warn``,
-    default: stderr); a folder with no mesh says where its subfolders hold some."""
+    than letters, digits, ``.``, ``_``, ``-``) is skipped with a warning naming it (``warn(file
+    name, message)``, default: the message on stderr); a folder with no mesh says where its subfolders hold some."""
     import sys
 
     d = Path(d)
     if not d.is_dir():
         raise NBVError(f"meshes={d}: not a folder")
-    say = warn or (lambda msg: print(f"nbv warning: {msg}", file=sys.stderr))
+    say = warn or (lambda _file, msg: print(f"nbv warning: {msg}", file=sys.stderr))
     found: dict[str, Path] = {}
     for p in sorted(d.iterdir()):
         if p.suffix.lower() not in MESH_EXTENSIONS:
             continue
         if p.is_symlink() and not p.exists():
-            say(f"meshes={d}: {p.name} is a link to {os.readlink(p)}, which does not exist: skipped")
+            say(p.name, f"meshes={d}: {p.name} is a link to {os.readlink(p)}, which does not exist: skipped")
             continue
         if not p.is_file():
             continue
         if not NAME_RE.match(p.stem):
-            say(f"meshes={d}: file name {p.name!r} is not a valid object name (letters, digits, "
+            say(p.name, f"meshes={d}: file name {p.name!r} is not a valid object name (letters, digits, "
                 "'.', '_', '-'; it names folders and MLflow runs): skipped; rename it to include it")
             continue
         if p.stem in found:

@@ -18,7 +18,7 @@ from .. import NUM_CLASSES, tracking
 from ..app import clean_errors, need, to_dict
 from ..figures import grid_panel, save
 from ..io import NBVError, write_text
-from ..shards import dequantise, read_shard, write_index
+from ..shards import dequantise, read_json, read_shard, write_index
 
 PAPER = {"examples": 15364, "objects": 14, "initial_views": 263,
          "iterations": "3 to 9 per reconstruction, mostly 3 to 5"}
@@ -170,9 +170,17 @@ def run(cfg: DictConfig) -> dict:
             write_text(out / f"{name}.csv", df.to_csv(index=False))
             write_text(out / f"{name}.md", df.to_markdown(index=False) + "\n")
         figs = figures(shards, tabs, out, preset=str(cfg.preset))
-        idx = write_index(out / "index.json", shard_paths, {"preset": cfg.preset,
-                          "reference": cfg.oracle.reference})
-        write_text(out / "summary.md", markdown(tabs, n_total, len(shards), cfg.oracle.reference))
+        refused = {}
+        if cfg.io.get("screen"):
+            refused = dict(read_json(cfg.io.screen, what="mesh screening").get("refused") or {})
+        idx = write_index(out / "index.json", shard_paths, {
+            "preset": cfg.preset, "reference": cfg.oracle.reference,
+            **({"refused_meshes": refused} if cfg.io.get("screen") else {})})
+        text = markdown(tabs, n_total, len(shards), cfg.oracle.reference)
+        if refused:
+            text += "\n## Refused meshes\n\nThese meshes of the folder are not in the dataset:\n\n" + \
+                "\n".join(f"- `{n}`: {why}" for n, why in sorted(refused.items())) + "\n"
+        write_text(out / "summary.md", text)
         if run_:
             run_.metrics({"examples": n_total, "objects": len(shards)})
             for f in [*(out / f"{n}.csv" for n in tabs), out / "summary.md", out / "index.json", *figs]:

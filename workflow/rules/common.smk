@@ -1,6 +1,7 @@
 # Helpers, paths and wildcard constraints shared by every rule. Logic lives in nbv.workflow.
 import os
 import time
+from pathlib import Path
 
 from nbv import tracking
 from nbv import workflow as nw
@@ -15,6 +16,9 @@ os.environ.setdefault("NBV_RESULTS", os.path.abspath("results"))
 # killed run are removed when no other Snakemake runs here (the same command then resumes).
 os.environ.update(nw.driver_env())
 nw.clear_stale_locks()
+# A shard that no longer matches its checksum (a flipped byte, a truncated copy) is removed before
+# the DAG is built, so that its object is labelled again.
+nw.drop_corrupt_shards(sorted(Path("results").glob("*/shards/*.npz")))
 # One id per workflow invocation groups its MLflow runs (inherited by jobs, also on SLURM).
 os.environ.setdefault(
     "NBV_INVOCATION", time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
@@ -71,17 +75,33 @@ def source_mesh(wildcards):
     return nw.mesh_source(wildcards.preset, wildcards.object, config)
 
 
+def screened_objects(preset):
+    """The training objects of ``preset``: for a user's folder of meshes, those the
+    screen_meshes checkpoint accepted (the refused ones are named in the dataset summary)."""
+    if nw.is_custom(preset, config):
+        return nw.accepted_objects(checkpoints.screen_meshes.get(preset=preset).output[0])
+    return train_objects(preset)
+
+
+def folder_meshes(wildcards):
+    """The mesh files of a user's folder (inputs of screen_meshes)."""
+    return nw.folder_mesh_files(wildcards.preset, config)
+
+
+def screen_input(wildcards):
+    """screen.json for a user's folder of meshes (it names the refused meshes), else nothing."""
+    if nw.is_custom(wildcards.preset, config):
+        return checkpoints.screen_meshes.get(preset=wildcards.preset).output
+    return []
+
+
 def preset_shards(wildcards):
-    return expand(
+    shards = expand(
         "results/{preset}/shards/{object}.npz",
         preset=wildcards.preset,
-        object=train_objects(wildcards.preset),
+        object=screened_objects(wildcards.preset),
     )
-
-
-def input_list(wildcards, input):
-    """The job's input files as one Hydra list: [a,b,...]."""
-    return "[" + ",".join(input) + "]"
+    return shards
 
 
 def data_targets(preset):

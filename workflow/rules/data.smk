@@ -1,4 +1,27 @@
 # Data stages: prepare mesh -> render views -> label with the oracle -> index and summary.
+# A user's folder of meshes is screened first (checkpoint): only its usable meshes go on.
+
+
+checkpoint screen_meshes:
+    input:
+        folder_meshes,
+    output:
+        "results/{preset}/objects/screen.json",
+    log:
+        "results/{preset}/logs/screen.log",
+    benchmark:
+        "results/{preset}/benchmarks/screen.tsv"
+    params:
+        hydra=hydra_args,
+        config=config_of("data"),
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=10,
+    conda:
+        "../envs/nbv.yaml"
+    shell:
+        "python -m nbv.stages.screen {params.hydra} io.out={output} > {log} 2>&1"
 
 
 rule prepare_object:
@@ -80,7 +103,8 @@ rule label_oracle:
 
 rule dataset_summary:
     input:
-        preset_shards,
+        shards=preset_shards,
+        screen=screen_input,
     output:
         index="results/{preset}/dataset/index.json",
         summary="results/{preset}/dataset/summary.md",
@@ -116,7 +140,8 @@ rule dataset_summary:
         hydra=hydra_args,
         config=config_of("data"),
         out=subpath(output.index, parent=True),
-        shards=input_list,
+        shards=lambda wildcards, input: "[" + ",".join(input.shards) + "]",
+        screen=lambda wildcards, input: f"io.screen={input.screen}" if input.screen else "",
     threads: 1
     resources:
         mem_mb=4000,
@@ -124,5 +149,5 @@ rule dataset_summary:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "python -m nbv.stages.summarize {params.hydra} 'io.shards={params.shards}' io.out={params.out} "
-        "> {log} 2>&1"
+        "python -m nbv.stages.summarize {params.hydra} 'io.shards={params.shards}' {params.screen} "
+        "io.out={params.out} > {log} 2>&1"

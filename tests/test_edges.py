@@ -229,7 +229,7 @@ def _cwd(pid: int) -> Path | None:
         return None
 
 
-def _start_training_dag(work: Path, epochs: int):
+def _start_training_dag(work: Path, epochs: int, n_meshes: int = 2):
     """The DAG of one mesh up to a VoxNet trained for ``epochs`` epochs (tracking on), started in
     its own process group; returns (process, command) once the training job has begun."""
     import os
@@ -237,7 +237,7 @@ def _start_training_dag(work: Path, epochs: int):
 
     from .dagutil import smk_cmd
 
-    make_meshes(work / "meshes", 2)
+    make_meshes(work / "meshes", n_meshes)
     target = "results/custom-meshes/train/example/voxnet/metrics.json"
     cmd = smk_cmd(work, target, overrides=SMALL + [f"train.epochs={epochs}", "train.batch_size=4",
                                                    "train.log_model=false", "train.val_fraction=0"],
@@ -253,6 +253,7 @@ def _start_training_dag(work: Path, epochs: int):
     raise AssertionError(f"training did not start (rc {proc.poll()})")
 
 
+@pytest.mark.slow
 def test_kill9_then_the_same_command_resumes_and_marks_killed_runs(tmp_path):
     """kill -9 of the whole process group during training; the same command (no --unlock, no
     --rerun-incomplete on the command line) finishes, and no MLflow run stays RUNNING."""
@@ -280,7 +281,7 @@ def test_a_job_dies_with_its_snakemake_and_two_trainers_never_share_a_folder(tmp
     writing on as an orphan. A second trainer on a folder in use is refused, naming the first."""
 
     work = tmp_path / "o"
-    proc, _ = _start_training_dag(work, 400)
+    proc, _ = _start_training_dag(work, 400, n_meshes=1)
     try:
         _orphan_checks(work, proc, tmp_path)
     finally:
@@ -340,14 +341,44 @@ def test_a_corrupt_mlflow_store_is_named_and_tracking_off_gets_past_it(tmp_path)
 
 # ---------------------------------------------------------------- a folder with one bad mesh
 
+def test_screening_accepts_the_good_meshes_and_with_scale_auto_all(tmp_path):
+    """Case 9 at the stage: three good meshes and one normalised to a unit box; the screening
+    accepts the three and names the fourth with the fix; with objects.scale=auto all four."""
+    import open3d as o3d
+
+    d = make_meshes(tmp_path / "m", 3)
+    assert o3d.io.write_triangle_mesh(str(d / "unit.ply"),
+                                      o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 1.0))
+    for extra, accepted in (([], ["ball1", "box0", "box2"]),
+                            (["objects.scale=auto"], ["ball1", "box0", "box2", "unit"])):
+        out = tmp_path / f"screen{len(extra)}.json"
+        p = app("screen", "experiment=quick", "objects=dir", f"objects.dir={d}", f"io.out={out}",
+                *extra)
+        assert p.returncode == 0, p.stderr[-2000:]
+        s = json.loads(out.read_text())
+        assert s["accepted"] == accepted
+        if not extra:
+            assert list(s["refused"]) == ["unit"] and "objects.scale=auto" in s["refused"]["unit"]
+            assert "refused unit" in p.stdout
+    # no usable mesh at all: an error naming each mesh, nothing written
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    box(bad / "huge.ply", 1.0)
+    p = app("screen", "experiment=quick", "objects=dir", f"objects.dir={bad}",
+            f"io.out={tmp_path / 'none.json'}")
+    refused(p, "no mesh can be an object; huge:")
+    assert not (tmp_path / "none.json").exists()
+
+
+@pytest.mark.slow
 def test_a_refused_mesh_does_not_block_the_others_and_a_damaged_shard_is_rebuilt(tmp_path):
-    """Cases 9 and 12: three good meshes and one normalised to a unit box: the dataset holds the
-    three and its summary names the refused one; with objects.scale=auto it holds all four. A
+    """Cases 9 and 12: good meshes and one normalised to a unit box: the dataset holds the good
+    ones and its summary names the refused one; with objects.scale=auto it holds all of them. A
     shard with a flipped byte is removed when the DAG is built and labelled again (same bytes)."""
     import open3d as o3d
 
     work = tmp_path / "u"
-    meshes = make_meshes(work / "meshes", 3)
+    meshes = make_meshes(work / "meshes", 2)
     assert o3d.io.write_triangle_mesh(str(meshes / "unit.ply"),
                                       o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 1.0))
 
@@ -361,7 +392,7 @@ def test_a_refused_mesh_does_not_block_the_others_and_a_damaged_shard_is_rebuilt
 
     d = run("plain", [])
     idx = json.loads((d / "index.json").read_text())
-    assert sorted(s["object"] for s in idx["shards"]) == ["ball1", "box0", "box2"]
+    assert sorted(s["object"] for s in idx["shards"]) == ["ball1", "box0"]
     assert "unit" in idx["refused_meshes"] and "objects.scale=auto" in idx["refused_meshes"]["unit"]
     assert "## Refused meshes" in (d / "summary.md").read_text()
     assert not (work / "results" / "plain" / "objects" / "unit").exists()
@@ -376,7 +407,7 @@ def test_a_refused_mesh_does_not_block_the_others_and_a_damaged_shard_is_rebuilt
 
     d = run("auto", ["objects.scale=auto"])
     idx = json.loads((d / "index.json").read_text())
-    assert sorted(s["object"] for s in idx["shards"]) == ["ball1", "box0", "box2", "unit"]
+    assert sorted(s["object"] for s in idx["shards"]) == ["ball1", "box0", "unit"]
     assert idx["refused_meshes"] == {}
     info = json.loads((work / "results" / "auto" / "objects" / "unit" / "info.json").read_text())
     assert max(info["extent_m"]) == pytest.approx(0.166, abs=1e-6)

@@ -53,11 +53,11 @@ def test_kill9_dag_then_rerun_incomplete_is_identical(tmp_path_factory, tmp_path
     out = work / "results" / "custom-meshes"
     moments = []
     finished_early = 0
+    # every start is the same command, with no --unlock or --rerun-incomplete: a kill -9 leaves
+    # Snakemake's lock and incomplete jobs behind, which the workflow clears (stale locks) and the
+    # default profile reruns (rerun-incomplete)
+    cmd = smk_cmd(work, *REF_TARGETS, meshes=meshes, overrides=REF_OVERRIDES, config=REF_CONFIG)
     for k in range(kills):
-        # snakemake --unlock first: a kill -9 leaves its lock behind (as a crash would)
-        smk(work, "--unlock", *REF_TARGETS, meshes=meshes, overrides=REF_OVERRIDES, config=REF_CONFIG)
-        cmd = smk_cmd(work, *REF_TARGETS, "--rerun-incomplete", meshes=meshes,
-                      overrides=REF_OVERRIDES, config=REF_CONFIG)
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                 env=env_for(work), start_new_session=True)
         t = rng.uniform(2.0, 14.0)
@@ -70,10 +70,15 @@ def test_kill9_dag_then_rerun_incomplete_is_identical(tmp_path_factory, tmp_path
             kill_group(proc)          # snakemake and every job it started
         check_no_partial_outputs(out)
     print(f"killed at {moments} s after each start; finished before the kill: {finished_early}")
-    smk(work, "--unlock", *REF_TARGETS, meshes=meshes, overrides=REF_OVERRIDES, config=REF_CONFIG)
-    smk(work, *REF_TARGETS, "--rerun-incomplete", meshes=meshes, overrides=REF_OVERRIDES,
-        config=REF_CONFIG)
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env_for(work), timeout=600)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-4000:]
     check_no_partial_outputs(out)
+    # no MLflow run of a killed job or invocation stays RUNNING
+    import mlflow
+
+    client = mlflow.MlflowClient(f"sqlite:///{work / 'results' / 'mlflow.db'}")
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+    assert not [r.info.run_name for r in runs if r.info.status == "RUNNING"]
     a = output_digest(ref / "results" / "custom-meshes", ref, ref / "meshes")
     b = output_digest(out, work, ref / "meshes")
     assert len(a) > 20 and any(k.startswith("shards/") for k in a) and "train/example/voxnet/best.pt" in a

@@ -54,6 +54,7 @@ def cluster(tmp_path_factory):
 # Slow variant: one SLURM job per rule plus a tiny training job (5 rounds, ~3-4 min).
 GROUPED = ["--groups", "prepare_object=obj", "render_views=obj", "label_oracle=obj"]
 RULE_JOBS = {"prepare_object": 2, "render_views": 2, "label_oracle": 2, "dataset_summary": 1}
+LOCAL_JOBS = {"screen_meshes": 1}      # localrules: run by Snakemake itself, no SLURM job
 
 
 @pytest.mark.parametrize("variant", ["grouped", pytest.param("per_rule_with_training",
@@ -106,10 +107,14 @@ def test_dag_through_slurm_executor(cluster, tmp_path, variant):
     runs = mlflow.search_runs(experiment_names=["nbv-custom-meshes"])
     jobs = runs[runs["tags.nbv.rule"] != "workflow"]
     stages = {"prepare": "prepare_object", "render": "render_views", "label": "label_oracle",
-              "dataset_summary": "dataset_summary", "train": "train_model"}
+              "dataset_summary": "dataset_summary", "train": "train_model",
+              "screen": "screen_meshes"}
     counts = jobs["tags.nbv.rule"].map(lambda r: stages.get(r, r)).value_counts().to_dict()
-    assert counts == rule_jobs, counts
+    assert counts == {**rule_jobs, **LOCAL_JOBS}, counts
     assert (jobs["status"] == "FINISHED").all()
+    local = jobs["tags.nbv.rule"] == "screen"
+    assert jobs[local]["tags.nbv.slurm.job_id"].isna().all()
+    jobs = jobs[~local]
     assert set(jobs["tags.nbv.slurm.job_id"]) == log_ids
     assert (jobs["tags.nbv.slurm.cluster"] == "nbvtest").all()
     parent = runs[runs["tags.nbv.rule"] == "workflow"]

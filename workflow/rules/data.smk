@@ -1,5 +1,10 @@
 # Data stages: prepare mesh -> render views -> label with the oracle -> index and summary.
 # A user's folder of meshes is screened first (checkpoint): only its usable meshes go on.
+# (Seconds of work: it runs where Snakemake runs, not as a cluster job.)
+
+
+localrules:
+    screen_meshes,
 
 
 checkpoint screen_meshes:

@@ -3,9 +3,11 @@ decision) for a stored grid and for point clouds, with the shipped model.
 
     python benchmarks/plan.py [--runs 5] [--grid results/quick/shards/025_mug.npz]
 
-The clouds are rendered here from a box at the paper preset's sensor (two views). As the floor it
-also times a bare `python -c "import torch"` on the same machine: start-up nothing can avoid.
-Writes benchmarks/results/plan.md.
+The clouds are rendered here from a box at the paper preset's sensor (two views). The shipped
+NBV-Net runs in NumPy (`nbv.planning.numpy_net`); `--model nbv/data/nbvnet_paper.pt` forces the
+PyTorch path, timed too. As this machine's floor it times a bare `python -c "import numpy"`
+(interpreter and NumPy start-up, which every run pays) and, for the PyTorch path, a bare
+`python -c "import torch"`. Writes benchmarks/results/plan.md.
 """
 
 from __future__ import annotations
@@ -68,21 +70,24 @@ def main() -> None:
     log = Log()
     nbv = [sys.executable, "-m", "nbv.cli", "plan"]
     figs = {}
-    floor = wall([sys.executable, "-c", "import torch"], a.runs)
-    figs["import_torch_s"] = statistics.median(floor)
+    figs["import_numpy_s"] = statistics.median(wall([sys.executable, "-c", "import numpy"], a.runs))
+    figs["import_torch_s"] = statistics.median(wall([sys.executable, "-c", "import torch"], a.runs))
     cases = {}
     if (REPO / a.grid).exists():
         cases["grid"] = nbv + [a.grid, "--index", "5"]
+        cases["grid_torch"] = cases["grid"] + ["--model", "nbv/data/nbvnet_paper.pt"]
     else:
         log.say(f"(no {a.grid}: run the quick preset first for the grid case)")
     with tempfile.TemporaryDirectory() as d:
         cases["clouds"] = nbv + clouds(Path(d))
         for name, cmd in cases.items():
             w = wall(cmd, a.runs)
-            figs[f"{name}_s"] = statistics.median(w)
-            log.say(f"nbv plan, {name:6s}: median {statistics.median(w):.2f} s wall over {a.runs} "
-                    f"runs (min {min(w):.2f} s) = {statistics.median(w) / figs['import_torch_s']:.1f}"
-                    f" x the bare `import torch` ({figs['import_torch_s']:.2f} s)")
+            m = statistics.median(w)
+            figs[f"{name}_s"] = m
+            log.say(f"nbv plan, {name:10s}: median {m:.2f} s wall over {a.runs} runs (min "
+                    f"{min(w):.2f} s) = {m / figs['import_numpy_s']:.1f} x the bare `import numpy` "
+                    f"({figs['import_numpy_s']:.2f} s), {m / figs['import_torch_s']:.2f} x the bare "
+                    f"`import torch` ({figs['import_torch_s']:.2f} s)")
     log.write("plan", figs)
 
 

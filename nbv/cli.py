@@ -51,8 +51,7 @@ def make_planner(name: str, model: str | None, cfg, spec=None, camera=None, cent
     """A planner by name: a network (``nbvnet``/``voxnet``/``fc``/any conf/model name, weights from
     ``model`` or the shipped NBV-Net), ``random``, or a classic utility (needs the grid's geometry)."""
     from .app import model_names
-    from .planning import make_planners
-    from .plan import SHIPPED_MODEL
+    from .plan import SHIPPED_MODEL, SHIPPED_WEIGHTS
 
     if name in OTHER_PLANNERS:
         if name in CLASSIC_PLANNERS and spec is None:
@@ -68,12 +67,20 @@ def make_planner(name: str, model: str | None, cfg, spec=None, camera=None, cent
             rot = np.stack([look_at(p, centre) for p in pos])
             return RayTable.build(spec, camera, pos, rot, int(cfg.eval.rays.side),
                                   float(cfg.eval.rays.step))
+        from .planning import make_planners
+
         return make_planners([name], {}, rays, int(cfg.viewsphere.n_classes), int(cfg.eval.seed),
                              float(cfg.eval.unknown_tol), True,
                              float(cfg.eval.ig_unknown_occupancy))[0]
     if name not in model_names():
         raise NBVError(f"--planner {name!r}: unknown; choose a network ({', '.join(model_names())})"
                        f" or {', '.join(OTHER_PLANNERS)}")
+    if name == "nbvnet" and model is None and SHIPPED_WEIGHTS.is_file():
+        # the shipped NBV-Net in NumPy: the same scores (to float32 rounding) without importing
+        # torch, which alone takes longer than the whole plan
+        from .planning.numpy_net import NumpyNBVNet, NumpyNetworkPlanner
+
+        return NumpyNetworkPlanner(NumpyNBVNet.load(SHIPPED_WEIGHTS), "nbvnet", str(SHIPPED_MODEL))
     from .planning.network import load_network
 
     src = model or (SHIPPED_MODEL if name == "nbvnet" else None)

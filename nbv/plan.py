@@ -29,6 +29,8 @@ from .recon.grid import GridSpec, apply_update, probabilities, update_codes
 from .shards import GRID_SCALE, dequantise
 
 SHIPPED_MODEL = Path(__file__).parent / "data" / "nbvnet_paper.pt"
+# the same weights as arrays: `nbv plan` runs the shipped NBV-Net in NumPy, without torch
+SHIPPED_WEIGHTS = SHIPPED_MODEL.with_suffix(".npz")
 
 
 @dataclass
@@ -93,15 +95,26 @@ def read_grid(path: str | Path, index: int = 0, resolution: int = 32) -> tuple[n
 
 
 def read_cloud(path: str | Path) -> np.ndarray:
-    """(N, 3) float64 points of a PLY / PCD file (metres, object frame)."""
-    from .geometry.mesh import o3d
-
+    """(N, 3) float64 points of a PLY / PCD file (metres, object frame): PLY with ``plyfile``
+    (its vertex x, y, z; a tenth of Open3D's import time), PCD with Open3D."""
     p = Path(path)
     if not p.is_file():
         raise NBVError(f"cloud {p}: no such file")
     if p.suffix.lower() not in (".ply", ".pcd"):
         raise NBVError(f"cloud {p}: expected a .ply or .pcd point cloud")
-    pts = np.asarray(o3d().io.read_point_cloud(str(p)).points, np.float64)
+    if p.suffix.lower() == ".ply":
+        from plyfile import PlyData
+
+        try:
+            v = PlyData.read(str(p))["vertex"]
+            pts = np.stack([np.asarray(v[k], np.float64) for k in ("x", "y", "z")], axis=1)
+        except Exception as e:         # not a PLY, no vertex element, no x/y/z
+            raise NBVError(f"cloud {p}: no points (or not a point cloud): "
+                           f"{type(e).__name__}: {e}") from None
+    else:
+        from .geometry.mesh import o3d
+
+        pts = np.asarray(o3d().io.read_point_cloud(str(p)).points, np.float64)
     if len(pts) == 0:
         raise NBVError(f"cloud {p}: no points (or not a point cloud)")
     if not np.isfinite(pts).all():
@@ -159,10 +172,26 @@ def grid_from_clouds(clouds: list[np.ndarray], sensors: list, cfg, cube: Cube | 
 
 
 def quaternion(R: np.ndarray) -> list[float]:
-    """Rotation matrix -> unit quaternion (x, y, z, w) with w >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    q = Rotation.from_matrix(R).as_quat()
+    """Rotation matrix -> unit quaternion (x, y, z, w) with w >= 0 (Shepperd's method: the
+    largest of the four squared components first, for accuracy; ``scipy.spatial.transform``
+    gives the same, tests/test_plan.py checks it, but costs a third of a second to import)."""
+    R = np.asarray(R, np.float64)
+    t = np.trace(R)
+    d = np.array([R[0, 0], R[1, 1], R[2, 2], t])
+    k = int(np.argmax(d))
+    if k == 3:
+        w = np.sqrt(1.0 + t) / 2
+        q = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], 0.0]) / (4 * w)
+        q[3] = w
+    else:
+        i, j, m = k, (k + 1) % 3, (k + 2) % 3
+        v = np.sqrt(1.0 + R[i, i] - R[j, j] - R[m, m]) / 2
+        q = np.zeros(4)
+        q[i] = v
+        q[j] = (R[j, i] + R[i, j]) / (4 * v)
+        q[m] = (R[m, i] + R[i, m]) / (4 * v)
+        q[3] = (R[m, j] - R[j, m]) / (4 * v)
+    q /= np.linalg.norm(q)
     return (q if q[3] >= 0 else -q).tolist()
 
 

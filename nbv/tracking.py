@@ -323,6 +323,7 @@ def _invocation_parent(exp_id: str, invocation: str, preset: str, targets: str |
             return found[0].info.run_id
         import socket
 
+        targets = targets or os.environ.get("NBV_TARGETS")
         tags = {"nbv.invocation": invocation, "nbv.preset": preset, "nbv.rule": "workflow",
                 "nbv.git_commit": git_commit(), "nbv.host": socket.gethostname()}
         if os.environ.get("NBV_DRIVER_PID"):       # the Snakemake process of the invocation
@@ -335,10 +336,12 @@ def _invocation_parent(exp_id: str, invocation: str, preset: str, targets: str |
         return run.info.run_id
 
 
-def workflow_start() -> str | None:
+def workflow_start(targets: str | None = None) -> str | None:
     """Snakemake ``onstart``: fail fast on an unreachable or unreadable store, create the store
     and the experiments once (parallel jobs must not race on them), mark the runs of killed
     processes KILLED; return the invocation id (None with tracking off: nothing is opened)."""
+    if targets:
+        os.environ["NBV_TARGETS"] = targets      # jobs started from here on inherit it
     if not tracking_enabled():
         return None
     check_tracking()

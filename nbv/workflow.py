@@ -137,6 +137,13 @@ def drop_corrupt_shards(paths) -> list[str]:
     return gone
 
 
+def targets_label(dag_settings) -> str:
+    """The targets of an invocation as one short label (``all`` when none were named)."""
+    t = sorted(str(x) for x in (getattr(dag_settings, "targets", None) or []))
+    label = " ".join(t) or "all"
+    return label if len(label) <= 80 else label[:77] + "..."
+
+
 def check_config_args(args: list[str]) -> None:
     """Refuse ``--config KEY=`` with an empty value for the keys where empty would silently mean
     the default (``meshes=`` would run the quick preset; ``objects=`` its own objects)."""

@@ -37,6 +37,10 @@ def main() -> int:
     ap.add_argument("--filter", default="tags.nbv.rule = 'train'")
     ap.add_argument("--out", default=str(REPO / "docs" / "figures" / "mlflow_ui.png"))
     ap.add_argument("--size", default="1600,900")
+    ap.add_argument("--mode", default="TABLE", help="TABLE | CHART (the runs' metric charts)")
+    ap.add_argument("--run", default=None,
+                    help="open this run's page instead (its name, e.g. train/nbvnet/example)")
+    ap.add_argument("--tab", default="model-metrics", help="the run page's tab")
     a = ap.parse_args()
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
     if not browser:
@@ -60,7 +64,15 @@ def main() -> int:
         with urllib.request.urlopen(f"{url}/api/2.0/mlflow/experiments/get-by-name?{q}") as r:
             exp = json.loads(r.read())["experiment"]["experiment_id"]
         page = f"{url}/#/experiments/{exp}/runs?" + urllib.parse.urlencode(
-            {"searchFilter": a.filter}, quote_via=urllib.parse.quote)
+            {"searchFilter": a.filter, "compareRunsMode": a.mode}, quote_via=urllib.parse.quote)
+        if a.run:
+            body = json.dumps({"experiment_ids": [exp], "max_results": 1,
+                               "filter": f"attributes.run_name = '{a.run}'"}).encode()
+            req = urllib.request.Request(f"{url}/api/2.0/mlflow/runs/search", data=body,
+                                         headers={"Content-Type": "application/json"})
+            with urllib.request.urlopen(req) as r:
+                run_id = json.loads(r.read())["runs"][0]["info"]["run_id"]
+            page = f"{url}/#/experiments/{exp}/runs/{run_id}/{a.tab}"
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu",
                         "--hide-scrollbars", f"--window-size={a.size}",

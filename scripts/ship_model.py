@@ -3,7 +3,8 @@
     .venv/bin/python scripts/ship_model.py [results/paper/train/example/nbvnet]
 
 Copies the training folder's ``best.pt`` (state dict and its config only) to
-``nbv/data/nbvnet_paper.pt``, writes the model card ``nbv/data/MODEL_CARD.md`` from its
+``nbv/data/nbvnet_paper.pt`` and the same float16 weights to ``nbv/data/nbvnet_paper.npz`` (what
+``nbv plan`` reads without importing PyTorch), writes the model card ``nbv/data/MODEL_CARD.md`` from its
 ``metrics.json`` and the dataset index, and records the model's choices on a few stored grids in
 ``tests/data/shipped_choices.npz`` (checked by tests/test_plan.py).
 """
@@ -26,12 +27,20 @@ sys.path.insert(0, str(REPO))
 
 from nbv.planning.base import State  # noqa: E402
 from nbv.planning.network import load_network  # noqa: E402
-from nbv.plan import SHIPPED_MODEL  # noqa: E402
+from nbv.plan import SHIPPED_MODEL, SHIPPED_WEIGHTS  # noqa: E402
 from nbv.shards import read_index  # noqa: E402
 
 
 def git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
+
+
+def export_npz(pt: Path, npz: Path) -> None:
+    """The state dict of checkpoint ``pt`` as arrays in ``npz`` (no pickle)."""
+    ck = torch.load(pt, map_location="cpu", weights_only=True)
+    tmp = npz.with_name(npz.stem + ".tmp.npz")
+    np.savez(tmp, **{k: v.numpy() for k, v in ck["model"].items()})
+    tmp.replace(npz)
 
 
 def main() -> None:
@@ -50,6 +59,7 @@ def main() -> None:
     tmp = SHIPPED_MODEL.with_suffix(".tmp")
     torch.save(keep, tmp)
     tmp.replace(SHIPPED_MODEL)
+    export_npz(SHIPPED_MODEL, SHIPPED_WEIGHTS)
 
     index_path = REPO / "results" / m["preset"] / "dataset" / "index.json"
     index = read_index(index_path)
@@ -80,6 +90,8 @@ def main() -> None:
 
 The planner `nbv plan` and `nbv reconstruct` use when no `--model` is given. A state dict (weights
 stored in float16, rounded from the float32 training; loaded into float32) with its model config (`torch.load(path, weights_only=True)`; `nbv.planning.network.load_network`).
+The same weights as plain arrays in `nbv/data/nbvnet_paper.npz`, which `nbv plan` runs in NumPy
+(`nbv.planning.numpy_net`, the same scores to float32 rounding) so that it needs no PyTorch.
 
 - **Network**: NBV-Net (`conf/model/nbvnet.yaml`), {m.get("n_params", 0):,} parameters; input a
   32³ occupancy-probability grid of the object's cube, output scores of the 14 views of the

@@ -96,6 +96,12 @@ def test_far_coordinates_keep_their_shape_or_are_refused(tmp_path):
     near = load_mesh(teapot_like(tmp_path / "near.obj"))
     far = load_mesh(teapot_like(tmp_path / "far.obj", (1e6, 2e6, 300.0)))
     assert far.extent == pytest.approx([0.235, 0.145, 0.112], abs=1e-6)
+    # through the app: the prepared object has the shape and the face count of the original
+    p = prepare(tmp_path, "far", tmp_path / "out" / "far")
+    assert p.returncode == 0, p.stderr[-2000:]
+    info = json.loads((tmp_path / "out" / "far" / "info.json").read_text())
+    assert info["extent_m"] == pytest.approx([0.235, 0.145, 0.112], abs=1e-6)
+    assert info["triangles"] == len(near.triangles)
     assert len(far.triangles) == len(near.triangles)
     key = lambda v: v[np.lexsort(np.round(v, 7).T)]      # the same points, in any order
     assert np.abs(key(far.vertices) - key(near.vertices)).max() < 1e-6
@@ -107,6 +113,9 @@ def test_far_coordinates_keep_their_shape_or_are_refused(tmp_path):
     o3d.io.write_triangle_mesh(str(tmp_path / "far.stl"), m)
     with pytest.raises(NBVError, match=r"far.stl: coordinates up to .* float32 .* Recentre"):
         load_mesh(tmp_path / "far.stl")
+    (tmp_path / "far.obj").unlink()
+    refused(prepare(tmp_path, "far", tmp_path / "out2" / "far"), "far.stl: coordinates up to")
+    no_output(tmp_path / "out2")
 
 
 # ---------------------------------------------------------------- configs refused up front
@@ -205,6 +214,15 @@ def test_odd_mesh_folders(tmp_path):
     make_meshes(nest / "set1", 1)
     with pytest.raises(NBVError, match="subfolders are not searched.*set1"):
         list_mesh_dir(nest)
+    # through the app: the skipped files are named in screen.json, the nested folder refused
+    p = app("screen", "experiment=quick", "objects=dir", f"objects.dir={d}",
+            f"io.out={tmp_path / 's.json'}")
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["accepted"] == ["ball1", "box0"]
+    assert set(s["refused"]) == {"gone.ply", "evil;rm -rf.ply"}
+    refused(app("screen", "experiment=quick", "objects=dir", f"objects.dir={nest}",
+                f"io.out={tmp_path / 'n.json'}"), "subfolders are not searched.*set1")
 
 
 # ---------------------------------------------------------------- resume and faults (case 8)

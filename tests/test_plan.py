@@ -169,3 +169,58 @@ def test_console_script_is_declared(repo):
     assert not any("==" in d for d in py["project"]["dependencies"])      # pins: requirements.lock
     p = subprocess.run([sys.executable, "-m", "nbv.cli", "--help"], capture_output=True, text=True)
     assert p.returncode == 0 and "reconstruct" in p.stdout
+
+
+def test_numpy_nbvnet_equals_the_torch_module_and_the_shipped_weights_agree(repo):
+    """`nbv plan`'s torch-free path: NumpyNBVNet gives the PyTorch module's logits (random
+    weights and grids), the shipped .npz holds the .pt's weights, and its choices on the stored
+    grids are the recorded ones."""
+    import torch
+
+    from nbv.models import NBVNet
+    from nbv.plan import SHIPPED_WEIGHTS
+    from nbv.planning.numpy_net import NumpyNBVNet
+
+    torch.manual_seed(0)
+    m = NBVNet().eval()
+    net = NumpyNBVNet({k: v.numpy() for k, v in m.state_dict().items()})
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        g = rng.random((32, 32, 32)).astype(np.float32)
+        with torch.no_grad():
+            want = m(torch.from_numpy(g)[None, None])[0].numpy()
+        assert np.allclose(net.logits(g), want, rtol=1e-4, atol=1e-5)
+    ck = torch.load(SHIPPED_MODEL, map_location="cpu", weights_only=True)["model"]
+    with np.load(SHIPPED_WEIGHTS, allow_pickle=False) as z:
+        assert set(z.files) == set(ck)
+        for k in z.files:
+            assert np.array_equal(z[k], ck[k].numpy()), k
+    shipped = NumpyNBVNet.load(SHIPPED_WEIGHTS)
+    rec = np.load(repo / "tests" / "data" / "shipped_choices.npz")
+    assert [int(np.argmax(shipped.logits(g / 254.0))) for g in rec["grids"]] == \
+        rec["choices"].tolist()
+    assert np.allclose(shipped.logits(rec["grids"][0] / 254.0), rec["scores0"], atol=1e-3)
+
+
+def test_quaternion_and_ply_clouds(tmp_path):
+    """The closed-form quaternion equals SciPy's (w >= 0); PLY clouds (binary and ASCII) read
+    through plyfile give Open3D's points; a PLY without vertices is refused, named."""
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    from nbv.plan import quaternion, read_cloud
+
+    for R in [*Rotation.random(200, random_state=3).as_matrix(), np.diag([1.0, -1, -1]),
+              np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1]), np.eye(3)]:
+        q = Rotation.from_matrix(R).as_quat()
+        q = q if q[3] >= 0 else -q
+        got = np.array(quaternion(R))
+        assert np.allclose(got, q, atol=1e-9) or (abs(q[3]) < 1e-9 and np.allclose(got, -q))
+    pts = np.random.default_rng(1).random((50, 3))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    for name, ascii_ in (("b.ply", False), ("a.ply", True)):
+        o3d.io.write_point_cloud(str(tmp_path / name), pc, write_ascii=ascii_)
+        assert np.allclose(read_cloud(tmp_path / name), pts, atol=1e-6)
+    (tmp_path / "junk.ply").write_text("not a ply\n")
+    with pytest.raises(NBVError, match="junk.ply: no points"):
+        read_cloud(tmp_path / "junk.ply")

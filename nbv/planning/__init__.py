@@ -8,15 +8,24 @@ networks, as in the paper, choose among all 14 and a repeat ends a paper-protoco
 
 from __future__ import annotations
 
+import importlib
 import logging
 
 from ..io import NBVError
 from .base import Planner, State, Truth
-from .baselines import OraclePlanner, RandomPlanner
-from .network import NetworkPlanner, load_network
-from .utilities import CLASSIC, RayTable, UtilityPlanner, entropy
 
 log = logging.getLogger("nbv.planning")
+# the other names load their module on first use (PEP 562): `nbv.planning.base` alone, as
+# `nbv plan` needs it, does not pull in torch through the network planner
+_LAZY = {"OraclePlanner": "baselines", "RandomPlanner": "baselines", "NetworkPlanner": "network",
+         "load_network": "network", "CLASSIC": "utilities", "RayTable": "utilities",
+         "UtilityPlanner": "utilities", "entropy": "utilities"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 BASELINES = ("oracle", "oracle_free", "random")
 """Planner names that need no model (with :data:`CLASSIC`); any other name is a network."""
 
@@ -31,6 +40,10 @@ def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
     """Planners by name, in order; ``models`` maps a network name to its checkpoint / MLflow URI
     (names of the list that are neither a known planner nor in ``models`` are skipped with a
     warning); ``rays_factory()`` builds the shared :class:`RayTable` on first use."""
+    from .baselines import OraclePlanner, RandomPlanner
+    from .network import load_network
+    from .utilities import CLASSIC, UtilityPlanner
+
     out: list[Planner] = []
     rays = None
     for n in names:

@@ -16,11 +16,12 @@ function of the state: the same state gives the same view. The state is
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..recon.coverage import popcount
-from ..recon.oracle import Candidates, OracleParams
+if TYPE_CHECKING:      # (the oracle's modules load scipy: `nbv plan` needs only the interface)
+    from ..recon.oracle import Candidates, OracleParams
 
 
 @dataclass
@@ -35,6 +36,8 @@ class Truth:
 
     def gains(self) -> np.ndarray:
         """(C,) number of reference points each candidate would add to P_acu."""
+        from ..recon.coverage import popcount
+
         return self.candidates.gains(self.acc_seen, int(popcount(self.acc_seen)))
 
     def valid(self) -> np.ndarray:

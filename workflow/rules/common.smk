@@ -216,7 +216,8 @@ def eval_targets():
 
 
 onstart:
-    tracking.workflow_start()
+    # (the invocation's targets name its MLflow parent run: "workflow all <id>")
+    tracking.workflow_start(nw.targets_label(workflow.dag_settings))
 
 
 onsuccess:

@@ -294,6 +294,58 @@ def test_kill9_then_the_same_command_resumes_and_marks_killed_runs(tmp_path):
     assert "RUNNING" not in status and "KILLED" in status, status
 
 
+def test_a_job_stops_when_its_driver_is_gone_and_a_busy_folder_is_refused(tmp_path):
+    """The mechanism of case 8 on its own (fast): a training job started with the NBV_DRIVER_*
+    of a stand-in driver process stops within seconds of that process's kill -9; while it runs,
+    a second trainer on its folder is refused, naming it."""
+    import signal
+    import sys
+    import time
+
+    from nbv.app import driver_env
+
+    from .test_train import make_dataset
+
+    index = make_dataset(tmp_path / "data", n_obj=2, n=40)
+    driver = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    try:
+        import nbv.app as app_mod
+
+        env = {**os.environ, "NBV_TRACKING": "off", **{
+            k: v for k, v in (("NBV_DRIVER_PID", str(driver.pid)),
+                              ("NBV_DRIVER_START", app_mod.process_start(driver.pid) or ""),
+                              ("NBV_DRIVER_HOST", driver_env()["NBV_DRIVER_HOST"]))}}
+        env.pop("SLURM_JOB_ID", None)
+        out = tmp_path / "out"
+        cmd = [sys.executable, "-m", "nbv.stages.train", "experiment=quick", "model=voxnet",
+               f"io.index={index}", f"io.out={out}", "train.epochs=500", "train.batch_size=8",
+               "train.threads=1", "train.progress=false", "train.val_fraction=0"]
+        job = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 120
+        while not (out / "last.pt").exists() and job.poll() is None and time.time() < deadline:
+            time.sleep(0.1)
+        assert job.poll() is None, job.stderr.read()[-2000:]
+        second = subprocess.run(cmd[:-4] + ["train.epochs=1", "train.progress=false"], cwd=REPO,
+                                env={**env, "NBV_DRIVER_PID": ""}, capture_output=True,
+                                text=True, timeout=300)
+        refused(second, rf"out: pid {job.pid} is training into this folder")
+        os.kill(driver.pid, signal.SIGKILL)
+        driver.wait()
+        t0 = time.time()
+        try:
+            job.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            job.kill()
+            raise AssertionError("the job outlived its driver by 20 s")
+        assert job.returncode == 70 and time.time() - t0 < 10
+        assert "is gone: stopping" in job.stderr.read()
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+
+
+@pytest.mark.slow
 def test_a_job_dies_with_its_snakemake_and_two_trainers_never_share_a_folder(tmp_path):
     """kill -9 of the Snakemake process alone: its training job stops within seconds instead of
     writing on as an orphan. A second trainer on a folder in use is refused, naming the first."""
@@ -386,6 +438,29 @@ def test_screening_accepts_the_good_meshes_and_with_scale_auto_all(tmp_path):
             f"io.out={tmp_path / 'none.json'}")
     refused(p, "no mesh can be an object; huge:")
     assert not (tmp_path / "none.json").exists()
+
+
+def test_a_damaged_shard_is_removed_with_its_index_when_the_dag_is_built(tmp_path, capsys):
+    """Case 12 at the function the workflow calls when it is parsed (the DAG-level relabelling:
+    the slow test below): a flipped byte removes the shard, its sidecar and the folder's index,
+    and says so; an intact shard is left alone."""
+    from nbv.workflow import drop_corrupt_shards
+
+    from .test_train import make_dataset
+
+    index = make_dataset(tmp_path / "results" / "x" / "shards", n_obj=2, n=5)
+    dataset = tmp_path / "results" / "x" / "dataset"
+    dataset.mkdir()
+    (dataset / "index.json").write_text(index.read_text())
+    a, b = (tmp_path / "results" / "x" / "shards" / f"obj{i}.npz" for i in (0, 1))
+    assert drop_corrupt_shards([a, b]) == []
+    raw = bytearray(a.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    a.write_bytes(bytes(raw))
+    assert drop_corrupt_shards([a, b]) == [str(a)]
+    assert not a.exists() and not a.with_suffix(".json").exists()
+    assert not (dataset / "index.json").exists() and b.exists()
+    assert "obj0.npz does not match the checksum" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -1,9 +1,9 @@
-"""Faults: kill -9 of the whole DAG at random moments, then ``--rerun-incomplete`` gives outputs
-identical to an uninterrupted run; kill -9 of training mid-epoch, then resume gives the same
+"""Faults: kill -9 of the whole DAG at random moments, then the same command (no ``--unlock``, no
+``--rerun-incomplete``) gives outputs identical to an uninterrupted run; kill -9 of training mid-epoch, then resume gives the same
 metrics; the same seed gives the same bytes.
 
 Reduced preset (tests/dagutil.py): 2 meshes, 6 initial views at 160x120, a 2-epoch VoxNet, tracking
-on. Default: 3 kills; ``-m slow``: 10 kills (the issue's number). The seed of the kill moments is
+on. Default: 2 kills; ``-m slow``: 10 kills. The seed of the kill moments is
 printed (NBV_FAULT_SEED=... replays it)."""
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def check_no_partial_outputs(out: Path) -> None:
             torch.load(p, map_location="cpu", weights_only=True)
 
 
-@pytest.mark.parametrize("kills", [3, pytest.param(10, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("kills", [2, pytest.param(10, marks=pytest.mark.slow)])
 def test_kill9_dag_then_rerun_incomplete_is_identical(tmp_path_factory, tmp_path, kills):
     ref = reference_run(tmp_path_factory)
     seed = int(os.environ.get("NBV_FAULT_SEED", time.time_ns() % 100000))

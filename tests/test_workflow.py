@@ -66,16 +66,8 @@ def test_a_bad_mesh_is_refused_and_the_dag_completes_with_the_others(work):
     idx = json.loads((out / "dataset" / "index.json").read_text())
     assert list(idx["refused_meshes"]) == ["bad"] and "NaN" in idx["refused_meshes"]["bad"]
     assert "`bad`" in (out / "dataset" / "summary.md").read_text()
-    # a shard with a flipped byte is found when the DAG is built and labelled again
-    shard = out / "shards" / "box.npz"
-    good = shard.read_bytes()
-    flipped = bytearray(good)
-    flipped[len(flipped) // 2] ^= 0xFF
-    shard.write_bytes(bytes(flipped))
     (work / "meshes" / "bad.obj").unlink()                    # the folder changed: screened again
-    p = smk(work)
-    assert "box.npz does not match the checksum" in p.stderr
-    assert shard.read_bytes() == good
+    smk(work)
     idx = json.loads((out / "dataset" / "index.json").read_text())
     assert idx["refused_meshes"] == {}
     assert sorted(s["object"] for s in idx["shards"]) == ["1e3", "box"]
@@ -105,11 +97,10 @@ def test_a_bad_mesh_is_refused_and_the_dag_completes_with_the_others(work):
     assert len(parent) == 1 and parent["status"].iloc[0] == "FINISHED"
     children = mine[mine["tags.nbv.rule"] != "workflow"]
     assert (children["tags.mlflow.parentRunId"] == parent["run_id"].iloc[0]).all()
-    # the second invocation re-ran only what the changes touched: the screening, the damaged
-    # shard's label job and the summary
-    assert sorted(children["tags.nbv.rule"]) == ["dataset_summary", "label", "screen"]
+    # the second invocation re-ran only what the folder's change touched: screen and summary
+    assert sorted(children["tags.nbv.rule"]) == ["dataset_summary", "screen"]
     labels = ok[ok["tags.nbv.rule"] == "label"]
-    assert sorted(labels["tags.nbv.wildcard.object"]) == ["1e3", "box", "box"]
+    assert sorted(labels["tags.nbv.wildcard.object"]) == ["1e3", "box"]
     assert (labels["metrics.examples"] > 0).all()
     assert labels["params.oracle.gap"].astype(float).eq(0.005).all()
     assert labels["tags.output.shard.sha256"].str.len().eq(64).all()

@@ -465,13 +465,13 @@ def test_a_damaged_shard_is_removed_with_its_index_when_the_dag_is_built(tmp_pat
 
 @pytest.mark.slow
 def test_a_refused_mesh_does_not_block_the_others_and_a_damaged_shard_is_rebuilt(tmp_path):
-    """Cases 9 and 12: good meshes and one normalised to a unit box: the dataset holds the good
-    ones and its summary names the refused one; with objects.scale=auto it holds all of them. A
+    """Cases 9 and 12: three good meshes and one normalised to a unit box: the dataset holds the
+    three and its summary names the refused one; with objects.scale=auto it holds all four. A
     shard with a flipped byte is removed when the DAG is built and labelled again (same bytes)."""
     import open3d as o3d
 
     work = tmp_path / "u"
-    meshes = make_meshes(work / "meshes", 2)
+    meshes = make_meshes(work / "meshes", 3)
     assert o3d.io.write_triangle_mesh(str(meshes / "unit.ply"),
                                       o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 1.0))
 
@@ -485,7 +485,7 @@ def test_a_refused_mesh_does_not_block_the_others_and_a_damaged_shard_is_rebuilt
 
     d = run("plain", [])
     idx = json.loads((d / "index.json").read_text())
-    assert sorted(s["object"] for s in idx["shards"]) == ["ball1", "box0"]
+    assert sorted(s["object"] for s in idx["shards"]) == ["ball1", "box0", "box2"]
     assert "unit" in idx["refused_meshes"] and "objects.scale=auto" in idx["refused_meshes"]["unit"]
     assert "## Refused meshes" in (d / "summary.md").read_text()
     assert not (work / "results" / "plain" / "objects" / "unit").exists()
@@ -500,7 +500,7 @@ def test_a_refused_mesh_does_not_block_the_others_and_a_damaged_shard_is_rebuilt
 
     d = run("auto", ["objects.scale=auto"])
     idx = json.loads((d / "index.json").read_text())
-    assert sorted(s["object"] for s in idx["shards"]) == ["ball1", "box0", "unit"]
+    assert sorted(s["object"] for s in idx["shards"]) == ["ball1", "box0", "box2", "unit"]
     assert idx["refused_meshes"] == {}
     info = json.loads((work / "results" / "auto" / "objects" / "unit" / "info.json").read_text())
     assert max(info["extent_m"]) == pytest.approx(0.166, abs=1e-6)

@@ -158,6 +158,7 @@ def _sweep_cmd(module: str, sweep: Path, *overrides: str) -> list[str]:
             *overrides]
 
 
+@pytest.mark.slow
 def test_16_concurrent_jobs_on_one_sqlite_store(tmp_path):
     """8 jobs of `snakemake --cores 8` and, at the same moment, an 8-job Hydra multirun whose jobs
     run in processes of their own, all on one fresh SQLite store: no `database is locked`, no

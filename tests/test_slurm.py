@@ -57,8 +57,9 @@ RULE_JOBS = {"prepare_object": 2, "render_views": 2, "label_oracle": 2, "dataset
 LOCAL_JOBS = {"screen_meshes": 1}      # localrules: run by Snakemake itself, no SLURM job
 
 
-@pytest.mark.parametrize("variant", ["grouped", pytest.param("per_rule_with_training",
-                                                             marks=pytest.mark.slow)])
+@pytest.mark.parametrize("variant", [pytest.param("grouped", marks=pytest.mark.slow),
+                                     pytest.param("per_rule_with_training",
+                                                  marks=pytest.mark.slow)])
 def test_dag_through_slurm_executor(cluster, tmp_path, variant):
     cdir, cenv = cluster
     work = tmp_path / "wf"

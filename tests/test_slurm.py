@@ -82,9 +82,9 @@ def test_dag_through_slurm_executor(cluster, tmp_path, variant):
     assert (out / "dataset" / "summary.md").stat().st_size > 0
     rule_jobs = dict(RULE_JOBS)
     if variant != "grouped":
-        metrics = json.loads((out / "train" / "voxnet" / "metrics.json").read_text())
+        metrics = json.loads((out / "train" / "example" / "voxnet" / "metrics.json").read_text())
         assert len(metrics["history"]["train_loss"]) == 2
-        assert (out / "train" / "voxnet" / "best.pt").is_file()
+        assert (out / "train" / "example" / "voxnet" / "best.pt").is_file()
         rule_jobs["train_model"] = 1
 
     # SLURM's logs: one per SLURM job, .snakemake/slurm_logs/<rule_R|group_G>/<wildcards>/<id>.log

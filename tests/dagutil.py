@@ -84,6 +84,24 @@ def kill_group(proc: subprocess.Popen) -> None:
     proc.wait()
 
 
+def wait_healthy(url: str, proc: subprocess.Popen, log: Path, limit: float = 120) -> None:
+    """Wait until the server at ``url`` answers /health (its process alive; its log on failure)."""
+    import time
+    import urllib.request
+
+    deadline = time.time() + limit
+    while True:
+        try:
+            with urllib.request.urlopen(url + "/health", timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            pass
+        assert proc.poll() is None, log.read_text()[-3000:]
+        assert time.time() < deadline, f"mlflow server did not start in {limit:.0f} s"
+        time.sleep(0.5)
+
+
 # ----------------------------------------------------------------------------- comparison
 
 VOLATILE = {"seconds", "timings", "time", "timestamp", "created", "date", "mlflow_run_id", "run_id",

@@ -10,14 +10,12 @@ import os
 import socket
 import subprocess
 import sys
-import time
-import urllib.request
 from pathlib import Path
 
 import pytest
 
 from .dagutil import (BIN, REF_CONFIG, REF_OVERRIDES, REF_TARGETS, REPO, SMALL, diff_digests, env_for,
-                      kill_group, make_meshes, output_digest, reference_run, smk)
+                      kill_group, make_meshes, output_digest, reference_run, smk, wait_healthy)
 
 SECRET = "s3cret-Pw-417"          # the server password, in MLFLOW_TRACKING_URI
 PARAM_SECRET = "hunter2-Xq9"       # a secret-looking config value (db.password=...)
@@ -57,17 +55,7 @@ def server(tmp_path_factory):
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
     try:
         url = f"http://127.0.0.1:{port}"
-        deadline = time.time() + 120
-        while True:
-            try:
-                with urllib.request.urlopen(url + "/health", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
-            assert proc.poll() is None, (d / "server.log").read_text()[-3000:]
-            assert time.time() < deadline, "mlflow server did not start in 120 s"
-            time.sleep(0.5)
+        wait_healthy(url, proc, d / "server.log")
         yield url, port, d
     finally:
         kill_group(proc)              # the server and its workers, by process group

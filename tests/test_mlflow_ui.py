@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import time
 import urllib.parse
 import urllib.request
 from pathlib import Path
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from .dagutil import BIN, kill_group
+from .dagutil import BIN, kill_group, wait_healthy
 from .test_mlflow_server import free_port
 from .test_train import make_cfg, make_dataset, run, train_cfg
 
@@ -82,17 +81,7 @@ def store(tmp_path_factory):
                             env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.time() + 120
-        while True:
-            try:
-                with urllib.request.urlopen(url + "/health", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
-            assert proc.poll() is None, (root / "server.log").read_text()[-3000:]
-            assert time.time() < deadline, "mlflow server did not start in 120 s"
-            time.sleep(0.5)
+        wait_healthy(url, proc, root / "server.log")
         yield url, root
     finally:
         kill_group(proc)

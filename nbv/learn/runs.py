@@ -16,18 +16,22 @@ from ..io import NBVError
 from .loop import model_name
 
 
-def _multirun_output_dir() -> Path | None:
-    """The job's own folder under Hydra multirun (``multirun/DATE/TIME/N``), else None."""
+def _multirun_job():
+    """Hydra's config of this job when it runs under multirun (a sweep), else None."""
     try:
         from hydra.core.hydra_config import HydraConfig
         from hydra.types import RunMode
 
         hc = HydraConfig.get()
-        if hc.mode == RunMode.MULTIRUN:
-            return Path(hc.runtime.output_dir)
+        return hc if hc.mode == RunMode.MULTIRUN else None
     except Exception:
-        pass
-    return None
+        return None
+
+
+def _multirun_output_dir() -> Path | None:
+    """The job's own folder under Hydra multirun (``multirun/DATE/TIME/N``), else None."""
+    hc = _multirun_job()
+    return Path(hc.runtime.output_dir) if hc is not None else None
 
 
 def io_paths(cfg: DictConfig) -> tuple[Path, Path]:
@@ -43,16 +47,8 @@ def io_paths(cfg: DictConfig) -> tuple[Path, Path]:
 
 def _trial_number() -> int | None:
     """The job number of a Hydra multirun (sweep trial), else None."""
-    try:
-        from hydra.core.hydra_config import HydraConfig
-        from hydra.types import RunMode
-
-        hc = HydraConfig.get()
-        if hc.mode == RunMode.MULTIRUN:
-            return int(hc.job.num)
-    except Exception:
-        pass
-    return None
+    hc = _multirun_job()
+    return int(hc.job.num) if hc is not None else None
 
 
 def train_run_name(name: str, split: str, trial: int | None = None) -> str:

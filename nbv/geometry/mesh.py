@@ -148,22 +148,6 @@ def unit_hint(extent: float) -> str:
     return "it looks like " + " or ".join(hits)
 
 
-def _obj_vertices_f64(path: Path, n: int) -> np.ndarray | None:
-    """The ``v`` lines of a text OBJ in float64 (Open3D reads them as float32), or None when they
-    do not match the ``n`` vertices Open3D read."""
-    rows = []
-    try:
-        with open(path, "rb") as f:
-            for line in f:
-                if line.startswith(b"v ") or line.startswith(b"v\t"):
-                    rows.append([float(x) for x in line.split()[1:4]])
-    except (OSError, ValueError):
-        return None
-    if len(rows) != n:
-        return None
-    return np.asarray(rows, dtype=np.float64)
-
-
 def _read_obj_f64(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
     """Vertices (float64) and triangles of a text OBJ (``v`` and ``f`` lines; polygons fanned,
     ``v/vt/vn`` and negative indices understood), or None if it cannot be parsed. Used where
@@ -219,21 +203,19 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
     if len(v) == 0 or len(t) == 0:
         raise NBVError(f"mesh {path}: no triangles could be read (not a mesh, or an empty one)")
     exact64 = False
-    if path.suffix.lower() == ".obj":
-        v64 = _obj_vertices_f64(path, len(v))
-        if v64 is not None and np.allclose(v64, v, rtol=1e-6, atol=0, equal_nan=True):
+    vt = _read_obj_f64(path) if path.suffix.lower() == ".obj" else None
+    if vt is not None:
+        v64, t64 = vt
+        if len(v64) == len(v) and np.allclose(v64, v, rtol=1e-6, atol=0, equal_nan=True):
             v, exact64 = v64, True
-        elif np.isfinite(v).all() and len(v):
+        elif np.isfinite(v).all():
             ext32 = float((v.max(0) - v.min(0)).max())
             if ext32 > 0 and np.spacing(np.float32(np.abs(v).max())) > FLOAT32_REL * ext32:
-                # far from the origin Open3D's float32 reading merges and moves vertices: read
-                # the text in float64 instead
-                vt = _read_obj_f64(path)
-                if vt is not None:
-                    v, t = vt
-                    exact64 = True
-                    m = o3d().geometry.TriangleMesh()
-                    m.triangles = o3d().utility.Vector3iVector(t.astype(np.int32))
+                # far from the origin Open3D's float32 reading merges and moves vertices: take
+                # the text's float64 vertices and faces instead
+                v, t, exact64 = v64, t64, True
+                m = o3d().geometry.TriangleMesh()
+                m.triangles = o3d().utility.Vector3iVector(t.astype(np.int32))
     if not np.isfinite(v).all():
         raise NBVError(f"mesh {path}: {int((~np.isfinite(v)).any(1).sum())} vertices are NaN or infinite")
     if t.min() < 0 or t.max() >= len(v):

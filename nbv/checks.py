@@ -106,6 +106,10 @@ def check_data_config(cfg: DictConfig) -> None:
     _choice(cfg, "oracle.overlap", ("points", "cells"))
     _num(cfg, "oracle.leaf", 0.0, strict_lo=True)
     _num(cfg, "oracle.surface_spacing", 0.0, strict_lo=True)
+    _num(cfg, "oracle.explore", 0, integer=True, optional=True)
+    _num(cfg, "oracle.explore_follow", 0.0, 1.0, optional=True)
+    _num(cfg, "oracle.explore_seed", 0, integer=True, optional=True)
+    _num(cfg, "oracle.explore_s_cov", 0.0, 1.0, strict_lo=True, optional=True)
 
 
 def check_eval_config(cfg: DictConfig) -> None:

@@ -15,6 +15,8 @@ Schema ``nbv-shard/2`` (NumPy/pandas alone read it; no pickle anywhere):
 * ``n_keypoints`` int32 (N,), ISS keypoints of z(v*) inside the overlap.
 * ``visited`` int16 (N, max_iter), view ids visited before the decision, padded with -1; a view id
   is the class index 0..13, or 14 + k for initial view k.
+* ``rollout`` int16 (N,): 0 for Algorithm 1's own path, k >= 1 for exploration rollout k
+  (``oracle.explore``); shards without it read as all 0.
 * What the oracle knew of every candidate at that state, (N, C) each: ``class_gain`` float32 (the
   coverage each class view would add, a fraction of the reference), ``class_overlap`` float32
   (overlap(z', P_acu)), ``class_keypoints`` int32 (ISS keypoints in the overlap), ``class_valid``
@@ -53,6 +55,8 @@ PER_EXAMPLE = {
     "overlap": np.float32,
     "n_keypoints": np.int32,
 }
+OPTIONAL = {"rollout": np.int16}
+"""Per-example arrays written always, read as zeros from shards written before they existed."""
 PER_CLASS = {
     "class_gain": np.float32,
     "class_overlap": np.float32,
@@ -93,6 +97,11 @@ def write_shard(path: str | os.PathLike, grids: np.ndarray, fields: dict[str, np
                                                                             v.ndim == 2 else 0)}
     for k, dt in PER_EXAMPLE.items():
         a = np.asarray(fields[k], dtype=dt)
+        if a.shape != (n,):
+            raise NBVError(f"shard {path}: field {k!r} has shape {a.shape}, expected ({n},)")
+        arrays[k] = a
+    for k, dt in OPTIONAL.items():
+        a = np.asarray(fields.get(k, np.zeros(n)), dtype=dt)
         if a.shape != (n,):
             raise NBVError(f"shard {path}: field {k!r} has shape {a.shape}, expected ({n},)")
         arrays[k] = a
@@ -169,6 +178,10 @@ def read_shard(path: str | os.PathLike, resolution: int | None = None,
         if z[k].shape != (n, side.get("num_classes", NUM_CLASSES)):
             raise NBVError(f"shard {path}: {k} is {z[k].shape}, expected ({n}, C)")
     fields = {k: z[k] for k in [*PER_EXAMPLE, *PER_CLASS] if k != "labels"}
+    for k, dt in OPTIONAL.items():
+        fields[k] = z[k] if k in z else np.zeros(n, dtype=dt)
+        if fields[k].shape != (n,):
+            raise NBVError(f"shard {path}: {k} is {fields[k].shape}, expected ({n},)")
     return Shard(path, side, grids, labels, fields, z["visited"])
 
 

@@ -28,8 +28,11 @@ def covered(reference: np.ndarray, cloud: np.ndarray, gap: float) -> np.ndarray:
 
 
 def direct_oracle(view_points: list[np.ndarray], W: np.ndarray, codes: np.ndarray, spec,
-                  n_classes: int, initial: list[int], p: OracleParams, reference: str = "observable"):
-    """Labels and per-example values of Algorithm 1, computed the slow way."""
+                  n_classes: int, initial: list[int], p: OracleParams, reference: str = "observable",
+                  sequences: list[list[int]] | None = None):
+    """Labels and per-example values of Algorithm 1, computed the slow way; with ``sequences``
+    (lists of view rows), instead the oracle's decision after each of them (None where no
+    candidate qualifies)."""
     filtered = [downsize(z, p.leaf) for z in view_points]
     if reference == "observable":
         ref_mask = np.zeros(len(W), dtype=bool)
@@ -43,36 +46,53 @@ def direct_oracle(view_points: list[np.ndarray], W: np.ndarray, codes: np.ndarra
     for j in range(n_classes):
         cells = np.floor(filtered[j] / p.leaf).astype(np.int64)
         kp.append((iss_keypoint_cells(cells, p) + 0.5) * p.leaf)
+    def cov_count(cloud):
+        return int(covered(ref, cloud, p.gap).sum())
+
+    def decide(P):
+        """Algorithm 1's choice at P_acu = P: (class, overlap, keypoints, gain) or None."""
+        c_now = cov_count(P)
+        best, dmax = None, 0
+        for j in range(n_classes):
+            # overlap: every point of z' at its cell's centre (points) or one per cell (cells)
+            z = snapped[j] if p.overlap == "points" else filtered[j]
+            inside = covered(z, P, p.gap)
+            overlap = inside.sum() / len(z) if len(z) else 0.0
+            if overlap > p.thresh_overlap:
+                n_kp = int(covered(kp[j], P, p.gap).sum()) if len(kp[j]) else 0
+                if n_kp >= p.min_keypoints:
+                    delta = cov_count(np.concatenate([P, z])) - c_now
+                    if delta > dmax:
+                        best, dmax = (j, overlap, n_kp), delta
+        return c_now, best, dmax
+
+    def example(seq, c_now, best, dmax, v0, it):
+        grid = integrate(spec, [codes[s] for s in seq])
+        return dict(label=best[0], initial=v0, iteration=it, before=c_now / len(ref),
+                    after=(c_now + dmax) / len(ref), overlap=best[1], n_kp=best[2], logodds=grid)
+
+    if sequences is not None:
+        # the oracle's decision after visiting each given sequence of views (in that order)
+        out = []
+        for seq in sequences:
+            P = np.zeros((0, 3))
+            for v in seq:
+                P = downsize(np.concatenate([P, view_points[v]]), p.leaf)
+            c_now, best, dmax = decide(P)
+            out.append(None if best is None else example(list(seq), c_now, best, dmax, seq[0],
+                                                         len(seq) - 1))
+        return out
     out = []
     for v0 in initial:
         P = np.zeros((0, 3))
         v, it, seq = v0, 0, []
-
-        def cov_count(cloud):
-            return int(covered(ref, cloud, p.gap).sum())
-
         while cov_count(P) < p.s_cov * len(ref) and it < p.max_iter:
             P = downsize(np.concatenate([P, view_points[v]]), p.leaf)
             seq.append(v)
-            c_now = cov_count(P)
-            best, dmax = None, 0
-            for j in range(n_classes):
-                # overlap: every point of z' at its cell's centre (points) or one per cell (cells)
-                z = snapped[j] if p.overlap == "points" else filtered[j]
-                inside = covered(z, P, p.gap)
-                overlap = inside.sum() / len(z) if len(z) else 0.0
-                if overlap > p.thresh_overlap:
-                    n_kp = int(covered(kp[j], P, p.gap).sum()) if len(kp[j]) else 0
-                    if n_kp >= p.min_keypoints:
-                        delta = cov_count(np.concatenate([P, z])) - c_now
-                        if delta > dmax:
-                            best, dmax = (j, overlap, n_kp), delta
+            c_now, best, dmax = decide(P)
             if best is None:
                 break
-            grid = integrate(spec, [codes[s] for s in seq])
-            out.append(dict(label=best[0], initial=v0, iteration=it, before=c_now / len(ref),
-                            after=(c_now + dmax) / len(ref), overlap=best[1], n_kp=best[2],
-                            logodds=grid))
+            out.append(example(seq, c_now, best, dmax, v0, it))
             it += 1
             v = best[0]
     return out

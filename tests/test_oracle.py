@@ -134,3 +134,45 @@ def test_no_candidate_ends_the_reconstruction(mug):
     assert res.examples == []
     assert res.stats["ended_no_candidate"] == 8
     assert res.stats["rejected_keypoints"] > 0
+
+
+def test_exploration_rollouts_are_labelled_as_the_direct_oracle_decides(mug):
+    """oracle.explore: Algorithm 1's own examples are unchanged, and every state of an
+    exploration rollout carries the label the direct (KD-tree) oracle gives after the same
+    views; the rollouts leave the oracle's path, run past S_cov and repeat with the seed."""
+    _, r, W, _ = mug
+    base, _ = label_object(r, W, make_cfg(*SMALL), progress=False)
+    cfg = make_cfg(*SMALL, "oracle.explore=2", "oracle.explore_follow=0.3")
+    res, extra = label_object(r, W, cfg, progress=False)
+    own = [e for e in res.examples if e.rollout == 0]
+    assert [(e.label, e.initial_view, e.iteration) for e in own] == \
+        [(e.label, e.initial_view, e.iteration) for e in base.examples]
+    assert extra["variants"][extra["setting"]]["examples"] == len(own)
+    ex = [e for e in res.examples if e.rollout > 0]
+    assert {e.rollout for e in ex} == {1, 2} and res.stats["explore_examples"] == len(ex)
+    # off the path: some state follows a view that is not the previous state's label
+    prev = {(e.initial_view, e.rollout, e.iteration): e for e in ex}
+    off = [e for e in ex if e.iteration > 0 and
+           e.visited[-1] != prev[(e.initial_view, e.rollout, e.iteration - 1)].label]
+    assert off and all(e.visited[-1] not in e.visited[:-1] for e in off)
+    # past S_cov (explore_s_cov 1.0): states the paper's loop would not have reached
+    assert max(e.coverage_before for e in ex) >= float(cfg.oracle.s_cov)
+    p = OracleParams.from_cfg(cfg.oracle)
+    pick = ex[:: max(1, len(ex) // 12)]
+    slow = direct_oracle([r.view_points(v) for v in range(r.n_views)], W, r.codes, r.spec,
+                         r.n_classes, [], p, cfg.oracle.reference,
+                         sequences=[e.visited for e in pick])
+    from nbv.recon.grid import probabilities
+    from nbv.shards import quantise
+
+    for e, s in zip(pick, slow):
+        assert s is not None
+        assert (e.label, e.iteration) == (s["label"], s["iteration"])
+        assert e.coverage_before == pytest.approx(s["before"], abs=1e-12)
+        assert e.coverage_after == pytest.approx(s["after"], abs=1e-12)
+        assert e.overlap == pytest.approx(s["overlap"], abs=1e-12)
+        np.testing.assert_array_equal(e.grid, quantise(probabilities(r.spec, s["logodds"])))
+    again, _ = label_object(r, W, cfg, progress=False)
+    assert [e.visited for e in again.examples] == [e.visited for e in res.examples]
+    grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, 10)
+    np.testing.assert_array_equal(fields["rollout"], [e.rollout for e in res.examples])

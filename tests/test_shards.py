@@ -124,3 +124,24 @@ def test_a_shard_with_no_examples_round_trips(tmp_path):
     assert side["n_examples"] == 0
     s = read_shard(tmp_path / "e.npz", resolution=None)
     assert s.n == 0 and s.visited.shape == (0, 10)
+
+
+def test_rollout_round_trips_and_reads_as_zero_from_shards_without_it(tmp_path):
+    g, f, v = fake(n=6)
+    f["rollout"] = np.array([0, 0, 1, 1, 2, 0])
+    write_shard(tmp_path / "a.npz", g, f, v, {"object": "a"})
+    s = read_shard(tmp_path / "a.npz")
+    assert s.fields["rollout"].dtype == np.int16
+    np.testing.assert_array_equal(s.fields["rollout"], f["rollout"])
+    # a shard written before the field existed: same arrays less "rollout", resealed
+    from nbv.io import save_npz, read_json, write_json
+    with np.load(tmp_path / "a.npz") as z:
+        arrays = {k: z[k] for k in z.files if k != "rollout"}
+    digest = save_npz(tmp_path / "old.npz", compress=True, **arrays)
+    side = read_json(tmp_path / "a.json")
+    write_json(tmp_path / "old.json", {**side, "sha256": digest})
+    old = read_shard(tmp_path / "old.npz")
+    np.testing.assert_array_equal(old.fields["rollout"], np.zeros(6, np.int16))
+    f["rollout"] = np.zeros(5)
+    with pytest.raises(NBVError, match="rollout"):
+        write_shard(tmp_path / "b.npz", g, f, v, {"object": "a"})

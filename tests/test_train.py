@@ -500,3 +500,21 @@ def test_gain_share_by_hand():
     # example 0: label 0 (1.0); example 1: 0.05 / 0.1 = 0.5; example 2: min(1, 0.3 / 0.2) = 1
     assert m["test_gain"] == pytest.approx((1.0 + 0.5 + 1.0) / 3)
     assert m["test_acc"] == pytest.approx(1 / 3) and int(conf.sum()) == 3
+
+
+def test_cosine_schedule_by_epoch_and_recorded(dataset, results, tmp_path):
+    from nbv.learn.fit import epoch_lr
+
+    t = OmegaConf.create({"lr": 1e-3, "lr_schedule": "cosine"})
+    lrs = [epoch_lr(t, e, 5) for e in range(1, 6)]
+    assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-5)
+    assert lrs[2] == pytest.approx(1e-3 * (0.01 + 0.99 * 0.5))      # half way: cos(pi/2) = 0
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert epoch_lr(OmegaConf.create({"lr": 1e-3, "lr_schedule": "constant"}), 4, 5) == 1e-3
+    out = tmp_path / "cos"
+    run(train_cfg(dataset, out, "fc", 3, "train.lr_schedule=cosine", "tracking=false"))
+    h = json.loads((out / "metrics.json").read_text())["history"]
+    assert h["lr"] == pytest.approx([epoch_lr(t, e, 3) for e in (1, 2, 3)])
+    with pytest.raises(NBVError, match="lr_schedule"):
+        run(train_cfg(dataset, tmp_path / "bad", "fc", 1, "train.lr_schedule=step",
+                      "tracking=false"))

@@ -220,11 +220,12 @@ def test_models_come_from_conf_model(tmp_path):
             'hydra=["train.dag_splits=[example,object]"]')
     assert job_counts(p.stdout)["train_model"] == "4"
     assert "/train/object/nbvnet_stride2/metrics.json" in p.stdout
-    # by default each preset trains its train.dag_models: quick NBV-Net and VoxNet, the paper all
+    # by default each preset trains its train.dag_models: quick NBV-Net alone, the paper all three
     p = dry(tmp_path)
-    assert "results/quick/train/example/voxnet/best.pt" in p.stdout
+    assert "results/quick/train/example/nbvnet/best.pt" in p.stdout
+    assert "results/quick/train/example/voxnet/" not in p.stdout
     assert "results/quick/train/example/fc/" not in p.stdout
-    assert "'eval.planners=[nbvnet,voxnet,oracle,oracle_free,random,unknown_voxels,entropy_ig]'" \
+    assert "'eval.planners=[nbvnet,oracle,oracle_free,random,unknown_voxels,entropy_ig]'" \
         in p.stdout
     p = dry(tmp_path, "--config", "models=[nbvnet,fc]")
     assert "results/quick/train/example/fc/best.pt" in p.stdout and "/voxnet/" not in p.stdout

@@ -7,6 +7,13 @@ min_keypoints: 3        # ISS keypoints of z' inside the overlap (the paper's NA
 reference: observable   # observable | whole: the W_obj that coverage is measured against
 leaf: 0.002             # metres: DownsizeFiltering lattice (each point snapped to its cell centre)
 overlap: points         # overlap(z', P_acu) counts every point (pixel) of z' (the paper) | cells (one per cell)
+explore: 0              # extra rollouts per initial view whose states are labelled by the oracle but
+                        # which move on to a random unvisited class with probability
+                        # 1 - explore_follow (DAgger-style; 0: Algorithm 1 alone, the paper)
+explore_follow: 0.5
+explore_s_cov: 1.0      # where exploration rollouts stop (1.0: at max_iter or when no candidate
+                        # qualifies, so they also label the states a fixed budget reaches past s_cov)
+explore_seed: 0
 surface_spacing: 0.0025 # metres: spacing of the dense W_obj surface sample (< voxel size)
 iss:                    # Open3D ISS keypoints (replace NARF); radii in metres
   salient_radius: 0.012

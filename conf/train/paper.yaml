@@ -1,6 +1,7 @@
 # The paper's training settings (section 5.2).
 optimizer: adam
 lr: 1.0e-3
+lr_schedule: constant   # constant (the paper) | cosine: half cosine from lr to lr/100 over the epochs
 weight_decay: 0.0
 batch_size: 200
 epochs: 500

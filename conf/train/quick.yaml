@@ -1,12 +1,14 @@
-# Minutes on a 2-core CPU for NBV-Net and VoxNet on the quick dataset (~2,000 examples).
+# Under two minutes on a 2-core CPU for NBV-Net on the quick dataset (~6,400 examples).
 defaults:
   - paper
   - _self_
-epochs: 25
-batch_size: 32          # ~45 steps per epoch on the quick data (batch 200 gives 7: too few to learn)
-checkpoint_every: 5     # resume repeats at most 4 epochs
-dag_models: [nbvnet, voxnet]   # the paper's reconstruction experiment; FC (50 M parameters, most of
-                               # the training time, near the class prior on this little data) is
-                               # trained by reproduce_paper, or here with --config models=[...]
+epochs: 12
+batch_size: 32          # ~140 steps per epoch on the quick data
+lr_schedule: cosine     # 12 epochs end at lr/100: the last epochs settle instead of jumping
+target: soft            # the gains of every candidate, not one label: near-ties between views (most
+                        # states past S_cov) are not taught as wrong
+checkpoint_every: 4     # resume repeats at most 3 epochs
+dag_models: [nbvnet]    # the paper's planner; the 5-minute budget buys one network trained this long
+                        # (VoxNet, FC: --config 'models=[nbvnet,voxnet]', or reproduce_paper)
 dag_splits: [example]   # the object split (compared only) is trained by reproduce_paper; here the
                         # validation objects measure accuracy on unseen shapes

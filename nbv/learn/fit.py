@@ -8,6 +8,7 @@ curves an uninterrupted run gives: the shuffling and dropout of epoch e depend o
 from __future__ import annotations
 
 import json
+import math
 import logging
 import os
 import time
@@ -33,7 +34,7 @@ log = logging.getLogger("nbv.train")
 
 VAL_KEYS = ["val_loss", "val_acc", "val_top3", "val_gain"]
 HIST_KEYS = ["train_loss", "train_acc", "train_top3", "test_loss", "test_acc", "test_top3",
-             "test_gain",
+             "test_gain", "lr",
              "epoch_seconds"]
 
 
@@ -41,7 +42,7 @@ _INT_KEYS = {"batch_size": 1, "epochs": 1, "split_seed": None, "checkpoint_every
              "eval_batch_size": 1}
 _OPT_INT_KEYS = {"early_stopping": 1, "threads": 1, "stop_after": 1}
 _CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"), "split": ("example", "object"),
-            "target": ("hard", "soft"),
+            "target": ("hard", "soft"), "lr_schedule": ("constant", "cosine"),
             "optimizer": ("adam",)}
 
 
@@ -76,6 +77,17 @@ def check_train_config(tcfg: DictConfig) -> None:
         v = tcfg.get(key)
         if key in tcfg and str(v) not in choices:
             bad(key, v, " | ".join(choices))
+
+
+def epoch_lr(tcfg, epoch: int, epochs: int) -> float:
+    """The learning rate of epoch ``epoch`` (1-based) of ``epochs``: ``train.lr`` throughout
+    (``lr_schedule: constant``, the paper) or a half cosine from it down to ``lr / 100`` at the
+    last epoch (``cosine``)."""
+    lr = float(tcfg.lr)
+    if str(tcfg.get("lr_schedule", "constant")) != "cosine" or epochs <= 1:
+        return lr
+    f = (epoch - 1) / (epochs - 1)
+    return lr * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * f)))
 
 
 _HELD: list = []
@@ -207,12 +219,16 @@ def _run_training(cfg: DictConfig) -> float:
                  torch.get_num_threads())
         for epoch in range(start, epochs + 1):
             t0 = time.perf_counter()
+            lr = epoch_lr(tcfg, epoch, epochs)
+            for g in opt.param_groups:        # a function of the epoch alone: resumes exactly
+                g["lr"] = lr
             m = train_epoch(model, forward, opt, data, tr_idx, bs, int(cfg.seed), epoch, device, mem,
                             precision, bool(tcfg.progress), f"{name} epoch {epoch}/{epochs}")
             secs = time.perf_counter() - t0
             te, conf = evaluate(model, forward, data, te_idx, int(tcfg.eval_batch_size), device, mem,
                                 precision)
             m.update(te)
+            m["lr"] = lr
             if len(va_idx):
                 va, _ = evaluate(model, forward, data, va_idx, int(tcfg.eval_batch_size), device,
                                  mem, precision)

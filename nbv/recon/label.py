@@ -57,10 +57,11 @@ def sequence_lengths(res: OracleResult) -> dict:
     """Examples and the histogram of examples per reconstruction (its number of NBVs)."""
     per = {}
     for e in res.examples:
-        per[e.initial_view] = per.get(e.initial_view, 0) + 1
+        if e.rollout == 0:
+            per[e.initial_view] = per.get(e.initial_view, 0) + 1
     n = list(per.values()) + [0] * (res.stats["reconstructions"] - len(per))
     hist = np.bincount(np.asarray(n, dtype=np.int64), minlength=1).tolist() if n else [0]
-    return {"examples": len(res.examples), "reconstructions": res.stats["reconstructions"],
+    return {"examples": sum(e.rollout == 0 for e in res.examples), "reconstructions": res.stats["reconstructions"],
             "length_histogram": hist}
 
 
@@ -80,6 +81,7 @@ def shard_arrays(res: OracleResult, n_classes: int, initial_ids: np.ndarray, max
         "coverage_after": [e.coverage_after for e in ex],
         "gain": [e.gain for e in ex], "overlap": [e.overlap for e in ex],
         "n_keypoints": [e.n_keypoints for e in ex],
+        "rollout": [e.rollout for e in ex],
         **{k: np.stack([getattr(e, k) for e in ex]) if ex else np.zeros((0, n_classes))
            for k in ("class_gain", "class_overlap", "class_keypoints", "class_valid")},
     }

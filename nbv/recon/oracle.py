@@ -10,6 +10,14 @@ anything), line 24 would save the stale v* as a wrong label; the reconstruction 
 nothing is saved for that state (counted as ``ended_no_candidate``). NARF features are replaced by
 Open3D ISS keypoints of the candidate perception z' (filtered), counted inside the overlap region
 (the part of z' within ``gap`` of P_acu). Ties in gain go to the lowest class index.
+
+Beyond the paper, ``explore: K`` adds K exploration rollouts per initial view (DAgger-style data
+aggregation with a random expert mix): each state is labelled exactly as on Algorithm 1's path,
+but the rollout moves on to the oracle's choice only with probability ``explore_follow`` and
+otherwise to a random unvisited class, and stops at ``explore_s_cov`` (1.0: at max_iter or when no
+candidate qualifies), so the dataset also holds the states that a planner which is sometimes
+wrong reaches, and those of a fixed budget past S_cov. Their examples carry ``rollout = k``;
+Algorithm 1's own have 0.
 """
 
 from __future__ import annotations
@@ -40,14 +48,31 @@ class OracleParams:
     overlap: str = "points"
     iss: dict = field(default_factory=lambda: dict(salient_radius=0.012, non_max_radius=0.012,
                                                    gamma_21=0.975, gamma_32=0.975, min_neighbors=5))
+    explore: int = 0            # extra rollouts per initial view off the oracle's path (0: the paper)
+    explore_follow: float = 0.5  # probability that a rollout step takes the oracle's choice
+    explore_seed: int = 0
+    explore_s_cov: float = 1.0   # stop coverage of the exploration rollouts (1.0: max_iter or no candidate)
 
     @classmethod
     def from_cfg(cls, c) -> "OracleParams":
         p = cls(float(c.gap), float(c.s_cov), int(c.max_iter), float(c.thresh_overlap),
-                int(c.min_keypoints), float(c.leaf), str(c.get("overlap", "points")), dict(c.iss))
+                int(c.min_keypoints), float(c.leaf), str(c.get("overlap", "points")), dict(c.iss),
+                int(c.get("explore", 0)), float(c.get("explore_follow", 0.5)),
+                int(c.get("explore_seed", 0)), float(c.get("explore_s_cov", 1.0)))
         if p.overlap not in OVERLAPS:
             raise NBVError(f"oracle.overlap={p.overlap!r}: expected {' or '.join(OVERLAPS)}")
         return p
+
+
+def explore_step(rng: np.random.Generator, j: int, visited: list[int], n_classes: int,
+                 follow: float) -> int:
+    """The next view of an exploration rollout: the oracle's choice ``j`` with probability
+    ``follow``, else a class drawn uniformly from the unvisited ones (the oracle's choice when
+    every class is visited). One uniform draw, then (off the path) one integer draw."""
+    if rng.random() < follow:
+        return j
+    free = [c for c in range(n_classes) if c not in visited]
+    return int(free[rng.integers(len(free))]) if free else j
 
 
 def iss_keypoint_cells(cells: np.ndarray, p: OracleParams) -> np.ndarray:
@@ -122,6 +147,7 @@ class Example:
     class_overlap: np.ndarray   # (C,)
     class_keypoints: np.ndarray  # (C,)
     class_valid: np.ndarray     # (C,) bool: passes the constraints and gains something
+    rollout: int = 0            # 0: Algorithm 1's own path; k >= 1: exploration rollout k
 
 
 @dataclass
@@ -156,45 +182,62 @@ def run_oracle(masks: ViewMasks, ref_bits: np.ndarray, codes: np.ndarray, spec: 
     if alt is not None:
         stats["alt_disagree"] = 0
     cov_it: dict[int, list[float]] = {}
-    for v0 in initial:
-        stats["reconstructions"] += 1
+
+    def rollout(v0: int, k: int) -> None:
+        """One reconstruction from initial view v0: Algorithm 1's path (k = 0), or exploration
+        rollout k, which saves the oracle's label at every state but moves on by
+        :func:`explore_step` (seeded by explore_seed, v0 and k alone)."""
+        main = k == 0
+        rng = None if main else np.random.default_rng([p.explore_seed, int(v0), k])
         acc_seen = np.zeros_like(ref_bits)
         acc_near = np.zeros(masks.cells.shape[1], dtype=np.uint8)
         L = np.zeros(codes.shape[1], dtype=np.float64)
         v, it, visited, cov = v0, 0, [], 0
         ended = False
-        while cov < p.s_cov * n_ref and it < p.max_iter:
+        s_cov = p.s_cov if main else p.explore_s_cov
+        while cov < s_cov * n_ref and it < p.max_iter:
             acc_seen |= masks.seen[v]
             acc_near |= masks.near[v]
             apply_update(spec, L, codes[v])
             visited.append(v)
             cov = int(popcount(acc_seen & ref_bits))
-            cov_it.setdefault(it, []).append(cov / n_ref)
             ov = cand.overlap(acc_near)
             kp = cand.keypoints(acc_near)
             gain = cand.gains(acc_seen, cov)
-            ok_ov = ov > p.thresh_overlap
-            ok_kp = kp >= p.min_keypoints
             ok, j = choose(ov, kp, gain, p)
-            stats["candidates_evaluated"] += n_classes
-            stats["rejected_overlap"] += int((~ok_ov).sum())
-            stats["rejected_keypoints"] += int((ok_ov & ~ok_kp).sum())
-            stats["rejected_no_gain"] += int((ok_ov & ok_kp & (gain <= 0)).sum())
+            if main:
+                cov_it.setdefault(it, []).append(cov / n_ref)
+                ok_ov = ov > p.thresh_overlap
+                ok_kp = kp >= p.min_keypoints
+                stats["candidates_evaluated"] += n_classes
+                stats["rejected_overlap"] += int((~ok_ov).sum())
+                stats["rejected_keypoints"] += int((ok_ov & ~ok_kp).sum())
+                stats["rejected_no_gain"] += int((ok_ov & ok_kp & (gain <= 0)).sum())
             if j is None:
-                stats["ended_no_candidate"] += 1
+                if main:
+                    stats["ended_no_candidate"] += 1
                 ended = True
                 break
-            if alt is not None:
+            if alt is not None and main:
                 _, ja = choose(alt.overlap(acc_near), alt.keypoints(acc_near), gain, p)
                 stats["alt_disagree"] += int(ja != j)
             examples.append(Example(quantise(probabilities(spec, L)), j, int(v0), it, cov / n_ref,
                                     (cov + int(gain[j])) / n_ref, int(gain[j]) / n_ref, float(ov[j]),
                                     int(kp[j]), list(visited), (gain / n_ref).astype(np.float32),
-                                    ov.astype(np.float32), kp.astype(np.int32), ok))
+                                    ov.astype(np.float32), kp.astype(np.int32), ok, k))
+            if not main:
+                stats["explore_examples"] += 1
             it += 1
-            v = j
-        if not ended:
+            v = j if main else explore_step(rng, j, visited, n_classes, p.explore_follow)
+        if main and not ended:
             stats["reached_s_cov" if cov >= p.s_cov * n_ref else "reached_max_iter"] += 1
+
+    if p.explore:
+        stats["explore_examples"] = 0
+    for v0 in initial:
+        stats["reconstructions"] += 1
+        for k in range(1 + p.explore):
+            rollout(v0, k)
         if progress is not None:
             progress.update(1)
     return OracleResult(examples, stats, cov_it)

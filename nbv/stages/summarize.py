@@ -29,9 +29,12 @@ def tables(shards) -> dict[str, pd.DataFrame]:
     for s in shards:
         st = s.meta["stats"]
         obj = s.meta["object"]
-        n_per_recon = np.bincount(s.fields["initial_view"], minlength=1)
+        path = s.fields["rollout"] == 0          # Algorithm 1's own path (no exploration)
+        n_per_recon = np.bincount(s.fields["initial_view"][path], minlength=1)
         recon_lengths = n_per_recon[n_per_recon > 0]
-        per_obj.append({"object": obj, "examples": s.n, "reconstructions": st["reconstructions"],
+        per_obj.append({"object": obj, "examples": s.n,
+                        "exploration_examples": int((~path).sum()),
+                        "reconstructions": st["reconstructions"],
                         "mean_iterations": round(float(recon_lengths.mean()) if len(recon_lengths) else 0, 3),
                         "ended_no_candidate": st["ended_no_candidate"],
                         "reached_s_cov": st["reached_s_cov"], "reached_max_iter": st["reached_max_iter"],
@@ -45,7 +48,8 @@ def tables(shards) -> dict[str, pd.DataFrame]:
             iters.append({"object": obj, "iterations": int(L)})
     per_object = pd.DataFrame(per_obj)
     total = per_object.drop(columns=["object"]).sum(numeric_only=True)
-    total["mean_iterations"] = round(per_object["examples"].sum() / max(1, (pd.DataFrame(iters).shape[0])), 3)
+    total["mean_iterations"] = round((per_object["examples"] - per_object["exploration_examples"]).sum()
+                                     / max(1, (pd.DataFrame(iters).shape[0])), 3)
     total["observable_fraction"] = round(per_object["observable_fraction"].mean(), 4)
     per_object = pd.concat([per_object, pd.DataFrame([{"object": "TOTAL", **total.to_dict()}])],
                            ignore_index=True)

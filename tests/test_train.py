@@ -102,9 +102,12 @@ def test_compose_train_presets_and_search():
     paper = make_cfg([])
     assert (paper.train.lr, paper.train.batch_size, paper.train.epochs) == (1e-3, 200, 500)
     assert paper.train.split == "example" and paper.train.test_fraction == 0.2
+    assert paper.oracle.explore == 0 and paper.train.lr_schedule == "constant"
     assert paper.model.dropout == 0.3 and paper.model.init == "trunc_normal"
     quick = make_cfg(["experiment=quick"])
-    assert quick.preset == "quick" and quick.train.epochs == 25 and quick.train.lr == 1e-3
+    assert quick.preset == "quick" and quick.train.epochs == 12 and quick.train.lr == 1e-3
+    assert quick.train.target == "soft" and quick.train.lr_schedule == "cosine"
+    assert quick.oracle.explore == 1 and list(quick.train.dag_models) == ["nbvnet"]
     assert quick.train.batch_size == 32 and list(quick.train.dag_splits) == ["example"]
     assert len(quick.objects.train) == 12 and not set(quick.objects.train) & set(quick.objects.test)
     # checkpoints are chosen on whole validation objects by default (2 of 14, 2 of 12)

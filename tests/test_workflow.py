@@ -165,7 +165,7 @@ def test_bare_snakemake_uses_the_default_profile(tmp_path):
     assert re.search(r"^rerun-incomplete: true", prof, flags=re.M)
     assert re.search(r"^cores: all", prof, flags=re.M)
     p = dry(REPO, snakefile=None, directory=tmp_path)          # the quick preset, no --cores
-    assert job_counts(p.stdout)["train_model"] == "2" and "results/quick/REPORT.md" in p.stdout
+    assert job_counts(p.stdout)["train_model"] == "1" and "results/quick/REPORT.md" in p.stdout
 
 
 def test_hydra_overrides_write_to_their_own_folder(tmp_path):

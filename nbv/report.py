@@ -55,6 +55,8 @@ def _train_info(train_dir: Path) -> dict:
             try:
                 j = json.loads(p.read_text())
                 info[m] = {"epochs": j.get("epochs_run"), "best_test_acc": (j.get("best") or {}).get("test_acc"),
+                           "best_epoch": (j.get("best") or {}).get("epoch"),
+                           "selected_on": j.get("selected_on"),
                            "split": (j.get("split") or {}).get("kind"),
                            "seconds_per_epoch": j.get("seconds_per_epoch")}
             except (json.JSONDecodeError, OSError):
@@ -150,10 +152,16 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
                   f"sphere radius {cfg.viewsphere.radius} m, {cfg.viewsphere.n_classes} classes "
                   f"({cfg.viewsphere.classes}); grid {cfg.grid.resolution}³; oracle gap "
                   f"{cfg.oracle.gap} m, overlap > {cfg.oracle.thresh_overlap}, ≥ "
-                  f"{cfg.oracle.min_keypoints} ISS keypoints; eval seed {cfg.eval.seed}."]
+                  f"{cfg.oracle.min_keypoints} ISS keypoints; eval seed {cfg.eval.seed}.",
+                  f"- dataset: S_cov {cfg.oracle.s_cov}, overlap by {cfg.oracle.overlap}, "
+                  f"{int(cfg.oracle.get('explore', 0))} exploration rollout(s) per initial view; "
+                  f"training: {cfg.train.target} targets, batch {cfg.train.batch_size}, lr "
+                  f"{cfg.train.lr} ({cfg.train.get('lr_schedule', 'constant')}), seed {cfg.seed}."]
     for m, i in tinfo.items():
-        lines.append(f"- {m}: {i['epochs']} epochs, best test accuracy {_fmt(i['best_test_acc'], 3)} "
-                     f"({i['split']} split), {_fmt(i['seconds_per_epoch'], 1)} s/epoch")
+        lines.append(f"- {m}: {i['epochs']} epochs; the checkpoint of epoch {i.get('best_epoch')} "
+                     f"(chosen on the {i.get('selected_on') or 'test set'}) has test accuracy "
+                     f"{_fmt(i['best_test_acc'], 3)} ({i['split']} split); "
+                     f"{_fmt(i['seconds_per_epoch'], 1)} s/epoch")
     if cfg is not None and tinfo:
         short = {m: i["epochs"] for m, i in tinfo.items() if i["epochs"] != int(cfg.train.epochs)}
         if short:

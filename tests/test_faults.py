@@ -41,7 +41,8 @@ def check_no_partial_outputs(out: Path) -> None:
             torch.load(p, map_location="cpu", weights_only=True)
 
 
-@pytest.mark.parametrize("kills", [2, pytest.param(10, marks=pytest.mark.slow)])
+@pytest.mark.slow      # 55-96 s with its random kill moments (the default run keeps the training one)
+@pytest.mark.parametrize("kills", [2, 10])
 def test_kill9_dag_then_rerun_incomplete_is_identical(tmp_path_factory, tmp_path, kills):
     ref = reference_run(tmp_path_factory)
     seed = int(os.environ.get("NBV_FAULT_SEED", time.time_ns() % 100000))

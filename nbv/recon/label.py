@@ -37,6 +37,9 @@ def label_object(r: Renders, W: np.ndarray, cfg, timer: Timer | None = None,
         # the same object labelled under the other overlap definition and the other reference
         whole = "whole" if reference == "observable" else "observable"
         gt_w = with_reference(gt, whole)
+        # the variants are compared on Algorithm 1's path alone (sequence_lengths counts rollout
+        # 0), so their exploration rollouts, which the path does not depend on, are not run
+        path_only, other = replace(p, explore=0), replace(other, explore=0)
         setting = f"overlap={p.overlap}, reference={reference}"
         variants = {
             setting: res,

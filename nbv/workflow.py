@@ -257,6 +257,20 @@ def hydra_overrides(folder: str, config: dict) -> list[str]:
     return ov + extra_overrides(config)
 
 
+def stage_overrides(folder: str, config: dict, stage: str) -> list[str]:
+    """The Hydra overrides a job of ``stage`` (``data`` | ``train`` | ``eval``) gets: those of
+    :func:`hydra_overrides` less the ``--config hydra=`` overrides of config groups that stage
+    does not read (``_STAGE_SKIPS``), so that ``hydra=["train.epochs=5"]`` reruns the training
+    and what follows it, not the data stages. The results folder still names every override."""
+    skip = set(_STAGE_SKIPS[stage])
+    ov = hydra_overrides(folder, config)
+    extra = extra_overrides(config)
+    head = ov[:len(ov) - len(extra)]
+    keep = [e for e in extra
+            if (m := re.match(r"^[+~]*([A-Za-z_][\w-]*)", e)) is None or m.group(1) not in skip]
+    return head + keep
+
+
 def check_models(models) -> list[str]:
     """``--config models=[...]``: networks the DAG trains and evaluates, each a conf/model/ name."""
     known = model_names()

@@ -191,6 +191,29 @@ def test_hydra_overrides_write_to_their_own_folder(tmp_path):
     assert "results/quick/REPORT.md" in p.stdout and "experiment=quick preset=" not in p.stdout
 
 
+def test_a_stage_gets_only_the_overrides_of_what_it_reads(tmp_path):
+    # a training or evaluation override reruns the training and what follows, never the data
+    # stages: their command lines (Snakemake's params) stay those without it
+    ov = ["oracle.gap=0.006", "train.epochs=3", "+train.extra=1", "model=voxnet", "eval.n_episodes=2"]
+    folder = f"quick-{digest(ov)}"
+    p = dry(tmp_path, "--config", "hydra=[" + ",".join(ov) + "]")
+    cmds = {m: [ln for ln in p.stdout.splitlines() if f"python -m nbv.stages.{m} " in ln]
+            for m in ("prepare", "views", "label", "summarize", "train", "evaluate", "report")}
+    assert all(cmds.values()), {k: len(v) for k, v in cmds.items()}
+    base = f"experiment=quick preset={folder} oracle.gap=0.006"
+    for m in ("prepare", "views", "label", "summarize"):
+        for ln in cmds[m]:
+            assert base in ln and "train." not in ln.split(base)[1].split(" io.")[0]
+            assert "model=voxnet" not in ln and "eval.n_episodes" not in ln
+    for ln in cmds["train"]:
+        assert f"{base} train.epochs=3 +train.extra=1 model=voxnet" in ln and "eval.n_" not in ln
+    for m in ("evaluate", "report"):
+        for ln in cmds[m]:
+            assert f"{base} train.epochs=3 +train.extra=1 model=voxnet eval.n_episodes=2" in ln
+    # every stage still writes to the folder that names all of them
+    assert f"results/{folder}/REPORT.md" in p.stdout
+
+
 def test_name_chooses_the_folder_and_is_validated(tmp_path):
     p = dry(tmp_path, "--config", "name=my_run-2", "hydra=[sensor.noise.base=0.0012]")
     assert "results/my_run-2/REPORT.md" in p.stdout and "preset=my_run-2" in p.stdout

@@ -47,10 +47,11 @@ wildcard_constraints:
     split=r"example|object",
 
 
-def hydra_args(wildcards):
-    """Hydra overrides of a job's results folder (quick, paper, a user's folder of meshes, each
-    possibly with --config hydra=[...], or a name= folder)."""
-    return nw.quote(nw.hydra_overrides(wildcards.preset, config))
+def hydra_args_of(stage):
+    """The Hydra overrides of a ``stage`` job (data | train | eval) of its results folder: the
+    folder's, less --config hydra= overrides of groups the stage does not read
+    (nw.stage_overrides)."""
+    return lambda wildcards: nw.quote(nw.stage_overrides(wildcards.preset, config, stage))
 
 
 def config_of(stage):

@@ -17,7 +17,7 @@ checkpoint screen_meshes:
     benchmark:
         "results/{preset}/benchmarks/screen.tsv"
     params:
-        hydra=hydra_args,
+        hydra=hydra_args_of("data"),
         config=config_of("data"),
     threads: 1
     resources:
@@ -42,7 +42,7 @@ rule prepare_object:
         "results/{preset}/benchmarks/prepare/{object}.tsv"
     params:
         obj=object_arg,
-        hydra=hydra_args,
+        hydra=hydra_args_of("data"),
         config=config_of("data"),
         out=subpath(output.info, parent=True),
     threads: 1
@@ -67,7 +67,7 @@ rule render_views:
         "results/{preset}/benchmarks/render/{object}.tsv"
     params:
         obj=object_arg,
-        hydra=hydra_args,
+        hydra=hydra_args_of("data"),
         config=config_of("data"),
     threads: 1
     resources:
@@ -93,7 +93,7 @@ rule label_oracle:
         "results/{preset}/benchmarks/label/{object}.tsv"
     params:
         obj=object_arg,
-        hydra=hydra_args,
+        hydra=hydra_args_of("data"),
         config=config_of("data"),
     threads: 1
     resources:
@@ -142,7 +142,7 @@ rule dataset_summary:
     benchmark:
         "results/{preset}/benchmarks/dataset_summary.tsv"
     params:
-        hydra=hydra_args,
+        hydra=hydra_args_of("data"),
         config=config_of("data"),
         out=subpath(output.index, parent=True),
         shards=lambda wildcards, input: "[" + ",".join(input.shards) + "]",

@@ -1,5 +1,5 @@
 # Evaluation stages: reconstruct each held-out test object with every planner, then the report.
-# Uses hydra_args, MODELS and the input helpers from common.smk, and train.smk's outputs.
+# Uses hydra_args_of, MODELS and the input helpers from common.smk, and train.smk's outputs.
 
 rule evaluate_object:
     input:
@@ -24,7 +24,7 @@ rule evaluate_object:
         "results/{preset}/benchmarks/evaluate/{object}.tsv"
     params:
         obj=object_arg,
-        hydra=hydra_args,
+        hydra=hydra_args_of("eval"),
         config=config_of("eval"),
         out=subpath(output.summary, parent=True),
         models=eval_model_args,
@@ -81,7 +81,7 @@ rule build_report:
     benchmark:
         "results/{preset}/benchmarks/report.tsv"
     params:
-        hydra=hydra_args,
+        hydra=hydra_args_of("eval"),
         config=config_of("eval"),
         inputs=eval_dir_list,
     threads: 1

@@ -1,5 +1,5 @@
 # Training stages: one job per network and split on the preset's dataset, then the comparison.
-# Uses hydra_args, MODELS, the split/epochs overrides and the resource helpers from common.smk.
+# Uses hydra_args_of, MODELS, the split/epochs overrides and the resource helpers from common.smk.
 # {split}: `example` (the paper's 80/20 of examples; evaluated, logged and registered in MLflow)
 # or `object` (whole objects held out; compared only, not logged as a model).
 
@@ -20,7 +20,7 @@ rule train_model:
     benchmark:
         "results/{preset}/benchmarks/train/{split}/{model}.tsv"
     params:
-        hydra=hydra_args,
+        hydra=hydra_args_of("train"),
         config=config_of("train"),
         out=subpath(output.metrics, parent=True),
         split=train_split_args,

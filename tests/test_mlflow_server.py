@@ -69,6 +69,7 @@ def runs_of(uri: str, experiment: str):
     return mlflow.search_runs(experiment_names=[experiment])
 
 
+@pytest.mark.slow   # a whole DAG (2-4 min on 2 cores)
 def test_dag_logs_to_a_server_like_to_the_embedded_store(server, tmp_path_factory, tmp_path):
     url, port, sdir = server
     # bound to the loopback interface only

@@ -9,6 +9,8 @@ import re
 import subprocess
 import zipfile
 
+import pytest
+
 from .dagutil import SMALL, SNAKEFILE, SNAKEMAKE, env_for, hydra_list
 
 OVERRIDES = SMALL + ["objects.train=[011_banana,025_mug]", "objects.test=[038_padlock]",
@@ -17,6 +19,7 @@ OVERRIDES = SMALL + ["objects.train=[011_banana,025_mug]", "objects.test=[038_pa
                      "eval.planners=[voxnet,oracle,random,unknown_voxels]"]
 
 
+@pytest.mark.slow   # a whole DAG (2-4 min on 2 cores)
 def test_snakemake_report_holds_the_results(tmp_path):
     work = tmp_path / "rep"
     work.mkdir()

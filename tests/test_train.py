@@ -113,6 +113,13 @@ def test_compose_train_presets_and_search():
     # checkpoints are chosen on whole validation objects by default (2 of 14, 2 of 12)
     assert paper.train.val_fraction == quick.train.val_fraction == 0.15
     assert list(paper.train.dag_splits) == ["example", "object"]
+    # every YCB object but the held-out three; at the paper's settings less three that give no example
+    large = make_cfg(["objects=ycb_large"]).objects
+    lp = make_cfg(["objects=ycb_large_paper"]).objects
+    assert len(large.train) == 75 and not set(large.train) & set(large.test)
+    assert list(lp.test) == list(large.test) == list(paper.objects.test)
+    assert set(large.train) - set(lp.train) == {"062_dice", "072-d_toy_airplane", "072-e_toy_airplane"}
+    assert [o for o in large.train if o in set(lp.train)] == list(lp.train)   # ycb_large's order
     prefix = "" if has_hparams_default() else "+"
     with initialize_config_dir(version_base="1.3", config_dir=CONF):
         s = compose(config_name="config", overrides=[f"{prefix}hparams_search=optuna"],

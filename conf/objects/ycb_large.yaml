@@ -5,7 +5,7 @@
 # At the paper's settings (640x480, S_cov 0.95) three small objects, 062_dice, 072-d_toy_airplane
 # and 072-e_toy_airplane, give no example: too small for 3 ISS keypoints (12 mm radii) in the
 # overlap of any candidate, every reconstruction ends with no valid candidate; their label job
-# stops with that message; leave them out with --config 'objects=[...]' (docs/method.md).
+# stops with that message; `objects=ycb_large_paper` leaves them out (docs/method.md).
 defaults:
   - ycb_paper
   - _self_

@@ -243,8 +243,11 @@ def is_custom(folder: str, config: dict) -> bool:
     return preset_of(folder, config).startswith("custom-")
 
 
-def hydra_overrides(folder: str, config: dict) -> list[str]:
-    """Hydra overrides that every step writing ``results/<folder>/`` gets."""
+def hydra_overrides(folder: str, config: dict, stage: str | None = None) -> list[str]:
+    """Hydra overrides that the steps writing ``results/<folder>/`` get. With ``stage`` (``data``
+    | ``train`` | ``eval``), less the ``--config hydra=`` overrides of config groups that stage
+    does not read (``_STAGE_SKIPS``): ``hydra=["train.epochs=5"]`` reruns the training and what
+    follows it, not the data stages. The results folder still names every override."""
     preset = preset_of(folder, config)
     if preset in PRESETS:
         ov = [f"experiment={preset}"]
@@ -254,21 +257,9 @@ def hydra_overrides(folder: str, config: dict) -> list[str]:
               f"objects.dir={Path(config['meshes']).resolve()}"]
     if folder != preset or preset not in PRESETS:
         ov.append(f"preset={folder}")      # results/<folder>/ and the MLflow experiment nbv-<folder>
-    return ov + extra_overrides(config)
-
-
-def stage_overrides(folder: str, config: dict, stage: str) -> list[str]:
-    """The Hydra overrides a job of ``stage`` (``data`` | ``train`` | ``eval``) gets: those of
-    :func:`hydra_overrides` less the ``--config hydra=`` overrides of config groups that stage
-    does not read (``_STAGE_SKIPS``), so that ``hydra=["train.epochs=5"]`` reruns the training
-    and what follows it, not the data stages. The results folder still names every override."""
-    skip = set(_STAGE_SKIPS[stage])
-    ov = hydra_overrides(folder, config)
-    extra = extra_overrides(config)
-    head = ov[:len(ov) - len(extra)]
-    keep = [e for e in extra
-            if (m := re.match(r"^[+~]*([A-Za-z_][\w-]*)", e)) is None or m.group(1) not in skip]
-    return head + keep
+    skip = set(_STAGE_SKIPS[stage]) if stage else set()
+    return ov + [e for e in extra_overrides(config)
+                 if (m := re.match(r"^[+~]*([A-Za-z_][\w-]*)", e)) is None or m.group(1) not in skip]
 
 
 def check_models(models) -> list[str]:

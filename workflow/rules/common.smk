@@ -50,8 +50,8 @@ wildcard_constraints:
 def hydra_args_of(stage):
     """The Hydra overrides of a ``stage`` job (data | train | eval) of its results folder: the
     folder's, less --config hydra= overrides of groups the stage does not read
-    (nw.stage_overrides)."""
-    return lambda wildcards: nw.quote(nw.stage_overrides(wildcards.preset, config, stage))
+    (nw.hydra_overrides)."""
+    return lambda wildcards: nw.quote(nw.hydra_overrides(wildcards.preset, config, stage))
 
 
 def config_of(stage):

@@ -46,10 +46,17 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 def _fingerprint(cfg: DictConfig) -> str:
-    """What must match to resume: the model and training settings except the epoch budget."""
+    """What must match to resume: the model and training settings except the epoch budget.
+
+    Under ``lr_schedule: cosine`` every epoch's rate depends on the budget, so there the budget is
+    part of it too: another ``train.epochs`` trains from scratch (resuming would splice two
+    schedules and give curves that no uninterrupted run gives)."""
     t = OmegaConf.to_container(cfg.train, resolve=True)
-    for k in ("epochs", "progress", "stop_after", "checkpoint_every", "log_model", "resume",
-              "early_stopping", "threads", "device"):
+    drop = ["progress", "stop_after", "checkpoint_every", "log_model", "resume",
+            "early_stopping", "threads", "device"]
+    if str(t.get("lr_schedule", "constant")) != "cosine":
+        drop.append("epochs")
+    for k in drop:
         t.pop(k, None)
     return json.dumps({"model": OmegaConf.to_container(cfg.model, resolve=True), "train": t,
                        "seed": cfg.seed}, sort_keys=True, default=str)

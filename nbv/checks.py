@@ -122,14 +122,53 @@ def check_eval_config(cfg: DictConfig) -> None:
                        "list of paper | budget")
 
 
+_TRAIN_INT_KEYS = {"batch_size": 1, "epochs": 1, "split_seed": None, "checkpoint_every": 1,
+             "eval_batch_size": 1}
+_TRAIN_OPT_INT_KEYS = {"early_stopping": 1, "threads": 1, "stop_after": 1}
+_TRAIN_CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"), "split": ("example", "object"),
+            "target": ("hard", "soft"), "lr_schedule": ("constant", "cosine"),
+            "optimizer": ("adam",)}
+
+
+def check_train_config(tcfg: DictConfig) -> None:
+    """Refuse a bad ``train.*`` option by name before any file is read or written."""
+    def bad(key, val, want):
+        raise NBVError(f"train.{key}={val!r}: expected {want}")
+
+    for key, lo in _TRAIN_INT_KEYS.items():
+        v = tcfg.get(key)
+        if isinstance(v, bool) or not isinstance(v, int):
+            bad(key, v, "an integer")
+        if lo is not None and v < lo:
+            bad(key, v, f"an integer >= {lo}")
+    for key, lo in _TRAIN_OPT_INT_KEYS.items():
+        v = tcfg.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
+            bad(key, v, f"null or an integer >= {lo}")
+    t = tcfg.get("soft_temperature", 0.25)
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0:
+        bad("soft_temperature", t, "a number > 0")
+    vf = tcfg.get("val_fraction") or 0.0
+    if isinstance(vf, bool) or not isinstance(vf, (int, float)) or not 0.0 <= vf < 1.0:
+        bad("val_fraction", vf, "a fraction in [0, 1)")
+    for key in ("lr", "weight_decay", "test_fraction"):
+        v = tcfg.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or v < 0:
+            bad(key, v, "a non-negative number")
+    if not 0.0 < float(tcfg.test_fraction) < 1.0:
+        bad("test_fraction", tcfg.test_fraction, "a fraction strictly between 0 and 1")
+    for key, choices in _TRAIN_CHOICES.items():
+        v = tcfg.get(key)
+        if key in tcfg and str(v) not in choices:
+            bad(key, v, " | ".join(choices))
+
+
 def check_config(cfg: DictConfig, stages: tuple[str, ...] = ("data", "train", "eval")) -> None:
     """Every check of the stages ``stages`` reads (all by default: what the workflow runs)."""
     check_objects(cfg)
     if "data" in stages:
         check_data_config(cfg)
     if "train" in stages:
-        from .learn.fit import check_train_config
-
         check_train_config(cfg.train)
     if "eval" in stages:
         check_eval_config(cfg)

@@ -513,13 +513,6 @@ def test_gain_share_by_hand():
     assert m["test_acc"] == pytest.approx(1 / 3) and int(conf.sum()) == 3
 
 
-def h2_const(dataset, tmp_path) -> list:
-    """The first two epochs' training losses of an uninterrupted 2-epoch constant-rate run."""
-    out = tmp_path / "const2"
-    run(train_cfg(dataset, out, "fc", 2, "train.lr_schedule=constant", "tracking=false"))
-    return json.loads((out / "metrics.json").read_text())["history"]["train_loss"]
-
-
 def test_cosine_schedule_by_epoch_and_recorded(dataset, results, tmp_path, caplog):
     from nbv.learn.fit import epoch_lr
 
@@ -530,25 +523,24 @@ def test_cosine_schedule_by_epoch_and_recorded(dataset, results, tmp_path, caplo
     assert all(a > b for a, b in zip(lrs, lrs[1:]))
     assert epoch_lr(OmegaConf.create({"lr": 1e-3, "lr_schedule": "constant"}), 4, 5) == 1e-3
     out = tmp_path / "cos"
-    run(train_cfg(dataset, out, "fc", 3, "train.lr_schedule=cosine", "tracking=false"))
+    run(train_cfg(dataset, out, "voxnet", 3, "train.lr_schedule=cosine", "tracking=false"))
     h = json.loads((out / "metrics.json").read_text())["history"]
     assert h["lr"] == pytest.approx([epoch_lr(t, e, 3) for e in (1, 2, 3)])
     # another budget changes every epoch's rate: last.pt of the 3-epoch run is not resumed
     caplog.clear()
-    run(train_cfg(dataset, out, "fc", 4, "train.lr_schedule=cosine", "tracking=false"))
-    assert "not resuming" in caplog.text and "resuming fc" not in caplog.text
+    run(train_cfg(dataset, out, "voxnet", 4, "train.lr_schedule=cosine", "tracking=false"))
+    assert "not resuming" in caplog.text and "resuming voxnet" not in caplog.text
     h4 = json.loads((out / "metrics.json").read_text())["history"]
     assert h4["lr"] == pytest.approx([epoch_lr(t, e, 4) for e in (1, 2, 3, 4)])
     # a constant rate does not depend on the budget: the same run extended by one epoch resumes
     const = tmp_path / "const"
-    run(train_cfg(dataset, const, "fc", 2, "train.lr_schedule=constant", "tracking=false"))
+    run(train_cfg(dataset, const, "voxnet", 2, "train.lr_schedule=constant", "tracking=false"))
     caplog.clear()
     caplog.set_level(logging.INFO, logger="nbv.train")
-    run(train_cfg(dataset, const, "fc", 3, "train.lr_schedule=constant", "tracking=false"))
-    assert "resuming fc from epoch 3" in caplog.text
+    run(train_cfg(dataset, const, "voxnet", 3, "train.lr_schedule=constant", "tracking=false"))
+    assert "resuming voxnet from epoch 3" in caplog.text
     hc = json.loads((const / "metrics.json").read_text())["history"]
-    assert len(hc["train_loss"]) == 3
-    assert hc["train_loss"][:2] == pytest.approx(h2_const(dataset, tmp_path), rel=1e-6, abs=1e-7)
+    assert len(hc["train_loss"]) == 3      # resume == uninterrupted: test_resume_equals_...
     with pytest.raises(NBVError, match="lr_schedule"):
-        run(train_cfg(dataset, tmp_path / "bad", "fc", 1, "train.lr_schedule=step",
+        run(train_cfg(dataset, tmp_path / "bad", "voxnet", 1, "train.lr_schedule=step",
                       "tracking=false"))

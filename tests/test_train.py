@@ -264,7 +264,7 @@ def test_resume_equals_uninterrupted_and_seed_determinism(dataset, results, tmp_
 
 def test_object_split_training(dataset, results, tmp_path):
     out = tmp_path / "obj"
-    run(train_cfg(dataset, out, "fc", 1, "train.split=object", "train.test_objects=[obj1]",
+    run(train_cfg(dataset, out, "voxnet", 1, "train.split=object", "train.test_objects=[obj1]",
                   "tracking=false", "train.log_model=false"))
     m = json.loads((out / "metrics.json").read_text())
     assert m["split"] == {"kind": "object", "test_objects": ["obj1"], "seed": 0,
@@ -446,7 +446,7 @@ def test_soft_target_distribution_and_loss_by_hand():
 
 
 def test_soft_target_training_runs_and_is_recorded(dataset, results, tmp_path):
-    run(train_cfg(dataset, tmp_path / "soft", "fc", 2, "train.target=soft", "tracking=false"))
+    run(train_cfg(dataset, tmp_path / "soft", "voxnet", 2, "train.target=soft", "tracking=false"))
     m = json.loads((tmp_path / "soft" / "metrics.json").read_text())
     assert m["epochs_run"] == 2 and np.isfinite(m["history"]["train_loss"]).all()
 
@@ -468,7 +468,7 @@ def test_checkpoint_chosen_on_validation_objects(dataset, results, tmp_path):
     with pytest.raises(NBVError, match="val_objects"):
         make_split("example", objs, 0.2, 0, val_objects=["zzz"])
     out = tmp_path / "val"
-    run(train_cfg(dataset, out, "fc", 3, "train.val_objects=[obj2]", "tracking=false"))
+    run(train_cfg(dataset, out, "voxnet", 3, "train.val_objects=[obj2]", "tracking=false"))
     m = json.loads((out / "metrics.json").read_text())
     assert m["selected_on"] == "validation objects" and m["split"]["val_objects"] == ["obj2"]
     h = m["history"]
@@ -478,7 +478,7 @@ def test_checkpoint_chosen_on_validation_objects(dataset, results, tmp_path):
     assert m["best"]["epoch"] == 1 + h["val_gain"].index(max(h["val_gain"]))
     assert m["best_on_test"]["test_acc"] == max(h["test_acc"])
     out2 = tmp_path / "val_acc"
-    run(train_cfg(dataset, out2, "fc", 3, "train.val_objects=[obj2]", "tracking=false",
+    run(train_cfg(dataset, out2, "voxnet", 3, "train.val_objects=[obj2]", "tracking=false",
                   "train.select_metric=acc"))
     m2 = json.loads((out2 / "metrics.json").read_text())
     assert m2["selected_by"] == "val_acc"

@@ -7,12 +7,18 @@
   ``NBV_PARENT_RUN_ID`` / ``NBV_INVOCATION``; every job's run is a child of it (tag
   ``mlflow.parentRunId``) and carries the tag ``nbv.invocation``.
 * SQLite locks: every call goes through :func:`retry` (exponential backoff on "database is locked").
+* Journal: under Snakemake (``NBV_TRACKING_JOURNAL``, set by the workflow) the many small
+  per-object jobs (prepare, render, label) do not import MLflow, which costs them ~5 s each: they
+  write their run as a JSON record under ``<results>/.mlflow-journal/``, and :func:`flush_journal`
+  logs the records as ordinary runs (their own start and end times, params, metrics, tags and
+  artifacts) at the next tracked job's start and at the invocation's end.
 * Secrets: params whose key looks like a credential are redacted; URIs lose their user:password.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import random
 import re
@@ -348,6 +354,7 @@ def workflow_start(targets: str | None = None) -> str | None:
     for p in ("quick", "paper"):
         ensure_experiment(experiment_name(p))
     mark_killed_runs()
+    flush_journal()               # records a killed invocation left behind (KILLED when their job is)
     return os.environ["NBV_INVOCATION"]
 
 
@@ -391,6 +398,7 @@ def workflow_end(ok: bool) -> None:
     _mlflow()
     from mlflow.tracking import MlflowClient
 
+    flush_journal()               # the invocation's journalled jobs, before its parent closes
     client = MlflowClient()
     exps = [e.experiment_id for e in retry(lambda: client.search_experiments())
             if e.name.startswith("nbv-")]
@@ -399,6 +407,184 @@ def workflow_end(ok: bool) -> None:
     flt = f"tags.`nbv.invocation` = '{inv}' and tags.`nbv.rule` = 'workflow'"
     for r in retry(lambda: client.search_runs(exps, filter_string=flt)):
         retry(lambda: client.set_terminated(r.info.run_id, "FINISHED" if ok else "FAILED"))
+
+
+JOURNAL_ENV = "NBV_TRACKING_JOURNAL"
+
+
+def journal_dir() -> Path:
+    """Where journalled jobs leave their runs until :func:`flush_journal` logs them."""
+    return results_root() / ".mlflow-journal"
+
+
+def journal_active() -> bool:
+    """Whether this process's journalled jobs write records instead of opening runs."""
+    return os.environ.get(JOURNAL_ENV, "").lower() in ("1", "on", "true")
+
+
+def _now_ms() -> int:
+    return int(time.time() * 1000)
+
+
+def _write_json(path: Path, record: dict) -> None:
+    """Atomically (temporary name, then rename): a reader sees the old record or the new one."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(record))
+    os.replace(tmp, path)
+
+
+class JournalRun:
+    """A job's run kept as a JSON record (the methods of :class:`Run`, no MLflow import)."""
+
+    run_id = None
+
+    def __init__(self, path: Path, record: dict):
+        self.path, self.record = path, record
+
+    def params(self, params: dict[str, Any]) -> None:
+        self.record["params"].update(safe_params(params))
+
+    def metrics(self, metrics: dict[str, float], step: int | None = None) -> None:
+        ts = _now_ms()
+        self.record["metrics"] += [[k, float(v), ts, int(step or 0)] for k, v in metrics.items()
+                                   if v is not None]
+
+    def tags(self, tags: dict[str, Any]) -> None:
+        self.record["tags"].update({k: str(v) for k, v in tags.items()})
+
+    def artifact(self, path: str | os.PathLike, subdir: str | None = None) -> None:
+        self.record["artifacts"].append([str(Path(path).resolve()), subdir])
+
+    def file_ref(self, key: str, path: str | os.PathLike) -> None:
+        Run.file_ref(self, key, path)  # type: ignore[arg-type]
+
+    def save(self) -> None:
+        _write_json(self.path, self.record)
+
+
+@contextlib.contextmanager
+def _journal_run(stage: str, preset: str, cfg: dict[str, Any] | None, tags: dict[str, str],
+                 name: str) -> Iterator[JournalRun]:
+    d = journal_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    rid = f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{random.getrandbits(32):08x}"
+    rec = {"schema": "nbv-journal/1", "id": rid, "uri": tracking_uri(), "preset": preset,
+           "stage": stage, "name": name, "invocation": os.environ.get("NBV_INVOCATION"),
+           "parent": os.environ.get("NBV_PARENT_RUN_ID"), "status": "RUNNING",
+           "start_ms": _now_ms(), "end_ms": None, "tags": dict(tags), "params": {},
+           "metrics": [], "artifacts": []}
+    r = JournalRun(d / f"{rid}.json", rec)
+    r.save()                      # a job killed from here on is logged as KILLED by the flush
+
+    def close(ok: bool) -> None:
+        rec["status"], rec["end_ms"] = ("FINISHED" if ok else "FAILED"), _now_ms()
+        r.save()
+
+    with _job_body(r, stage, cfg, close):
+        yield r
+
+
+@contextlib.contextmanager
+def _job_body(r, stage: str, cfg: dict[str, Any] | None, close: Callable[[bool], None]):
+    """A job's params, its body, its ``job_seconds``, then ``close(ok)`` whatever happened."""
+    t0 = time.perf_counter()
+    ok = False
+    try:
+        if cfg:
+            r.params(stage_params(stage, cfg))
+        yield
+        ok = True
+    finally:
+        try:
+            r.metrics({"job_seconds": time.perf_counter() - t0})
+        finally:
+            close(ok)
+
+
+def _chunks(items: list, n: int) -> Iterator[list]:
+    for i in range(0, len(items), n):
+        yield items[i:i + n]
+
+
+def flush_journal(block: bool = True) -> int:
+    """Log the journal's records as MLflow runs and remove them; return how many were logged.
+
+    A record still RUNNING whose process (this host) is gone becomes a KILLED run; one whose
+    process runs, or that another host wrote while RUNNING, waits for a later flush. Records of
+    another tracking store are left alone. One flush at a time (a file lock; ``block=False``
+    returns 0 at once when another process is flushing). A flush killed midway resumes: the
+    record keeps the id of the run it created.
+    """
+    import fcntl
+    import socket
+
+    d = journal_dir()
+    if not d.is_dir() or not any(d.glob("*.json")):
+        return 0
+    from .app import process_alive
+
+    with open(d / ".flush.lock", "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | (0 if block else fcntl.LOCK_NB))
+        except BlockingIOError:
+            return 0
+        uri = tracking_uri()
+        _mlflow()
+        from mlflow.entities import Metric, Param, RunTag
+        from mlflow.tracking import MlflowClient
+
+        client = MlflowClient()
+        host = socket.gethostname()
+        exps: dict[str, str] = {}
+        parents: dict[tuple[str, str], str] = {}
+        done = 0
+        for f in sorted(d.glob("*.json")):
+            try:
+                rec = json.loads(f.read_text())
+            except (OSError, ValueError):
+                continue                    # removed by a concurrent flush
+            if rec.get("uri") != uri:
+                continue
+            status = rec["status"]
+            if status == "RUNNING":
+                t = rec["tags"]
+                if t.get("nbv.host") != host or process_alive(int(t["nbv.pid"]), t.get("nbv.pid_start") or None):
+                    continue
+                status = "KILLED"
+            preset = rec["preset"]
+            if preset not in exps:
+                exps[preset] = ensure_experiment(experiment_name(preset))
+            exp = exps[preset]
+            tags = dict(rec["tags"])
+            parent = rec.get("parent")
+            if not parent and rec.get("invocation"):
+                key = (exp, rec["invocation"])
+                if key not in parents:
+                    parents[key] = _invocation_parent(exp, rec["invocation"], preset)
+                parent = parents[key]
+            if parent:
+                tags["mlflow.parentRunId"] = parent
+            run_id = rec.get("run_id")
+            if not run_id:
+                run = retry(lambda: client.create_run(exp, start_time=rec["start_ms"], tags=tags,
+                                                      run_name=rec["name"]))
+                run_id = rec["run_id"] = run.info.run_id
+                _write_json(f, rec)
+            params = [Param(k, v) for k, v in rec["params"].items()]
+            metrics = [Metric(k, v, ts, step) for k, v, ts, step in rec["metrics"]]
+            for chunk in _chunks(params, 100):
+                retry(lambda: client.log_batch(run_id, params=chunk))
+            for chunk in _chunks(metrics, 1000):
+                retry(lambda: client.log_batch(run_id, metrics=chunk))
+            for chunk in _chunks([RunTag(k, v) for k, v in tags.items()], 100):
+                retry(lambda: client.log_batch(run_id, tags=chunk))
+            for path, subdir in rec["artifacts"]:
+                if Path(path).is_file():
+                    retry(lambda: client.log_artifact(run_id, path, subdir))
+            retry(lambda: client.set_terminated(run_id, status, end_time=rec["end_ms"] or _now_ms()))
+            f.unlink(missing_ok=True)
+            done += 1
+        return done
 
 
 class Run:
@@ -435,42 +621,41 @@ class Run:
 @contextlib.contextmanager
 def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
             wildcards: dict[str, str] | None = None, run_name: str | None = None,
-            enabled: bool = True) -> Iterator[Run | None]:
+            enabled: bool = True, journal: bool = False) -> Iterator[Run | JournalRun | None]:
     """Open the MLflow run of one job (child of the invocation's parent when there is one).
 
     Disabled (``enabled=False`` or ``NBV_TRACKING=off``) it yields ``None`` and logs nothing.
+    With ``journal`` and a workflow's journal on (:func:`journal_active`) the run is written as a
+    record that a later :func:`flush_journal` logs; otherwise the run opens now, after logging
+    the records other jobs left (unless another process is logging them).
     """
     if not enabled or os.environ.get("NBV_TRACKING", "on").lower() in ("off", "0", "false"):
         yield None
         return
-    check_tracking()
-    mlflow = _mlflow()
-    exp = ensure_experiment(experiment_name(preset))
     tags = {"nbv.rule": stage, "nbv.preset": preset, "nbv.git_commit": git_commit(),
             "nbv.invocation": os.environ.get("NBV_INVOCATION", "interactive")}
     for k, v in (wildcards or {}).items():
         tags[f"nbv.wildcard.{k}"] = v
     tags.update(scheduler_tags())
+    name = run_name or "/".join([stage, *(wildcards or {}).values()])
+    if journal and journal_active():
+        with _journal_run(stage, preset, cfg, tags, name) as jr:
+            yield jr
+        return
+    check_tracking()
+    mlflow = _mlflow()
+    if journal_active():
+        flush_journal(block=False)
+    exp = ensure_experiment(experiment_name(preset))
     parent = os.environ.get("NBV_PARENT_RUN_ID")
     if not parent and os.environ.get("NBV_INVOCATION"):
         parent = _invocation_parent(exp, os.environ["NBV_INVOCATION"], preset)
     if parent:
         tags["mlflow.parentRunId"] = parent
-    name = run_name or "/".join([stage, *(wildcards or {}).values()])
     run = retry(lambda: mlflow.start_run(experiment_id=exp, run_name=name, tags=tags))
     r = Run(mlflow, run)
-    t0 = time.perf_counter()
-    ok = False
-    try:
-        if cfg:
-            r.params(stage_params(stage, cfg))
+    with _job_body(r, stage, cfg, lambda ok: retry(lambda: mlflow.end_run("FINISHED" if ok else "FAILED"))):
         yield r
-        ok = True
-    finally:
-        try:
-            r.metrics({"job_seconds": time.perf_counter() - t0})
-        finally:
-            retry(lambda: mlflow.end_run("FINISHED" if ok else "FAILED"))
 
 
 try:  # a Hydra callback (conf/config.yaml: hydra.callbacks): one invocation id per multirun

@@ -27,7 +27,7 @@ def run(cfg: DictConfig) -> dict:
     check_data_config(cfg)
     t = Timer()
     with tracking.job_run("label", cfg.preset, to_dict(cfg), {"object": name},
-                          enabled=cfg.tracking) as run_:
+                          enabled=cfg.tracking, journal=True) as run_:
         with t("load"):
             r = load_renders(need(cfg, "io.renders"))
             W = load_npz(need(cfg, "io.surface"), what="surface sample")["points"]

@@ -30,7 +30,7 @@ def prepare(cfg: DictConfig) -> dict:
     base, pose = split_pose(name)
     src = resolve_object(base, cfg.objects.source, cfg.objects.dir)
     with tracking.job_run("prepare", cfg.preset, to_dict(cfg), {"object": name},
-                          enabled=cfg.tracking) as run:
+                          enabled=cfg.tracking, journal=True) as run:
         with t("load"):
             scale = cfg.objects.get("scale")
             mesh = load_mesh(src, scale=scale,

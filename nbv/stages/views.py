@@ -28,7 +28,7 @@ def run(cfg: DictConfig) -> dict:
     check_data_config(cfg)
     t = Timer()
     with tracking.job_run("render", cfg.preset, to_dict(cfg), {"object": name},
-                          enabled=cfg.tracking) as run_:
+                          enabled=cfg.tracking, journal=True) as run_:
         with t("load"):
             mesh = load_mesh(mesh_path)
         arrays, dropped = render_object(mesh, cfg, name, timer=t)

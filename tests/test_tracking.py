@@ -1,0 +1,152 @@
+"""The tracking journal: per-object jobs of a workflow write their runs as JSON records without
+importing MLflow, and a flush logs them as ordinary runs (times, params, metrics, tags, artifacts,
+parent) or, for a job that was killed, as KILLED runs; a job that still runs waits."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from .dagutil import REPO
+
+ENV_KEYS = ("NBV_RESULTS", "MLFLOW_TRACKING_URI", "NBV_PARENT_RUN_ID", "NBV_TRACKING",
+            "NBV_INVOCATION", "NBV_TRACKING_JOURNAL")
+
+
+@pytest.fixture
+def results(tmp_path, monkeypatch):
+    for k in ENV_KEYS:
+        monkeypatch.delenv(k, raising=False)
+    res = tmp_path / "results"
+    monkeypatch.setenv("NBV_RESULTS", str(res))
+    monkeypatch.setenv("NBV_INVOCATION", "inv-test")
+    return res
+
+
+JOB = textwrap.dedent("""
+    import sys, time
+    from nbv import tracking
+    art = sys.argv[1]
+    with tracking.job_run("label", "quick", {"seed": 3, "oracle": {"gap": 0.005}, "io": {"out": "x"}},
+                          {"object": "box"}, journal=True) as r:
+        r.metrics({"examples": 7.0})
+        r.metrics({"loss": 0.5}, step=2)
+        r.file_ref("shard", art)
+        r.artifact(art)
+        if sys.argv[2] == "hang":
+            print("started", flush=True)
+            time.sleep(600)
+    print("mlflow" in sys.modules, flush=True)
+""")
+
+
+def job(res: Path, art: Path, mode: str = "ok"):
+    env = {**os.environ, "NBV_RESULTS": str(res), "NBV_TRACKING_JOURNAL": "1",
+           "NBV_INVOCATION": "inv-test"}
+    cmd = [sys.executable, "-c", JOB, str(art), mode]
+    if mode == "hang":
+        return subprocess.Popen(cmd, cwd=REPO, env=env, text=True, stdout=subprocess.PIPE)
+    return subprocess.run(cmd, cwd=REPO, env=env, text=True, capture_output=True, timeout=120)
+
+
+def runs(res: Path):
+    from mlflow.tracking import MlflowClient
+
+    c = MlflowClient(f"sqlite:///{res / 'mlflow.db'}")
+    return c, c.search_runs([e.experiment_id for e in c.search_experiments()])
+
+
+def test_a_journalled_job_skips_mlflow_and_its_flush_logs_the_run(results, tmp_path):
+    from nbv import tracking
+
+    art = tmp_path / "box.json"
+    art.write_text('{"n": 7}')
+    p = job(results, art)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "False"                  # the job never imported MLflow
+    recs = sorted(tracking.journal_dir().glob("*.json"))
+    assert len(recs) == 1
+    rec = json.loads(recs[0].read_text())
+    assert rec["status"] == "FINISHED" and rec["end_ms"] >= rec["start_ms"]
+    assert not (results / "mlflow.db").exists()
+
+    assert tracking.flush_journal() == 1
+    assert not list(tracking.journal_dir().glob("*.json"))
+    client, found = runs(results)
+    by_rule = {r.data.tags["nbv.rule"]: r for r in found}
+    assert set(by_rule) == {"label", "workflow"}        # the run and its invocation's parent
+    r = by_rule["label"]
+    assert r.info.status == "FINISHED" and r.info.run_name == "label/box"
+    assert r.info.start_time == rec["start_ms"] and r.info.end_time == rec["end_ms"]
+    assert r.data.tags["mlflow.parentRunId"] == by_rule["workflow"].info.run_id
+    assert r.data.tags["nbv.wildcard.object"] == "box" and r.data.tags["nbv.invocation"] == "inv-test"
+    assert r.data.params == {"seed": "3", "oracle.gap": "0.005"}     # stage_params, as live
+    assert r.data.metrics["examples"] == 7.0 and r.data.metrics["job_seconds"] >= 0
+    assert [m.step for m in client.get_metric_history(r.info.run_id, "loss")] == [2]
+    assert r.data.tags["output.shard.bytes"] == "8" and len(r.data.tags["output.shard.sha256"]) == 64
+    assert [a.path for a in client.list_artifacts(r.info.run_id)] == ["box.json"]
+    assert tracking.flush_journal() == 0                # nothing twice
+
+
+def test_a_killed_job_is_logged_killed_and_a_running_one_waits(results, tmp_path):
+    from nbv import tracking
+
+    art = tmp_path / "box.json"
+    art.write_text("{}")
+    procs = [job(results, art, "hang") for _ in range(2)]
+    try:
+        for p in procs:
+            assert p.stdout.readline().strip() == "started"
+        procs[0].kill()
+        procs[0].wait(timeout=30)
+        assert tracking.flush_journal() == 1            # the killed one; the other still runs
+        assert len(list(tracking.journal_dir().glob("*.json"))) == 1
+        _, found = runs(results)
+        killed = [r for r in found if r.data.tags["nbv.rule"] == "label"]
+        assert [r.info.status for r in killed] == ["KILLED"]
+        assert killed[0].data.tags["nbv.pid"] == str(procs[0].pid)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait(timeout=30)
+    assert tracking.flush_journal() == 1
+    _, found = runs(results)
+    assert sorted(r.info.status for r in found if r.data.tags["nbv.rule"] == "label") == ["KILLED"] * 2
+
+
+def test_a_flush_interrupted_after_creating_the_run_does_not_log_it_twice(results, tmp_path):
+    from nbv import tracking
+
+    art = tmp_path / "box.json"
+    art.write_text("{}")
+    assert job(results, art).returncode == 0
+    rec_path = next(tracking.journal_dir().glob("*.json"))
+    rec = json.loads(rec_path.read_text())
+    # the state a flush leaves when killed right after create_run: the record names the run
+    tracking._mlflow()
+    from mlflow.tracking import MlflowClient
+
+    exp = tracking.ensure_experiment("nbv-quick")
+    rec["run_id"] = MlflowClient().create_run(exp, start_time=rec["start_ms"]).info.run_id
+    rec_path.write_text(json.dumps(rec))
+    assert tracking.flush_journal() == 1
+    _, found = runs(results)
+    labels = [r for r in found if r.data.tags.get("nbv.rule") == "label"]
+    assert len(labels) == 1 and labels[0].info.run_id == rec["run_id"]
+    assert labels[0].info.status == "FINISHED" and labels[0].data.metrics["examples"] == 7.0
+
+
+def test_without_the_journal_a_job_logs_at_once(results, tmp_path):
+    from nbv import tracking
+
+    with tracking.job_run("prepare", "quick", {"seed": 0}, {"object": "box"}, journal=True) as r:
+        assert isinstance(r, tracking.Run)
+    assert not tracking.journal_dir().exists()
+    _, found = runs(results)
+    assert [r.info.status for r in found if r.data.tags["nbv.rule"] == "prepare"] == ["FINISHED"]

@@ -33,12 +33,36 @@ def save(fig, path) -> None:
     plt.close(fig)
 
 
+def voxel_faces(mask: np.ndarray) -> np.ndarray:
+    """The visible faces of a voxel mask [x, y, z]: quads (F, 4, 3) in voxel units (voxel (i, j, k)
+    spans [i, i+1] x [j, j+1] x [k, k+1]), one per face of a True voxel whose neighbour across it
+    is False or outside the grid. (What ``Axes3D.voxels`` draws, as one array.)"""
+    m = np.pad(np.asarray(mask, bool), 1)
+    quads = []
+    for a in range(3):
+        b, c = (a + 1) % 3, (a + 2) % 3
+        for side in (0, 1):
+            exposed = m & ~np.roll(m, -1 if side else 1, axis=a)
+            idx = np.argwhere(exposed[1:-1, 1:-1, 1:-1]).astype(float)
+            corner = np.zeros((4, 3))
+            corner[:, a] = side
+            corner[:, b] = (0, 1, 1, 0)
+            corner[:, c] = (0, 0, 1, 1)
+            quads.append(idx[:, None, :] + corner[None])
+    return np.concatenate(quads)
+
+
 def draw_grid(ax, prob: np.ndarray, title: str = "", unknown_tol: float = 0.01) -> None:
     """Voxels of a probability grid [x, y, z]: occupied (p > 0.5) blue, unknown (p = 0.5) yellow."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
     occ = prob > 0.5 + unknown_tol
     unk = np.abs(prob - 0.5) <= unknown_tol
-    # occupied voxels as cubes; unknown ones (many, interior) as translucent markers at their centres
-    ax.voxels(occ, facecolors=OCCUPIED, edgecolor=(0.05, 0.15, 0.4, 0.6), linewidth=0.2)
+    # occupied voxels as cubes (their visible faces, one collection: ``ax.voxels`` makes one per
+    # voxel and took ~5 s a grid); unknown ones (many, interior) as translucent markers at their
+    # centres
+    ax.add_collection3d(Poly3DCollection(voxel_faces(occ), facecolors=OCCUPIED, shade=True,
+                                         edgecolors=(0.05, 0.15, 0.4, 0.6), linewidths=0.2))
     u = np.argwhere(unk) + 0.5
     ax.scatter(u[:, 0], u[:, 1], u[:, 2], s=5, c=[UNKNOWN[:3]], alpha=UNKNOWN[3], marker="s",
                linewidths=0)

@@ -82,3 +82,20 @@ def test_unknown_object_and_empty_folder(tmp_path):
         list_mesh_dir(tmp_path)
     with pytest.raises(NBVError, match="not a valid object name"):
         resolve_object("../etc/passwd", "ycb", None)
+
+
+def test_open3d_loads_without_its_plotly_viewer():
+    """nbv imports Open3D without Dash/Plotly (~1 s a job); ray casting still works and the
+    viewer's functions raise."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from nbv.geometry.mesh import o3d; o = o3d(); "
+            "s = o.t.geometry.RaycastingScene(); "
+            "s.add_triangles(o.t.geometry.TriangleMesh.from_legacy(o.geometry.TriangleMesh.create_box())); "
+            "print('dash' in sys.modules, 'plotly' in sys.modules)\n"
+            "try:\n    o.visualization.draw_plotly([])\nexcept RuntimeError as e:\n    print(e)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert lines[0] == "False False" and "without its Plotly viewer" in lines[1]

@@ -21,7 +21,27 @@ MESH_EXTENSIONS = (".obj", ".ply", ".stl", ".off")
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
 
 
+def _skip_plotly_viewer() -> None:
+    """Keep ``import open3d`` from importing Dash and Plotly (~1 s of every job that imports it):
+    ``open3d.visualization`` imports its Plotly viewer at import time, which nbv never uses. The
+    viewer's three functions stay defined and raise when called."""
+    import sys
+    import types
+
+    name = "open3d.visualization.draw_plotly"
+    if "open3d" in sys.modules or name in sys.modules:
+        return
+
+    def unavailable(*args, **kwargs):
+        raise RuntimeError("nbv imports Open3D without its Plotly viewer (nbv.geometry.mesh)")
+
+    stub = types.ModuleType(name)
+    stub.get_plotly_fig = stub.draw_plotly = stub.draw_plotly_server = unavailable
+    sys.modules[name] = stub
+
+
 def o3d():
+    _skip_plotly_viewer()
     try:
         import open3d
     except ImportError as e:  # the wheel needs libusb-1.0.so.0 (Debian: libusb-1.0-0)

@@ -544,3 +544,17 @@ def test_cosine_schedule_by_epoch_and_recorded(dataset, results, tmp_path, caplo
     with pytest.raises(NBVError, match="lr_schedule"):
         run(train_cfg(dataset, tmp_path / "bad", "voxnet", 1, "train.lr_schedule=step",
                       "tracking=false"))
+
+
+def test_a_checkpoint_is_the_same_bytes_whatever_its_name(tmp_path):
+    """The same state gives the same bytes (torch names a checkpoint's inner folder after the file
+    it is given; ours gets an open file, so neither the name nor the temporary name's pid shows)."""
+    import torch
+
+    from nbv.learn.checkpoints import load_checkpoint, save_checkpoint
+
+    state = {"model": {"w": torch.arange(6.0).reshape(2, 3)}, "epoch": 3}
+    save_checkpoint(tmp_path / "a" / "best.pt", **state)
+    save_checkpoint(tmp_path / "b" / "last.pt", **state)
+    assert (tmp_path / "a" / "best.pt").read_bytes() == (tmp_path / "b" / "last.pt").read_bytes()
+    assert torch.equal(load_checkpoint(tmp_path / "b" / "last.pt")["model"]["w"], state["model"]["w"])

@@ -17,8 +17,11 @@ CKPT_FORMAT = "nbv-train-ckpt/1"
 
 
 def save_checkpoint(path: Path, **state) -> None:
-    with atomic_path(path) as tmp:
-        torch.save({"format": CKPT_FORMAT, **state}, tmp)
+    # into an open file, not a path: given a path, torch names the archive's inner folder after
+    # the file (here the temporary name, which holds the pid), and the same state would not give
+    # the same bytes
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        torch.save({"format": CKPT_FORMAT, **state}, f)
 
 
 def publish(src: Path, dst: Path) -> None:

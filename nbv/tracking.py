@@ -565,19 +565,20 @@ def flush_journal(block: bool = True) -> int:
             if parent:
                 tags["mlflow.parentRunId"] = parent
             run_id = rec.get("run_id")
+            resumed = bool(run_id)       # a flush killed after create_run: tags may be missing
             if not run_id:
                 run = retry(lambda: client.create_run(exp, start_time=rec["start_ms"], tags=tags,
                                                       run_name=rec["name"]))
                 run_id = rec["run_id"] = run.info.run_id
                 _write_json(f, rec)
-            params = [Param(k, v) for k, v in rec["params"].items()]
-            metrics = [Metric(k, v, ts, step) for k, v, ts, step in rec["metrics"]]
-            for chunk in _chunks(params, 100):
-                retry(lambda: client.log_batch(run_id, params=chunk))
-            for chunk in _chunks(metrics, 1000):
-                retry(lambda: client.log_batch(run_id, metrics=chunk))
-            for chunk in _chunks([RunTag(k, v) for k, v in tags.items()], 100):
-                retry(lambda: client.log_batch(run_id, tags=chunk))
+            # params, metrics (and the tags, which went with create_run unless resumed) in as few
+            # calls as MLflow's limits allow: one for a data job
+            params = list(_chunks([Param(k, v) for k, v in rec["params"].items()], 100))
+            metrics = list(_chunks([Metric(k, v, ts, step) for k, v, ts, step in rec["metrics"]], 1000))
+            tag_chunks = list(_chunks([RunTag(k, v) for k, v in tags.items()], 100)) if resumed else []
+            for i in range(max(len(params), len(metrics), len(tag_chunks))):
+                batch = [c[i] if i < len(c) else [] for c in (params, metrics, tag_chunks)]
+                retry(lambda: client.log_batch(run_id, params=batch[0], metrics=batch[1], tags=batch[2]))
             for path, subdir in rec["artifacts"]:
                 if Path(path).is_file():
                     retry(lambda: client.log_artifact(run_id, path, subdir))

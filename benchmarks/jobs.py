@@ -8,7 +8,8 @@ Times, as medians of ``--runs`` fresh processes:
   viewer, ``nbv.geometry.mesh.o3d``);
 - one ``prepare`` job of the quick preset (``python -m nbv.stages.prepare``) with tracking off,
   logging its run at once (as outside Snakemake), and journalling it (as under Snakemake); then
-  one process that logs the journalled runs (``flush_journal``), per run;
+  one process that logs the journalled runs (``flush_journal``), and a flush of 40 records per
+  run (MLflow imported, store open);
 - in this process, drawing four 32^3 occupancy grids (the dataset summary's ``grids.png``) with
   ``Axes3D.voxels`` and with ``nbv.figures.draw_grid`` (one collection of visible faces).
 Writes benchmarks/results/jobs.md.
@@ -92,6 +93,32 @@ def time_panels(runs: int) -> tuple[float, float, str]:
     return out["voxels"], out["faces"], what
 
 
+FLUSH = """
+import sys, time
+from nbv import tracking
+cfg = {"seed": 0, "oracle": {"gap": 0.005, "s_cov": 0.95}, "sensor": {"width": 320}}
+for i in range(int(sys.argv[1])):
+    with tracking.job_run("label", "bench", cfg, {"object": f"o{i}"}, journal=True) as r:
+        r.metrics({f"m{k}": float(k) for k in range(12)})
+tracking._mlflow()
+tracking.ensure_experiment("nbv-bench")
+t0 = time.perf_counter()
+n = tracking.flush_journal()
+print((time.perf_counter() - t0) / n)
+"""
+
+
+def flush_per_run(n: int) -> float:
+    """Milliseconds per run of one flush of ``n`` journal records (MLflow imported, store open)."""
+    with tempfile.TemporaryDirectory() as d:
+        env = {**os.environ, "NBV_RESULTS": d, "NBV_INVOCATION": "bench", "NBV_TRACKING_JOURNAL": "1"}
+        p = subprocess.run([sys.executable, "-c", FLUSH, str(n)], cwd=REPO, env=env,
+                           capture_output=True, text=True)
+        if p.returncode != 0:
+            raise SystemExit(p.stderr[-2000:])
+        return 1000 * float(p.stdout.split()[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=3)
@@ -126,6 +153,9 @@ def main() -> None:
         t = wall([py, "-c", "from nbv import tracking; print(tracking.flush_journal())"], 1, base)[0]
         figs["flush_s"], figs["flush_runs"] = t, n
         log.say(f"flush_journal of {n} runs, one process  {t:6.2f} s  (import mlflow included)")
+    per_run = flush_per_run(40)
+    figs["flush_per_run_ms"] = per_run
+    log.say(f"flush_journal, per run (40 records, store open) {per_run:5.0f} ms")
     v, f, what = time_panels(a.runs)
     figs.update({"panel_voxels_s": v, "panel_faces_s": f, "panel_grids": what})
     log.say(f"4 grids ({what}): Axes3D.voxels {v:.2f} s, draw_grid {f:.2f} s ({v / f:.1f}x faster)")

@@ -427,7 +427,9 @@ def _now_ms() -> int:
 
 
 def _write_json(path: Path, record: dict) -> None:
-    """Atomically (temporary name, then rename): a reader sees the old record or the new one."""
+    """Atomically (temporary name, then rename): a reader sees the old record or the new one.
+    (Not :func:`nbv.io.write_text`: its temporary name ends in ``.json``, which a concurrent
+    flush would take for a record.)"""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(record))
     os.replace(tmp, path)

@@ -30,18 +30,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from record import Log  # noqa: E402
+from record import Log, wall  # noqa: E402
 
-
-def wall(cmd: list[str], runs: int, env: dict | None = None) -> list[float]:
-    out = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env={**os.environ, **(env or {})})
-        out.append(time.perf_counter() - t0)
-        if p.returncode != 0:
-            raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
-    return out
 
 
 def grids_for_panel():
@@ -126,14 +116,13 @@ def main() -> None:
     a = ap.parse_args()
     log = Log()
     py = sys.executable
-    med = lambda xs: statistics.median(xs)  # noqa: E731
     figs: dict = {}
-    floor = med(wall([py, "-c", "import numpy"], a.runs))
+    floor = statistics.median(wall([py, "-c", "import numpy"], a.runs))
     figs["floor_s"] = floor
     log.say(f"floor: python -c 'import numpy'      {floor:6.2f} s")
     for key, code in (("import_mlflow", "import mlflow"), ("import_open3d", "import open3d"),
                       ("import_open3d_nbv", "from nbv.geometry.mesh import o3d; o3d()")):
-        t = med(wall([py, "-c", code], a.runs))
+        t = statistics.median(wall([py, "-c", code], a.runs))
         figs[key + "_s"] = t
         log.say(f"{key:34s} {t:6.2f} s  ({t / floor:4.1f}x the floor)")
     with tempfile.TemporaryDirectory() as d:
@@ -146,7 +135,7 @@ def main() -> None:
         wall(job, 1, {**base})                      # creates the store (its schema migration)
         cases = (("off", {"NBV_TRACKING": "off"}), ("live", {}), ("journal", {"NBV_TRACKING_JOURNAL": "1"}))
         for name, env in cases:
-            t = med(wall(job, a.runs, {**base, **env}))
+            t = statistics.median(wall(job, a.runs, {**base, **env}))
             figs[f"prepare_{name}_s"] = t
             log.say(f"prepare job, tracking {name:8s}        {t:6.2f} s  ({t / floor:4.1f}x the floor)")
         n = len(list((res / ".mlflow-journal").glob("*.json")))

@@ -12,6 +12,7 @@ import os
 import platform
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -67,3 +68,17 @@ class Log:
 
     def write(self, name: str, figures: dict) -> Path:
         return write(name, self.lines, figures)
+
+
+def wall(cmd: list[str], runs: int, env: dict | None = None) -> list[float]:
+    """Wall seconds of ``runs`` runs of ``cmd`` in the repository (with ``env`` added to the
+    environment); a failing run ends the benchmark with its stderr."""
+    out = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True,
+                           env={**os.environ, **(env or {})})
+        out.append(time.perf_counter() - t0)
+        if p.returncode != 0:
+            raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+    return out

@@ -14,6 +14,12 @@ Conventions
 * ``init``: ``trunc_normal`` (default, the paper's: conv weights ~ N(0, 0.1^2) truncated at +-2 sigma
   like ``tf.truncated_normal``, conv biases 0) or ``default`` (PyTorch's Kaiming-uniform).
   Fully connected layers keep PyTorch's default initialisation in both cases.
+* ``fc_init`` (every network): the FC layers' weights. ``default`` is PyTorch's (uniform, bound
+  1/sqrt(fan_in)); ``glorot`` is TensorFlow's dense-layer default (Glorot-uniform, biases 0), which
+  the paper's TensorFlow implementation would have had; ``kaiming`` is He-normal for ReLU
+  (std sqrt(2 / fan_in), biases 0). PyTorch's default shrinks the signal by about 0.4 per ReLU
+  layer, so after NBV-Net's five FC layers the initial logits and the first layers' gradients are
+  near zero.
 
 These modules are the reference. Faster ways to compute the same functions (fused C++ kernels,
 pool-before-activation) live in :mod:`nbv.kernels`, which reads these modules' parameters and is
@@ -45,6 +51,24 @@ def init_conv(module: nn.Module, init: str) -> None:
                 nn.init.zeros_(m.bias)
 
 
+FC_INITS = ("default", "glorot", "kaiming")
+
+
+def init_fc(module: nn.Module, init: str) -> None:
+    """Initialise the Linear layers of ``module`` (``default`` | ``glorot`` | ``kaiming``)."""
+    if init not in FC_INITS:
+        raise NBVError(f"model.fc_init={init!r}: expected one of {', '.join(FC_INITS)}")
+    if init == "default":
+        return
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            if init == "glorot":
+                nn.init.xavier_uniform_(m.weight)
+            else:
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+            nn.init.zeros_(m.bias)
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
@@ -62,7 +86,8 @@ class NBVNet(nn.Module):
     """
 
     def __init__(self, stride: int = 1, dropout: float = 0.3, conv_dropout: bool = True,
-                 init: str = "trunc_normal", num_classes: int = NUM_CLASSES):
+                 init: str = "trunc_normal", num_classes: int = NUM_CLASSES,
+                 fc_init: str = "default"):
         super().__init__()
         if stride not in (1, 2):
             raise NBVError(f"model.stride={stride}: NBV-Net is defined for stride 1 or 2")
@@ -81,6 +106,7 @@ class NBVNet(nn.Module):
         self.fc5 = nn.Linear(50, num_classes)
         self.drop = nn.Dropout(dropout)
         init_conv(self, init)
+        init_fc(self, fc_init)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.pool(F.relu(self.conv1(x)))
@@ -106,7 +132,7 @@ class VoxNet(nn.Module):
 
     def __init__(self, dropout: tuple[float, float, float] | list[float] = (0.2, 0.3, 0.4),
                  init: str = "trunc_normal", num_classes: int = NUM_CLASSES,
-                 negative_slope: float = 0.1):
+                 negative_slope: float = 0.1, fc_init: str = "default"):
         super().__init__()
         if isinstance(dropout, (int, float)):
             dropout = (dropout,) * 3
@@ -120,6 +146,7 @@ class VoxNet(nn.Module):
         self.fc1 = nn.Linear(32 * 6 ** 3, 128)
         self.fc2 = nn.Linear(128, num_classes)
         init_conv(self, init)
+        init_fc(self, fc_init)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.drop1(F.leaky_relu(self.conv1(x), self.slope))
@@ -133,7 +160,7 @@ class FCNet(nn.Module):
     """Flatten 32^3 -> FC 1500 -> 750 -> 100 -> 50 -> 14, ReLU + dropout after each hidden layer."""
 
     def __init__(self, dropout: float = 0.3, num_classes: int = NUM_CLASSES,
-                 init: str = "default", hidden=(1500, 750, 100, 50)):
+                 init: str = "default", hidden=(1500, 750, 100, 50), fc_init: str = "default"):
         super().__init__()
         if init not in ("default", "trunc_normal"):
             raise NBVError(f"model.init={init!r}: expected 'trunc_normal' or 'default'")
@@ -141,6 +168,7 @@ class FCNet(nn.Module):
         self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
         self.out = nn.Linear(sizes[-1], num_classes)
         self.drop = nn.Dropout(dropout)
+        init_fc(self, fc_init)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x.flatten(1)

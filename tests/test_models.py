@@ -72,6 +72,49 @@ def test_truncated_normal_init_and_default():
         NBVNet(init="xavier")
 
 
+def _fc_layers(m):
+    return [x for x in m.modules() if isinstance(x, torch.nn.Linear)]
+
+
+@pytest.mark.parametrize("name", ["nbvnet", "voxnet", "fc"])
+def test_fc_init_glorot_and_kaiming_against_their_formulas(name):
+    """Glorot-uniform: |w| <= sqrt(6 / (fan_in + fan_out)), std = that bound / sqrt(3);
+    He-normal: std sqrt(2 / fan_in); biases 0 for both. The convs keep their own init."""
+    torch.manual_seed(0)
+    ref = build(name)
+    torch.manual_seed(0)
+    g = build(name, fc_init="glorot")
+    torch.manual_seed(0)
+    k = build(name, fc_init="kaiming")
+    for lg, lk in zip(_fc_layers(g), _fc_layers(k)):
+        fan_out, fan_in = lg.weight.shape
+        bound = math.sqrt(6.0 / (fan_in + fan_out))
+        assert lg.weight.abs().max().item() <= bound + 1e-7
+        assert lg.weight.std().item() == pytest.approx(bound / math.sqrt(3), rel=0.15)
+        assert lk.weight.std().item() == pytest.approx(math.sqrt(2.0 / fan_in), rel=0.15)
+        assert (lg.bias == 0).all() and (lk.bias == 0).all()
+    convs = [x for x in ref.modules() if isinstance(x, torch.nn.Conv3d)]
+    for c, cg in zip(convs, [x for x in g.modules() if isinstance(x, torch.nn.Conv3d)]):
+        assert torch.equal(c.weight, cg.weight)
+
+
+def test_fc_init_default_is_pytorchs_and_draws_nothing_more():
+    """``fc_init=default`` gives the same weights as a model built without it, and the random
+    stream after it is the same (so every earlier seed still gives the same network)."""
+    torch.manual_seed(3)
+    a = NBVNet()
+    after_a = torch.rand(1)
+    torch.manual_seed(3)
+    b = NBVNet(fc_init="default")
+    assert torch.equal(torch.rand(1), after_a)
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        assert torch.equal(pa, pb)
+    bound = 1 / math.sqrt(1500)   # PyTorch's: uniform, 1/sqrt(fan_in)
+    assert a.fc2.weight.abs().max().item() <= bound + 1e-7
+    with pytest.raises(NBVError, match="model.fc_init='xavier'"):
+        NBVNet(fc_init="xavier")
+
+
 def test_dropout_is_the_drop_probability():
     m = NBVNet(dropout=0.3)
     assert m.drop.p == pytest.approx(0.3) and m.conv_drop.p == pytest.approx(0.3)

@@ -558,3 +558,19 @@ def test_a_checkpoint_is_the_same_bytes_whatever_its_name(tmp_path):
     save_checkpoint(tmp_path / "b" / "last.pt", **state)
     assert (tmp_path / "a" / "best.pt").read_bytes() == (tmp_path / "b" / "last.pt").read_bytes()
     assert torch.equal(load_checkpoint(tmp_path / "b" / "last.pt")["model"]["w"], state["model"]["w"])
+
+
+@pytest.mark.parametrize("model", ["nbvnet", "voxnet", "fc"])
+def test_quick_preset_sets_the_fc_init_and_dropout_of_whichever_network(model):
+    """experiment=quick changes two model keys for every network (short training); the paper's
+    settings keep PyTorch's FC init and the paper's dropout."""
+    from nbv.learn.loop import build_model
+
+    q = make_cfg(["experiment=quick", f"model={model}"])
+    assert q.model.fc_init == "glorot" and q.model.dropout == 0.1
+    m = build_model(q)
+    drops = {x.p for x in m.modules() if isinstance(x, torch.nn.Dropout)} - {0.0}
+    assert drops == {0.1}
+    assert all((x.bias == 0).all() for x in m.modules() if isinstance(x, torch.nn.Linear))
+    p = make_cfg([f"model={model}"])
+    assert p.model.fc_init == "default" and p.model.dropout != 0.1

@@ -3,3 +3,4 @@ _target_: nbv.models.FCNet
 name: fc
 dropout: 0.3
 init: default
+fc_init: default      # FC weights: default (PyTorch) | glorot | kaiming (nbv/models.py)

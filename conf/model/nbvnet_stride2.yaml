@@ -6,3 +6,4 @@ stride: 2
 dropout: 0.3
 conv_dropout: true
 init: trunc_normal
+fc_init: default      # FC weights: default (PyTorch) | glorot | kaiming (nbv/models.py)

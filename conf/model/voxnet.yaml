@@ -3,3 +3,4 @@ _target_: nbv.models.VoxNet
 name: voxnet
 dropout: [0.2, 0.3, 0.4]
 init: trunc_normal
+fc_init: default      # FC weights: default (PyTorch) | glorot | kaiming (nbv/models.py)

@@ -1,8 +1,9 @@
-# The quick preset's objects: twelve training objects and the same three held-out objects.
-# Twelve distinct shapes (boxes, bottles, a mug and a cup, a pitcher, tools, a clamp, a banana, a
-# toy plane) because what lets a network plan for an unseen object is the number of different
-# shapes it learned from: with the same ~1,300 examples, 4 objects x 3 poses plan below `random`
-# on the padlock while these 12 beat it on every held-out object (docs/method.md).
+# The quick preset's objects: twenty-four training objects and the same three held-out objects.
+# Twenty-four distinct shapes (boxes, cans, bottles, a mug, cups, a pitcher, a bowl and a plate,
+# fruit, tools, clamps, blocks, a toy plane) at 20 initial views each rather than twelve at 40:
+# about the same number of examples (so the same training time), twice the shapes, and four
+# validation objects instead of two to choose the checkpoint on. What lets a network plan for an
+# unseen object is the number of different shapes it learned from (docs/method.md).
 defaults:
   - ycb_paper
   - _self_
@@ -19,3 +20,15 @@ train:
   - 051_large_clamp
   - 065-a_cups
   - 072-a_toy_airplane
+  - 002_master_chef_can
+  - 008_pudding_box
+  - 013_apple
+  - 016_pear
+  - 024_bowl
+  - 029_plate
+  - 033_spatula
+  - 036_wood_block
+  - 037_scissors
+  - 042_adjustable_wrench
+  - 061_foam_brick
+  - 071_nine_hole_peg_test

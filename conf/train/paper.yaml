@@ -15,7 +15,7 @@ test_fraction: 0.2
 test_objects: null      # object split: explicit list of held-out objects, else ~test_fraction of them
 val_fraction: 0.15      # whole objects kept out of training and testing, to choose the checkpoint
 val_objects: null       # (and a sweep's hyperparameters) on unseen shapes (0.15: 2 of 14 paper
-                        # objects, 2 of the quick preset's 12); 0 / null: choose on the test set
+                        # objects, 4 of the quick preset's 24); 0 / null: choose on the test set
 select_metric: gain     # validation objects choose by gain share (mean min(1, g(pred) / g(label)))
                         # or acc (top-1); without validation objects: test top-1 (the paper)
 split_seed: 0           # fixed split, independent of the training seed

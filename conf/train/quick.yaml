@@ -1,9 +1,9 @@
-# Under two minutes on a 2-core CPU for NBV-Net on the quick dataset (~6,400 examples).
+# About two minutes on a 2-core CPU for NBV-Net on the quick dataset (~5,600 examples, ~3,800 to train on).
 defaults:
   - paper
   - _self_
 epochs: 12
-batch_size: 32          # ~140 steps per epoch on the quick data
+batch_size: 32          # ~120 steps per epoch on the quick data
 lr_schedule: cosine     # 12 epochs end at lr/100: the last epochs settle instead of jumping
 target: soft            # the gains of every candidate, not one label: near-ties between views (most
                         # states past S_cov) are not taught as wrong

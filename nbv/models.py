@@ -17,9 +17,9 @@ Conventions
 * ``fc_init`` (every network): the FC layers' weights. ``default`` is PyTorch's (uniform, bound
   1/sqrt(fan_in)); ``glorot`` is TensorFlow's dense-layer default (Glorot-uniform, biases 0), which
   the paper's TensorFlow implementation would have had; ``kaiming`` is He-normal for ReLU
-  (std sqrt(2 / fan_in), biases 0). PyTorch's default shrinks the signal by about 0.4 per ReLU
-  layer, so after NBV-Net's five FC layers the initial logits and the first layers' gradients are
-  near zero.
+  (std sqrt(2 / fan_in), biases 0). PyTorch's default scales the signal's std by about
+  sqrt(1/6) ~ 0.41 per ReLU layer, so after NBV-Net's five FC layers the initial logits are
+  nearly equal.
 
 These modules are the reference. Faster ways to compute the same functions (fused C++ kernels,
 pool-before-activation) live in :mod:`nbv.kernels`, which reads these modules' parameters and is

@@ -13,7 +13,7 @@ oracle:
 model:            # 12 epochs of a few thousand examples: a network that must learn fast
   fc_init: glorot # TensorFlow's dense-layer default; PyTorch's shrinks the signal through the FC
                   # layers and leaves the network near its class prior for most of the 12 epochs
-  dropout: 0.1    # 0.3 underfits at this length (training top-1 0.31 below test's 0.34)
+  dropout: 0.1    # 0.3 underfits at this length (12 objects: training top-1 0.31, 0.43 at 0.1)
 sensor:
   width: 320
   height: 240

@@ -148,6 +148,10 @@ def check_train_config(tcfg: DictConfig) -> None:
     t = tcfg.get("soft_temperature", 0.25)
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0:
         bad("soft_temperature", t, "a number > 0")
+    e = tcfg.get("ema")
+    if e is not None and (isinstance(e, bool) or not isinstance(e, (int, float))
+                          or not 0.0 < e < 1.0):
+        bad("ema", e, "null (off) or a decay strictly between 0 and 1, e.g. 0.99")
     vf = tcfg.get("val_fraction") or 0.0
     if isinstance(vf, bool) or not isinstance(vf, (int, float)) or not 0.0 <= vf < 1.0:
         bad("val_fraction", vf, "a fraction in [0, 1)")

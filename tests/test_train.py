@@ -574,3 +574,59 @@ def test_quick_preset_sets_the_fc_init_and_dropout_of_whichever_network(model):
     assert all((x.bias == 0).all() for x in m.modules() if isinstance(x, torch.nn.Linear))
     p = make_cfg([f"model={model}"])
     assert p.model.fc_init == "default" and p.model.dropout != 0.1
+
+
+def test_weight_average_by_hand():
+    """train.ema: the first update copies the weights, each later one moves the average by
+    1 - min(decay, (1 + n) / (10 + n)) towards them (n: updates so far)."""
+    from nbv.learn.averaging import ema_decay_at, weight_average
+
+    assert ema_decay_at(0.99, 1) == pytest.approx(2 / 11)
+    assert ema_decay_at(0.99, 90) == pytest.approx(91 / 100)
+    assert ema_decay_at(0.99, 10_000) == 0.99
+    assert weight_average(torch.nn.Linear(2, 1), None) is None
+    for bad in (0, 1, 1.5, True, "0.9"):
+        with pytest.raises(NBVError, match=r"train\.ema"):
+            weight_average(torch.nn.Linear(2, 1), bad)
+    net = torch.nn.Linear(2, 1)
+    avg = weight_average(net, 0.5)
+    w = [torch.tensor([[1.0, 2.0]]), torch.tensor([[3.0, 6.0]]), torch.tensor([[5.0, 2.0]])]
+    expect = None
+    for n, wi in enumerate(w):
+        with torch.no_grad():
+            net.weight.copy_(wi)
+        avg.update_parameters(net)
+        d = ema_decay_at(0.5, n)
+        expect = wi.clone() if expect is None else d * expect + (1 - d) * wi
+        assert torch.allclose(avg.module.weight, expect)
+    # d_1 = 2/11, d_2 = min(0.5, 3/12) = 0.25: (1, 2) -> (2.636, 5.273) -> (4.409, 2.818)
+    assert torch.allclose(avg.module.weight, torch.tensor([[4.4091, 2.8182]]), atol=1e-4)
+    assert type(avg.module) is torch.nn.Linear and avg.module is not net
+
+
+def test_ema_training_keeps_the_average_and_resumes_exactly(dataset, results, tmp_path):
+    """best.pt holds the averaged weights (what was scored), last.pt the trained ones and the
+    average; an interrupted run resumes both and ends where the uninterrupted run ends."""
+    from nbv.learn.checkpoints import load_checkpoint
+
+    common = ["train.ema=0.9", "train.log_model=false", "tracking=false"]
+    a, c = tmp_path / "a", tmp_path / "c"
+    run(train_cfg(dataset, a, "nbvnet", 3, *common))
+    run(train_cfg(dataset, c, "nbvnet", 3, "train.stop_after=1", *common))
+    run(train_cfg(dataset, c, "nbvnet", 3, *common))
+    ha, hc = (json.loads((d / "metrics.json").read_text()) for d in (a, c))
+    assert ha["ema"] == 0.9
+    for k in ("train_loss", "test_loss", "test_acc"):
+        assert ha["history"][k] == pytest.approx(hc["history"][k], rel=1e-6, abs=1e-7), k
+    last = load_checkpoint(a / "last.pt")
+    assert int(last["ema"]["n_averaged"]) == 3 * 3       # 3 epochs of 3 batches (96 / 40)
+    w = "fc5.weight"
+    assert not torch.equal(last["model"][w], last["ema"]["module." + w])
+    one = tmp_path / "one"                               # one epoch: best.pt is that epoch's
+    run(train_cfg(dataset, one, "nbvnet", 1, *common))
+    l1, b1 = load_checkpoint(one / "last.pt"), load_checkpoint(one / "best.pt")
+    assert all(torch.equal(b1["model"][k], l1["ema"]["module." + k]) for k in b1["model"])
+    cl = load_checkpoint(c / "last.pt")
+    assert torch.allclose(cl["ema"]["module." + w], last["ema"]["module." + w], atol=1e-6)
+    with pytest.raises(NBVError, match=r"train\.ema"):
+        run(train_cfg(dataset, tmp_path / "bad", "nbvnet", 1, "train.ema=1.0", "tracking=false"))

@@ -7,6 +7,8 @@ batch_size: 200
 epochs: 500
 target: hard            # hard: cross-entropy on the oracle label (the paper) | soft: on a
                         # distribution over the valid candidates from their gains (docs/method.md)
+ema: null               # null: evaluate and keep the trained weights (the paper) | a decay in (0, 1):
+                        # their moving average over the optimizer steps (nbv/learn/averaging.py)
 soft_temperature: 0.25  # soft: temperature relative to the best gain (q ~ exp(g / (T g*)))
 dag_models: [nbvnet, voxnet, fc]  # the networks the Snakemake DAG trains and evaluates
 dag_splits: [example, object]  # the splits the Snakemake DAG trains every network on

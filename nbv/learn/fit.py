@@ -24,6 +24,7 @@ from ..figures import save_confusion
 from ..io import NBVError, write_json
 from ..models import count_parameters
 from .checkpoints import _fingerprint, load_checkpoint, publish, save_checkpoint
+from .averaging import weight_average
 from .dataset import NBVDataset
 from .loop import (build_model, evaluate, make_optimizer, model_name, precision_ctx,
                    retain_freed_memory, select_device, train_epoch)
@@ -123,6 +124,12 @@ def _run_training(cfg: DictConfig) -> float:
     forward = fast or model
     mem = fast.memory_format if fast is not None else torch.contiguous_format
     opt = make_optimizer(model, tcfg, fast)
+    # train.ema: the moving average of the weights is what is evaluated, chosen and saved as
+    # best.pt; last.pt keeps the trained weights (to resume) and the average beside them
+    ema = weight_average(model, tcfg.get("ema"))
+    scored = ema.module if ema is not None else model
+    fast_scored = kernels.accelerate(scored) if ema is not None else fast
+    score_forward = fast_scored or scored
     n_params = count_parameters(model)
     bs, epochs = int(tcfg.batch_size), int(tcfg.epochs)
     if bs < 1 or epochs < 1:
@@ -151,6 +158,11 @@ def _run_training(cfg: DictConfig) -> float:
     if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
+        if ema is not None:
+            if "ema" not in ck:
+                raise NBVError(f"{last_p}: has no weight average to resume train.ema from; "
+                               "delete it to train from scratch")
+            ema.load_state_dict(ck["ema"])
         torch.set_rng_state(ck["rng"]["torch"])
         hist = {k: list(ck["history"].get(k, [])) for k in keys}
         start, best, run_id = int(ck["epoch"]) + 1, dict(ck["best"]), ck.get("mlflow_run_id")
@@ -183,15 +195,16 @@ def _run_training(cfg: DictConfig) -> float:
             for g in opt.param_groups:        # a function of the epoch alone: resumes exactly
                 g["lr"] = lr
             m = train_epoch(model, forward, opt, data, tr_idx, bs, int(cfg.seed), epoch, device, mem,
-                            precision, bool(tcfg.progress), f"{name} epoch {epoch}/{epochs}")
+                            precision, bool(tcfg.progress), f"{name} epoch {epoch}/{epochs}",
+                            after_step=ema.update_parameters if ema is not None else None)
             secs = time.perf_counter() - t0
-            te, conf = evaluate(model, forward, data, te_idx, int(tcfg.eval_batch_size), device, mem,
-                                precision)
+            te, conf = evaluate(scored, score_forward, data, te_idx, int(tcfg.eval_batch_size),
+                                device, mem, precision)
             m.update(te)
             m["lr"] = lr
             if len(va_idx):
-                va, _ = evaluate(model, forward, data, va_idx, int(tcfg.eval_batch_size), device,
-                                 mem, precision)
+                va, _ = evaluate(scored, score_forward, data, va_idx, int(tcfg.eval_batch_size),
+                                 device, mem, precision)
                 m.update({k.replace("test_", "val_"): v for k, v in va.items()})
             m["epoch_seconds"] = secs
             for k in keys:
@@ -206,7 +219,7 @@ def _run_training(cfg: DictConfig) -> float:
             if m[select] > best[select]:
                 best = {"epoch": epoch, **{k: m[k] for k in keys if k != "epoch_seconds"}}
                 best_conf = conf
-                save_checkpoint(best_state, model=model.state_dict(), epoch=epoch, best=best,
+                save_checkpoint(best_state, model=scored.state_dict(), epoch=epoch, best=best,
                                 model_name=name, fingerprint=fp,
                                 config=json.dumps(params, default=str))
                 publish(best_state, best_p)
@@ -220,7 +233,8 @@ def _run_training(cfg: DictConfig) -> float:
                                 best_on_test=best_test,
                                 rng={"torch": torch.get_rng_state()}, mlflow_run_id=run_id,
                                 model_name=name, fingerprint=fp,
-                                config=json.dumps(params, default=str))
+                                config=json.dumps(params, default=str),
+                                **({"ema": ema.state_dict()} if ema is not None else {}))
             if stop:
                 log.info("early stopping at epoch %d: no %s gain for %d epochs", epoch,
                          select.replace("_", " "), no_gain)
@@ -240,7 +254,7 @@ def _run_training(cfg: DictConfig) -> float:
             "epochs_planned": epochs, "stopped_early": stopped_early,
             "seconds_per_epoch": float(np.median(secs)) if secs else None,
             "device": str(device), "threads": torch.get_num_threads(), "precision": precision,
-            "kernels": fast is not None,
+            "kernels": fast is not None, "ema": tcfg.get("ema"),
             "history": {"epoch": list(range(1, done + 1)), **hist}, "final": final,
             "selected_on": "validation objects" if select.startswith("val") else "test set",
             "selected_by": select,

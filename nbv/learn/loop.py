@@ -124,9 +124,11 @@ def topk_correct(logits: torch.Tensor, labels: torch.Tensor) -> tuple[int, int]:
 # ------------------------------------------------------------------------------ the loops
 
 def train_epoch(model, forward, opt, data: NBVDataset, idx: torch.Tensor, batch_size: int, seed: int,
-                epoch: int, device, memory_format, precision: str, progress: bool, desc: str):
+                epoch: int, device, memory_format, precision: str, progress: bool, desc: str,
+                after_step=None):
     """One epoch of ``forward`` (the model's plain or accelerated forward); shuffling and dropout
-    depend only on (seed, epoch)."""
+    depend only on (seed, epoch). ``after_step(model)`` runs after every optimizer step (the
+    weight average of ``train.ema``)."""
     model.train()
     g = torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch)
     torch.manual_seed(int(seed) * 1_000_033 + epoch)
@@ -145,6 +147,8 @@ def train_epoch(model, forward, opt, data: NBVDataset, idx: torch.Tensor, batch_
         loss = F.cross_entropy(logits.float(), data.targets(bi, y))
         loss.backward()
         opt.step()
+        if after_step is not None:
+            after_step(model)
         with torch.no_grad():
             tot_loss += loss.detach().double().cpu() * len(y)
             a1, a3 = topk_correct(logits.detach(), y)

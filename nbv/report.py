@@ -156,7 +156,10 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
                   f"- dataset: S_cov {cfg.oracle.s_cov}, overlap by {cfg.oracle.overlap}, "
                   f"{int(cfg.oracle.get('explore', 0))} exploration rollout(s) per initial view; "
                   f"training: {cfg.train.target} targets, batch {cfg.train.batch_size}, lr "
-                  f"{cfg.train.lr} ({cfg.train.get('lr_schedule', 'constant')}), seed {cfg.seed}."]
+                  f"{cfg.train.lr} ({cfg.train.get('lr_schedule', 'constant')}), "
+                  + (f"weight average (EMA {cfg.train.ema}) scored and kept, "
+                     if cfg.train.get("ema") is not None else "")
+                  + f"seed {cfg.seed}."]
     for m, i in tinfo.items():
         lines.append(f"- {m}: {i['epochs']} epochs; the checkpoint of epoch {i.get('best_epoch')} "
                      f"(chosen on the {i.get('selected_on') or 'test set'}) has test accuracy "

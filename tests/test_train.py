@@ -110,6 +110,7 @@ def test_compose_train_presets_and_search():
     assert quick.train.target == "soft" and quick.train.lr_schedule == "cosine"
     assert quick.oracle.explore == 1 and list(quick.train.dag_models) == ["nbvnet"]
     assert quick.train.batch_size == 32 and list(quick.train.dag_splits) == ["example"]
+    assert quick.train.ema == 0.99 and paper.train.ema is None
     assert len(quick.objects.train) == 24 and not set(quick.objects.train) & set(quick.objects.test)
     # checkpoints are chosen on whole validation objects by default (2 of 14, 4 of 24)
     assert paper.train.val_fraction == quick.train.val_fraction == 0.15

@@ -3,6 +3,8 @@
     .venv/bin/python benchmarks/train.py                       # 15,000 examples, batch 200, 2 threads
     .venv/bin/python benchmarks/train.py --precision bf16_onednn --models voxnet,fc
     .venv/bin/python benchmarks/train.py --baseline-steps 5    # also the naive fp32 reference
+    .venv/bin/python benchmarks/train.py --models nbvnet --examples 3763 --batch 32 --ema 0.99
+                                                               # + the cost of train.ema (quick data)
 
 One epoch per network through the training code itself (:func:`nbv.learn.loop.train_epoch`: uint8
 grids converted per batch, fused Adam, the accelerated forward of :func:`nbv.kernels.accelerate`), on synthetic grids shaped like the real
@@ -58,6 +60,8 @@ def synthetic(n: int, seed: int = 0) -> NBVDataset:
     ds.labels = torch.from_numpy(rng.integers(0, 14, n).astype(np.int64))
     ds.objects = np.array(["synthetic"] * n)
     ds.shards = []
+    ds.soft = None                  # hard targets (the paper's loss)
+    ds.gains = torch.zeros(n, 14)
     return ds
 
 
@@ -72,24 +76,32 @@ def optimizer(model, precision: str, fused: bool = True, fast=None):
 
 
 def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast: bool = True,
-                  steps: int | None = None, fused: bool = True) -> tuple[float, float]:
+                  steps: int | None = None, fused: bool = True,
+                  ema: float | None = None) -> tuple[float, float]:
     """Wall and process-CPU seconds of one epoch (or of ``steps`` steps scaled to a full epoch).
     CPU seconds are what the epoch costs when other processes share the cores; on an idle
-    machine wall ~ CPU / threads."""
+    machine wall ~ CPU / threads. ``ema``: also update the weight average of ``train.ema``
+    after every step, as the training stage does."""
+    from nbv.learn.averaging import weight_average
+
     torch.manual_seed(0)
     model = BUILD[name]()
     acc = kernels.accelerate(model) if fast else None
     opt = optimizer(model, precision, fused, acc)
+    avg = weight_average(model, ema)
+    after = avg.update_parameters if avg is not None else None
     mem = acc.memory_format if acc is not None else torch.contiguous_format
     dev = torch.device("cpu")
     n = len(data)
     idx = torch.arange(n)
     # warm-up: oneDNN primitive creation, first-touch of the optimiser state
-    train_epoch(model, acc or model, opt, data, idx[:batch * 2], batch, 0, 0, dev, mem, precision, False, "")
+    train_epoch(model, acc or model, opt, data, idx[:batch * 2], batch, 0, 0, dev, mem, precision,
+                False, "", after_step=after)
     scale = 1.0 if steps is None else n / (batch * steps)
     sub = idx if steps is None else idx[:batch * steps]
     t0, c0 = time.perf_counter(), time.process_time()
-    train_epoch(model, acc or model, opt, data, sub, batch, 0, 1, dev, mem, precision, False, "")
+    train_epoch(model, acc or model, opt, data, sub, batch, 0, 1, dev, mem, precision, False, "",
+                after_step=after)
     return (time.perf_counter() - t0) * scale, (time.process_time() - c0) * scale
 
 
@@ -220,6 +232,10 @@ def main() -> None:
     ap.add_argument("--equivalence-steps", type=int, default=0,
                     help="for every network not in fp32: compare this many training steps' "
                          "losses against fp32")
+    ap.add_argument("--ema", type=float, default=None,
+                    help="also time epochs with the weight average of train.ema=D, alternating "
+                         "with plain ones (--ema-reps each); the figures go to train_ema.md")
+    ap.add_argument("--ema-reps", type=int, default=3)
     ap.add_argument("--no-floor", action="store_true",
                     help="skip the GEMM-rate measurement and the compute floor per epoch")
     ap.add_argument("--no-record", action="store_true",
@@ -290,6 +306,18 @@ def main() -> None:
             say(f"  {m} {prec[m]} vs fp32 over {eq['steps']} steps: max |loss diff| "
                 f"{eq['max_abs_loss_diff']:.4f} (fp32 {eq['curves']['fp32'][0]:.4f} -> "
                 f"{eq['curves']['fp32'][-1]:.4f})")
+        if a.ema is not None:
+            plain, avg = [], []
+            for _ in range(a.ema_reps):               # alternated: drift hits both alike
+                plain.append(epoch_seconds(m, data, a.batch, prec[m], steps=a.steps)[0])
+                avg.append(epoch_seconds(m, data, a.batch, prec[m], steps=a.steps, ema=a.ema)[0])
+            p0, e0 = min(plain), min(avg)
+            res.setdefault("ema", {})[m] = {"decay": a.ema, "plain_epoch_s": [round(x, 2) for x in plain],
+                                            "ema_epoch_s": [round(x, 2) for x in avg],
+                                            "overhead": round(e0 / p0 - 1, 4)}
+            say(f"  {m} with train.ema={a.ema}: fastest of {a.ema_reps} epochs {e0:.2f} s against "
+                f"{p0:.2f} s plain ({100 * (e0 / p0 - 1):+.1f} %); plain "
+                f"{', '.join(f'{x:.2f}' for x in plain)}, averaged {', '.join(f'{x:.2f}' for x in avg)}")
         if a.baseline_steps:
             b, bcpu = epoch_seconds(m, data, a.batch, "fp32", fast=False,
                                     steps=a.baseline_steps, fused=False)
@@ -301,7 +329,7 @@ def main() -> None:
                 f"CPU {bcpu:6.1f} s   prediction {bl:6.2f} ms")
     res["load_avg_1min_end"] = os.getloadavg()[0]
     if not a.no_record:
-        say(f"written to {log.write('train', res)}")
+        say(f"written to {log.write('train_ema' if a.ema is not None else 'train', res)}")
     print(json.dumps(res, sort_keys=True))
 
 

@@ -631,3 +631,18 @@ def test_ema_training_keeps_the_average_and_resumes_exactly(dataset, results, tm
     assert torch.allclose(cl["ema"]["module." + w], last["ema"]["module." + w], atol=1e-6)
     with pytest.raises(NBVError, match=r"train\.ema"):
         run(train_cfg(dataset, tmp_path / "bad", "nbvnet", 1, "train.ema=1.0", "tracking=false"))
+
+
+def test_training_benchmark_runs_on_the_training_code():
+    """benchmarks/train.py drives nbv.learn.loop.train_epoch (and the weight average) on synthetic
+    grids: a tiny run completes and reports an epoch time for each setting (figures unchecked)."""
+    r = subprocess.run([sys.executable, "benchmarks/train.py", "--models", "nbvnet",
+                        "--examples", "64", "--batch", "32", "--steps", "1", "--fastest-of", "0",
+                        "--latency-runs", "3", "--no-floor", "--no-record", "--threads", "1",
+                        "--ema", "0.99", "--ema-reps", "1"],
+                       cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["epoch_s"]["nbvnet"] > 0 and res["latency_ms"]["nbvnet"] > 0
+    assert res["ema"]["nbvnet"]["decay"] == 0.99
+    assert len(res["ema"]["nbvnet"]["ema_epoch_s"]) == 1 and res["ema"]["nbvnet"]["ema_epoch_s"][0] > 0

@@ -130,6 +130,14 @@ _TRAIN_CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"),
                   "lr_schedule": ("constant", "cosine"), "optimizer": ("adam",)}
 
 
+def check_ema(decay) -> None:
+    """``train.ema``: null (off) or a decay strictly between 0 and 1."""
+    if decay is not None and (isinstance(decay, bool) or not isinstance(decay, (int, float))
+                              or not 0.0 < decay < 1.0):
+        raise NBVError(f"train.ema={decay!r}: expected null (off) or a decay strictly between 0 "
+                       "and 1, e.g. 0.99")
+
+
 def check_train_config(tcfg: DictConfig) -> None:
     """Refuse a bad ``train.*`` option by name before any file is read or written."""
     def bad(key, val, want):
@@ -148,10 +156,7 @@ def check_train_config(tcfg: DictConfig) -> None:
     t = tcfg.get("soft_temperature", 0.25)
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0:
         bad("soft_temperature", t, "a number > 0")
-    e = tcfg.get("ema")
-    if e is not None and (isinstance(e, bool) or not isinstance(e, (int, float))
-                          or not 0.0 < e < 1.0):
-        bad("ema", e, "null (off) or a decay strictly between 0 and 1, e.g. 0.99")
+    check_ema(tcfg.get("ema"))
     vf = tcfg.get("val_fraction") or 0.0
     if isinstance(vf, bool) or not isinstance(vf, (int, float)) or not 0.0 <= vf < 1.0:
         bad("val_fraction", vf, "a fraction in [0, 1)")

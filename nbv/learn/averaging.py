@@ -15,7 +15,7 @@ import torch
 from torch import nn
 from torch.optim.swa_utils import AveragedModel
 
-from ..io import NBVError
+from ..checks import check_ema
 
 
 def ema_decay_at(decay: float, n: int) -> float:
@@ -27,17 +27,16 @@ def _ema_fn(decay: float):
     @torch.no_grad()
     def update(avg: list[torch.Tensor], cur: list[torch.Tensor], n: torch.Tensor) -> None:
         d = ema_decay_at(decay, int(n))
-        torch._foreach_lerp_(avg, [c.detach() for c in cur], 1.0 - d)
+        torch._foreach_lerp_(avg, cur, 1.0 - d)      # AveragedModel passes detached tensors
     return update
 
 
 def weight_average(model: nn.Module, decay: float | None) -> AveragedModel | None:
     """The moving average of ``model``'s parameters (``train.ema``), or None when ``decay`` is
     null. ``.module`` is a plain copy of the network holding the averaged weights."""
+    check_ema(decay)
     if decay is None:
         return None
-    if isinstance(decay, bool) or not isinstance(decay, (int, float)) or not 0.0 < decay < 1.0:
-        raise NBVError(f"train.ema={decay!r}: expected null (off) or a decay in (0, 1), e.g. 0.99")
     # AveragedModel deep-copies the module: the average is a network of the same class that
     # evaluates, accelerates and saves like the trained one
     return AveragedModel(model, multi_avg_fn=_ema_fn(float(decay)))

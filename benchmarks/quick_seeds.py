@@ -45,13 +45,14 @@ def run(cmd: list[str], log: Path) -> None:
         raise SystemExit(f"{' '.join(cmd)} failed, see {log}")
 
 
-def one_seed(seed: int, work: Path, overrides: list[str], results: Path) -> dict:
+def one_seed(seed: int, work: Path, overrides: list[str], results: Path,
+             model: str = "nbvnet") -> dict:
     out = work / f"seed{seed}"
     out.mkdir(parents=True, exist_ok=True)
     py = sys.executable
     t0 = time.perf_counter()
     if not all((out / "eval" / o / "summary.json").is_file() for o in OBJECTS):
-        run([py, "-m", "nbv.stages.train", "experiment=quick", "model=nbvnet",
+        run([py, "-m", "nbv.stages.train", "experiment=quick", f"model={model}",
              f"io.index={results}/dataset/index.json", f"io.out={out}/train", "train.threads=1",
              "train.progress=false", "train.log_model=false", "tracking=false", f"seed={seed}",
              *overrides], out / "train.log")
@@ -59,14 +60,14 @@ def one_seed(seed: int, work: Path, overrides: list[str], results: Path) -> dict
             run([py, "-m", "nbv.stages.evaluate", "experiment=quick", f"object='{o}'",
                  f"io.mesh={results}/objects/{o}/mesh.ply",
                  f"io.surface={results}/objects/{o}/surface.npz", f"io.out={out}/eval/{o}",
-                 f"++eval.models.nbvnet={out}/train/best.pt", "eval.planners=[nbvnet]",
+                 f"++eval.models.{model}={out}/train/best.pt", f"eval.planners=[{model}]",
                  "eval.threads=1", "eval.save_grids=false", "eval.progress=false",
                  "tracking=false", *overrides], out / f"eval_{o}.log")
     m = json.loads((out / "train" / "metrics.json").read_text())
     row = {"seed": seed, "epoch": m["best"]["epoch"], "val_gain": m["best"].get("val_gain"),
            "seconds": round(time.perf_counter() - t0, 1), "objects": {}}
     for o in OBJECTS:
-        s = json.loads((out / "eval" / o / "summary.json").read_text())["planners"]["nbvnet"]
+        s = json.loads((out / "eval" / o / "summary.json").read_text())["planners"][model]
         row["objects"][o] = {"coverage_at_3": s["budget"]["coverage_at_3"],
                              "top_class_share": s["choices"]["budget"]["top_class_share"]}
     return row
@@ -79,6 +80,7 @@ def main() -> None:
     ap.add_argument("--results", default="results/quick", help="the default DAG's results folder")
     ap.add_argument("--work", default=None)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--model", default="nbvnet", help="the network to train (conf/model/<name>)")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides for training and evaluation")
     a = ap.parse_args()
     results = Path(a.results)
@@ -90,10 +92,11 @@ def main() -> None:
         random[o] = json.loads(f.read_text())["planners"]["random"]["budget"]["coverage_at_3"]
     work = Path(a.work or f"results/quick_seeds/{a.tag}")
     log = Log()
-    log.say(f"quick preset, NBV-Net, overrides: {' '.join(a.overrides) or '(none)'}; "
+    log.say(f"quick preset, {a.model}, overrides: {' '.join(a.overrides) or '(none)'}; "
             f"seeds {a.seeds}, {a.jobs} jobs of one thread")
     with ThreadPoolExecutor(a.jobs) as ex:
-        rows = list(ex.map(lambda s: one_seed(s, work, a.overrides, results), a.seeds))
+        rows = list(ex.map(lambda s: one_seed(s, work, a.overrides, results, a.model),
+                            a.seeds))
     head = "| seed | epoch | val gain | " + " | ".join(
         f"{o} after 3 (%) / top class (%)" for o in OBJECTS) + " | both criteria |"
     log.say(head)
@@ -109,7 +112,7 @@ def main() -> None:
             f"{r['objects'][o]['coverage_at_3']:.1f} / {100 * r['objects'][o]['top_class_share']:.0f}"
             for o in OBJECTS) + f" | {'yes' if ok else 'no'} |")
     log.say(f"{passed} of {len(rows)} seeds meet both criteria on all three objects")
-    path = log.write(f"quick_seeds_{a.tag}", {"overrides": a.overrides, "random": random,
+    path = log.write(f"quick_seeds_{a.tag}", {"model": a.model, "overrides": a.overrides, "random": random,
                                               "rows": rows, "passed": passed})
     print(path)
 

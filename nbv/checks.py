@@ -127,7 +127,8 @@ _TRAIN_INT_KEYS = {"batch_size": 1, "epochs": 1, "split_seed": None, "checkpoint
 _TRAIN_OPT_INT_KEYS = {"early_stopping": 1, "threads": 1, "stop_after": 1}
 _TRAIN_CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"),
                   "split": ("example", "object"), "target": ("hard", "soft"),
-                  "lr_schedule": ("constant", "cosine"), "optimizer": ("adam",)}
+                  "lr_schedule": ("constant", "cosine"), "optimizer": ("adam",),
+                  "soft_candidates": ("valid", "all")}
 
 
 def check_ema(decay) -> None:

@@ -20,10 +20,11 @@ OCCUPIED = (0.12, 0.35, 0.85, 0.9)   # blue, as in the paper's figures
 UNKNOWN = (0.93, 0.62, 0.0, 0.35)    # orange, translucent
 COLORS = {"nbvnet": "#1f5fd9", "voxnet": "#e07b00", "fc": "#7a7a7a", "oracle": "#111111",
           "oracle_free": "#6b3fa0", "random": "#c9b400", "unknown_voxels": "#2a9d3a",
-          "entropy_ig": "#d62728", "nbvnet_stride2": "#5fa8ff"}
+          "entropy_ig": "#d62728", "nbvnet_stride2": "#5fa8ff",
+          "viewnet": "#00a5a8"}
 # the networks are drawn last, thicker and with markers, so that one equal to a baseline (or to
 # another network) stays visible
-MARKERS = {"nbvnet": "o", "voxnet": "s", "fc": "^", "nbvnet_stride2": "D"}
+MARKERS = {"nbvnet": "o", "voxnet": "s", "fc": "^", "nbvnet_stride2": "D", "viewnet": "v"}
 
 
 def save(fig, path) -> None:

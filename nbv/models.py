@@ -177,7 +177,93 @@ class FCNet(nn.Module):
         return self.out(x)
 
 
-MODELS = {"nbvnet": NBVNet, "nbvnet_stride2": nbvnet_stride2, "voxnet": VoxNet, "fc": FCNet}
+def view_rotations(classes: str = "even", n_classes: int = NUM_CLASSES) -> torch.Tensor:
+    """(V, 3, 3) camera -> world rotations of the class views (columns: camera x, y, z in world),
+    as :func:`nbv.geometry.viewsphere.look_at` gives them; the radius does not change them."""
+    from .geometry.viewsphere import class_positions, poses
+
+    _, rot = poses(class_positions(classes, int(n_classes), 1.0))
+    return torch.as_tensor(rot, dtype=torch.float32)
+
+
+class ViewNet(nn.Module):
+    """Scores each candidate view from the grid *as that view sees it*: one shared network for all
+    views, so what it learns about one direction holds for every other (NBV-Net and VoxNet must
+    learn each class's direction from examples of that class).
+
+    1. World frame (once per grid): Conv3d(1 -> ``width``, k3, pad 1) -> ReLU -> MaxPool(2):
+       local surface features on a 16^3 map (arrays [x, y, z], centred on the object, which every
+       view looks at).
+    2. For each class view v the feature map is resampled (nearest cell) into v's camera frame:
+       axes (depth along the optical axis, image y, image x), the same cube rotated, cells outside
+       it zero. Columns along depth are parallel rays from the view (an orthographic
+       approximation of the camera).
+    3. Shared per view: Conv3d(k3, s2) x2 (``2 width`` channels) -> FC ``hidden`` -> FC 1, with
+       the view's height above the ground (z of its unit direction: what a rotation about the
+       vertical does not change) joining the FC input.
+
+    Output: (B, V) logits, like the other networks. Rotations come from the view sphere's class
+    positions (``classes``, ``n_classes``: the data's ``viewsphere`` settings).
+    """
+
+    def __init__(self, classes: str = "even", n_classes: int = NUM_CLASSES, width: int = 8,
+                 hidden: int = 128, dropout: float = 0.1, num_classes: int = NUM_CLASSES,
+                 init: str = "default", fc_init: str = "default"):
+        super().__init__()
+        if int(n_classes) != int(num_classes):
+            raise NBVError(f"model.n_classes={n_classes}: the networks have {num_classes} classes")
+        rot = view_rotations(classes, n_classes)
+        self.register_buffer("rot", rot, persistent=False)
+        self.register_buffer("height", rot[:, 2, 2].neg().clone(), persistent=False)  # -zc.z
+        w = int(width)
+        self.conv0 = nn.Conv3d(1, w, 3, padding=1)
+        self.pool = nn.MaxPool3d(2)
+        self.conv1 = nn.Conv3d(w, 2 * w, 3, stride=2, padding=1)
+        self.conv2 = nn.Conv3d(2 * w, 4 * w, 3, stride=2, padding=1)
+        self.fc1 = nn.Linear(4 * w * (GRID // 8) ** 3 + 1, int(hidden))
+        self.fc2 = nn.Linear(int(hidden), 1)
+        self.drop = nn.Dropout(dropout)
+        init_conv(self, init)
+        init_fc(self, fc_init)
+        self._index_cache: dict = {}
+
+    def view_index(self, size: int, device) -> torch.Tensor:
+        """(V, S^3) flat index into a map of side S (C order over [x, y, z]) for every cell
+        (depth, y, x) of every view frame: the world cell nearest to R_v (x, y, depth), in
+        normalised coordinates; S^3 (one past the map) where that point lies outside the cube."""
+        key = (size, str(device))
+        if key not in self._index_cache:
+            t = (torch.arange(size, dtype=torch.float64) + 0.5) / size * 2 - 1
+            d, yy, xx = torch.meshgrid(t, t, t, indexing="ij")
+            cam = torch.stack([xx, yy, d], -1).reshape(-1, 3)                  # (S^3, 3)
+            world = torch.einsum("vij,nj->vni", self.rot.double(), cam)        # (V, S^3, 3)
+            ijk = torch.floor((world + 1) / 2 * size).long()
+            inside = ((ijk >= 0) & (ijk < size)).all(-1)
+            flat = (ijk[..., 0] * size + ijk[..., 1]) * size + ijk[..., 2]
+            self._index_cache[key] = torch.where(inside, flat, size ** 3).to(device)
+        return self._index_cache[key]
+
+    def views(self, f: torch.Tensor) -> torch.Tensor:
+        """(B, C, S, S, S) world-frame maps -> (B * V, C, S, S, S) the same in the view frames
+        (nearest cell, zero outside the cube), view-major within each example."""
+        b, c, s = f.shape[0], f.shape[1], f.shape[-1]
+        idx = self.view_index(s, f.device)
+        src = F.pad(f.reshape(b, c, -1), (0, 1))
+        out = src[:, :, idx]                                                   # (B, C, V, S^3)
+        return out.transpose(1, 2).reshape(b * idx.shape[0], c, s, s, s)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b = x.shape[0]
+        f = self.pool(F.relu(self.conv0(x - 0.5)))
+        y = self.views(f)
+        y = F.relu(self.conv1(y))
+        y = F.relu(self.conv2(y)).flatten(1)
+        h = self.height.to(y.dtype).repeat(b)[:, None]
+        y = self.drop(F.relu(self.fc1(torch.cat([y, h], 1))))
+        return self.fc2(y).view(b, -1)
+
+MODELS = {"nbvnet": NBVNet, "nbvnet_stride2": nbvnet_stride2, "voxnet": VoxNet, "fc": FCNet,
+          "viewnet": ViewNet}
 """Network name (``model.name`` of ``conf/model/<name>.yaml``) -> constructor."""
 
 
@@ -190,4 +276,4 @@ def build(name: str, **kw) -> nn.Module:
     return MODELS[name](**kw)
 
 
-__all__ = ["NBVNet", "VoxNet", "FCNet", "nbvnet_stride2", "build", "count_parameters", "MODELS"]
+__all__ = ["NBVNet", "VoxNet", "FCNet", "ViewNet", "nbvnet_stride2", "build", "count_parameters", "MODELS"]

@@ -8,7 +8,8 @@ import torch
 import torch.nn.functional as F
 
 from nbv.io import NBVError
-from nbv.models import FCNet, NBVNet, VoxNet, build, count_parameters, nbvnet_stride2
+from nbv.geometry.viewsphere import class_positions, look_at
+from nbv.models import FCNet, NBVNet, ViewNet, VoxNet, build, count_parameters, nbvnet_stride2
 
 
 def loss_fn(logits, labels):
@@ -25,6 +26,9 @@ EXPECTED_PARAMS = {
     "voxnet": 4_032 + 27_680 + 884_864 + 1_806,
     # 32768*1500+1500, 1500*750+750, 750*100+100, 100*50+50, 50*14+14
     "fc": 49_153_500 + 1_125_750 + 75_100 + 5_050 + 714,
+    # world conv 1*8*27+8; view convs 8*16*27+16, 16*32*27+32; fc (32*4^3 + 1 height)*128+128,
+    # 128+1 (one logit per view, 14 views)
+    "viewnet": 224 + 3_472 + 13_856 + 262_400 + 129,
 }
 
 
@@ -40,7 +44,7 @@ def test_shapes_and_parameter_counts(name):
 
 def test_parameter_totals_are_the_expected_numbers():
     assert EXPECTED_PARAMS == {"nbvnet": 1_581_996, "nbvnet_stride2": 825_996,
-                               "voxnet": 918_382, "fc": 50_360_114}
+                               "voxnet": 918_382, "fc": 50_360_114, "viewnet": 280_081}
     assert NBVNet().flat == 512 and nbvnet_stride2().flat == 8
 
 
@@ -167,3 +171,72 @@ def test_nbvnet_trains_under_bf16_autocast():
     # bf16 rounding also moves some max-pool winners, so the directions agree only roughly
     cos = F.cosine_similarity(grads["fp32"].flatten(), grads["bf16"].flatten(), dim=0)
     assert cos > 0.9, float(cos)
+
+
+def direct_view_frame(f: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """The slow reference of ViewNet.views for one (S, S, S) map [x, y, z] and one camera ->
+    world rotation: cell (depth, y, x) takes the map's cell holding the world point rot @ (x, y,
+    depth) (normalised coordinates, cell centres), or 0 outside the cube."""
+    s = f.shape[0]
+    out = np.zeros_like(f)
+    for d in range(s):
+        for y in range(s):
+            for x in range(s):
+                c = (np.array([x, y, d]) + 0.5) / s * 2 - 1
+                ijk = np.floor((rot @ c + 1) / 2 * s).astype(int)
+                if ((ijk >= 0) & (ijk < s)).all():
+                    out[d, y, x] = f[tuple(ijk)]
+    return out
+
+
+def test_viewnet_view_frames_against_a_direct_rotation():
+    m = ViewNet()
+    rng = np.random.default_rng(0)
+    f = rng.random((2, 3, 8, 8, 8)).astype(np.float32)
+    got = m.views(torch.from_numpy(f)).numpy().reshape(2, 14, 3, 8, 8, 8)
+    for v in (0, 5, 13):
+        rot = look_at(class_positions("even", 14, 0.4)[v])
+        for b in range(2):
+            for c in range(3):
+                np.testing.assert_array_equal(got[b, v, c], direct_view_frame(f[b, c], rot))
+    # the authors' view set gives other rotations
+    a = ViewNet(classes="authors")
+    assert not torch.allclose(a.rot, m.rot)
+    np.testing.assert_allclose(a.rot[2].numpy(), look_at(class_positions("authors", 14, 0.4)[2]),
+                               atol=1e-6)
+
+
+def test_viewnet_sees_a_cell_on_its_optical_axis_at_the_near_or_far_side():
+    """A cell between the object centre and camera v lies on v's optical axis (image centre) at
+    negative depth (towards the camera); the cell opposite it at positive depth."""
+    m = ViewNet()
+    s = 16
+    for v in (0, 7, 13):
+        d = class_positions("even", 14, 1.0)[v]
+        for sign in (1, -1):
+            f = torch.zeros(1, 1, s, s, s)
+            ijk = np.floor((sign * 0.6 * d + 1) / 2 * s).astype(int)
+            f[0, 0, ijk[0], ijk[1], ijk[2]] = 1.0
+            frame = m.views(f)[v, 0]
+            hits = np.argwhere(frame.numpy() > 0)
+            assert len(hits) >= 1
+            c = (hits.mean(0) + 0.5) / s * 2 - 1            # (depth, y, x), normalised
+            assert c[0] == pytest.approx(-0.6 * sign, abs=0.15)
+            assert abs(c[1]) < 0.15 and abs(c[2]) < 0.15
+
+
+def test_viewnet_heights_and_config_follow_the_view_sphere():
+    from hydra import compose, initialize_config_dir
+
+    from nbv.app import CONF_DIR
+    from nbv.learn.loop import build_model
+
+    m = ViewNet()
+    np.testing.assert_allclose(m.height.numpy(), class_positions("even", 14, 1.0)[:, 2], atol=1e-6)
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=["model=viewnet", "viewsphere.classes=authors"])
+    built = build_model(cfg)
+    assert isinstance(built, ViewNet)
+    np.testing.assert_allclose(built.rot.numpy(), ViewNet(classes="authors").rot.numpy())
+    with pytest.raises(NBVError, match="model.n_classes=12"):
+        ViewNet(n_classes=12)

@@ -446,6 +446,40 @@ def test_soft_target_distribution_and_loss_by_hand():
         soft_targets(gain, np.zeros((1, 14), bool), 0.5)
 
 
+def test_soft_targets_over_all_candidates(dataset):
+    """train.soft_candidates=all weighs every candidate by its gain alone (the unconstrained
+    oracle's view), valid or not; valid (the default) keeps the oracle's constraints."""
+    from nbv.learn.dataset import NBVDataset, soft_targets
+
+    idx = dataset if dataset.name == "index.json" else dataset / "index.json"
+    valid = NBVDataset(idx, target="soft")
+    free = NBVDataset(idx, target="soft", candidates="all")
+    gain = np.concatenate([s.fields["class_gain"] for s in free.shards])
+    ok = np.concatenate([s.fields["class_valid"] for s in free.shards])
+    np.testing.assert_array_equal(free.soft.numpy(), soft_targets(gain, np.ones_like(ok), 0.25))
+    np.testing.assert_array_equal(valid.soft.numpy(), soft_targets(gain, ok, 0.25))
+    assert (free.soft.numpy() > 0).all()             # every candidate weighs something
+    assert (valid.soft.numpy()[~ok] == 0).all()
+    np.testing.assert_array_equal(free.soft.numpy().argmax(1), gain.argmax(1))
+    # an invalid candidate that gains most is the free target's mode and weighs nothing in valid
+    g = np.zeros((1, 14))
+    g[0, [0, 9]] = [0.9, 0.3]
+    v = np.zeros((1, 14), bool)
+    v[0, 9] = True
+    assert soft_targets(g, v, 0.25)[0, 0] == 0
+    q = soft_targets(g, np.ones_like(v), 0.25)[0]
+    # (g - g*) / (T g*): 0 for class 0, (0.3 - 0.9) / 0.225 for class 9, -1 / 0.25 for the rest
+    w = np.exp([0.0, -0.6 / 0.225] + [-4.0] * 12)
+    np.testing.assert_allclose(q[[0, 9] + [c for c in range(14) if c not in (0, 9)]],
+                               w / w.sum(), rtol=1e-6)
+    with pytest.raises(NBVError, match="train.soft_candidates='some'"):
+        NBVDataset(idx, target="soft", candidates="some")
+    from nbv.checks import check_train_config
+
+    with pytest.raises(NBVError, match=r"train.soft_candidates='some': expected valid \| all"):
+        check_train_config(make_cfg(["train.soft_candidates=some"]).train)
+
+
 def test_soft_target_training_runs_and_is_recorded(dataset, results, tmp_path):
     run(train_cfg(dataset, tmp_path / "soft", "voxnet", 2, "train.target=soft", "tracking=false"))
     m = json.loads((tmp_path / "soft" / "metrics.json").read_text())
@@ -646,3 +680,24 @@ def test_training_benchmark_runs_on_the_training_code():
     assert res["epoch_s"]["nbvnet"] > 0 and res["latency_ms"]["nbvnet"] > 0
     assert res["ema"]["nbvnet"]["decay"] == 0.99
     assert len(res["ema"]["nbvnet"]["ema_epoch_s"]) == 1 and res["ema"]["nbvnet"]["ema_epoch_s"][0] > 0
+
+
+def test_viewnet_trains_and_plans_from_its_checkpoint(dataset, results, tmp_path):
+    """ViewNet goes through the same training, checkpoint and planner path as the paper's
+    networks: best.pt names it, rebuilds it with the view sphere's rotations, and scores a grid."""
+    from nbv.models import ViewNet
+    from nbv.planning.network import load_network
+
+    out = tmp_path / "vn"
+    run(train_cfg(dataset, out, "viewnet", 1, "tracking=false", "train.log_model=false"))
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["model"] == "viewnet" and m["n_params"] == 280_081
+    planner = load_network(out / "best.pt")
+    assert planner.name == "viewnet" and isinstance(planner.model, ViewNet)
+    assert planner.path == "torch"                  # no fused kernel: the plain module plans
+    ck = torch.load(out / "best.pt", weights_only=True)
+    assert json.loads(ck["config"])["model"]["classes"] == "even"
+    x = torch.rand(2, 1, 32, 32, 32)
+    with torch.no_grad():
+        s = planner.model(x)
+    assert s.shape == (2, 14) and torch.isfinite(s).all()

@@ -10,6 +10,8 @@ target: hard            # hard: cross-entropy on the oracle label (the paper) | 
 ema: null               # null: evaluate and keep the trained weights (the paper) | a decay in (0, 1):
                         # their moving average over the optimizer steps (nbv/learn/averaging.py)
 soft_temperature: 0.25  # soft: temperature relative to the best gain (q ~ exp(g / (T g*)))
+soft_candidates: valid  # soft: over the oracle's valid candidates (overlap and keypoint constraints
+                        # met) | all: over every candidate by its gain alone (as oracle_free chooses)
 dag_models: [nbvnet, voxnet, fc]  # the networks the Snakemake DAG trains and evaluates
 dag_splits: [example, object]  # the splits the Snakemake DAG trains every network on
 split: example          # example: 80/20 of examples (the paper) | object: whole objects held out

@@ -15,6 +15,7 @@ from ..shards import GRID_SCALE, index_shard_paths, read_shard
 
 
 TARGETS = ("hard", "soft")
+SOFT_CANDIDATES = ("valid", "all")
 
 
 def soft_targets(gain: np.ndarray, valid: np.ndarray, temperature: float) -> np.ndarray:
@@ -36,7 +37,10 @@ def soft_targets(gain: np.ndarray, valid: np.ndarray, temperature: float) -> np.
 
 class NBVDataset(Dataset):
     """Examples (grid, label) from a dataset index or a list of shard files; with
-    ``target="soft"``, also each example's distribution over the candidates (:func:`soft_targets`).
+    ``target="soft"``, also each example's distribution over the candidates (:func:`soft_targets`):
+    over the oracle's valid ones (``candidates="valid"``: those meeting the overlap and keypoint
+    constraints) or over all of them (``"all"``: the gains alone, as the unconstrained oracle
+    ``oracle_free`` chooses).
 
     ``self.grids`` is a uint8 tensor (N, R, R, R), ``self.labels`` int64 (N,), ``self.objects``
     the object name of each example. ``dataset[i]`` gives (float32 (1, R, R, R) probabilities,
@@ -44,7 +48,8 @@ class NBVDataset(Dataset):
     """
 
     def __init__(self, source: str | os.PathLike | Sequence[str | os.PathLike],
-                 resolution: int | None = 32, target: str = "hard", temperature: float = 0.25):
+                 resolution: int | None = 32, target: str = "hard", temperature: float = 0.25,
+                 candidates: str = "valid"):
         if isinstance(source, (str, os.PathLike)) and str(source).endswith(".json") \
                 and Path(source).name == "index.json":
             paths = index_shard_paths(source)
@@ -67,11 +72,16 @@ class NBVDataset(Dataset):
         # (N, C) float32 coverage gain of every candidate (schema /2): what choosing it would add
         self.gains = torch.from_numpy(np.concatenate([s.fields["class_gain"] for s in shards])
                                       .astype(np.float32))
+        if candidates not in SOFT_CANDIDATES:
+            raise NBVError(f"train.soft_candidates={candidates!r}: expected "
+                           f"{' or '.join(SOFT_CANDIDATES)}")
         self.soft = None          # (N, C) float32 training distributions for train.target=soft
         if target == "soft":
+            valid = np.concatenate([s.fields["class_valid"] for s in shards])
+            if candidates == "all":
+                valid = np.ones_like(valid, dtype=bool)
             self.soft = torch.from_numpy(soft_targets(
-                np.concatenate([s.fields["class_gain"] for s in shards]),
-                np.concatenate([s.fields["class_valid"] for s in shards]), temperature))
+                np.concatenate([s.fields["class_gain"] for s in shards]), valid, temperature))
 
     def __len__(self) -> int:
         return int(self.labels.shape[0])

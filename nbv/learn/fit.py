@@ -97,7 +97,8 @@ def _run_training(cfg: DictConfig) -> float:
     # --- everything that can be wrong is checked before training starts
     data = NBVDataset(index if str(index).endswith(".json") else [index], resolution=32,
                       target=str(tcfg.get("target", "hard")),
-                      temperature=float(tcfg.get("soft_temperature", 0.25)))
+                      temperature=float(tcfg.get("soft_temperature", 0.25)),
+                      candidates=str(tcfg.get("soft_candidates", "valid")))
     bad = (data.labels < 0) | (data.labels >= NUM_CLASSES)
     if bool(bad.any()):
         raise NBVError(f"dataset {index}: labels outside 0..{NUM_CLASSES - 1}")

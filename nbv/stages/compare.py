@@ -23,7 +23,7 @@ COLUMNS = ["model", "split", "n_params", "epochs_run", "final_test_acc", "best_t
            "best_epoch", "final_test_top3", "final_train_acc", "seconds_per_epoch", "selected_on",
            "val_acc", "test_gain", "val_gain", "max_test_acc"]
 LABELS = {"nbvnet": "NBV-Net", "nbvnet_stride2": "NBV-Net (stride 2)", "voxnet": "VoxNet",
-          "fc": "FC"}
+          "fc": "FC", "viewnet": "ViewNet"}
 
 
 def load(paths: list[Path]) -> list[dict]:

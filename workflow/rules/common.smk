@@ -137,8 +137,8 @@ def paper_targets(wildcards):
 
 # Minutes per training job (500 epochs on 2 CPU threads for `paper`; a few epochs for `quick`).
 _TRAIN_RUNTIME = {
-    "paper": {"nbvnet": 900, "nbvnet_stride2": 240, "voxnet": 600, "fc": 600},
-    "quick": {"nbvnet": 30, "nbvnet_stride2": 15, "voxnet": 20, "fc": 20},
+    "paper": {"nbvnet": 900, "nbvnet_stride2": 240, "voxnet": 600, "fc": 600, "viewnet": 1800},
+    "quick": {"nbvnet": 30, "nbvnet_stride2": 15, "voxnet": 20, "fc": 20, "viewnet": 60},
 }
 
 

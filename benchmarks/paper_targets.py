@@ -1,0 +1,137 @@
+"""A network trained on the paper data against the coverage targets of issue §6: within 1 point of
+``unknown_voxels`` and 3 of the oracle after 3 and after 5 next-best views (fixed budget) on every
+held-out object.
+
+    bash scripts/run.sh results/paper/dataset/index.json      # first: the paper data stages
+    .venv/bin/python benchmarks/paper_targets.py --tag nbvnet_soft_all --model nbvnet \\
+        train.epochs=20 train.target=soft train.soft_candidates=all train.lr_schedule=cosine
+
+    # 72 objects (objects=ycb_large_paper): their data stages, then train on them
+    .venv/bin/snakemake --cores all --config preset=paper name=paper_large \\
+        'hydra=["objects=ycb_large_paper"]' -- results/paper_large/dataset/index.json
+    .venv/bin/python benchmarks/paper_targets.py --tag large --index \\
+        results/paper_large/dataset/index.json objects=ycb_large_paper train.epochs=8 ...
+
+Trains ``python -m nbv.stages.train model=M [overrides]`` on ``results/paper/dataset`` (the
+paper preset's 14 objects; the checkpoint chosen on its validation objects), then evaluates the
+chosen checkpoint (``--checkpoint last`` : the last epoch's weights) with the paper preset's
+episodes on the three held-out objects. The baselines (``unknown_voxels``, the oracle,
+``oracle_free``, ``random``) are evaluated once into ``<work>/baselines`` and shared by every tag.
+A step whose outputs exist is not run again. The table goes to
+``benchmarks/results/paper_targets_<tag>.md`` (:mod:`record`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from record import REPO, Log  # noqa: E402
+
+OBJECTS = ("006_mustard_bottle", "035_power_drill", "038_padlock")
+BASELINES = ("oracle", "oracle_free", "random", "unknown_voxels")
+STEPS = (3, 5)
+
+
+def run(cmd: list[str], log: Path, threads: int) -> None:
+    with open(log, "w") as f:
+        p = subprocess.run(cmd, cwd=REPO, stdout=f, stderr=subprocess.STDOUT,
+                           env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed, see {log}")
+
+
+def evaluate(out: Path, results: Path, planners: list[str], extra: list[str]) -> dict:
+    """Per object, the summary of ``planners`` (evaluated once into ``out/<object>``)."""
+    py = sys.executable
+    got = {}
+    for o in OBJECTS:
+        if not (out / o / "summary.json").is_file():
+            out.mkdir(parents=True, exist_ok=True)
+            run([py, "-m", "nbv.stages.evaluate", f"object='{o}'",
+                 f"io.mesh={results}/objects/{o}/mesh.ply",
+                 f"io.surface={results}/objects/{o}/surface.npz", f"io.out={out}/{o}",
+                 f"eval.planners=[{','.join(planners)}]", "eval.threads=1",
+                 "eval.save_grids=false", "eval.progress=false", "tracking=false", *extra],
+                out / f"eval_{o}.log", 1)
+        got[o] = json.loads((out / o / "summary.json").read_text())["planners"]
+    return got
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tag", required=True, help="names the work folder and the result file")
+    ap.add_argument("--model", default="nbvnet", help="the network to train (conf/model/<name>)")
+    ap.add_argument("--checkpoint", choices=("best", "last"), default="best")
+    ap.add_argument("--results", default="results/paper", help="the paper preset's results folder")
+    ap.add_argument("--index", default=None, help="the training data (default: "
+                    "<results>/dataset/index.json; e.g. results/paper_large/dataset/index.json "
+                    "for objects=ycb_large_paper)")
+    ap.add_argument("--work", default="results/paper_targets")
+    ap.add_argument("--threads", type=int, default=2, help="training threads")
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides for training")
+    a = ap.parse_args()
+    results, work = Path(a.results), Path(a.work)
+    index = REPO / (a.index or results / "dataset" / "index.json")
+    if not index.is_file():
+        raise SystemExit(f"{index}: missing; run the paper data stages first "
+                         "(bash scripts/run.sh results/paper/dataset/index.json)")
+    log = Log()
+    log.say(f"{index.relative_to(REPO)}, {a.model} ({a.checkpoint} checkpoint), overrides: "
+            f"{' '.join(a.overrides) or '(none)'}")
+    t0 = time.perf_counter()
+    base = evaluate(work / "baselines" / "eval", results, list(BASELINES), [])
+    tag = work / a.tag
+    train = tag / "train"
+    if not (train / "metrics.json").is_file():
+        train.mkdir(parents=True, exist_ok=True)
+        run([sys.executable, "-m", "nbv.stages.train", f"model={a.model}", f"io.index={index}",
+             f"io.out={train}", f"train.threads={a.threads}", "train.progress=false",
+             "train.log_model=false", "tracking=false", *a.overrides], tag / "train.log", a.threads)
+    ckpt = train / f"{a.checkpoint}.pt"
+    net = evaluate(tag / f"eval_{a.checkpoint}", results, [a.model],
+                   [f"++eval.models.{a.model}={ckpt}"])
+    m = json.loads((train / "metrics.json").read_text())
+    log.say(f"chosen epoch {m['best']['epoch']} of {m['epochs_run']} "
+            f"(validation gain share {m['best'].get('val_gain', float('nan')):.3f}); "
+            f"{m['seconds_per_epoch']:.0f} s per epoch on {m.get('threads')} threads")
+    head = "| planner | " + " | ".join(f"{o} after {n}" for n in STEPS for o in OBJECTS) + " |"
+    log.say(head)
+    log.say("|" + "---|" * (1 + len(STEPS) * len(OBJECTS)))
+    rows = {p: {o: base[o][p] for o in OBJECTS} for p in BASELINES}
+    rows[a.model] = {o: net[o][a.model] for o in OBJECTS}
+    for p, per in rows.items():
+        log.say(f"| {p} | " + " | ".join(f"{per[o]['budget'][f'coverage_at_{n}']:.2f}"
+                                         for n in STEPS for o in OBJECTS) + " |")
+    figures = {"model": a.model, "checkpoint": a.checkpoint, "overrides": a.overrides,
+               "chosen_epoch": m["best"]["epoch"], "epochs_run": m["epochs_run"],
+               "coverage": {p: {o: {n: per[o]["budget"][f"coverage_at_{n}"] for n in STEPS}
+                                for o in OBJECTS} for p, per in rows.items()},
+               "top_class_share": {o: net[o][a.model]["choices"]["budget"]["top_class_share"]
+                                   for o in OBJECTS}}
+    met = True
+    for n in STEPS:
+        for o in OBJECTS:
+            c = figures["coverage"]
+            d_uv = c[a.model][o][n] - c["unknown_voxels"][o][n]
+            d_or = c[a.model][o][n] - c["oracle"][o][n]
+            ok = d_uv >= -1 and d_or >= -3
+            met &= ok
+            log.say(f"after {n}, {o}: {d_uv:+.2f} from unknown_voxels, {d_or:+.2f} from the "
+                    f"oracle: {'met' if ok else 'not met'}")
+    log.say(f"top-class share of first choices: " + ", ".join(
+        f"{o} {100 * figures['top_class_share'][o]:.0f} %" for o in OBJECTS))
+    log.say(f"all targets {'met' if met else 'not met'}; {time.perf_counter() - t0:.0f} s")
+    figures["met"] = met
+    print(log.write(f"paper_targets_{a.tag}", figures))
+
+
+if __name__ == "__main__":
+    main()

@@ -5,6 +5,8 @@
     .venv/bin/python benchmarks/train.py --baseline-steps 5    # also the naive fp32 reference
     .venv/bin/python benchmarks/train.py --models nbvnet --examples 3763 --batch 32 --ema 0.99
                                                                # + the cost of train.ema (quick data)
+    .venv/bin/python benchmarks/train.py --models nbvnet,viewnet --examples 3763 --batch 32 \
+        --name train_viewnet                                   # ViewNet beside NBV-Net
 
 One epoch per network through the training code itself (:func:`nbv.learn.loop.train_epoch`: uint8
 grids converted per batch, fused Adam, the accelerated forward of :func:`nbv.kernels.accelerate`), on synthetic grids shaped like the real
@@ -236,6 +238,8 @@ def main() -> None:
                     help="also time epochs with the weight average of train.ema=D, alternating "
                          "with plain ones (--ema-reps each); the figures go to train_ema.md")
     ap.add_argument("--ema-reps", type=int, default=3)
+    ap.add_argument("--name", default=None, help="the result file, benchmarks/results/<name>.md "
+                    "(default: train, or train_ema with --ema)")
     ap.add_argument("--no-floor", action="store_true",
                     help="skip the GEMM-rate measurement and the compute floor per epoch")
     ap.add_argument("--no-record", action="store_true",
@@ -329,7 +333,8 @@ def main() -> None:
                 f"CPU {bcpu:6.1f} s   prediction {bl:6.2f} ms")
     res["load_avg_1min_end"] = os.getloadavg()[0]
     if not a.no_record:
-        say(f"written to {log.write('train_ema' if a.ema is not None else 'train', res)}")
+        name = a.name or ("train_ema" if a.ema is not None else "train")
+        say(f"written to {log.write(name, res)}")
     print(json.dumps(res, sort_keys=True))
 
 

@@ -200,7 +200,8 @@ class ViewNet(nn.Module):
        approximation of the camera).
     3. Shared per view: Conv3d(k3, s2) x2 (``2 width`` channels) -> FC ``hidden`` -> FC 1, with
        the view's height above the ground (z of its unit direction: what a rotation about the
-       vertical does not change) joining the FC input.
+       vertical does not change) joining the FC input (``height=False`` leaves it out: the
+       views then differ only by what their frames show).
 
     Output: (B, V) logits, like the other networks. Rotations come from the view sphere's class
     positions (``classes``, ``n_classes``: the data's ``viewsphere`` settings).
@@ -208,7 +209,7 @@ class ViewNet(nn.Module):
 
     def __init__(self, classes: str = "even", n_classes: int = NUM_CLASSES, width: int = 8,
                  hidden: int = 128, dropout: float = 0.1, num_classes: int = NUM_CLASSES,
-                 init: str = "default", fc_init: str = "default"):
+                 init: str = "default", fc_init: str = "default", height: bool = True):
         super().__init__()
         if int(n_classes) != int(num_classes):
             raise NBVError(f"model.n_classes={n_classes}: the networks have {num_classes} classes")
@@ -220,7 +221,8 @@ class ViewNet(nn.Module):
         self.pool = nn.MaxPool3d(2)
         self.conv1 = nn.Conv3d(w, 2 * w, 3, stride=2, padding=1)
         self.conv2 = nn.Conv3d(2 * w, 4 * w, 3, stride=2, padding=1)
-        self.fc1 = nn.Linear(4 * w * (GRID // 8) ** 3 + 1, int(hidden))
+        self.use_height = bool(height)
+        self.fc1 = nn.Linear(4 * w * (GRID // 8) ** 3 + int(self.use_height), int(hidden))
         self.fc2 = nn.Linear(int(hidden), 1)
         self.drop = nn.Dropout(dropout)
         init_conv(self, init)
@@ -258,8 +260,9 @@ class ViewNet(nn.Module):
         y = self.views(f)
         y = F.relu(self.conv1(y))
         y = F.relu(self.conv2(y)).flatten(1)
-        h = self.height.to(y.dtype).repeat(b)[:, None]
-        y = self.drop(F.relu(self.fc1(torch.cat([y, h], 1))))
+        if self.use_height:
+            y = torch.cat([y, self.height.to(y.dtype).repeat(b)[:, None]], 1)
+        y = self.drop(F.relu(self.fc1(y)))
         return self.fc2(y).view(b, -1)
 
 MODELS = {"nbvnet": NBVNet, "nbvnet_stride2": nbvnet_stride2, "voxnet": VoxNet, "fc": FCNet,

@@ -240,3 +240,17 @@ def test_viewnet_heights_and_config_follow_the_view_sphere():
     np.testing.assert_allclose(built.rot.numpy(), ViewNet(classes="authors").rot.numpy())
     with pytest.raises(NBVError, match="model.n_classes=12"):
         ViewNet(n_classes=12)
+    # height=False: the same network without the height column of fc1, so with that column
+    # zeroed the two give the same logits
+    torch.manual_seed(0)
+    flat = ViewNet(height=False).eval()
+    assert count_parameters(flat) == EXPECTED_PARAMS["viewnet"] - 128
+    full = ViewNet().eval()
+    sd = {k: v.clone() for k, v in flat.state_dict().items()}
+    sd["fc1.weight"] = torch.cat([sd["fc1.weight"], torch.zeros(128, 1)], 1)
+    full.load_state_dict(sd)
+    x = torch.rand(2, 1, 32, 32, 32)
+    torch.testing.assert_close(full(x), flat(x))
+    with torch.no_grad():
+        full.fc1.weight[:, -1] = 1.0
+    assert not torch.allclose(full(x), flat(x))

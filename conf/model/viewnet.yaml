@@ -9,3 +9,4 @@ hidden: 128
 dropout: 0.1
 init: default
 fc_init: default
+height: true          # the view's height (z of its direction) as an FC input; false: none

@@ -265,6 +265,7 @@ class ViewNet(nn.Module):
         y = self.drop(F.relu(self.fc1(y)))
         return self.fc2(y).view(b, -1)
 
+
 MODELS = {"nbvnet": NBVNet, "nbvnet_stride2": nbvnet_stride2, "voxnet": VoxNet, "fc": FCNet,
           "viewnet": ViewNet}
 """Network name (``model.name`` of ``conf/model/<name>.yaml``) -> constructor."""
@@ -279,4 +280,5 @@ def build(name: str, **kw) -> nn.Module:
     return MODELS[name](**kw)
 
 
-__all__ = ["NBVNet", "VoxNet", "FCNet", "ViewNet", "nbvnet_stride2", "build", "count_parameters", "MODELS"]
+__all__ = ["NBVNet", "VoxNet", "FCNet", "ViewNet", "nbvnet_stride2", "build", "count_parameters",
+           "MODELS"]

@@ -70,8 +70,8 @@ class NBVDataset(Dataset):
         if target not in TARGETS:
             raise NBVError(f"train.target={target!r}: expected {' or '.join(TARGETS)}")
         # (N, C) float32 coverage gain of every candidate (schema /2): what choosing it would add
-        self.gains = torch.from_numpy(np.concatenate([s.fields["class_gain"] for s in shards])
-                                      .astype(np.float32))
+        gain = np.concatenate([s.fields["class_gain"] for s in shards])
+        self.gains = torch.from_numpy(gain.astype(np.float32))
         if candidates not in SOFT_CANDIDATES:
             raise NBVError(f"train.soft_candidates={candidates!r}: expected "
                            f"{' or '.join(SOFT_CANDIDATES)}")
@@ -80,8 +80,7 @@ class NBVDataset(Dataset):
             valid = np.concatenate([s.fields["class_valid"] for s in shards])
             if candidates == "all":
                 valid = np.ones_like(valid, dtype=bool)
-            self.soft = torch.from_numpy(soft_targets(
-                np.concatenate([s.fields["class_gain"] for s in shards]), valid, temperature))
+            self.soft = torch.from_numpy(soft_targets(gain, valid, temperature))
 
     def __len__(self) -> int:
         return int(self.labels.shape[0])

@@ -25,27 +25,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from record import REPO, Log  # noqa: E402
+from record import REPO, Log, run_logged as run  # noqa: E402
 
 OBJECTS = ("006_mustard_bottle", "035_power_drill", "038_padlock")
 BASELINES = ("oracle", "oracle_free", "random", "unknown_voxels")
 STEPS = (3, 5)
-
-
-def run(cmd: list[str], log: Path, threads: int) -> None:
-    with open(log, "w") as f:
-        p = subprocess.run(cmd, cwd=REPO, stdout=f, stderr=subprocess.STDOUT,
-                           env={**os.environ, "OMP_NUM_THREADS": str(threads)})
-    if p.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)} failed, see {log}")
 
 
 def evaluate(out: Path, results: Path, planners: list[str], extra: list[str]) -> dict:

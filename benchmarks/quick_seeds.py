@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -32,17 +30,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from record import REPO, Log  # noqa: E402
+from record import REPO, Log, run_logged as run  # noqa: E402
 
 OBJECTS = ("006_mustard_bottle", "035_power_drill", "038_padlock")
-
-
-def run(cmd: list[str], log: Path) -> None:
-    with open(log, "w") as f:
-        p = subprocess.run(cmd, cwd=REPO, stdout=f, stderr=subprocess.STDOUT,
-                           env={**os.environ, "OMP_NUM_THREADS": "1"})
-    if p.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)} failed, see {log}")
 
 
 def one_seed(seed: int, work: Path, overrides: list[str], results: Path,

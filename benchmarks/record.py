@@ -82,3 +82,13 @@ def wall(cmd: list[str], runs: int, env: dict | None = None) -> list[float]:
         if p.returncode != 0:
             raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
     return out
+
+
+def run_logged(cmd: list[str], log: Path, threads: int = 1) -> None:
+    """Run ``cmd`` in the repository with its output in ``log`` and ``OMP_NUM_THREADS=threads``;
+    a failing run ends the benchmark, naming the log."""
+    with open(log, "w") as f:
+        p = subprocess.run(cmd, cwd=REPO, stdout=f, stderr=subprocess.STDOUT,
+                           env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed, see {log}")

@@ -66,6 +66,9 @@ def main() -> None:
                     "for objects=ycb_large_paper)")
     ap.add_argument("--work", default="results/paper_targets")
     ap.add_argument("--threads", type=int, default=2, help="training threads")
+    ap.add_argument("--ensemble", nargs="+", default=None, metavar="TAG",
+                    help="train nothing: evaluate the mean log-softmax of these tags' networks "
+                         "(their --checkpoint) as one planner named after --model")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides for training")
     a = ap.parse_args()
     results, work = Path(a.results), Path(a.work)
@@ -80,6 +83,8 @@ def main() -> None:
     base = evaluate(work / "baselines" / "eval", results, list(BASELINES), [])
     tag = work / a.tag
     train = tag / "train"
+    if a.ensemble:
+        return ensemble(a, work, tag, results, base, log, t0)
     if not (train / "metrics.json").is_file():
         train.mkdir(parents=True, exist_ok=True)
         run([sys.executable, "-m", "nbv.stages.train", f"model={a.model}", f"io.index={index}",
@@ -92,6 +97,31 @@ def main() -> None:
     log.say(f"chosen epoch {m['best']['epoch']} of {m['epochs_run']} "
             f"(validation gain share {m['best'].get('val_gain', float('nan')):.3f}); "
             f"{m['seconds_per_epoch']:.0f} s per epoch on {m.get('threads')} threads")
+    figures = {"model": a.model, "checkpoint": a.checkpoint, "overrides": a.overrides,
+               "chosen_epoch": m["best"]["epoch"], "epochs_run": m["epochs_run"]}
+    report(a, base, net, figures, log, t0)
+
+
+def ensemble(a, work: Path, tag: Path, results: Path, base: dict, log, t0: float) -> None:
+    """Evaluate the ensemble of ``a.ensemble``'s trained networks as the planner ``a.model``."""
+    cks = [work / t / "train" / f"{a.checkpoint}.pt" for t in a.ensemble]
+    for c in cks:
+        if not c.is_file():
+            raise SystemExit(f"{c}: missing; train that tag first")
+    net = evaluate(tag / f"eval_{a.checkpoint}", results, [a.model],
+                   [f"++eval.models.{a.model}='{'+'.join(str(c) for c in cks)}'"])
+    epochs = {}
+    for t in a.ensemble:
+        m = json.loads((work / t / "train" / "metrics.json").read_text())
+        epochs[t] = m["best"]["epoch"]
+        log.say(f"member {t}: chosen epoch {m['best']['epoch']} of {m['epochs_run']} "
+                f"(validation gain share {m['best'].get('val_gain', float('nan')):.3f})")
+    report(a, base, net, {"model": a.model, "checkpoint": a.checkpoint,
+                          "ensemble": list(a.ensemble), "chosen_epochs": epochs}, log, t0)
+
+
+def report(a, base: dict, net: dict, figures: dict, log, t0: float) -> None:
+    """The coverage table against the baselines and each §6 cell's verdict."""
     head = "| planner | " + " | ".join(f"{o} after {n}" for n in STEPS for o in OBJECTS) + " |"
     log.say(head)
     log.say("|" + "---|" * (1 + len(STEPS) * len(OBJECTS)))
@@ -100,9 +130,7 @@ def main() -> None:
     for p, per in rows.items():
         log.say(f"| {p} | " + " | ".join(f"{per[o]['budget'][f'coverage_at_{n}']:.2f}"
                                          for n in STEPS for o in OBJECTS) + " |")
-    figures = {"model": a.model, "checkpoint": a.checkpoint, "overrides": a.overrides,
-               "chosen_epoch": m["best"]["epoch"], "epochs_run": m["epochs_run"],
-               "coverage": {p: {o: {n: per[o]["budget"][f"coverage_at_{n}"] for n in STEPS}
+    figures |= {"coverage": {p: {o: {n: per[o]["budget"][f"coverage_at_{n}"] for n in STEPS}
                                 for o in OBJECTS} for p, per in rows.items()},
                "top_class_share": {o: net[o][a.model]["choices"]["budget"]["top_class_share"]
                                    for o in OBJECTS}}

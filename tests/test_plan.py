@@ -224,3 +224,39 @@ def test_quaternion_and_ply_clouds(tmp_path):
     (tmp_path / "junk.ply").write_text("not a ply\n")
     with pytest.raises(NBVError, match="junk.ply: no points"):
         read_cloud(tmp_path / "junk.ply")
+
+
+def test_ensemble_of_checkpoints_plans_by_mean_log_softmax(repo, tmp_path):
+    """Several checkpoints (a list or joined by '+') make one planner whose scores are the mean
+    of the members' log-softmax, computed here directly with torch."""
+    import torch
+
+    from nbv.models import build
+    from nbv.planning.base import State
+    from nbv.planning.network import EnsemblePlanner, load_network
+
+    paths, mods = [], []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        m = build("nbvnet").eval()
+        p = tmp_path / f"m{seed}.pt"
+        torch.save({"model": m.state_dict(), "model_name": "nbvnet"}, p)
+        paths.append(str(p)); mods.append(m)
+    rec = np.load(repo / "tests" / "data" / "shipped_choices.npz")
+    for src in ("+".join(paths), paths):
+        ens = load_network(src, "both", use_kernels=False)
+        assert isinstance(ens, EnsemblePlanner) and ens.name == "both"
+        assert ens.source == " + ".join(paths)
+        for g in rec["grids"][:3]:
+            prob = g / 254.0
+            x = torch.from_numpy(np.ascontiguousarray(prob, np.float32))[None, None]
+            with torch.no_grad():
+                want = sum(torch.log_softmax(m(x)[0].double(), 0) for m in mods) / 2
+            got = ens.scores(State(prob, (), 0, None, False))
+            assert np.allclose(got, want.numpy(), atol=1e-9)
+            assert ens.select(State(prob, (int(np.argmax(got)),), 0, None, True)) \
+                != int(np.argmax(got))
+    one = load_network(paths[0], "one", use_kernels=False)
+    assert not isinstance(one, EnsemblePlanner)
+    with pytest.raises(NBVError, match="empty model source"):
+        load_network(" + ", "none")

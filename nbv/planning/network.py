@@ -107,8 +107,42 @@ def load_model(source: str | Path, name: str | None = None):
     raise NBVError(f"model {s}: no such checkpoint file or MLflow model")
 
 
-def load_network(source: str | Path, name: str | None = None,
+class EnsemblePlanner(NetworkPlanner):
+    """Several trained networks as one planner: the argmax of their mean log-softmax (the
+    log of the geometric mean of their class distributions) on the quantised grid."""
+
+    def __init__(self, members: list[NetworkPlanner], name: str):
+        if not members:
+            raise NBVError(f"ensemble {name}: no member network")
+        self.members, self.name = members, name
+        self.source = " + ".join(m.source for m in members)
+        self.path = "+".join(sorted({m.path for m in members}))
+        self.model = members[0].model
+
+    def scores(self, state: State) -> np.ndarray:
+        out = 0.0
+        for m in self.members:
+            s = m.scores(state)
+            out = out + (s - s.max() - np.log(np.exp(s - s.max()).sum()))
+        return out / len(self.members)
+
+
+def sources(source) -> list[str]:
+    """The checkpoints / URIs of a model source: one, a list, or several joined by ``+``."""
+    if isinstance(source, (str, Path)):
+        return [t.strip() for t in str(source).split("+") if t.strip()]
+    return [str(t) for t in source]
+
+
+def load_network(source, name: str | None = None,
                  use_kernels: bool | None = None) -> NetworkPlanner:
-    """A network planner from a checkpoint or MLflow model URI (see :func:`load_model`)."""
-    model, name = load_model(source, name)
-    return NetworkPlanner(model, name, source=str(source), use_kernels=use_kernels)
+    """A network planner from a checkpoint or MLflow model URI (see :func:`load_model`); several
+    sources (a list, or joined by ``+``) give an :class:`EnsemblePlanner` of them."""
+    srcs = sources(source)
+    if len(srcs) != 1:
+        if not srcs:
+            raise NBVError(f"network {name}: empty model source")
+        members = [load_network(s, None, use_kernels) for s in srcs]
+        return EnsemblePlanner(members, name or "ensemble")
+    model, name = load_model(srcs[0], name)
+    return NetworkPlanner(model, name, source=srcs[0], use_kernels=use_kernels)

@@ -94,8 +94,10 @@ def main() -> None:
     net = evaluate(tag / f"eval_{a.checkpoint}", results, [a.model],
                    [f"++eval.models.{a.model}={ckpt}"])
     m = json.loads((train / "metrics.json").read_text())
-    log.say(f"chosen epoch {m['best']['epoch']} of {m['epochs_run']} "
-            f"(validation gain share {m['best'].get('val_gain', float('nan')):.3f}); "
+    cov = m["best"].get("val_coverage")
+    log.say(f"chosen epoch {m['best']['epoch']} of {m['epochs_run']} by {m.get('selected_by')} "
+            f"(validation gain share {m['best'].get('val_gain', float('nan')):.3f}"
+            + (f", validation coverage {100 * cov:.2f} %" if cov is not None else "") + "); "
             f"{m['seconds_per_epoch']:.0f} s per epoch on {m.get('threads')} threads")
     figures = {"model": a.model, "checkpoint": a.checkpoint, "overrides": a.overrides,
                "chosen_epoch": m["best"]["epoch"], "epochs_run": m["epochs_run"]}

@@ -128,7 +128,8 @@ _TRAIN_OPT_INT_KEYS = {"early_stopping": 1, "threads": 1, "stop_after": 1}
 _TRAIN_CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"),
                   "split": ("example", "object"), "target": ("hard", "soft"),
                   "lr_schedule": ("constant", "cosine"), "optimizer": ("adam",),
-                  "soft_candidates": ("valid", "all")}
+                  "soft_candidates": ("valid", "all"),
+                  "select_metric": ("gain", "acc", "coverage")}
 
 
 def check_ema(decay) -> None:

@@ -701,3 +701,52 @@ def test_viewnet_trains_and_plans_from_its_checkpoint(dataset, results, tmp_path
     with torch.no_grad():
         s = planner.model(x)
     assert s.shape == (2, 14) and torch.isfinite(s).all()
+
+
+def test_checkpoint_chosen_by_the_networks_own_episodes_on_validation_objects(dataset, tmp_path):
+    """train.select_metric=coverage: every epoch the network plans fixed-budget episodes on the
+    validation objects; the chosen checkpoint is the epoch of best mean coverage after
+    select_views, and the evaluation stage's episodes with best.pt give the same figures."""
+    from nbv.geometry.mesh import o3d, sample_surface
+    from nbv.recon.evaluation import evaluate_object
+
+    from .conftest import box_mesh
+
+    meshes = tmp_path / "objects"
+    (meshes / "obj2").mkdir(parents=True)
+    mesh = box_mesh((0.12, 0.06, 0.04))
+    o3d().io.write_triangle_mesh(str(meshes / "obj2" / "mesh.ply"), mesh.to_o3d())
+    W = sample_surface(mesh, 0.004, seed=0)
+    save_npz(meshes / "obj2" / "surface.npz", points=W)
+    small = ["sensor.width=160", "sensor.height=120", "sensor.fx=131.25", "sensor.fy=131.25",
+             "viewsphere.n_initial=12", "eval.n_episodes=3", "tracking=false",
+             "train.val_objects=[obj2]", "train.select_metric=coverage", "train.select_views=[2,3]",
+             f"train.val_meshes={meshes}"]
+    out = tmp_path / "cov"
+    cfg = train_cfg(dataset, out, "nbvnet", 3, *small)
+    run(cfg)
+    m = json.loads((out / "metrics.json").read_text())
+    h = m["history"]
+    assert m["selected_by"] == "val_coverage" and len(h["val_coverage"]) == 3
+    assert m["best"]["val_coverage"] == max(h["val_coverage"])
+    assert m["best"]["epoch"] == 1 + h["val_coverage"].index(max(h["val_coverage"]))
+    for e in range(3):
+        assert np.isclose(h["val_coverage"][e],
+                          (h["val_coverage_at_2"][e] + h["val_coverage_at_3"][e]) / 2)
+    # the evaluation stage, from best.pt, on the same object and episodes
+    from nbv.geometry.mesh import load_mesh
+
+    ev_cfg = train_cfg(dataset, out, "nbvnet", 3, *small, "eval.planners=[nbvnet]",
+                       f"eval.models.nbvnet={out / 'best.pt'}", "eval.protocols=[budget]",
+                       "eval.budget=3")
+    episodes, world, _ = evaluate_object(load_mesh(meshes / "obj2" / "mesh.ply"), W, ev_cfg,
+                                         "obj2")
+    got = [np.mean([ep.coverage[k] for ep in episodes]) for k in (2, 3)]
+    assert np.allclose(got, [m["best"]["val_coverage_at_2"], m["best"]["val_coverage_at_3"]],
+                       atol=1e-12)
+    # a validation object without a mesh is named with the option that says where meshes are
+    with pytest.raises(NBVError, match="train.val_meshes"):
+        run(train_cfg(dataset, tmp_path / "x", "nbvnet", 1, *small[:-1],
+                      f"train.val_meshes={tmp_path / 'none'}"))
+    with pytest.raises(NBVError, match="select_views"):
+        run(train_cfg(dataset, tmp_path / "y", "nbvnet", 1, *small[:-2], "train.select_views=[0]"))

@@ -20,8 +20,13 @@ test_objects: null      # object split: explicit list of held-out objects, else 
 val_fraction: 0.15      # whole objects kept out of training and testing, to choose the checkpoint
 val_objects: null       # (and a sweep's hyperparameters) on unseen shapes (0.15: 2 of 14 paper
                         # objects, 4 of the quick preset's 24); 0 / null: choose on the test set
-select_metric: gain     # validation objects choose by gain share (mean min(1, g(pred) / g(label)))
-                        # or acc (top-1); without validation objects: test top-1 (the paper)
+select_metric: gain     # validation objects choose by gain share (mean min(1, g(pred) / g(label))),
+                        # acc (top-1) or coverage (the network's own fixed-budget episodes on them,
+                        # eval.n_episodes each: mean coverage after select_views next-best views);
+                        # without validation objects: test top-1 (the paper)
+select_views: [3, 5]    # coverage: the next-best-view counts averaged
+val_meshes: null        # coverage: folder of <object>/mesh.ply + surface.npz (null: the dataset's
+                        # preset folder, <io.index>/../../objects)
 split_seed: 0           # fixed split, independent of the training seed
 early_stopping: null    # patience in epochs on test accuracy (null: off)
 precision: fp32         # fp32 | bf16 (autocast + oneDNN bf16 matmul/conv; check it stays equivalent)

@@ -53,12 +53,15 @@ def _fingerprint(cfg: DictConfig) -> str:
 
     Under ``lr_schedule: cosine`` every epoch's rate depends on the budget, so there the budget is
     part of it too: another ``train.epochs`` trains from scratch (resuming would splice two
-    schedules and give curves that no uninterrupted run gives)."""
+    schedules and give curves that no uninterrupted run gives). The options of
+    ``select_metric: coverage`` count only under it."""
     t = OmegaConf.to_container(cfg.train, resolve=True)
     drop = ["progress", "stop_after", "checkpoint_every", "log_model", "resume",
             "early_stopping", "threads", "device"]
     if str(t.get("lr_schedule", "constant")) != "cosine":
         drop.append("epochs")
+    if str(t.get("select_metric", "gain")) != "coverage":
+        drop += ["select_views", "val_meshes"]     # they choose nothing then
     for k in drop:
         t.pop(k, None)
     return json.dumps({"model": OmegaConf.to_container(cfg.model, resolve=True), "train": t,

@@ -12,6 +12,7 @@ import math
 import logging
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -35,6 +36,7 @@ log = logging.getLogger("nbv.train")
 
 
 VAL_KEYS = ["val_loss", "val_acc", "val_top3", "val_gain"]
+SELECT_METRICS = ("gain", "acc", "coverage")
 HIST_KEYS = ["train_loss", "train_acc", "train_top3", "test_loss", "test_acc", "test_top3",
              "test_gain", "lr",
              "epoch_seconds"]
@@ -110,11 +112,21 @@ def _run_training(cfg: DictConfig) -> float:
     # (on the validation objects by train.select_metric: gain share by default, since top-1 on a
     # few unseen shapes is near chance and noisy; a degenerate object like the bowl, whose views
     # are nearly all as good, has a low top-1 but a high gain share)
+    # (coverage: the network's own fixed-budget episodes on the validation objects,
+    # nbv/learn/closed_loop.py)
     metric = str(tcfg.get("select_metric") or "gain")
-    if metric not in ("gain", "acc"):
-        raise NBVError(f"train.select_metric={metric!r}: expected gain or acc")
+    if metric not in SELECT_METRICS:
+        raise NBVError(f"train.select_metric={metric!r}: expected {' | '.join(SELECT_METRICS)}")
     select = f"val_{metric}" if len(va_idx) else "test_acc"
     keys = HIST_KEYS + (VAL_KEYS if len(va_idx) else [])
+    episodes = None
+    if metric == "coverage" and len(va_idx):
+        from .closed_loop import ValidationEpisodes, mesh_folder, select_views
+
+        views = select_views(cfg)
+        va_objects = sorted({str(data.objects[i]) for i in va_idx})
+        episodes = ValidationEpisodes(cfg, va_objects, mesh_folder(cfg, Path(index)), views)
+        keys = keys + ["val_coverage"] + [f"val_coverage_at_{k}" for k in views]
     device = select_device(str(tcfg.device), tcfg.get("threads"))
     torch.manual_seed(int(cfg.seed))
     model = build_model(cfg).to(device)
@@ -207,12 +219,19 @@ def _run_training(cfg: DictConfig) -> float:
                 va, _ = evaluate(scored, score_forward, data, va_idx, int(tcfg.eval_batch_size),
                                  device, mem, precision)
                 m.update({k.replace("test_", "val_"): v for k, v in va.items()})
+                if episodes is not None:
+                    m.update({f"val_{k}": v for k, v in episodes.coverage(scored).items()})
             m["epoch_seconds"] = secs
             for k in keys:
                 hist[k].append(m[k])
             log.info("%s epoch %d: train loss %.4f acc %.3f | test loss %.4f acc %.3f top3 %.3f "
-                     "| %.1f s", name, epoch, m["train_loss"], m["train_acc"], m["test_loss"],
-                     m["test_acc"], m["test_top3"], secs)
+                     "| %.1f s%s", name, epoch, m["train_loss"], m["train_acc"], m["test_loss"],
+                     m["test_acc"], m["test_top3"], secs,
+                     f" | validation gain share {m['val_gain']:.3f}" if len(va_idx) else "")
+            if episodes is not None:
+                log.info("%s epoch %d: validation objects' fixed-budget coverage %s", name, epoch,
+                         ", ".join(f"{100 * m[f'val_coverage_at_{k}']:.2f} % after {k}"
+                                   for k in episodes.views))
             if run is not None:
                 run.metrics(m, step=epoch)
             if m["test_acc"] > best_test["test_acc"]:
@@ -270,6 +289,8 @@ def _run_training(cfg: DictConfig) -> float:
             run.metrics({"best_test_acc": best["test_acc"], "best_epoch": best["epoch"],
                          **({"best_val_acc": best["val_acc"], "best_val_gain": best["val_gain"]}
                             if select.startswith("val") else {}),
+                         **({"best_val_coverage": best["val_coverage"]}
+                            if episodes is not None else {}),
                          "final_test_acc": final["test_acc"],
                          "seconds_per_epoch": metrics["seconds_per_epoch"]})
             model_uri = None

@@ -13,7 +13,7 @@ held-out object.
         results/paper_large/dataset/index.json objects=ycb_large_paper train.epochs=8 ...
 
     # no training: the ensemble of trained tags (mean log-softmax) as one planner
-    .venv/bin/python benchmarks/paper_targets.py --tag ens --model nbvnet \
+    .venv/bin/python benchmarks/paper_targets.py --tag ens --model nbvnet \\
         --ensemble nbvnet_soft_all nbvnet_soft_all_seed1
 
 Trains ``python -m nbv.stages.train model=M [overrides]`` on ``results/paper/dataset`` (the

@@ -73,6 +73,9 @@ def main() -> None:
     ap.add_argument("--ensemble", nargs="+", default=None, metavar="TAG",
                     help="train nothing: evaluate the mean log-softmax of these tags' networks "
                          "(their --checkpoint) as one planner named after --model")
+    ap.add_argument("--episodes", type=int, default=None, help="initial views per held-out object "
+                    "(eval.n_episodes; default: the preset's 10): other episodes, for every "
+                    "planner, in folders and a result file of their own (<tag>_e<N>)")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides for training")
     a = ap.parse_args()
     results, work = Path(a.results), Path(a.work)
@@ -84,19 +87,22 @@ def main() -> None:
     log.say(f"{index.relative_to(REPO)}, {a.model} ({a.checkpoint} checkpoint), overrides: "
             f"{' '.join(a.overrides) or '(none)'}")
     t0 = time.perf_counter()
-    base = evaluate(work / "baselines" / "eval", results, list(BASELINES), [])
+    ep = [f"eval.n_episodes={a.episodes}"] if a.episodes else []
+    sfx = f"_e{a.episodes}" if a.episodes else ""
+    a.result = f"paper_targets_{a.tag}{sfx}"
+    base = evaluate(work / "baselines" / f"eval{sfx}", results, list(BASELINES), ep)
     tag = work / a.tag
     train = tag / "train"
     if a.ensemble:
-        return ensemble(a, work, tag, results, base, log, t0)
+        return ensemble(a, work, tag, results, base, log, t0, ep, sfx)
     if not (train / "metrics.json").is_file():
         train.mkdir(parents=True, exist_ok=True)
         run([sys.executable, "-m", "nbv.stages.train", f"model={a.model}", f"io.index={index}",
              f"io.out={train}", f"train.threads={a.threads}", "train.progress=false",
              "train.log_model=false", "tracking=false", *a.overrides], tag / "train.log", a.threads)
     ckpt = train / f"{a.checkpoint}.pt"
-    net = evaluate(tag / f"eval_{a.checkpoint}", results, [a.model],
-                   [f"++eval.models.{a.model}={ckpt}"])
+    net = evaluate(tag / f"eval_{a.checkpoint}{sfx}", results, [a.model],
+                   [f"++eval.models.{a.model}={ckpt}", *ep])
     m = json.loads((train / "metrics.json").read_text())
     cov = m["best"].get("val_coverage")
     log.say(f"chosen epoch {m['best']['epoch']} of {m['epochs_run']} by {m.get('selected_by')} "
@@ -108,14 +114,15 @@ def main() -> None:
     report(a, base, net, figures, log, t0)
 
 
-def ensemble(a, work: Path, tag: Path, results: Path, base: dict, log, t0: float) -> None:
+def ensemble(a, work: Path, tag: Path, results: Path, base: dict, log, t0: float,
+             ep: list[str], sfx: str) -> None:
     """Evaluate the ensemble of ``a.ensemble``'s trained networks as the planner ``a.model``."""
     cks = [work / t / "train" / f"{a.checkpoint}.pt" for t in a.ensemble]
     for c in cks:
         if not c.is_file():
             raise SystemExit(f"{c}: missing; train that tag first")
-    net = evaluate(tag / f"eval_{a.checkpoint}", results, [a.model],
-                   [f"++eval.models.{a.model}='{'+'.join(str(c) for c in cks)}'"])
+    net = evaluate(tag / f"eval_{a.checkpoint}{sfx}", results, [a.model],
+                   [f"++eval.models.{a.model}='{'+'.join(str(c) for c in cks)}'", *ep])
     epochs = {}
     for t in a.ensemble:
         m = json.loads((work / t / "train" / "metrics.json").read_text())
@@ -154,7 +161,8 @@ def report(a, base: dict, net: dict, figures: dict, log, t0: float) -> None:
         f"{o} {100 * figures['top_class_share'][o]:.0f} %" for o in OBJECTS))
     log.say(f"all targets {'met' if met else 'not met'}; {time.perf_counter() - t0:.0f} s")
     figures["met"] = met
-    print(log.write(f"paper_targets_{a.tag}", figures))
+    figures["episodes"] = a.episodes or 10
+    print(log.write(a.result, figures))
 
 
 if __name__ == "__main__":

@@ -13,14 +13,11 @@ forward passes. The episodes are the evaluation's (``eval.n_episodes`` initial v
 from __future__ import annotations
 
 import copy
-import logging
 from pathlib import Path
 
 import numpy as np
 
 from ..io import NBVError, load_npz
-
-log = logging.getLogger("nbv.train")
 
 
 def mesh_folder(cfg, index: Path) -> Path:

@@ -36,7 +36,6 @@ log = logging.getLogger("nbv.train")
 
 
 VAL_KEYS = ["val_loss", "val_acc", "val_top3", "val_gain"]
-SELECT_METRICS = ("gain", "acc", "coverage")
 HIST_KEYS = ["train_loss", "train_acc", "train_top3", "test_loss", "test_acc", "test_top3",
              "test_gain", "lr",
              "epoch_seconds"]
@@ -114,9 +113,7 @@ def _run_training(cfg: DictConfig) -> float:
     # are nearly all as good, has a low top-1 but a high gain share)
     # (coverage: the network's own fixed-budget episodes on the validation objects,
     # nbv/learn/closed_loop.py)
-    metric = str(tcfg.get("select_metric") or "gain")
-    if metric not in SELECT_METRICS:
-        raise NBVError(f"train.select_metric={metric!r}: expected {' | '.join(SELECT_METRICS)}")
+    metric = str(tcfg.get("select_metric") or "gain")     # checked by check_train_config
     select = f"val_{metric}" if len(va_idx) else "test_acc"
     keys = HIST_KEYS + (VAL_KEYS if len(va_idx) else [])
     episodes = None

@@ -37,6 +37,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from record import REPO, Log, run_logged as run  # noqa: E402
 
+from nbv.tables import target_cells  # noqa: E402
+
 OBJECTS = ("006_mustard_bottle", "035_power_drill", "038_padlock")
 BASELINES = ("oracle", "oracle_free", "random", "unknown_voxels")
 STEPS = (3, 5)
@@ -148,15 +150,11 @@ def report(a, base: dict, net: dict, figures: dict, log, t0: float) -> None:
                "top_class_share": {o: net[o][a.model]["choices"]["budget"]["top_class_share"]
                                    for o in OBJECTS}}
     met = True
-    for n in STEPS:
-        for o in OBJECTS:
-            c = figures["coverage"]
-            d_uv = c[a.model][o][n] - c["unknown_voxels"][o][n]
-            d_or = c[a.model][o][n] - c["oracle"][o][n]
-            ok = d_uv >= -1 and d_or >= -3
-            met &= ok
-            log.say(f"after {n}, {o}: {d_uv:+.2f} from unknown_voxels, {d_or:+.2f} from the "
-                    f"oracle: {'met' if ok else 'not met'}")
+    for o in OBJECTS:
+        for c in target_cells({p: per[o] for p, per in rows.items()}, a.model, STEPS):
+            met &= c["met"]
+            log.say(f"after {c['views']}, {o}: {c['from_unknown_voxels']:+.2f} from unknown_voxels, "
+                    f"{c['from_oracle']:+.2f} from the oracle: {'met' if c['met'] else 'not met'}")
     log.say(f"top-class share of first choices: " + ", ".join(
         f"{o} {100 * figures['top_class_share'][o]:.0f} %" for o in OBJECTS))
     log.say(f"all targets {'met' if met else 'not met'}; {time.perf_counter() - t0:.0f} s")

@@ -124,7 +124,7 @@ def check_eval_config(cfg: DictConfig) -> None:
 
 _TRAIN_INT_KEYS = {"batch_size": 1, "epochs": 1, "split_seed": None, "checkpoint_every": 1,
                    "eval_batch_size": 1}
-_TRAIN_OPT_INT_KEYS = {"early_stopping": 1, "threads": 1, "stop_after": 1}
+_TRAIN_OPT_INT_KEYS = {"early_stopping": 1, "threads": 1, "stop_after": 1, "seed": 0}
 _TRAIN_CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"),
                   "split": ("example", "object"), "target": ("hard", "soft"),
                   "lr_schedule": ("constant", "cosine"), "optimizer": ("adam",),

@@ -14,7 +14,8 @@ from pathlib import Path
 
 from .figures import plot_fig6, plot_fig7
 from .io import NBVError, write_text
-from .tables import NETWORKS, _fmt, choice_rows, load_eval, table1_rows, timing_rows, write_table
+from .tables import (NETWORKS, _fmt, choice_rows, load_eval, table1_rows, target_rows,
+                     timing_rows, write_table)
 
 # The paper's Table 1 (NBV-Net and VoxNet, 10 reconstructions from random initial poses).
 PAPER_TABLE1 = {
@@ -113,6 +114,13 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
                                          "oracle's choice (%)", "most frequent class (share)"],
                       choice_rows(evals))
 
+    # the networks against the planning baselines (within 1 point of unknown_voxels and 3 of the
+    # oracle after 3 and 5 next-best views, fixed budget)
+    grows, tally = target_rows(evals, [p for p in planners if p in NETWORKS])
+    mdg = write_table(rdir / "targets", ["network", "object", "next-best views", "coverage (%)",
+                                         "unknown_voxels (%)", "oracle (%)",
+                                         "from unknown_voxels", "from the oracle", "met"], grows)
+
     # decision times
     trows, med = timing_rows(evals, planners)
     mdt = write_table(rdir / "decision_time", ["planner", "median decision (ms)",
@@ -154,12 +162,21 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
                   f"{cfg.oracle.gap} m, overlap > {cfg.oracle.thresh_overlap}, ≥ "
                   f"{cfg.oracle.min_keypoints} ISS keypoints; eval seed {cfg.eval.seed}.",
                   f"- dataset: S_cov {cfg.oracle.s_cov}, overlap by {cfg.oracle.overlap}, "
-                  f"{int(cfg.oracle.get('explore', 0))} exploration rollout(s) per initial view; "
-                  f"training: {cfg.train.target} targets, batch {cfg.train.batch_size}, lr "
+                  f"{int(cfg.oracle.get('explore', 0))} exploration rollout(s) per initial view"
+                  + (f", every training object in {int(cfg.objects.poses)} seeded poses"
+                     + (" (resting on random faces)" if cfg.objects.get("pose_faces") else "")
+                     if int(cfg.objects.get("poses") or 1) > 1 else "") + "; "
+                  f"training: {cfg.train.target} targets"
+                  + (f" (over {cfg.train.get('soft_candidates', 'valid')} candidates)"
+                     if str(cfg.train.target) == "soft" else "")
+                  + f", checkpoint selection `{cfg.train.get('select_metric', 'gain')}`"
+                  f", batch {cfg.train.batch_size}, lr "
                   f"{cfg.train.lr} ({cfg.train.get('lr_schedule', 'constant')}), "
                   + (f"weight average (EMA {cfg.train.ema}) scored and kept, "
                      if cfg.train.get("ema") is not None else "")
-                  + f"seed {cfg.seed}."]
+                  + f"seed {cfg.seed}"
+                  + (f", training seed {cfg.train.seed}" if cfg.train.get("seed") is not None
+                     else "") + "."]
     for m, i in tinfo.items():
         lines.append(f"- {m}: {i['epochs']} epochs; the checkpoint of epoch {i.get('best_epoch')} "
                      f"(chosen on the {i.get('selected_on') or 'test set'}) has test accuracy "
@@ -193,6 +210,14 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
               "the fixed-budget protocol every planner takes its best unvisited class; in the "
               "paper protocol a network's repeat ends the episode. Tables: `report/choices.csv|md`.",
               "", mdc,
+              "## The networks against unknown_voxels and the oracle", "",
+              "Fixed budget: a network's coverage after 3 and after 5 next-best views, less that "
+              "of the classic `unknown_voxels` utility and of the oracle, on every held-out "
+              "object. A cell is met within 1 point of `unknown_voxels` and 3 of the oracle. "
+              "Table: `report/targets.csv|md`.", "",
+              *([mdg] + [f"- {p}: {m} of {n} cells met." for p, (m, n) in tally.items()] + [""]
+                if grows else ["(no network, or no `unknown_voxels` and `oracle` run, was "
+                               "evaluated)", ""]),
               "## The paper's Table 1 beside ours", "", mdp,
               "The paper's objects (a bottle, an iron, a telephone from its own set) are not in "
               "YCB; ours are the YCB mustard bottle, power drill and padlock, chosen as the "

@@ -202,3 +202,41 @@ def choice_rows(evals: list[dict]) -> list[list]:
                              _fmt(100 * c["oracle_agreement"], 1),
                              f"{c['top_class']} ({_fmt(100 * c['top_class_share'], 1)} %)"])
     return rows
+
+
+def target_cells(planners: dict[str, dict], network: str, views=(3, 5), near: float = 1.0,
+                 of_oracle: float = 3.0) -> list[dict]:
+    """One held-out object's test of a network against the planning baselines: for each number of
+    next-best views ``n`` in ``views``, its fixed-budget coverage after ``n`` (%) against
+    ``unknown_voxels`` (met within ``near`` points) and the oracle (within ``of_oracle`` points).
+    ``planners`` is an evaluation summary's ``planners`` (name -> summary). Returns [] when the
+    network or a baseline lacks that count."""
+    def at(p, n):
+        return ((planners.get(p) or {}).get("budget") or {}).get(f"coverage_at_{n}")
+
+    cells = []
+    for n in views:
+        c, uv, orc = at(network, n), at("unknown_voxels", n), at("oracle", n)
+        if c is None or uv is None or orc is None:
+            return []
+        cells.append({"views": int(n), "coverage": c, "unknown_voxels": uv, "oracle": orc,
+                      "from_unknown_voxels": c - uv, "from_oracle": c - orc,
+                      "met": bool(c - uv >= -near and c - orc >= -of_oracle)})
+    return cells
+
+
+def target_rows(evals: list[dict], networks: list[str], views=(3, 5), near: float = 1.0,
+                of_oracle: float = 3.0) -> tuple[list[list], dict[str, tuple[int, int]]]:
+    """Report rows of :func:`target_cells` (network, object, views, coverage, unknown_voxels,
+    oracle, the two differences, met) and, per network, (cells met, cells)."""
+    rows, tally = [], {}
+    for p in networks:
+        for ev in evals:
+            for c in target_cells(ev["summary"]["planners"], p, views, near, of_oracle):
+                rows.append([p, ev["summary"]["object"], c["views"], _fmt(c["coverage"]),
+                             _fmt(c["unknown_voxels"]), _fmt(c["oracle"]),
+                             f"{c['from_unknown_voxels']:+.2f}", f"{c['from_oracle']:+.2f}",
+                             "yes" if c["met"] else "no"])
+                met, n = tally.get(p, (0, 0))
+                tally[p] = (met + c["met"], n + 1)
+    return rows, tally

@@ -345,6 +345,8 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
     for k in ("dag_models", "dag_splits"):   # which jobs exist, not what any one of them computes
         keep.get("train", {}).pop(k, None)
     keep.get("eval", {}).pop("progress", None)     # a progress bar changes no result
+    if "seed" in keep.get("train", {}) and keep["train"]["seed"] is None:
+        keep["train"].pop("seed")       # null: the top-level seed, already in the digest
     text = OmegaConf.to_yaml(OmegaConf.create(keep), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

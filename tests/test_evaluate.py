@@ -261,6 +261,37 @@ def test_report_on_a_tiny_fake_result_set(tmp_path):
     assert csv_rows[0].startswith("object,planner,S_cov") and len(csv_rows) == 5
 
 
+def test_networks_against_unknown_voxels_and_the_oracle_by_hand(tmp_path):
+    # after 3 views: 70 vs 70.5 and 72 (met: -0.5, -2); after 5: 90 vs 95 and 96 (not met)
+    from nbv.report import build_report
+    from nbv.tables import target_cells
+
+    g = np.full((32, 32, 32), 127, np.uint8)
+    curves = {"nbvnet": [0.3, 0.5, 0.6, 0.7, 0.8, 0.9],
+              "unknown_voxels": [0.3, 0.5, 0.6, 0.705, 0.8, 0.95],
+              "oracle": [0.3, 0.6, 0.7, 0.72, 0.85, 0.96]}
+    eps = [Episode(p, "budget", e, [-1, 0, 1, 2, 3, 4], c, [1.0] * 5, [False] * 6, [g] * 6,
+                   "budget") for p, c in curves.items() for e in range(2)]
+    d = tmp_path / "eval" / "006_mustard_bottle"
+    summary = write_results(d, "006_mustard_bottle", eps, None,
+                            {"reference": "observable", "n_episodes": 2, "budget": 5})
+    cells = target_cells(summary["planners"], "nbvnet")
+    assert [c["views"] for c in cells] == [3, 5] and [c["met"] for c in cells] == [True, False]
+    assert cells[0]["from_unknown_voxels"] == pytest.approx(-0.5)
+    assert cells[0]["from_oracle"] == pytest.approx(-2.0)
+    assert cells[1]["from_unknown_voxels"] == pytest.approx(-5.0)
+    assert cells[1]["from_oracle"] == pytest.approx(-6.0)
+    # a wider margin meets both; a missing baseline gives no cells
+    assert all(c["met"] for c in target_cells(summary["planners"], "nbvnet", near=6, of_oracle=7))
+    assert target_cells({"nbvnet": summary["planners"]["nbvnet"]}, "nbvnet") == []
+    text = build_report(cfg_small(), [d], tmp_path / "REPORT.md")
+    assert ("| nbvnet | 006_mustard_bottle | 3 | 70.00 | 70.50 | 72.00 | -0.50 | -2.00 | yes |"
+            in text)
+    assert "| nbvnet | 006_mustard_bottle | 5 | 90.00 | 95.00 | 96.00 | -5.00 | -6.00 | no |" in text
+    assert "- nbvnet: 1 of 2 cells met." in text
+    assert (tmp_path / "report" / "targets.csv").read_text().count("\n") == 3
+
+
 # ------------------------------------------------------------------ end to end (one object)
 
 def test_evaluate_app_end_to_end(tmp_path, box_world):

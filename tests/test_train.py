@@ -263,6 +263,35 @@ def test_resume_equals_uninterrupted_and_seed_determinism(dataset, results, tmp_
     assert hd["history"]["train_loss"][0] != ha["history"]["train_loss"][0]
 
 
+def test_training_seed_apart_from_the_data_seed(dataset, results, tmp_path):
+    # train.seed=1 under seed=0 trains exactly what seed=1 trains; null keeps the fingerprint
+    from nbv.io import NBVError
+    from nbv.learn.checkpoints import _fingerprint
+    from nbv.learn.fit import training_seed
+
+    common = ["tracking=false", "train.log_model=false"]
+    a, b = tmp_path / "seed1", tmp_path / "train_seed1"
+    run(train_cfg(dataset, a, "nbvnet", 2, "seed=1", *common))
+    run(train_cfg(dataset, b, "nbvnet", 2, "seed=0", "train.seed=1", *common))
+    ha, hb = (json.loads((d / "metrics.json").read_text())["history"] for d in (a, b))
+    assert ha["train_loss"] == hb["train_loss"] and ha["test_acc"] == hb["test_acc"]
+    sa, sb = (torch.load(d / "best.pt", map_location="cpu", weights_only=False)["model"]
+              for d in (a, b))
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+    plain = train_cfg(dataset, a, "nbvnet", 2, "seed=0")
+    assert training_seed(plain) == 0
+    assert training_seed(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.seed=7")) == 7
+    fp = json.loads(_fingerprint(plain))
+    assert "seed" not in fp["train"] and fp["seed"] == 0      # as before train.seed existed
+    assert _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.seed=1")) \
+        != _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=1"))
+    for bad in ("-1", "'x'", "1.5"):
+        with pytest.raises(NBVError, match=r"train\.seed="):
+            run(train_cfg(dataset, tmp_path / "bad", "nbvnet", 1, f"train.seed={bad}", *common))
+    assert not (tmp_path / "bad").exists()
+
+
 def test_object_split_training(dataset, results, tmp_path):
     out = tmp_path / "obj"
     run(train_cfg(dataset, out, "voxnet", 1, "train.split=object", "train.test_objects=[obj1]",

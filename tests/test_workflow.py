@@ -287,3 +287,8 @@ def test_config_digest_follows_what_each_stage_reads():
     # switches of speed and logging, and the object lists (the jobs' wildcards), are not results
     assert digests("kernels=false", "tracking=false") == ref
     assert digests("objects.train=[025_mug]")["data"] == ref["data"]
+    # train.seed trains again on the same data; null is the top-level seed (the digest of before)
+    ts = digests("train.seed=1")
+    assert ts["data"] == ref["data"] and ts["train"] != ref["train"]
+    assert digests("train.seed=null") == ref
+    assert digests("seed=1")["data"] != ref["data"]

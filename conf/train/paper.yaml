@@ -28,6 +28,9 @@ select_views: [3, 5]    # coverage: the next-best-view counts averaged
 val_meshes: null        # coverage: folder of <object>/mesh.ply + surface.npz (null: the dataset's
                         # preset folder, <io.index>/../../objects)
 split_seed: 0           # fixed split, independent of the training seed
+seed: null              # the training's own seed (initial weights, batch order, dropout); null: the
+                        # top-level `seed`, which the data stages read too. Another train.seed trains
+                        # again on the same dataset (the DAG keeps its data stages)
 early_stopping: null    # patience in epochs on test accuracy (null: off)
 precision: fp32         # fp32 | bf16 (autocast + oneDNN bf16 matmul/conv; check it stays equivalent)
 fused_adam: true        # fused Adam kernel (same update, one pass over the parameters)

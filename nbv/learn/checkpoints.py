@@ -62,6 +62,8 @@ def _fingerprint(cfg: DictConfig) -> str:
         drop.append("epochs")
     if str(t.get("select_metric", "gain")) != "coverage":
         drop += ["select_views", "val_meshes"]     # they choose nothing then
+    if t.get("seed") is None:
+        drop.append("seed")         # the top-level seed below is the training's then
     for k in drop:
         t.pop(k, None)
     return json.dumps({"model": OmegaConf.to_container(cfg.model, resolve=True), "train": t,

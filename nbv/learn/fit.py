@@ -2,7 +2,8 @@
 checkpoint, metrics and the confusion matrix, tracked in MLflow (what ``nbv.stages.train`` runs).
 
 Rerunning with ``last.pt`` present resumes the same MLflow run from the next epoch and gives the
-curves an uninterrupted run gives: the shuffling and dropout of epoch e depend only on (seed, e).
+curves an uninterrupted run gives: the shuffling and dropout of epoch e depend only on
+(:func:`training_seed`, e).
 """
 
 from __future__ import annotations
@@ -50,6 +51,13 @@ def epoch_lr(tcfg, epoch: int, epochs: int) -> float:
         return lr
     f = (epoch - 1) / (epochs - 1)
     return lr * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * f)))
+
+
+def training_seed(cfg: DictConfig) -> int:
+    """The seed of the initial weights, batch order and dropout: ``train.seed``, or the top-level
+    ``seed`` (which the data stages read too) when that is null."""
+    s = cfg.train.get("seed")
+    return int(cfg.seed if s is None else s)
 
 
 _HELD: list = []
@@ -125,7 +133,8 @@ def _run_training(cfg: DictConfig) -> float:
         episodes = ValidationEpisodes(cfg, va_objects, mesh_folder(cfg, Path(index)), views)
         keys = keys + ["val_coverage"] + [f"val_coverage_at_{k}" for k in views]
     device = select_device(str(tcfg.device), tcfg.get("threads"))
-    torch.manual_seed(int(cfg.seed))
+    seed = training_seed(cfg)
+    torch.manual_seed(seed)
     model = build_model(cfg).to(device)
     precision = str(tcfg.precision)
     with precision_ctx(precision, device):
@@ -204,7 +213,7 @@ def _run_training(cfg: DictConfig) -> float:
             lr = epoch_lr(tcfg, epoch, epochs)
             for g in opt.param_groups:        # a function of the epoch alone: resumes exactly
                 g["lr"] = lr
-            m = train_epoch(model, forward, opt, data, tr_idx, bs, int(cfg.seed), epoch, device, mem,
+            m = train_epoch(model, forward, opt, data, tr_idx, bs, seed, epoch, device, mem,
                             precision, bool(tcfg.progress), f"{name} epoch {epoch}/{epochs}",
                             after_step=ema.update_parameters if ema is not None else None)
             secs = time.perf_counter() - t0

@@ -82,7 +82,9 @@ def main() -> None:
         uv, orc = cs[0]["unknown_voxels"], cs[0]["oracle"]
         if any(c["unknown_voxels"] != uv or c["oracle"] != orc for c in cs):
             raise SystemExit(f"{o} after {n}: the seeds were compared with different baselines")
-        ok = bool(v.mean() - uv >= -1 and v.mean() - orc >= -3)
+        at = {"budget": {f"coverage_at_{n}": float(v.mean())}}
+        ok = target_cells({model: at, "unknown_voxels": {"budget": {f"coverage_at_{n}": uv}},
+                           "oracle": {"budget": {f"coverage_at_{n}": orc}}}, model, (n,))[0]["met"]
         mean_met += ok
         summary.append({"object": o, "views": n, "min": float(v.min()), "max": float(v.max()),
                         "mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,

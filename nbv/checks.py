@@ -155,6 +155,9 @@ def check_train_config(tcfg: DictConfig) -> None:
         v = tcfg.get(key)
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
             bad(key, v, f"null or an integer >= {lo}")
+    from .learn.dagger import dagger_epochs
+
+    dagger_epochs(tcfg)
     t = tcfg.get("soft_temperature", 0.25)
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0:
         bad("soft_temperature", t, "a number > 0")

@@ -347,6 +347,9 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
     keep.get("eval", {}).pop("progress", None)     # a progress bar changes no result
     if "seed" in keep.get("train", {}) and keep["train"]["seed"] is None:
         keep["train"].pop("seed")       # null: the top-level seed, already in the digest
+    if "dagger_at" in keep.get("train", {}) and not keep["train"]["dagger_at"]:
+        for k in ("dagger_at", "dagger_budget", "dagger_data"):   # no DAgger round: inert
+            keep["train"].pop(k, None)
     text = OmegaConf.to_yaml(OmegaConf.create(keep), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

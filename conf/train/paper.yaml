@@ -31,6 +31,11 @@ split_seed: 0           # fixed split, independent of the training seed
 seed: null              # the training's own seed (initial weights, batch order, dropout); null: the
                         # top-level `seed`, which the data stages read too. Another train.seed trains
                         # again on the same dataset (the DAG keeps its data stages)
+dagger_at: null         # epochs after which the network's own fixed-budget rollouts on the training
+                        # instances, labelled by the oracle, join the training set (DAgger; e.g.
+                        # [4, 7]; nbv/learn/dagger.py); null: the oracle's states alone (the paper)
+dagger_budget: 5        # DAgger: next-best views per rollout (the states after the first budget-1)
+dagger_data: null       # DAgger: folder with renders/ and objects/ (null: <io.index>/../..)
 early_stopping: null    # patience in epochs on test accuracy (null: off)
 precision: fp32         # fp32 | bf16 (autocast + oneDNN bf16 matmul/conv; check it stays equivalent)
 fused_adam: true        # fused Adam kernel (same update, one pass over the parameters)

@@ -59,28 +59,53 @@ class NBVDataset(Dataset):
             paths = [Path(p) for p in source]
         if not paths:
             raise NBVError(f"dataset {source}: no shards")
-        shards = [read_shard(p, resolution=resolution) for p in paths]
-        self.shards = shards
-        self.grids = torch.from_numpy(np.concatenate([s.grids for s in shards]))
-        self.labels = torch.from_numpy(np.concatenate([s.labels for s in shards]).astype(np.int64))
-        self.objects = np.concatenate([[s.meta["object"]] * s.n for s in shards]).astype(str) \
-            if shards else np.array([], dtype=str)
-        if len(self.labels) == 0:
-            raise NBVError(f"dataset {source}: the shards hold no examples")
         if target not in TARGETS:
             raise NBVError(f"train.target={target!r}: expected {' or '.join(TARGETS)}")
-        # (N, C) float32 coverage gain of every candidate (schema /2): what choosing it would add
-        gain = np.concatenate([s.fields["class_gain"] for s in shards])
-        self.gains = torch.from_numpy(gain.astype(np.float32))
         if candidates not in SOFT_CANDIDATES:
             raise NBVError(f"train.soft_candidates={candidates!r}: expected "
                            f"{' or '.join(SOFT_CANDIDATES)}")
-        self.soft = None          # (N, C) float32 training distributions for train.target=soft
-        if target == "soft":
+        self.resolution, self.target = resolution, target
+        self.temperature, self.candidates = temperature, candidates
+        shards = [read_shard(p, resolution=resolution) for p in paths]
+        self.shards = shards
+        grids, labels, objects, gains, soft = self._arrays(shards)
+        if len(labels) == 0:
+            raise NBVError(f"dataset {source}: the shards hold no examples")
+        self.grids, self.labels, self.objects = grids, labels, objects
+        # (N, C) float32 coverage gain of every candidate (schema /2): what choosing it would add
+        self.gains = gains
+        self.soft = soft          # (N, C) float32 training distributions for train.target=soft
+
+    def _arrays(self, shards):
+        grids = torch.from_numpy(np.concatenate([s.grids for s in shards]))
+        labels = torch.from_numpy(np.concatenate([s.labels for s in shards]).astype(np.int64))
+        objects = np.concatenate([[s.meta["object"]] * s.n for s in shards]).astype(str) \
+            if shards else np.array([], dtype=str)
+        gain = np.concatenate([s.fields["class_gain"] for s in shards])
+        soft = None
+        if self.target == "soft" and len(labels):
             valid = np.concatenate([s.fields["class_valid"] for s in shards])
-            if candidates == "all":
+            if self.candidates == "all":
                 valid = np.ones_like(valid, dtype=bool)
-            self.soft = torch.from_numpy(soft_targets(gain, valid, temperature))
+            soft = torch.from_numpy(soft_targets(gain, valid, self.temperature))
+        return grids, labels, objects, torch.from_numpy(gain.astype(np.float32)), soft
+
+    def add_shards(self, paths: Sequence[str | os.PathLike]) -> torch.Tensor:
+        """Append the examples of more shards (read, checked and targeted as the first ones);
+        returns their indices."""
+        shards = [read_shard(p, resolution=self.resolution) for p in paths]
+        n0 = len(self)
+        if not shards or sum(s.n for s in shards) == 0:
+            return torch.arange(n0, n0)
+        grids, labels, objects, gains, soft = self._arrays(shards)
+        self.shards = self.shards + shards
+        self.grids = torch.cat([self.grids, grids])
+        self.labels = torch.cat([self.labels, labels])
+        self.objects = np.concatenate([self.objects, objects])
+        self.gains = torch.cat([self.gains, gains])
+        if self.soft is not None:
+            self.soft = torch.cat([self.soft, soft])
+        return torch.arange(n0, len(self))
 
     def __len__(self) -> int:
         return int(self.labels.shape[0])

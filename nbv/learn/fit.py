@@ -27,6 +27,8 @@ from ..io import NBVError, write_json
 from ..models import count_parameters
 from .checkpoints import _fingerprint, load_checkpoint, publish, save_checkpoint
 from .averaging import weight_average
+from .dagger import (collect_round, dagger_budget, dagger_epochs, data_folder, inputs_of,
+                     round_dir, round_shards)
 from .dataset import NBVDataset
 from .loop import (build_model, evaluate, make_optimizer, model_name, precision_ctx,
                    retain_freed_memory, select_device, train_epoch)
@@ -132,6 +134,16 @@ def _run_training(cfg: DictConfig) -> float:
         va_objects = sorted({str(data.objects[i]) for i in va_idx})
         episodes = ValidationEpisodes(cfg, va_objects, mesh_folder(cfg, Path(index)), views)
         keys = keys + ["val_coverage"] + [f"val_coverage_at_{k}" for k in views]
+    # train.dagger_at: rounds of the network's own rollouts on the training instances, labelled
+    # by the oracle, join the training set (nbv/learn/dagger.py)
+    rounds = dagger_epochs(tcfg)
+    dagger_instances: list[str] = []
+    if rounds:
+        dagger_budget(cfg)
+        dagger_instances = sorted({str(o) for o in data.objects[tr_idx]})
+        folder = data_folder(cfg, Path(index))
+        for o in dagger_instances:
+            inputs_of(folder, o)
     device = select_device(str(tcfg.device), tcfg.get("threads"))
     seed = training_seed(cfg)
     torch.manual_seed(seed)
@@ -208,7 +220,29 @@ def _run_training(cfg: DictConfig) -> float:
         log.info("%s: %d params, %d train / %d test examples (%s split), %s, %d threads",
                  name, n_params, len(tr_idx), len(te_idx), split_info["kind"], device,
                  torch.get_num_threads())
+        dagger_info = []
+        for k, e in enumerate(rounds, 1):
+            if e < start - 1:       # labelled before the interruption: read back, never relabelled
+                paths = round_shards(out, k, dagger_instances)
+                if paths is None:
+                    raise NBVError(f"{last_p} resumes at epoch {start}, but DAgger round {k} "
+                                   f"(after epoch {e}) is missing or damaged under "
+                                   f"{round_dir(out, k)} and the weights that labelled it are "
+                                   "gone; delete last.pt to train from scratch")
+                paths, info = collect_round(cfg, scored, dagger_instances, Path(index), out, k, e)
+                tr_idx = torch.cat([tr_idx, data.add_shards(paths)])
+                dagger_info.append(info)
         for epoch in range(start, epochs + 1):
+            if epoch - 1 in rounds:
+                k = rounds.index(epoch - 1) + 1
+                paths, info = collect_round(cfg, scored, dagger_instances, Path(index), out, k,
+                                            epoch - 1, progress=bool(tcfg.progress))
+                tr_idx = torch.cat([tr_idx, data.add_shards(paths)])
+                dagger_info.append(info)
+                log.info("%s: %d training examples from epoch %d on", name, len(tr_idx), epoch)
+                if run is not None:
+                    run.metrics({"dagger_examples": info["examples"],
+                                 "train_examples": len(tr_idx)}, step=epoch)
             t0 = time.perf_counter()
             lr = epoch_lr(tcfg, epoch, epochs)
             for g in opt.param_groups:        # a function of the epoch alone: resumes exactly
@@ -285,6 +319,7 @@ def _run_training(cfg: DictConfig) -> float:
             "selected_on": "validation objects" if select.startswith("val") else "test set",
             "selected_by": select,
             "best": best, "best_on_test": best_test,
+            **({"dagger": dagger_info, "n_train_final": int(len(tr_idx))} if rounds else {}),
             "mlflow_run_id": run_id, "checkpoints": {"best": str(best_p), "last": str(last_p)},
         }
         conf_np = (best_conf if best_conf is not None else conf).numpy()

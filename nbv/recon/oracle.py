@@ -241,3 +241,85 @@ def run_oracle(masks: ViewMasks, ref_bits: np.ndarray, codes: np.ndarray, spec: 
         if progress is not None:
             progress.update(1)
     return OracleResult(examples, stats, cov_it)
+
+
+def policy_rollouts(masks: ViewMasks, ref_bits: np.ndarray, codes: np.ndarray, spec: GridSpec,
+                    cand: Candidates, initial: list[int], p: OracleParams, policy, budget: int,
+                    tag: int = -1, progress=None) -> OracleResult:
+    """The states that a planner's own choices reach, labelled by the oracle (DAgger's step).
+
+    From every initial view (rows of ``initial``, as in :func:`run_oracle`) the planner takes
+    ``budget`` next-best views under the fixed-budget rule; the state after each of its first
+    ``budget - 1`` views is saved with Algorithm 1's label at that state (the valid class of
+    largest gain, with every candidate's gain, overlap and keypoints), so the planner is taught
+    what to do where its own choices lead. The state before its first choice (the initial view
+    alone) is Algorithm 1's first state, already in the shard, and is not saved again. A rollout
+    ends early where no candidate is valid (no label; as Algorithm 1 does).
+
+    ``policy(grids, visited)``: uint8 quantised grids (B, R, R, R) of B states and each one's
+    visited classes -> B class indices, each unvisited while one remains (all rollouts advance
+    together, so a network scores them in one batch). Examples carry ``rollout = tag``.
+    """
+    n_classes = len(cand.n_cells)
+    if budget < 2:
+        raise NBVError(f"policy rollouts: budget={budget} saves no state (needs >= 2)")
+    n_ref = int(popcount(ref_bits))
+    examples: list[Example] = []
+    stats = dict(rollouts=len(initial), ended_no_candidate=0, repeats=0)
+    cov_it: dict[int, list[float]] = {}
+    n = len(initial)
+    acc_seen = np.zeros((n,) + ref_bits.shape, ref_bits.dtype)
+    acc_near = np.zeros((n, masks.cells.shape[1]), np.uint8)
+    L = np.zeros((n, codes.shape[1]), np.float64)
+    visited: list[list[int]] = [[] for _ in range(n)]
+    cov = np.zeros(n, np.int64)
+
+    def look(i: int, v: int) -> None:
+        acc_seen[i] |= masks.seen[v]
+        acc_near[i] |= masks.near[v]
+        apply_update(spec, L[i], codes[v])
+        if v < n_classes:
+            visited[i].append(v)
+        cov[i] = int(popcount(acc_seen[i] & ref_bits))
+
+    for i, v0 in enumerate(initial):
+        look(i, v0)
+    active = list(range(n))
+    for step in range(budget):
+        if not active:
+            break
+        grids = np.stack([quantise(probabilities(spec, L[i])) for i in active])
+        if step > 0:
+            keep, rows = [], []
+            for r, (i, g) in enumerate(zip(active, grids)):
+                ov, kp = cand.overlap(acc_near[i]), cand.keypoints(acc_near[i])
+                gain = cand.gains(acc_seen[i], int(cov[i]))
+                ok, j = choose(ov, kp, gain, p)
+                cov_it.setdefault(step, []).append(cov[i] / n_ref)
+                if j is None:
+                    stats["ended_no_candidate"] += 1
+                    continue
+                examples.append(Example(g, j, int(initial[i]), step, cov[i] / n_ref,
+                                        (cov[i] + int(gain[j])) / n_ref, int(gain[j]) / n_ref,
+                                        float(ov[j]), int(kp[j]), [int(initial[i])] + visited[i],
+                                        (gain / n_ref).astype(np.float32), ov.astype(np.float32),
+                                        kp.astype(np.int32), ok, tag))
+                keep.append(i)
+                rows.append(r)
+            grids, active = grids[rows], keep
+            if not active or step == budget - 1:
+                break
+        choice = policy(grids, [list(visited[i]) for i in active])
+        for i, a in zip(active, choice):
+            a = int(a)
+            if not 0 <= a < n_classes:
+                raise NBVError(f"policy rollouts: the planner chose class {a} "
+                               f"(expected 0..{n_classes - 1})")
+            if a in visited[i]:
+                stats["repeats"] += 1
+            else:
+                look(i, a)
+        if progress is not None:
+            progress.update(1)
+    stats["examples"] = len(examples)
+    return OracleResult(examples, stats, cov_it)

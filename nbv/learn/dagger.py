@@ -1,0 +1,175 @@
+"""DAgger rounds inside a training run (``train.dagger_at``, beyond the paper).
+
+Algorithm 1 labels only the states on the oracle's own path, so a network trained on them is
+asked, in evaluation, about states that its own choices reach and that path seldom visits (a low
+side view next to the initial one, then another). After each epoch ``e`` of ``train.dagger_at``
+the network being trained (its weight average with ``train.ema``) plans fixed-budget
+reconstructions of every training instance from each of its initial views
+(:func:`nbv.recon.oracle.policy_rollouts`), and the states after its first
+``train.dagger_budget - 1`` views are labelled by the oracle exactly as the shards are (label,
+every candidate's gain, overlap, keypoints, validity) and join the training set from epoch
+``e + 1`` on. The objects are the training split's alone (never the validation or test ones); the
+test and validation sets do not change, so their curves stay comparable across rounds.
+
+Each round's examples are written as shards (``<out>/dagger/round<k>/<instance>.npz``, schema
+``nbv-shard/2``, ``rollout = -k``) before the next epoch trains: an interrupted run reads them
+back, and a run killed while a round is being labelled resumes from the epoch before it with the
+same weights, so it labels the same states again. The render caches and surface samples come
+from the dataset's preset folder (``<io.index>/../../renders/<instance>.npz`` and
+``objects/<instance>/surface.npz``), or ``train.dagger_data``.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..io import NBVError, load_npz
+from ..shards import dequantise, read_shard, sidecar_path, write_shard
+
+log = logging.getLogger("nbv.train")
+
+
+def dagger_epochs(tcfg) -> list[int]:
+    """``train.dagger_at``: the epochs after which a round is labelled (sorted, each in
+    1..epochs-1, so that some epoch trains on it); [] when null."""
+    at = tcfg.get("dagger_at")
+    if at is None:
+        return []
+    at = [at] if isinstance(at, int) and not isinstance(at, bool) else list(at)
+    epochs = int(tcfg.epochs)
+    bad = [e for e in at if isinstance(e, bool) or not isinstance(e, int) or not 1 <= e < epochs]
+    if bad or len(set(at)) != len(at):
+        raise NBVError(f"train.dagger_at={at!r}: expected distinct epochs in 1..{epochs - 1} "
+                       f"(train.epochs={epochs}: a round joins the training from the next epoch)")
+    return sorted(at)
+
+
+def dagger_budget(cfg) -> int:
+    """``train.dagger_budget``: next-best views per rollout (2..oracle.max_iter)."""
+    b = cfg.train.get("dagger_budget", 5)
+    hi = int(cfg.oracle.max_iter)
+    if isinstance(b, bool) or not isinstance(b, int) or not 2 <= b <= hi:
+        raise NBVError(f"train.dagger_budget={b!r}: expected an integer in 2..{hi} "
+                       "(oracle.max_iter)")
+    return int(b)
+
+
+def data_folder(cfg, index: Path) -> Path:
+    """The preset folder holding ``renders/`` and ``objects/``: ``train.dagger_data``, else the
+    dataset's (``<index>/../..``)."""
+    given = cfg.train.get("dagger_data")
+    return Path(given) if given else Path(index).resolve().parent.parent
+
+
+def inputs_of(folder: Path, instance: str) -> tuple[Path, Path]:
+    """(render cache, surface sample) of a training instance; a clear error when missing."""
+    r, s = folder / "renders" / f"{instance}.npz", folder / "objects" / instance / "surface.npz"
+    for p, what in ((r, "render cache"), (s, "surface sample")):
+        if not p.is_file():
+            raise NBVError(f"train.dagger_at: training instance {instance} has no {what} {p} "
+                           "(set train.dagger_data to the preset folder holding renders/ and "
+                           "objects/)")
+    return r, s
+
+
+def network_policy(model):
+    """A batched fixed-budget policy of ``model`` (CPU, eval mode, a copy): uint8 grids (B, R,
+    R, R) and visited classes -> each state's best-scoring unvisited class."""
+    import torch
+
+    from ..planning.base import best_unvisited
+
+    net = copy.deepcopy(model).to("cpu").float().eval()
+
+    def policy(grids: np.ndarray, visited: list[list[int]]) -> list[int]:
+        out = []
+        with torch.no_grad():
+            for a in range(0, len(grids), 256):
+                x = torch.from_numpy(dequantise(grids[a:a + 256]))[:, None]
+                s = net(x).double().numpy()
+                out += [best_unvisited(si, v) for si, v in zip(s, visited[a:a + 256])]
+        return out
+
+    return policy
+
+
+def label_instance(cfg, policy, renders_p: Path, surface_p: Path, budget: int, tag: int):
+    """The policy's rollouts on one training instance labelled by the oracle: (grids, fields,
+    visited, stats) as :func:`nbv.recon.label.shard_arrays` gives them."""
+    from ..recon.label import shard_arrays
+    from ..recon.oracle import OracleParams, policy_rollouts
+    from ..recon.renders import load_renders
+    from ..recon.truth import build_truth, view_cells
+
+    p = OracleParams.from_cfg(cfg.oracle)
+    r = load_renders(renders_p)
+    W = load_npz(surface_p, what="surface sample")["points"]
+    cells, counts = view_cells(r.view_points, r.n_views, p.leaf)
+    gt = build_truth(cells, W, r.n_classes, p, str(cfg.oracle.reference), counts=counts)
+    initial = list(range(r.n_classes, r.n_views))
+    res = policy_rollouts(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p, policy,
+                          budget, tag=tag)
+    grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, int(cfg.oracle.max_iter))
+    return grids, fields, visited, res.stats, res.coverage_by_iteration
+
+
+def round_dir(out: Path, k: int) -> Path:
+    return Path(out) / "dagger" / f"round{k}"
+
+
+def round_shards(out: Path, k: int, instances: list[str]) -> list[Path] | None:
+    """Round ``k``'s shards when every instance's is there and verifies, else None."""
+    paths = [round_dir(out, k) / f"{o}.npz" for o in instances]
+    for p in paths:
+        if not (p.is_file() and sidecar_path(p).is_file()):
+            return None
+        try:
+            read_shard(p)
+        except NBVError:
+            return None
+    return paths
+
+
+def collect_round(cfg, model, instances: list[str], index: Path, out: Path, k: int,
+                  epoch: int, progress: bool = False) -> tuple[list[Path], dict]:
+    """Label round ``k`` (after ``epoch``) on ``instances``; the shards that exist and verify
+    (an interrupted round) are kept. Returns (shard paths, round statistics)."""
+    from tqdm import tqdm
+
+    folder, budget = data_folder(cfg, index), dagger_budget(cfg)
+    policy = network_policy(model)
+    d = round_dir(out, k)
+    d.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    paths, n_ex, ended, cov = [], 0, 0, {}
+    for o in tqdm(instances, desc=f"DAgger round {k}", unit="object", disable=not progress):
+        p = d / f"{o}.npz"
+        paths.append(p)
+        try:
+            side = read_shard(p).meta if p.is_file() and sidecar_path(p).is_file() else None
+        except NBVError:
+            side = None
+        if side is None:
+            r_p, s_p = inputs_of(folder, o)
+            grids, fields, visited, stats, cov_it = label_instance(cfg, policy, r_p, s_p, budget, -k)
+            side = write_shard(p, grids, fields, visited, {
+                "object": o, "dagger_round": k, "after_epoch": epoch, "budget": budget,
+                "reference": str(cfg.oracle.reference),
+                "stats": {**stats, "coverage_by_step": {str(s): float(np.mean(v))
+                                                        for s, v in sorted(cov_it.items())}}})
+        n_ex += int(side["n_examples"])
+        st = side.get("stats", {})
+        ended += int(st.get("ended_no_candidate", 0))
+        for s, v in st.get("coverage_by_step", {}).items():
+            cov.setdefault(s, []).append(float(v))
+    info = {"round": k, "after_epoch": epoch, "examples": n_ex, "instances": len(instances),
+            "ended_no_candidate": ended, "seconds": round(time.perf_counter() - t0, 2),
+            "train_coverage_by_step": {s: float(np.mean(v)) for s, v in sorted(cov.items())}}
+    log.info("DAgger round %d (after epoch %d): %d examples from %d training instances, %.0f s",
+             k, epoch, n_ex, len(instances), info["seconds"])
+    return paths, info

@@ -348,7 +348,7 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
     if "seed" in keep.get("train", {}) and keep["train"]["seed"] is None:
         keep["train"].pop("seed")       # null: the top-level seed, already in the digest
     if "dagger_at" in keep.get("train", {}) and not keep["train"]["dagger_at"]:
-        for k in ("dagger_at", "dagger_budget", "dagger_data"):   # no DAgger round: inert
+        for k in ("dagger_at", "dagger_budget", "dagger_starts", "dagger_data"):   # inert then
             keep["train"].pop(k, None)
     text = OmegaConf.to_yaml(OmegaConf.create(keep), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -394,6 +394,12 @@ def train_splits(preset: str, config: dict) -> list[str]:
         raise NBVError(f"train.dag_splits={splits}: expected a list of {', '.join(SPLITS)} that "
                        "holds 'example' (the split that is evaluated)")
     return ["example"] + [s for s in splits if s != "example"]
+
+
+def dagger_on(preset: str, config: dict) -> bool:
+    """Whether the trainings of results folder ``preset`` label DAgger rounds
+    (``train.dagger_at``): they then read the training objects' render caches and surfaces."""
+    return bool(compose_preset(preset, config).train.get("dagger_at"))
 
 
 def mesh_source(preset: str, name: str, config: dict) -> list[str]:

@@ -250,3 +250,21 @@ def test_dagger_options_are_checked_by_name(preset, tmp_path, monkeypatch):
     with pytest.raises(NBVError, match="train.dagger_data"):
         run_training(dagger_cfg(preset, tmp_path / "c", f"train.dagger_data={tmp_path}"))
     assert not any((tmp_path / x).exists() for x in ("a", "b", "c"))
+
+
+def test_dagger_starts_spread_along_the_spiral(preset, tmp_path, monkeypatch):
+    from nbv.learn.dagger import start_rows
+    from nbv.learn.fit import run_training
+
+    assert start_rows(14, 14 + 263, None) == list(range(14, 277))
+    rows = start_rows(14, 14 + 263, 4)
+    assert rows == [14, 14 + 87, 14 + 175, 276]      # both ends and evenly between
+    assert start_rows(14, 20, 10) == list(range(14, 20))
+    monkeypatch.setenv("NBV_RESULTS", str(tmp_path / "results"))
+    with pytest.raises(NBVError, match="train.dagger_starts=0"):
+        run_training(dagger_cfg(preset, tmp_path / "a", "train.dagger_starts=0"))
+    run_training(dagger_cfg(preset, tmp_path / "b", "train.dagger_starts=3", "train.epochs=2"))
+    from nbv.shards import read_shard
+
+    for s in (tmp_path / "b" / "dagger" / "round1").glob("*.npz"):
+        assert len(set(read_shard(s).fields["initial_view"].tolist())) <= 3

@@ -35,6 +35,8 @@ dagger_at: null         # epochs after which the network's own fixed-budget roll
                         # instances, labelled by the oracle, join the training set (DAgger; e.g.
                         # [4, 7]; nbv/learn/dagger.py); null: the oracle's states alone (the paper)
 dagger_budget: 5        # DAgger: next-best views per rollout (the states after the first budget-1)
+dagger_starts: null     # DAgger: initial views per training instance that roll out, spread along the
+                        # spiral (null: all of them)
 dagger_data: null       # DAgger: folder with renders/ and objects/ (null: <io.index>/../..)
 early_stopping: null    # patience in epochs on test accuracy (null: off)
 precision: fp32         # fp32 | bf16 (autocast + oneDNN bf16 matmul/conv; check it stays equivalent)

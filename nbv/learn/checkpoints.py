@@ -64,8 +64,8 @@ def _fingerprint(cfg: DictConfig) -> str:
         drop += ["select_views", "val_meshes"]     # they choose nothing then
     if t.get("seed") is None:
         drop.append("seed")         # the top-level seed below is the training's then
-    if not t.get("dagger_at"):
-        drop += ["dagger_at", "dagger_budget", "dagger_data"]   # no DAgger round: they do nothing
+    if not t.get("dagger_at"):      # no DAgger round: its options do nothing
+        drop += ["dagger_at", "dagger_budget", "dagger_starts", "dagger_data"]
     else:
         drop.append("dagger_data")  # where the render caches are, not what is trained
     for k in drop:

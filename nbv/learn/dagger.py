@@ -4,12 +4,13 @@ Algorithm 1 labels only the states on the oracle's own path, so a network traine
 asked, in evaluation, about states that its own choices reach and that path seldom visits (a low
 side view next to the initial one, then another). After each epoch ``e`` of ``train.dagger_at``
 the network being trained (its weight average with ``train.ema``) plans fixed-budget
-reconstructions of every training instance from each of its initial views
-(:func:`nbv.recon.oracle.policy_rollouts`), and the states after its first
-``train.dagger_budget - 1`` views are labelled by the oracle exactly as the shards are (label,
-every candidate's gain, overlap, keypoints, validity) and join the training set from epoch
-``e + 1`` on. The objects are the training split's alone (never the validation or test ones); the
-test and validation sets do not change, so their curves stay comparable across rounds.
+reconstructions of every training instance (:func:`nbv.recon.oracle.policy_rollouts`) from
+every initial view (or ``train.dagger_starts`` of them spread along the spiral). The states
+after its first ``train.dagger_budget - 1`` views are labelled by the oracle exactly as the
+shards are (label, every candidate's gain, overlap, keypoints, validity) and join the training
+set from epoch ``e + 1`` on. The objects are the training split's alone (never the validation
+or test ones); the test and validation sets do not change, so their curves stay comparable
+across rounds.
 
 Each round's examples are written as shards (``<out>/dagger/round<k>/<instance>.npz``, schema
 ``nbv-shard/2``, ``rollout = -k``) before the next epoch trains: an interrupted run reads them
@@ -59,6 +60,24 @@ def dagger_budget(cfg) -> int:
     return int(b)
 
 
+def dagger_starts(cfg) -> int | None:
+    """``train.dagger_starts``: initial views per training instance that roll out (null: all)."""
+    n = cfg.train.get("dagger_starts")
+    if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+        raise NBVError(f"train.dagger_starts={n!r}: expected null (every initial view) or an "
+                       "integer >= 1")
+    return n
+
+
+def start_rows(n_classes: int, n_views: int, n: int | None) -> list[int]:
+    """The initial-view rows that roll out: all, or ``n`` spread evenly along the spiral (which
+    is uniform over the hemisphere, so they are too)."""
+    rows = np.arange(n_classes, n_views)
+    if n is not None and n < len(rows):
+        rows = rows[np.unique(np.linspace(0, len(rows) - 1, n).round().astype(int))]
+    return rows.tolist()
+
+
 def data_folder(cfg, index: Path) -> Path:
     """The preset folder holding ``renders/`` and ``objects/``: ``train.dagger_data``, else the
     dataset's (``<index>/../..``)."""
@@ -77,21 +96,27 @@ def inputs_of(folder: Path, instance: str) -> tuple[Path, Path]:
     return r, s
 
 
-def network_policy(model):
-    """A batched fixed-budget policy of ``model`` (CPU, eval mode, a copy): uint8 grids (B, R,
-    R, R) and visited classes -> each state's best-scoring unvisited class."""
+def network_policy(model, use_kernels: bool | None = None):
+    """A batched fixed-budget policy of ``model`` (CPU, eval mode, a copy; through the CPU
+    kernels' forward when they are on): uint8 grids (B, R, R, R) and visited classes -> each
+    state's best-scoring unvisited class."""
     import torch
 
+    from .. import kernels
     from ..planning.base import best_unvisited
 
     net = copy.deepcopy(model).to("cpu").float().eval()
+    on = kernels.enabled() if use_kernels is None else bool(use_kernels) and kernels.enabled()
+    fast = kernels.accelerate(net) if on else None
+    forward = fast or net
+    mem = fast.memory_format if fast is not None else torch.contiguous_format
 
     def policy(grids: np.ndarray, visited: list[list[int]]) -> list[int]:
         out = []
         with torch.no_grad():
             for a in range(0, len(grids), 256):
                 x = torch.from_numpy(dequantise(grids[a:a + 256]))[:, None]
-                s = net(x).double().numpy()
+                s = forward(x.contiguous(memory_format=mem)).double().numpy()
                 out += [best_unvisited(si, v) for si, v in zip(s, visited[a:a + 256])]
         return out
 
@@ -111,7 +136,7 @@ def label_instance(cfg, policy, renders_p: Path, surface_p: Path, budget: int, t
     W = load_npz(surface_p, what="surface sample")["points"]
     cells, counts = view_cells(r.view_points, r.n_views, p.leaf)
     gt = build_truth(cells, W, r.n_classes, p, str(cfg.oracle.reference), counts=counts)
-    initial = list(range(r.n_classes, r.n_views))
+    initial = start_rows(r.n_classes, r.n_views, dagger_starts(cfg))
     res = policy_rollouts(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p, policy,
                           budget, tag=tag)
     grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, int(cfg.oracle.max_iter))
@@ -156,7 +181,8 @@ def collect_round(cfg, model, instances: list[str], index: Path, out: Path, k: i
             side = None
         if side is None:
             r_p, s_p = inputs_of(folder, o)
-            grids, fields, visited, stats, cov_it = label_instance(cfg, policy, r_p, s_p, budget, -k)
+            grids, fields, visited, stats, cov_it = label_instance(cfg, policy, r_p, s_p,
+                                                                   budget, -k)
             side = write_shard(p, grids, fields, visited, {
                 "object": o, "dagger_round": k, "after_epoch": epoch, "budget": budget,
                 "reference": str(cfg.oracle.reference),

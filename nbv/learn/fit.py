@@ -27,8 +27,8 @@ from ..io import NBVError, write_json
 from ..models import count_parameters
 from .checkpoints import _fingerprint, load_checkpoint, publish, save_checkpoint
 from .averaging import weight_average
-from .dagger import (collect_round, dagger_budget, dagger_epochs, data_folder, inputs_of,
-                     round_dir, round_shards)
+from .dagger import (collect_round, dagger_budget, dagger_epochs, dagger_starts, data_folder,
+                     inputs_of, round_dir, round_shards)
 from .dataset import NBVDataset
 from .loop import (build_model, evaluate, make_optimizer, model_name, precision_ctx,
                    retain_freed_memory, select_device, train_epoch)
@@ -140,6 +140,7 @@ def _run_training(cfg: DictConfig) -> float:
     dagger_instances: list[str] = []
     if rounds:
         dagger_budget(cfg)
+        dagger_starts(cfg)
         dagger_instances = sorted({str(o) for o in data.objects[tr_idx]})
         folder = data_folder(cfg, Path(index))
         for o in dagger_instances:

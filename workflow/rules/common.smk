@@ -162,6 +162,21 @@ def train_epochs_override(wildcards):
     return f"train.epochs={config['epochs']}" if config.get("epochs") else ""
 
 
+def dagger_inputs(wildcards):
+    """The training objects' render caches and surface samples, which a training that labels
+    DAgger rounds (train.dagger_at) reads; nothing otherwise."""
+    if not nw.dagger_on(wildcards.preset, config):
+        return []
+    objs = screened_objects(wildcards.preset)
+    return expand(
+        "results/{preset}/renders/{object}.npz", preset=wildcards.preset, object=objs
+    ) + expand(
+        "results/{preset}/objects/{object}/surface.npz",
+        preset=wildcards.preset,
+        object=objs,
+    )
+
+
 def train_targets():
     """Comparison outputs, as templates over {preset} (see `targets` in common.smk)."""
     return [

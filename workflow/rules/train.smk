@@ -7,6 +7,8 @@
 rule train_model:
     input:
         index="results/{preset}/dataset/index.json",
+        # train.dagger_at: the training objects' renders and surfaces (else nothing)
+        dagger=dagger_inputs,
     output:
         # last.pt (and .best-state.pt, which best.pt is a hard link to) are deliberately not
         # outputs: Snakemake deletes a job's outputs before rerunning it, and the app resumes

@@ -59,7 +59,8 @@ def _train_info(train_dir: Path) -> dict:
                            "best_epoch": (j.get("best") or {}).get("epoch"),
                            "selected_on": j.get("selected_on"),
                            "split": (j.get("split") or {}).get("kind"),
-                           "seconds_per_epoch": j.get("seconds_per_epoch")}
+                           "seconds_per_epoch": j.get("seconds_per_epoch"),
+                           "dagger": j.get("dagger") or [], "n_train_final": j.get("n_train_final")}
             except (json.JSONDecodeError, OSError):
                 pass
     return info
@@ -176,12 +177,22 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
                      if cfg.train.get("ema") is not None else "")
                   + f"seed {cfg.seed}"
                   + (f", training seed {cfg.train.seed}" if cfg.train.get("seed") is not None
-                     else "") + "."]
+                     else "")
+                  + (f"; DAgger rounds after epochs {list(cfg.train.dagger_at)} (the network's "
+                     f"own fixed-budget rollouts on the training objects, "
+                     f"{cfg.train.get('dagger_starts') or 'every'} initial views per instance, "
+                     f"budget {cfg.train.get('dagger_budget', 5)}, labelled by the oracle)"
+                     if cfg.train.get("dagger_at") else "") + "."]
     for m, i in tinfo.items():
         lines.append(f"- {m}: {i['epochs']} epochs; the checkpoint of epoch {i.get('best_epoch')} "
                      f"(chosen on the {i.get('selected_on') or 'test set'}) has test accuracy "
                      f"{_fmt(i['best_test_acc'], 3)} ({i['split']} split); "
-                     f"{_fmt(i['seconds_per_epoch'], 1)} s/epoch")
+                     f"{_fmt(i['seconds_per_epoch'], 1)} s/epoch"
+                     + ("; DAgger: " + ", ".join(f"round {d['round']} (after epoch "
+                                                 f"{d['after_epoch']}) {d['examples']:,} examples "
+                                                 f"in {d['seconds']:.0f} s" for d in i["dagger"])
+                        + f", {i['n_train_final']:,} training examples at the end"
+                        if i.get("dagger") else ""))
     if cfg is not None and tinfo:
         short = {m: i["epochs"] for m, i in tinfo.items() if i["epochs"] != int(cfg.train.epochs)}
         if short:

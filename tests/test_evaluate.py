@@ -290,6 +290,21 @@ def test_networks_against_unknown_voxels_and_the_oracle_by_hand(tmp_path):
     assert "| nbvnet | 006_mustard_bottle | 5 | 90.00 | 95.00 | 96.00 | -5.00 | -6.00 | no |" in text
     assert "- nbvnet: 1 of 2 cells met." in text
     assert (tmp_path / "report" / "targets.csv").read_text().count("\n") == 3
+    # a training with DAgger rounds: the settings and the network's line say so
+    m = tmp_path / "train" / "example" / "nbvnet"
+    m.mkdir(parents=True)
+    (m / "metrics.json").write_text(json.dumps({
+        "epochs_run": 10, "best": {"test_acc": 0.5, "epoch": 7}, "selected_on": "validation objects",
+        "split": {"kind": "example"}, "seconds_per_epoch": 100.0, "n_train_final": 90000,
+        "dagger": [{"round": 1, "after_epoch": 3, "examples": 21000, "seconds": 310.4},
+                   {"round": 2, "after_epoch": 6, "examples": 20500, "seconds": 299.6}]}))
+    text = build_report(cfg_small("train.epochs=10", "train.dagger_at=[3,6]",
+                                  "train.dagger_starts=88"), [d], tmp_path / "REPORT.md")
+    assert ("DAgger rounds after epochs [3, 6] (the network's own fixed-budget rollouts on the "
+            "training objects, 88 initial views per instance, budget 5, labelled by the oracle)"
+            in text)
+    assert ("DAgger: round 1 (after epoch 3) 21,000 examples in 310 s, round 2 (after epoch 6) "
+            "20,500 examples in 300 s, 90,000 training examples at the end" in text)
 
 
 # ------------------------------------------------------------------ end to end (one object)

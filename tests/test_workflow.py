@@ -292,3 +292,12 @@ def test_config_digest_follows_what_each_stage_reads():
     assert ts["data"] == ref["data"] and ts["train"] != ref["train"]
     assert digests("train.seed=null") == ref
     assert digests("seed=1")["data"] != ref["data"]
+    # DAgger rounds train again on the same data; without rounds their options are inert
+    dg = digests("train.dagger_at=[2]")
+    assert dg["data"] == ref["data"] and dg["train"] != ref["train"]
+    assert digests("train.dagger_budget=3", "train.dagger_starts=5") == ref
+    from nbv.workflow import dagger_on
+
+    assert not dagger_on("quick", base)
+    on = {**base, "hydra": ["train.dagger_at=[2]"]}
+    assert dagger_on(folder_of("quick", on), on)

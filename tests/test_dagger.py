@@ -17,20 +17,13 @@ from nbv.shards import quantise
 
 from .conftest import make_cfg
 from .direct_oracle import direct_oracle
-
-SMALL = ["sensor.width=160", "sensor.height=120", "sensor.fx=131.25", "sensor.fy=131.25",
-         "viewsphere.n_initial=8"]
-
+from .test_oracle import SMALL, mug  # noqa: F401 (mug: a fixture)
 
 @pytest.fixture(scope="module")
-def mug(tmp_path_factory):
+def mug_truth(mug):
+    """The mug of the oracle's tests (SMALL renders) with its ground truth."""
+    _, r, W, _ = mug
     cfg = make_cfg(*SMALL)
-    mesh = load_mesh(resolve_object("025_mug", "ycb", None))
-    arrays, _ = render_object(mesh, cfg, "025_mug", progress=False)
-    path = tmp_path_factory.mktemp("r") / "mug.npz"
-    save_npz(path, **arrays)
-    r = load_renders(path)
-    W = sample_surface(mesh, 0.0025)
     p = OracleParams.from_cfg(cfg.oracle)
     cells, counts = view_cells(r.view_points, r.n_views, p.leaf)
     gt = build_truth(cells, W, r.n_classes, p, str(cfg.oracle.reference), counts=counts)
@@ -50,8 +43,8 @@ def scrambled_policy(seen: list):
     return policy
 
 
-def test_policy_rollouts_label_the_planners_own_states_as_the_direct_oracle(mug):
-    cfg, r, W, p, gt = mug
+def test_policy_rollouts_label_the_planners_own_states_as_the_direct_oracle(mug_truth):
+    cfg, r, W, p, gt = mug_truth
     initial = list(range(r.n_classes, r.n_views))
     shown: list = []
     res = policy_rollouts(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p,
@@ -100,14 +93,14 @@ def test_policy_rollouts_label_the_planners_own_states_as_the_direct_oracle(mug)
                         scrambled_policy([]), budget=1)
 
 
-def test_network_policy_takes_what_the_network_planner_takes(mug):
+def test_network_policy_takes_what_the_network_planner_takes(mug_truth):
     """The batched policy of a network is the fixed-budget network planner's choice."""
     from nbv.learn.dagger import network_policy
     from nbv.models import build
     from nbv.planning.base import State
     from nbv.planning.network import NetworkPlanner
 
-    cfg, r, W, p, gt = mug
+    cfg, r, W, p, gt = mug_truth
     torch.manual_seed(0)
     net = build("nbvnet")
     pol = network_policy(net)

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import NBVError, load_npz
-from ..shards import dequantise, read_shard, sidecar_path, write_shard
+from ..io import NBVError, load_npz, read_json
+from ..shards import dequantise, sidecar_path, write_shard
 
 log = logging.getLogger("nbv.train")
 
@@ -147,23 +147,28 @@ def round_dir(out: Path, k: int) -> Path:
     return Path(out) / "dagger" / f"round{k}"
 
 
+def written(p: Path) -> dict | None:
+    """The sidecar of a round's shard when the shard was written whole (the sidecar is written
+    after the ``.npz``, both atomically), else None; its checksum is verified when it is read."""
+    side = sidecar_path(p)
+    if not (p.is_file() and side.is_file()):
+        return None
+    try:
+        return read_json(side, what="shard sidecar")
+    except NBVError:
+        return None
+
+
 def round_shards(out: Path, k: int, instances: list[str]) -> list[Path] | None:
-    """Round ``k``'s shards when every instance's is there and verifies, else None."""
+    """Round ``k``'s shards when every instance's was written, else None."""
     paths = [round_dir(out, k) / f"{o}.npz" for o in instances]
-    for p in paths:
-        if not (p.is_file() and sidecar_path(p).is_file()):
-            return None
-        try:
-            read_shard(p)
-        except NBVError:
-            return None
-    return paths
+    return paths if all(written(p) is not None for p in paths) else None
 
 
 def collect_round(cfg, model, instances: list[str], index: Path, out: Path, k: int,
                   epoch: int, progress: bool = False) -> tuple[list[Path], dict]:
-    """Label round ``k`` (after ``epoch``) on ``instances``; the shards that exist and verify
-    (an interrupted round) are kept. Returns (shard paths, round statistics)."""
+    """Label round ``k`` (after ``epoch``) on ``instances``; the shards already written (an
+    interrupted round) are kept. Returns (shard paths, round statistics)."""
     from tqdm import tqdm
 
     folder, budget = data_folder(cfg, index), dagger_budget(cfg)
@@ -175,10 +180,7 @@ def collect_round(cfg, model, instances: list[str], index: Path, out: Path, k: i
     for o in tqdm(instances, desc=f"DAgger round {k}", unit="object", disable=not progress):
         p = d / f"{o}.npz"
         paths.append(p)
-        try:
-            side = read_shard(p).meta if p.is_file() and sidecar_path(p).is_file() else None
-        except NBVError:
-            side = None
+        side = written(p)
         if side is None:
             r_p, s_p = inputs_of(folder, o)
             grids, fields, visited, stats, cov_it = label_instance(cfg, policy, r_p, s_p,

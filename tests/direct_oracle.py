@@ -96,3 +96,25 @@ def direct_oracle(view_points: list[np.ndarray], W: np.ndarray, codes: np.ndarra
             it += 1
             v = best[0]
     return out
+
+
+def check_states(examples, r, W, p: OracleParams, reference: str, n: int = 12) -> list:
+    """About ``n`` of ``examples`` (states after the views in each one's ``visited``) against
+    the direct oracle after the same views: label, iteration, coverages, overlap and grid.
+    Returns the examples checked."""
+    import pytest
+
+    from nbv.recon.grid import probabilities
+    from nbv.shards import quantise
+
+    pick = examples[:: max(1, len(examples) // n)]
+    slow = direct_oracle([r.view_points(v) for v in range(r.n_views)], W, r.codes, r.spec,
+                         r.n_classes, [], p, reference, sequences=[e.visited for e in pick])
+    for e, s in zip(pick, slow):
+        assert s is not None
+        assert (e.label, e.iteration) == (s["label"], s["iteration"])
+        assert e.coverage_before == pytest.approx(s["before"], abs=1e-12)
+        assert e.coverage_after == pytest.approx(s["after"], abs=1e-12)
+        assert e.overlap == pytest.approx(s["overlap"], abs=1e-12)
+        np.testing.assert_array_equal(e.grid, quantise(probabilities(r.spec, s["logodds"])))
+    return pick

@@ -8,15 +8,13 @@ import torch
 from nbv.geometry.mesh import load_mesh, resolve_object, sample_surface
 from nbv.io import NBVError, save_npz
 from nbv.planning.base import best_unvisited
-from nbv.recon.grid import probabilities
 from nbv.recon.label import shard_arrays
 from nbv.recon.oracle import OracleParams, policy_rollouts
 from nbv.recon.renders import load_renders, render_object
 from nbv.recon.truth import build_truth, view_cells
-from nbv.shards import quantise
 
 from .conftest import make_cfg
-from .direct_oracle import direct_oracle
+from .direct_oracle import check_states
 from .test_oracle import SMALL, mug  # noqa: F401 (mug: a fixture)
 
 @pytest.fixture(scope="module")
@@ -68,17 +66,7 @@ def test_policy_rollouts_label_the_planners_own_states_as_the_direct_oracle(mug_
         if e.iteration < 4:
             assert (tuple(e.visited[1:]), e.grid.tobytes()) in shown_grids
     # every state's label, coverage and grid as the direct oracle gives them after those views
-    pick = ex[:: max(1, len(ex) // 12)]
-    slow = direct_oracle([r.view_points(v) for v in range(r.n_views)], W, r.codes, r.spec,
-                         r.n_classes, [], p, cfg.oracle.reference,
-                         sequences=[e.visited for e in pick])
-    for e, s in zip(pick, slow):
-        assert s is not None
-        assert e.label == s["label"]
-        assert e.coverage_before == pytest.approx(s["before"], abs=1e-12)
-        assert e.coverage_after == pytest.approx(s["after"], abs=1e-12)
-        assert e.overlap == pytest.approx(s["overlap"], abs=1e-12)
-        np.testing.assert_array_equal(e.grid, quantise(probabilities(r.spec, s["logodds"])))
+    for e in check_states(ex, r, W, p, cfg.oracle.reference):
         assert e.class_valid[e.label] and e.class_gain[e.label] == e.class_gain[e.class_valid].max()
     # shard arrays: view ids of the initial views, the tag in `rollout`
     grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, 10)

@@ -10,7 +10,7 @@ from nbv.recon.renders import load_renders, render_object
 from nbv.io import save_npz
 
 from .conftest import make_cfg
-from .direct_oracle import direct_oracle
+from .direct_oracle import check_states, direct_oracle
 
 SMALL = ["sensor.width=160", "sensor.height=120", "sensor.fx=131.25", "sensor.fy=131.25",
          "viewsphere.n_initial=8"]
@@ -158,20 +158,7 @@ def test_exploration_rollouts_are_labelled_as_the_direct_oracle_decides(mug):
     # past S_cov (explore_s_cov 1.0): states the paper's loop would not have reached
     assert max(e.coverage_before for e in ex) >= float(cfg.oracle.s_cov)
     p = OracleParams.from_cfg(cfg.oracle)
-    pick = ex[:: max(1, len(ex) // 12)]
-    slow = direct_oracle([r.view_points(v) for v in range(r.n_views)], W, r.codes, r.spec,
-                         r.n_classes, [], p, cfg.oracle.reference,
-                         sequences=[e.visited for e in pick])
-    from nbv.recon.grid import probabilities
-    from nbv.shards import quantise
-
-    for e, s in zip(pick, slow):
-        assert s is not None
-        assert (e.label, e.iteration) == (s["label"], s["iteration"])
-        assert e.coverage_before == pytest.approx(s["before"], abs=1e-12)
-        assert e.coverage_after == pytest.approx(s["after"], abs=1e-12)
-        assert e.overlap == pytest.approx(s["overlap"], abs=1e-12)
-        np.testing.assert_array_equal(e.grid, quantise(probabilities(r.spec, s["logodds"])))
+    check_states(ex, r, W, p, cfg.oracle.reference)
     again, _ = label_object(r, W, cfg, progress=False)
     assert [e.visited for e in again.examples] == [e.visited for e in res.examples]
     grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, 10)

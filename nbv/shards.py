@@ -199,6 +199,14 @@ def index_shard_paths(path: str | os.PathLike) -> list[Path]:
     return [(base / s["path"]).resolve() for s in read_index(path)["shards"]]
 
 
+def refused_meshes(screen: str | os.PathLike | None) -> dict[str, str] | None:
+    """Mesh name -> why, of the meshes a user's folder's screening (``screen.json``) refused;
+    None without a screening (a preset's objects)."""
+    if not screen:
+        return None
+    return dict(read_json(screen, what="mesh screening").get("refused") or {})
+
+
 def write_index(path: str | os.PathLike, shards: list[Path], extra: dict[str, Any] | None = None) -> dict:
     """Write a dataset index over shard files (paths stored relative to the index's folder)."""
     base = Path(path).parent.resolve()

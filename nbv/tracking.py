@@ -8,7 +8,7 @@
   ``mlflow.parentRunId``) and carries the tag ``nbv.invocation``.
 * SQLite locks: every call goes through :func:`retry` (exponential backoff on "database is locked").
 * Journal: under Snakemake (``NBV_TRACKING_JOURNAL``, set by the workflow) the many small
-  per-object jobs (prepare, render, label) do not import MLflow, which costs them ~5 s each: they
+  per-object jobs (prepare, render, label) and the dataset index do not import MLflow, which costs them ~5 s each: they
   write their run as a JSON record under ``<results>/.mlflow-journal/``, and :func:`flush_journal`
   logs the records as ordinary runs (their own start and end times, params, metrics, tags and
   artifacts) at the next tracked job's start and at the invocation's end.
@@ -624,13 +624,15 @@ class Run:
 @contextlib.contextmanager
 def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
             wildcards: dict[str, str] | None = None, run_name: str | None = None,
-            enabled: bool = True, journal: bool = False) -> Iterator[Run | JournalRun | None]:
+            enabled: bool = True, journal: bool = False,
+            flush: bool = True) -> Iterator[Run | JournalRun | None]:
     """Open the MLflow run of one job (child of the invocation's parent when there is one).
 
     Disabled (``enabled=False`` or ``NBV_TRACKING=off``) it yields ``None`` and logs nothing.
     With ``journal`` and a workflow's journal on (:func:`journal_active`) the run is written as a
     record that a later :func:`flush_journal` logs; otherwise the run opens now, after logging
-    the records other jobs left (unless another process is logging them).
+    the records other jobs left (with ``flush``, unless another process is logging them; the
+    training passes ``flush=False``: the dataset summary, which starts beside it, logs them).
     """
     if not enabled or os.environ.get("NBV_TRACKING", "on").lower() in ("off", "0", "false"):
         yield None
@@ -647,7 +649,7 @@ def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
         return
     check_tracking()
     mlflow = _mlflow()
-    if journal_active():
+    if flush and journal_active():
         flush_journal(block=False)
     exp = ensure_experiment(experiment_name(preset))
     parent = os.environ.get("NBV_PARENT_RUN_ID")

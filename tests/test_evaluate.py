@@ -212,6 +212,42 @@ def test_information_gain_of_known_voxels_is_zero():
     assert entropy(np.array([0.0, 0.5, 1.0])).tolist() == [0.0, 1.0, 0.0]
 
 
+def test_classic_utilities_equal_a_ray_by_ray_loop_of_their_formulas():
+    """The vectorised utilities against the module doc's formulas, one ray and voxel at a time,
+    on a random grid with unknown, free and occupied voxels along the rays."""
+    spec = GridSpec((-0.05, -0.05, -0.05), 0.1 / 32)
+    rng = np.random.default_rng(3)
+    prob = rng.choice([0.12, 0.4, 0.5, 0.5, 0.5, 0.7, 0.97], size=(32, 32, 32))
+    cam = Camera(160, 120, 131.25, 131.25)
+    positions = np.array([[0.4, 0.0, 0.0], [0.0, -0.3, 0.25], [-0.2, 0.2, -0.3]])
+    rays = RayTable.build(spec, cam, positions, np.stack([look_at(p) for p in positions]), 8)
+    q_unknown, tol = 0.2, 0.01
+    p = np.append(prob.ravel(), 0.0)
+    ig_ref, uv_ref = [], []
+    for c in range(len(positions)):
+        ig, seen = 0.0, set()
+        for r in range(rays.idx.shape[1]):
+            vis = 1.0
+            for v in rays.idx[c, r]:
+                if v == rays.r3:
+                    continue                                   # padding: transparent, H = 0
+                unknown = abs(p[v] - 0.5) <= tol
+                ig += vis * float(entropy(np.array([p[v]]))[0])
+                if unknown:
+                    seen.add(int(v))
+                if p[v] > 0.5 + tol:
+                    break                                      # the first occupied voxel ends it
+                vis *= 1.0 - (q_unknown if unknown else p[v])
+        ig_ref.append(ig)
+        uv_ref.append(len(seen))
+    st = State(prob, ())
+    ig = UtilityPlanner(rays, "entropy_ig", tol, unknown_occupancy=q_unknown).utility_values(st)
+    uv = UtilityPlanner(rays, "unknown_voxels", tol).utility_values(st)
+    assert min(uv_ref) > 0 and min(ig_ref) > 1.0
+    np.testing.assert_allclose(ig, ig_ref, rtol=1e-5)
+    assert uv.tolist() == uv_ref
+
+
 def test_random_planner_avoids_visited_and_is_seeded_by_state():
     p = RandomPlanner(14, 3)
     st = State(np.full((32,) * 3, 0.5), tuple(range(13)), 2)

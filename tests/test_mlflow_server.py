@@ -119,7 +119,8 @@ def test_dag_logs_to_a_server_like_to_the_embedded_store(server, tmp_path_factor
         return out
 
     se, ss = shape(emb, f"sqlite:///{ref / 'results' / 'mlflow.db'}"), shape(srv, f"http://127.0.0.1:{port}")
-    assert set(se) == set(ss) and len(se) == 9     # screen, 2 x (prepare, render, label), summary, train
+    assert set(se) == set(ss) and len(se) == 10    # screen, 2 x (prepare, render, label), index,
+                                                   # summary, train
     for k in se:
         assert se[k][0] == ss[k][0], (k, se[k][0], ss[k][0])                  # artifacts
         assert set(se[k][1]) <= set(ss[k][1]) and set(ss[k][1]) - set(se[k][1]) <= {"db.password"}, k

@@ -54,7 +54,7 @@ def cluster(tmp_path_factory):
 # Slow variant: one SLURM job per rule plus a tiny training job (5 rounds, ~3-4 min).
 GROUPED = ["--groups", "prepare_object=obj", "render_views=obj", "label_oracle=obj"]
 RULE_JOBS = {"prepare_object": 2, "render_views": 2, "label_oracle": 2, "dataset_summary": 1}
-LOCAL_JOBS = {"screen_meshes": 1}      # localrules: run by Snakemake itself, no SLURM job
+LOCAL_JOBS = {"screen_meshes": 1, "dataset_index": 1}   # localrules: run by Snakemake, no SLURM job
 
 
 @pytest.mark.parametrize("variant", [pytest.param("grouped", marks=pytest.mark.slow),
@@ -113,7 +113,7 @@ def test_dag_through_slurm_executor(cluster, tmp_path, variant):
     counts = jobs["tags.nbv.rule"].map(lambda r: stages.get(r, r)).value_counts().to_dict()
     assert counts == {**rule_jobs, **LOCAL_JOBS}, counts
     assert (jobs["status"] == "FINISHED").all()
-    local = jobs["tags.nbv.rule"] == "screen"
+    local = jobs["tags.nbv.rule"].isin(["screen", "dataset_index"])
     assert jobs[local]["tags.nbv.slurm.job_id"].isna().all()
     jobs = jobs[~local]
     assert set(jobs["tags.nbv.slurm.job_id"]) == log_ids

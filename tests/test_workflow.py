@@ -97,8 +97,8 @@ def test_a_bad_mesh_is_refused_and_the_dag_completes_with_the_others(work):
     assert len(parent) == 1 and parent["status"].iloc[0] == "FINISHED"
     children = mine[mine["tags.nbv.rule"] != "workflow"]
     assert (children["tags.mlflow.parentRunId"] == parent["run_id"].iloc[0]).all()
-    # the second invocation re-ran only what the folder's change touched: screen and summary
-    assert sorted(children["tags.nbv.rule"]) == ["dataset_summary", "screen"]
+    # the second invocation re-ran only what the folder's change touched: screen, index, summary
+    assert sorted(children["tags.nbv.rule"]) == ["dataset_index", "dataset_summary", "screen"]
     labels = ok[ok["tags.nbv.rule"] == "label"]
     assert sorted(labels["tags.nbv.wildcard.object"]) == ["1e3", "box"]
     assert (labels["metrics.examples"] > 0).all()
@@ -198,10 +198,11 @@ def test_a_stage_gets_only_the_overrides_of_what_it_reads(tmp_path):
     folder = f"quick-{digest(ov)}"
     p = dry(tmp_path, "--config", "hydra=[" + ",".join(ov) + "]")
     cmds = {m: [ln for ln in p.stdout.splitlines() if f"python -m nbv.stages.{m} " in ln]
-            for m in ("prepare", "views", "label", "summarize", "train", "evaluate", "report")}
+            for m in ("prepare", "views", "label", "index", "summarize", "train", "evaluate",
+                      "report")}
     assert all(cmds.values()), {k: len(v) for k, v in cmds.items()}
     base = f"experiment=quick preset={folder} oracle.gap=0.006"
-    for m in ("prepare", "views", "label", "summarize"):
+    for m in ("prepare", "views", "label", "index", "summarize"):
         for ln in cmds[m]:
             assert base in ln and "train." not in ln.split(base)[1].split(" io.")[0]
             assert "model=voxnet" not in ln and "eval.n_episodes" not in ln

@@ -67,7 +67,7 @@ def open_run(cfg: DictConfig, name: str, run_id: str | None, params: dict):
         wc = {"model": name, "split": split, **({"trial": str(trial)} if trial is not None else {})}
         with tracking.job_run("train", cfg.preset, cfg=params, wildcards=wc,
                               run_name=train_run_name(name, split, trial),
-                              enabled=enabled) as run:
+                              enabled=enabled, flush=False) as run:
             yield run
         return
     tracking.check_tracking()

@@ -159,16 +159,18 @@ class UtilityPlanner(Planner):
         unk = (np.abs(p - 0.5) <= self.tol)
         unk[-1] = False
         occ_ext = p > 0.5 + self.tol
-        occ = occ_ext[idx]
-        before = np.cumsum(occ, axis=-1, dtype=np.int16) - occ   # occupied voxels strictly before
         if self.utility == "entropy_ig":
+            # an occupied voxel passes nothing on: with its transmittance 0 the running product
+            # is exactly 0 behind it (and exactly the products of the others before it), which
+            # is the ray stopping at its first occupied voxel without counting them
             q = np.where(unk, self.q_unknown, p).astype(np.float32)
-            t = (1.0 - q)[idx]                                   # (C, N, L) transmittance
+            t = np.where(occ_ext, np.float32(0.0), np.float32(1.0) - q)[idx]   # (C, N, L)
             vis = np.cumprod(t, axis=-1)
             vis = np.concatenate([np.ones_like(vis[..., :1]), vis[..., :-1]], axis=-1)
             h = entropy(p).astype(np.float32)[idx]
-            vis[before > 0] = 0.0
             return (vis * h).sum(axis=(1, 2), dtype=np.float64)
+        occ = occ_ext[idx]
+        before = np.cumsum(occ, axis=-1, dtype=np.int16) - occ   # occupied voxels strictly before
         seen = (before == 0) & unk[idx]
         mask = np.zeros((idx.shape[0], self.rays.r3 + 1), dtype=bool)
         mask[self._rows[seen.ravel()], idx.ravel()[seen.ravel()]] = True

@@ -1,7 +1,8 @@
-"""Step 4, the dataset index and summary: examples per object, class histogram, coverage per
-iteration, iterations per reconstruction (CSV and Markdown), and figures.
+"""Step 4, the dataset summary: examples per object, class histogram, coverage per iteration,
+iterations per reconstruction (CSV and Markdown), and figures. The index the training reads is
+:mod:`.index`'s (a job of its own, so that the training need not wait for these figures).
 
-``python -m nbv.summarize io.shards=[a.npz,b.npz] io.out=results/<preset>/dataset``
+``python -m nbv.stages.summarize io.shards=[a.npz,b.npz] io.out=results/<preset>/dataset``
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from .. import NUM_CLASSES, tracking
 from ..app import clean_errors, need, to_dict
 from ..figures import grid_panel, save
 from ..io import NBVError, write_text
-from ..shards import dequantise, read_json, read_shard, write_index
+from ..shards import dequantise, read_shard, refused_meshes
 
 PAPER = {"examples": 15364, "objects": 14, "initial_views": 263,
          "iterations": "3 to 9 per reconstruction, mostly 3 to 5"}
@@ -174,12 +175,7 @@ def run(cfg: DictConfig) -> dict:
             write_text(out / f"{name}.csv", df.to_csv(index=False))
             write_text(out / f"{name}.md", df.to_markdown(index=False) + "\n")
         figs = figures(shards, tabs, out, preset=str(cfg.preset))
-        refused = {}
-        if cfg.io.get("screen"):
-            refused = dict(read_json(cfg.io.screen, what="mesh screening").get("refused") or {})
-        idx = write_index(out / "index.json", shard_paths, {
-            "preset": cfg.preset, "reference": cfg.oracle.reference,
-            **({"refused_meshes": refused} if cfg.io.get("screen") else {})})
+        refused = refused_meshes(cfg.io.get("screen")) or {}
         text = markdown(tabs, n_total, len(shards), cfg.oracle.reference)
         if refused:
             text += "\n## Refused meshes\n\nThese meshes of the folder are not in the dataset:\n\n" + \
@@ -187,15 +183,15 @@ def run(cfg: DictConfig) -> dict:
         write_text(out / "summary.md", text)
         if run_:
             run_.metrics({"examples": n_total, "objects": len(shards)})
-            for f in [*(out / f"{n}.csv" for n in tabs), out / "summary.md", out / "index.json", *figs]:
+            for f in [*(out / f"{n}.csv" for n in tabs), out / "summary.md", *figs]:
                 run_.artifact(f, "dataset")
-    return idx
+    return {"n_examples": n_total, "objects": len(shards)}
 
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    idx = run(cfg)
-    print(f"dataset index: {idx['n_examples']} examples in {len(idx['shards'])} shards")
+    s = run(cfg)
+    print(f"dataset summary: {s['n_examples']} examples from {s['objects']} objects")
 
 
 if __name__ == "__main__":

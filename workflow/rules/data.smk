@@ -1,10 +1,12 @@
 # Data stages: prepare mesh -> render views -> label with the oracle -> index and summary.
 # A user's folder of meshes is screened first (checkpoint): only its usable meshes go on.
-# (Seconds of work: it runs where Snakemake runs, not as a cluster job.)
+# The screen and the index are seconds of work: they run where Snakemake runs, not as cluster
+# jobs. The training reads the index alone, so it starts while the summary draws its figures.
 
 
 localrules:
     screen_meshes,
+    dataset_index,
 
 
 checkpoint screen_meshes:
@@ -106,12 +108,38 @@ rule label_oracle:
         "io.surface={input.surface} io.out={output.shard} > {log} 2>&1"
 
 
+rule dataset_index:
+    input:
+        shards=preset_shards,
+        screen=screen_input,
+    output:
+        "results/{preset}/dataset/index.json",
+    log:
+        "results/{preset}/logs/dataset_index.log",
+    benchmark:
+        "results/{preset}/benchmarks/dataset_index.tsv"
+    params:
+        hydra=hydra_args_of("data"),
+        config=config_of("data"),
+        out=subpath(output[0], parent=True),
+        shards=lambda wildcards, input: "[" + ",".join(input.shards) + "]",
+        screen=lambda wildcards, input: f"io.screen={input.screen}" if input.screen else "",
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=5,
+    conda:
+        "../envs/nbv.yaml"
+    shell:
+        "python -m nbv.stages.index {params.hydra} 'io.shards={params.shards}' {params.screen} "
+        "io.out={params.out} > {log} 2>&1"
+
+
 rule dataset_summary:
     input:
         shards=preset_shards,
         screen=screen_input,
     output:
-        index="results/{preset}/dataset/index.json",
         summary="results/{preset}/dataset/summary.md",
         per_object=report(
             "results/{preset}/dataset/examples_per_object.csv",
@@ -144,7 +172,7 @@ rule dataset_summary:
     params:
         hydra=hydra_args_of("data"),
         config=config_of("data"),
-        out=subpath(output.index, parent=True),
+        out=subpath(output.summary, parent=True),
         shards=lambda wildcards, input: "[" + ",".join(input.shards) + "]",
         screen=lambda wildcards, input: f"io.screen={input.screen}" if input.screen else "",
     threads: 1

@@ -1,0 +1,49 @@
+"""Step 4, the dataset index: the shards the training reads, with their checksums and example
+counts, and the meshes a user's folder refused.
+
+``python -m nbv.stages.index io.shards=[a.npz,b.npz] io.out=results/<preset>/dataset``
+
+Reads only the shards' JSON sidecars, so the training can start while :mod:`.summarize` draws
+the dataset's tables and figures. Its run is journalled like the per-object jobs' (no MLflow
+import; :func:`nbv.tracking.flush_journal`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from .. import tracking
+from ..app import clean_errors, need, to_dict
+from ..io import NBVError
+from ..shards import refused_meshes, write_index
+
+
+@clean_errors
+def run(cfg: DictConfig) -> dict:
+    out = Path(need(cfg, "io.out"))
+    shard_paths = [Path(p) for p in need(cfg, "io.shards")]
+    if not shard_paths:
+        raise NBVError("io.shards: no shards to index")
+    with tracking.job_run("dataset_index", cfg.preset, to_dict(cfg), enabled=cfg.tracking,
+                          journal=True) as run_:
+        refused = refused_meshes(cfg.io.get("screen"))
+        idx = write_index(out / "index.json", shard_paths, {
+            "preset": cfg.preset, "reference": cfg.oracle.reference,
+            **({"refused_meshes": refused} if refused is not None else {})})
+        if run_:
+            run_.metrics({"examples": idx["n_examples"], "objects": len(idx["shards"])})
+            run_.artifact(out / "index.json", "dataset")
+    return idx
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+    idx = run(cfg)
+    print(f"dataset index: {idx['n_examples']} examples in {len(idx['shards'])} shards")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,7 +1,8 @@
 # Data stages: prepare mesh -> render views -> label with the oracle -> index and summary.
 # A user's folder of meshes is screened first (checkpoint): only its usable meshes go on.
 # The screen and the index are seconds of work: they run where Snakemake runs, not as cluster
-# jobs. The training reads the index alone, so it starts while the summary draws its figures.
+# jobs. The training reads the index alone and goes first (its priority); the summary of the
+# indexed shards fills a free core beside it or beside the evaluation.
 
 
 localrules:
@@ -137,6 +138,7 @@ rule dataset_index:
 
 rule dataset_summary:
     input:
+        index=rules.dataset_index.output[0],
         shards=preset_shards,
         screen=screen_input,
     output:

@@ -27,6 +27,8 @@ rule train_model:
         out=subpath(output.metrics, parent=True),
         split=train_split_args,
         epochs=train_epochs_override,
+    # before the dataset summary when both are ready: it waits for no figure
+    priority: 10
     threads: config.get("threads_train", 2)
     resources:
         mem_mb=_train_mem,

@@ -85,6 +85,12 @@ def main() -> None:
     if not index.is_file():
         raise SystemExit(f"{index}: missing; run the paper data stages first "
                          "(bash scripts/run.sh results/paper/dataset/index.json)")
+    held = [results / "objects" / o / f for o in OBJECTS for f in ("mesh.ply", "surface.npz")]
+    if any(not f.is_file() for f in held):
+        # the dataset target builds the training objects only
+        raise SystemExit(f"{results}: the held-out objects are not prepared; build them with the "
+                         "same --config as the data stages: bash scripts/run.sh <that --config> "
+                         + " ".join(str(f) for f in held if f.suffix == ".npz"))
     log = Log()
     log.say(f"{index.relative_to(REPO)}, {a.model} ({a.checkpoint} checkpoint), overrides: "
             f"{' '.join(a.overrides) or '(none)'}")

@@ -779,3 +779,38 @@ def test_checkpoint_chosen_by_the_networks_own_episodes_on_validation_objects(da
                       f"train.val_meshes={tmp_path / 'none'}"))
     with pytest.raises(NBVError, match="select_views"):
         run(train_cfg(dataset, tmp_path / "y", "nbvnet", 1, *small[:-2], "train.select_views=[0]"))
+
+
+def test_objects_outside_the_dataset_choose_the_checkpoint(dataset, tmp_path):
+    """train.select_objects: whole objects that are not in the dataset plan the episodes that
+    choose the checkpoint; with val_fraction=0 every dataset object trains. One that is in the
+    dataset, or held out for the evaluation, or without select_metric=coverage, is refused."""
+    from nbv.geometry.mesh import o3d, sample_surface
+
+    from .conftest import box_mesh
+
+    meshes = tmp_path / "objects"
+    (meshes / "extra").mkdir(parents=True)
+    mesh = box_mesh((0.10, 0.07, 0.05))
+    o3d().io.write_triangle_mesh(str(meshes / "extra" / "mesh.ply"), mesh.to_o3d())
+    save_npz(meshes / "extra" / "surface.npz", points=sample_surface(mesh, 0.004, seed=0))
+    small = ["sensor.width=160", "sensor.height=120", "sensor.fx=131.25", "sensor.fy=131.25",
+             "viewsphere.n_initial=12", "eval.n_episodes=2", "tracking=false",
+             "train.select_metric=coverage", "train.select_views=[2]", f"train.val_meshes={meshes}"]
+    out = tmp_path / "sel"
+    run(train_cfg(dataset, out, "nbvnet", 2, *small, "train.select_objects=[extra]"))
+    m = json.loads((out / "metrics.json").read_text())
+    h = m["history"]
+    assert m["selected_by"] == "val_coverage" and m["selected_on"] == "validation objects"
+    assert m["split"]["select_objects"] == ["extra"] and m["split"]["val_objects"] == []
+    assert m["split"]["n_val"] == 0 and "val_gain" not in h       # no example held out for it
+    assert len(h["val_coverage"]) == 2 and 0 < max(h["val_coverage"]) <= 1
+    assert m["best"]["epoch"] == 1 + h["val_coverage"].index(max(h["val_coverage"]))
+    for bad, match in ((["train.select_objects=[obj1]"], r"\['obj1'\] in the dataset"),
+                       (["train.select_objects=[extra]", "objects.test=[extra]"],
+                        "held out for the evaluation"),
+                       (["train.select_objects=[extra]", "train.select_metric=gain"],
+                        "only train.select_metric=coverage")):
+        with pytest.raises(NBVError, match=match):
+            run(train_cfg(dataset, tmp_path / "bad", "nbvnet", 1, *small, *bad))
+        assert not (tmp_path / "bad" / "metrics.json").exists()

@@ -27,6 +27,10 @@ select_metric: gain     # validation objects choose by gain share (mean min(1, g
 select_views: [3, 5]    # coverage: the next-best-view counts averaged
 val_meshes: null        # coverage: folder of <object>/mesh.ply + surface.npz (null: the dataset's
                         # preset folder, <io.index>/../../objects)
+select_objects: null    # coverage: more whole objects, outside the dataset (neither trained on nor
+                        # tested, never the held-out evaluation objects), whose episodes join the
+                        # validation objects' (their meshes in val_meshes' folder); with
+                        # val_fraction=0 they alone choose and every dataset object trains
 split_seed: 0           # fixed split, independent of the training seed
 seed: null              # the training's own seed (initial weights, batch order, dropout); null: the
                         # top-level `seed`, which the data stages read too. Another train.seed trains

@@ -61,7 +61,9 @@ def _fingerprint(cfg: DictConfig) -> str:
     if str(t.get("lr_schedule", "constant")) != "cosine":
         drop.append("epochs")
     if str(t.get("select_metric", "gain")) != "coverage":
-        drop += ["select_views", "val_meshes"]     # they choose nothing then
+        drop += ["select_views", "val_meshes", "select_objects"]   # they choose nothing then
+    elif not t.get("select_objects"):
+        drop.append("select_objects")
     if t.get("seed") is None:
         drop.append("seed")         # the top-level seed below is the training's then
     if not t.get("dagger_at"):      # no DAgger round: its options do nothing

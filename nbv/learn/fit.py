@@ -33,7 +33,7 @@ from .dataset import NBVDataset
 from .loop import (build_model, evaluate, make_optimizer, model_name, precision_ctx,
                    retain_freed_memory, select_device, train_epoch)
 from .runs import _ensure_parent_for_multirun, _log_model, _multirun_output_dir, io_paths, open_run
-from .splits import make_split
+from .splits import make_split, selection_objects
 
 log = logging.getLogger("nbv.train")
 
@@ -124,16 +124,19 @@ def _run_training(cfg: DictConfig) -> float:
     # (coverage: the network's own fixed-budget episodes on the validation objects,
     # nbv/learn/closed_loop.py)
     metric = str(tcfg.get("select_metric") or "gain")     # checked by check_train_config
-    select = f"val_{metric}" if len(va_idx) else "test_acc"
+    # train.select_objects: whole objects outside the dataset that also choose (coverage only)
+    extra = selection_objects(cfg, data.objects)
+    select = f"val_{metric}" if len(va_idx) or extra else "test_acc"
     keys = HIST_KEYS + (VAL_KEYS if len(va_idx) else [])
     episodes = None
-    if metric == "coverage" and len(va_idx):
+    if metric == "coverage" and (len(va_idx) or extra):
         from .closed_loop import ValidationEpisodes, mesh_folder, select_views
 
         views = select_views(cfg)
-        va_objects = sorted({str(data.objects[i]) for i in va_idx})
+        va_objects = sorted({str(data.objects[i]) for i in va_idx}) + extra
         episodes = ValidationEpisodes(cfg, va_objects, mesh_folder(cfg, Path(index)), views)
         keys = keys + ["val_coverage"] + [f"val_coverage_at_{k}" for k in views]
+        split_info["select_objects"] = va_objects
     # train.dagger_at: rounds of the network's own rollouts on the training instances, labelled
     # by the oracle, join the training set (nbv/learn/dagger.py)
     rounds = dagger_epochs(tcfg)
@@ -260,8 +263,8 @@ def _run_training(cfg: DictConfig) -> float:
                 va, _ = evaluate(scored, score_forward, data, va_idx, int(tcfg.eval_batch_size),
                                  device, mem, precision)
                 m.update({k.replace("test_", "val_"): v for k, v in va.items()})
-                if episodes is not None:
-                    m.update({f"val_{k}": v for k, v in episodes.coverage(scored).items()})
+            if episodes is not None:
+                m.update({f"val_{k}": v for k, v in episodes.coverage(scored).items()})
             m["epoch_seconds"] = secs
             for k in keys:
                 hist[k].append(m[k])

@@ -106,3 +106,28 @@ def make_split(kind: str, objects, test_fraction: float = 0.2, seed: int = 0,
         tr = tr[~is_val[tr]]
     info.update(n_train=int(len(tr)), n_test=int(len(te)), val_objects=val, n_val=int(len(va)))
     return tr, te, va, info
+
+
+def selection_objects(cfg, dataset_objects) -> list[str]:
+    """``train.select_objects``: whole objects outside the dataset whose fixed-budget episodes
+    join the validation objects' in choosing the checkpoint (``select_metric: coverage`` only).
+    Refused by name when one is in the dataset (trained on or tested: every pose counts as its
+    object) or is one of the preset's held-out evaluation objects (``objects.test``)."""
+    given = cfg.train.get("select_objects")
+    if not given:
+        return []
+    if isinstance(given, str) or not all(isinstance(o, str) and o for o in given):
+        raise NBVError(f"train.select_objects={given!r}: expected a list of object names")
+    names = list(dict.fromkeys(str(o) for o in given))
+    if str(cfg.train.get("select_metric") or "gain") != "coverage":
+        raise NBVError(f"train.select_objects={names}: only train.select_metric=coverage plans "
+                       "on whole objects (set it, or leave select_objects null)")
+    inside = sorted({base_name(o) for o in np.asarray(dataset_objects).astype(str)} & set(names))
+    if inside:
+        raise NBVError(f"train.select_objects: {inside} in the dataset; an object that chooses "
+                       "the checkpoint must be neither trained on nor tested")
+    held = sorted(set(names) & {str(o) for o in (cfg.get("objects", {}).get("test") or [])})
+    if held:
+        raise NBVError(f"train.select_objects: {held} are held out for the evaluation "
+                       "(objects.test): never choose on them")
+    return names

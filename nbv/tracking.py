@@ -8,7 +8,8 @@
   ``mlflow.parentRunId``) and carries the tag ``nbv.invocation``.
 * SQLite locks: every call goes through :func:`retry` (exponential backoff on "database is locked").
 * Journal: under Snakemake (``NBV_TRACKING_JOURNAL``, set by the workflow) the many small
-  per-object jobs (prepare, render, label) and the dataset index do not import MLflow, which costs them ~5 s each: they
+  per-object jobs (prepare, render, label) and the dataset index do not import MLflow, which
+  costs them ~5 s each: they
   write their run as a JSON record under ``<results>/.mlflow-journal/``, and :func:`flush_journal`
   logs the records as ordinary runs (their own start and end times, params, metrics, tags and
   artifacts) at the next tracked job's start and at the invocation's end.
@@ -632,7 +633,8 @@ def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
     With ``journal`` and a workflow's journal on (:func:`journal_active`) the run is written as a
     record that a later :func:`flush_journal` logs; otherwise the run opens now, after logging
     the records other jobs left (with ``flush``, unless another process is logging them; the
-    training passes ``flush=False``: the dataset summary, which starts beside it, logs them).
+    training passes ``flush=False`` and leaves them to the dataset summary and the evaluations,
+    which run after it or beside it).
     """
     if not enabled or os.environ.get("NBV_TRACKING", "on").lower() in ("off", "0", "false"):
         yield None

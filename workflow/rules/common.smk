@@ -108,6 +108,16 @@ def preset_shards(wildcards):
     return shards
 
 
+def shards_arg(wildcards, input):
+    """`io.shards=[...]`'s list of a dataset job's shards (dataset_index, dataset_summary)."""
+    return "[" + ",".join(input.shards) + "]"
+
+
+def screen_arg(wildcards, input):
+    """`io.screen=` the screening of a user's folder of meshes, else nothing."""
+    return f"io.screen={input.screen}" if input.screen else ""
+
+
 def data_targets(preset):
     return [
         f"results/{preset}/dataset/index.json",

@@ -123,8 +123,8 @@ rule dataset_index:
         hydra=hydra_args_of("data"),
         config=config_of("data"),
         out=subpath(output[0], parent=True),
-        shards=lambda wildcards, input: "[" + ",".join(input.shards) + "]",
-        screen=lambda wildcards, input: f"io.screen={input.screen}" if input.screen else "",
+        shards=shards_arg,
+        screen=screen_arg,
     threads: 1
     resources:
         mem_mb=1000,
@@ -175,8 +175,8 @@ rule dataset_summary:
         hydra=hydra_args_of("data"),
         config=config_of("data"),
         out=subpath(output.summary, parent=True),
-        shards=lambda wildcards, input: "[" + ",".join(input.shards) + "]",
-        screen=lambda wildcards, input: f"io.screen={input.screen}" if input.screen else "",
+        shards=shards_arg,
+        screen=screen_arg,
     threads: 1
     resources:
         mem_mb=4000,

@@ -692,6 +692,10 @@ def test_ema_training_keeps_the_average_and_resumes_exactly(dataset, results, tm
     assert all(torch.equal(b1["model"][k], l1["ema"]["module." + k]) for k in b1["model"])
     cl = load_checkpoint(c / "last.pt")
     assert torch.allclose(cl["ema"]["module." + w], last["ema"]["module." + w], atol=1e-6)
+    from nbv.planning.network import load_model   # a planner from last.pt plans with the average
+
+    m_last, _ = load_model(one / "last.pt")
+    assert all(torch.equal(v, b1["model"][k]) for k, v in m_last.state_dict().items())
     with pytest.raises(NBVError, match=r"train\.ema"):
         run(train_cfg(dataset, tmp_path / "bad", "nbvnet", 1, "train.ema=1.0", "tracking=false"))
 

@@ -65,7 +65,10 @@ class NetworkPlanner(Planner):
 
 def load_model(source: str | Path, name: str | None = None):
     """(model, name) from a training checkpoint (``best.pt``, loaded with weights_only=True) or
-    an MLflow model URI (``runs:/...``, ``models:/...``, or a local MLflow model folder)."""
+    an MLflow model URI (``runs:/...``, ``models:/...``, or a local MLflow model folder).
+
+    A resume checkpoint (``last.pt``) of a training with ``train.ema`` holds the trained weights
+    and their moving average: the average is loaded, as the training scores and keeps it."""
     import torch
 
     from ..models import build
@@ -88,8 +91,12 @@ def load_model(source: str | Path, name: str | None = None):
         if not mname:
             raise NBVError(f"checkpoint {p}: does not say which model it holds")
         model = build(mname, **kw)
+        weights = ck["model"]
+        if isinstance(ck.get("ema"), dict):         # AveragedModel's state: module.<name>
+            weights = {k[len("module."):]: v for k, v in ck["ema"].items()
+                       if k.startswith("module.")}
         try:
-            model.load_state_dict(ck["model"])
+            model.load_state_dict(weights)
         except RuntimeError as e:
             raise NBVError(f"checkpoint {p}: weights do not fit model {mname} ({e})") from e
         return model, name or mname

@@ -157,7 +157,11 @@ class VoxNet(nn.Module):
 
 
 class FCNet(nn.Module):
-    """Flatten 32^3 -> FC 1500 -> 750 -> 100 -> 50 -> 14, ReLU + dropout after each hidden layer."""
+    """Flatten 32^3 -> FC 1500 -> 750 -> 100 -> 50 -> 14, ReLU + dropout after each hidden layer.
+
+    ``init`` sets the other networks' conv layers and has nothing to act on here: it is checked
+    and accepted, so that one ``model.init=`` override applies to a sweep over every network;
+    ``fc_init`` sets these layers."""
 
     def __init__(self, dropout: float = 0.3, num_classes: int = NUM_CLASSES,
                  init: str = "default", hidden=(1500, 750, 100, 50), fc_init: str = "default"):

@@ -19,8 +19,9 @@ held-out object.
 Trains ``python -m nbv.stages.train model=M [overrides]`` on ``results/paper/dataset`` (the
 paper preset's 14 objects; the checkpoint chosen on its validation objects), then evaluates the
 chosen checkpoint (``--checkpoint last``: the last epoch's weights, their moving average under
-``train.ema``) with the paper preset's episodes on the three held-out objects. The baselines (``unknown_voxels``, the oracle,
-``oracle_free``, ``random``) are evaluated once into ``<work>/baselines`` and shared by every tag.
+``train.ema``) with the paper preset's episodes on the three held-out objects. The baselines
+(``unknown_voxels``, the oracle, ``oracle_free``, ``random``) are evaluated once into
+``<work>/baselines`` and shared by every tag.
 A step whose outputs exist is not run again. The table goes to
 ``benchmarks/results/paper_targets_<tag>.md`` (:mod:`record`).
 """

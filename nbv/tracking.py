@@ -9,8 +9,8 @@
 * SQLite locks: every call goes through :func:`retry` (exponential backoff on "database is locked").
 * Journal: under Snakemake (``NBV_TRACKING_JOURNAL``, set by the workflow) the many small
   per-object jobs (prepare, render, label) and the dataset index do not import MLflow, which
-  costs them ~5 s each: they
-  write their run as a JSON record under ``<results>/.mlflow-journal/``, and :func:`flush_journal`
+  costs them ~5 s each: they write their run as a JSON record under
+  ``<results>/.mlflow-journal/``, and :func:`flush_journal`
   logs the records as ordinary runs (their own start and end times, params, metrics, tags and
   artifacts) at the next tracked job's start and at the invocation's end.
 * Secrets: params whose key looks like a credential are redacted; URIs lose their user:password.

@@ -10,6 +10,7 @@ figures as PNG next to them.
 from __future__ import annotations
 
 import json
+import statistics
 from pathlib import Path
 
 from .figures import plot_fig6, plot_fig7
@@ -48,22 +49,61 @@ def comparison_lines(t1: list[dict]) -> list[str]:
     return out
 
 
+def _run_info(p: Path) -> dict | None:
+    """What the report says of one training (its metrics.json), or None when unreadable."""
+    try:
+        j = json.loads(p.read_text())
+    except (json.JSONDecodeError, OSError):
+        return None
+    return {"epochs": j.get("epochs_run"), "best_test_acc": (j.get("best") or {}).get("test_acc"),
+            "best_epoch": (j.get("best") or {}).get("epoch"), "seed": j.get("seed"),
+            "selected_on": j.get("selected_on"), "split": (j.get("split") or {}).get("kind"),
+            "seconds_per_epoch": j.get("seconds_per_epoch"),
+            "dagger": j.get("dagger") or [], "n_train_final": j.get("n_train_final")}
+
+
 def _train_info(train_dir: Path) -> dict:
+    """{network: its example-split training}; a network trained once per seed
+    (``train.dag_seeds``: ``<network>/seed<S>/``) gets ``members``, one entry per seed."""
     info = {}
     for m in NETWORKS:
         p = train_dir / "example" / m / "metrics.json"
         if p.is_file():
-            try:
-                j = json.loads(p.read_text())
-                info[m] = {"epochs": j.get("epochs_run"), "best_test_acc": (j.get("best") or {}).get("test_acc"),
-                           "best_epoch": (j.get("best") or {}).get("epoch"),
-                           "selected_on": j.get("selected_on"),
-                           "split": (j.get("split") or {}).get("kind"),
-                           "seconds_per_epoch": j.get("seconds_per_epoch"),
-                           "dagger": j.get("dagger") or [], "n_train_final": j.get("n_train_final")}
-            except (json.JSONDecodeError, OSError):
-                pass
+            if (i := _run_info(p)) is not None:
+                info[m] = i
+            continue
+        seeds = sorted(train_dir.glob(f"example/{m}/seed*/metrics.json"),
+                       key=lambda q: (len(q.parent.name), q.parent.name))
+        members = [i for q in seeds if (i := _run_info(q)) is not None]
+        if members:
+            info[m] = {"members": members, "epochs": members[0]["epochs"],
+                       "split": members[0]["split"], "selected_on": members[0]["selected_on"]}
     return info
+
+
+def _train_line(m: str, i: dict) -> str:
+    """The report's settings line of network ``m``'s training (one, or an ensemble of seeds)."""
+    if "members" in i:
+        ms = i["members"]
+        accs = [x["best_test_acc"] for x in ms if x["best_test_acc"] is not None]
+        spe = [x["seconds_per_epoch"] for x in ms if x["seconds_per_epoch"] is not None]
+        return (f"- {m}: **an ensemble of {len(ms)} trainings** (seeds "
+                f"{', '.join(str(x['seed']) for x in ms)}; it plans by the mean of their "
+                f"log-softmax), each {i['epochs']} epochs; chosen epochs "
+                f"{', '.join(str(x['best_epoch']) for x in ms)} (chosen on the "
+                f"{i.get('selected_on') or 'test set'}); their test accuracies "
+                + (f"{min(accs):.3f}–{max(accs):.3f} (mean {statistics.fmean(accs):.3f})" if accs else "–")
+                + f" ({i['split']} split); "
+                + (f"{statistics.median(spe):.1f} s/epoch (median)" if spe else "– s/epoch"))
+    return (f"- {m}: {i['epochs']} epochs; the checkpoint of epoch {i.get('best_epoch')} "
+            f"(chosen on the {i.get('selected_on') or 'test set'}) has test accuracy "
+            f"{_fmt(i['best_test_acc'], 3)} ({i['split']} split); "
+            f"{_fmt(i['seconds_per_epoch'], 1)} s/epoch"
+            + ("; DAgger: " + ", ".join(f"round {d['round']} (after epoch "
+                                        f"{d['after_epoch']}) {d['examples']:,} examples "
+                                        f"in {d['seconds']:.0f} s" for d in i["dagger"])
+               + f", {i['n_train_final']:,} training examples at the end"
+               if i.get("dagger") else ""))
 
 
 def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
@@ -184,15 +224,7 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
                      f"budget {cfg.train.get('dagger_budget', 5)}, labelled by the oracle)"
                      if cfg.train.get("dagger_at") else "") + "."]
     for m, i in tinfo.items():
-        lines.append(f"- {m}: {i['epochs']} epochs; the checkpoint of epoch {i.get('best_epoch')} "
-                     f"(chosen on the {i.get('selected_on') or 'test set'}) has test accuracy "
-                     f"{_fmt(i['best_test_acc'], 3)} ({i['split']} split); "
-                     f"{_fmt(i['seconds_per_epoch'], 1)} s/epoch"
-                     + ("; DAgger: " + ", ".join(f"round {d['round']} (after epoch "
-                                                 f"{d['after_epoch']}) {d['examples']:,} examples "
-                                                 f"in {d['seconds']:.0f} s" for d in i["dagger"])
-                        + f", {i['n_train_final']:,} training examples at the end"
-                        if i.get("dagger") else ""))
+        lines.append(_train_line(m, i))
     if cfg is not None and tinfo:
         short = {m: i["epochs"] for m, i in tinfo.items() if i["epochs"] != int(cfg.train.epochs)}
         if short:

@@ -342,7 +342,7 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
             else cfg[k] for k in cfg if k not in skip}
     for k in ("train", "test"):      # each job's objects are its wildcards and inputs
         keep.get("objects", {}).pop(k, None)
-    for k in ("dag_models", "dag_splits"):   # which jobs exist, not what any one of them computes
+    for k in ("dag_models", "dag_splits", "dag_seeds"):   # which jobs exist, not what one computes
         keep.get("train", {}).pop(k, None)
     keep.get("eval", {}).pop("progress", None)     # a progress bar changes no result
     if "seed" in keep.get("train", {}) and keep["train"]["seed"] is None:
@@ -394,6 +394,34 @@ def train_splits(preset: str, config: dict) -> list[str]:
         raise NBVError(f"train.dag_splits={splits}: expected a list of {', '.join(SPLITS)} that "
                        "holds 'example' (the split that is evaluated)")
     return ["example"] + [s for s in splits if s != "example"]
+
+
+def train_seeds(preset: str, config: dict) -> list[int]:
+    """The training seeds of results folder ``preset`` (``train.dag_seeds``): an empty list trains
+    each network once, in ``train/<split>/<model>/`` with the preset's seed; a list trains it once
+    per seed, in ``train/<split>/<model>/seed<S>/`` with ``train.seed=S``, and the evaluation
+    plans with the ensemble of those networks (the mean of their log-softmax) under the network's
+    name."""
+    seeds = compose_preset(preset, config).train.get("dag_seeds")
+    if seeds is None:
+        return []
+    try:
+        out = [int(s) for s in seeds]
+        ok = bool(out) and all(str(s).lstrip("-").isdigit() and int(s) >= 0 for s in seeds)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or len(set(out)) != len(out):
+        raise NBVError(f"train.dag_seeds={seeds!r}: expected null or a non-empty list of distinct "
+                       "non-negative integers (one training per seed, evaluated as an ensemble)")
+    return out
+
+
+def coverage_selection(preset: str, config: dict) -> bool:
+    """Whether the trainings of results folder ``preset`` choose their checkpoint by their own
+    episodes on validation objects (``train.select_metric: coverage``) of the folder's own
+    ``objects/`` (``train.val_meshes`` null): they then read those meshes and surface samples."""
+    t = compose_preset(preset, config).train
+    return str(t.get("select_metric") or "gain") == "coverage" and not t.get("val_meshes")
 
 
 def dagger_on(preset: str, config: dict) -> bool:

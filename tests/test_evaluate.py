@@ -343,6 +343,40 @@ def test_networks_against_unknown_voxels_and_the_oracle_by_hand(tmp_path):
             "20,500 examples in 300 s, 90,000 training examples at the end" in text)
 
 
+
+def test_report_names_an_ensemble_of_seeds_and_compare_names_each_seed(tmp_path):
+    # train.dag_seeds: train/example/nbvnet/seed<S>/metrics.json, evaluated as one ensemble
+    from nbv.report import build_report
+    from nbv.stages import compare
+
+    dirs = fake_eval_dirs(tmp_path)
+    for seed, epoch, acc, spe in ((0, 4, 0.61, 130.0), (1, 7, 0.65, 140.0), (10, 9, 0.7, 120.0)):
+        m = tmp_path / "train" / "example" / "nbvnet" / f"seed{seed}"
+        m.mkdir(parents=True)
+        (m / "metrics.json").write_text(json.dumps({
+            "schema": "nbv-train-metrics/1", "model": "nbvnet", "n_params": 10, "seed": seed,
+            "epochs_run": 10, "best": {"test_acc": acc, "epoch": epoch},
+            "final": {"test_acc": acc, "test_top3": 0.9, "train_acc": 0.8},
+            "selected_on": "validation objects", "split": {"kind": "example"},
+            "seconds_per_epoch": spe, "history": {"epoch": [1, 2], "train_acc": [0.5, 0.8],
+                                                   "test_acc": [0.4, acc]}}))
+    text = build_report(cfg_small(), dirs, tmp_path / "REPORT.md")
+    assert ("- nbvnet: **an ensemble of 3 trainings** (seeds 0, 1, 10; it plans by the mean of "
+            "their log-softmax), each 10 epochs; chosen epochs 4, 7, 9 (chosen on the validation "
+            "objects); their test accuracies 0.610–0.700 (mean 0.653) (example split); "
+            "130.0 s/epoch (median)") in text
+    runs = sorted((tmp_path / "train").glob("example/nbvnet/seed*/metrics.json"))
+    out = tmp_path / "cmp"
+    assert compare.main(["--out", str(out), *map(str, runs)]) == 0
+    csv = (out / "comparison.csv").read_text().splitlines()
+    assert csv[0].startswith("model,split,seed,n_params,")
+    assert sorted(r.split(",")[2] for r in csv[1:]) == ["0", "1", "10"]
+    assert "| NBV-Net | example | 10 | 10 |" in (out / "comparison.md").read_text()
+    # one training per network: no seed column
+    assert compare.main(["--out", str(out), str(runs[0])]) == 0
+    assert (out / "comparison.csv").read_text().startswith("model,split,n_params,")
+
+
 # ------------------------------------------------------------------ end to end (one object)
 
 def test_evaluate_app_end_to_end(tmp_path, box_world):

@@ -256,6 +256,18 @@ def test_models_come_from_conf_model(tmp_path):
     assert "'eval.planners=[nbvnet,fc,oracle," in p.stdout
     p = dry(tmp_path, "--config", 'hydra=["train.dag_splits=[object]"]', ok=False)
     assert "train.dag_splits=['object']" in p.stdout + p.stderr
+    # train.dag_seeds: one training per seed, and the evaluation plans with their ensemble
+    p = dry(tmp_path, "--config", 'hydra=["train.dag_seeds=[3,0]"]')
+    assert job_counts(p.stdout)["train_model_seed"] == "2" and "train_model " not in p.stdout
+    for s in (3, 0):
+        assert (f"io.out=results/quick-{digest(['train.dag_seeds=[3,0]'])}/train/example/nbvnet/"
+                f"seed{s} train.split=example train.threads=2 train.progress=false  "
+                f"train.seed={s} >") in p.stdout
+    t = f"results/quick-{digest(['train.dag_seeds=[3,0]'])}/train/example/nbvnet"
+    assert f"'++eval.models.nbvnet=[{t}/seed3/best.pt,{t}/seed0/best.pt]'" in p.stdout
+    for bad in ("[]", "[1,1]", "[-2]", "[a]"):
+        p = dry(tmp_path, "--config", f'hydra=["train.dag_seeds={bad}"]', ok=False)
+        assert "train.dag_seeds=" in p.stdout + p.stderr and "distinct" in p.stdout + p.stderr
     p = dry(tmp_path, "--config", "models=[nbvnet,resnet50]", ok=False)
     err = p.stdout + p.stderr
     assert "'resnet50' is not a network of conf/model/" in err and "nbvnet_stride2" in err

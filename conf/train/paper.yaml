@@ -14,6 +14,9 @@ soft_candidates: valid  # soft: over the oracle's valid candidates (overlap and 
                         # met) | all: over every candidate by its gain alone (as oracle_free chooses)
 dag_models: [nbvnet, voxnet, fc]  # the networks the Snakemake DAG trains and evaluates
 dag_splits: [example, object]  # the splits the Snakemake DAG trains every network on
+dag_seeds: null         # null: the DAG trains each network once (the top-level seed) | a list of
+                        # seeds, e.g. [0,1,2]: once per seed (train/<split>/<model>/seed<S>/), and
+                        # the evaluation plans with their ensemble (mean log-softmax) as <model>
 split: example          # example: 80/20 of examples (the paper) | object: whole objects held out
 test_fraction: 0.2
 test_objects: null      # object split: explicit list of held-out objects, else ~test_fraction of them

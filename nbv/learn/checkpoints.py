@@ -57,7 +57,7 @@ def _fingerprint(cfg: DictConfig) -> str:
     ``select_metric: coverage`` count only under it."""
     t = OmegaConf.to_container(cfg.train, resolve=True)
     drop = ["progress", "stop_after", "checkpoint_every", "log_model", "resume",
-            "early_stopping", "threads", "device"]
+            "early_stopping", "threads", "device", "dag_seeds"]
     if str(t.get("lr_schedule", "constant")) != "cosine":
         drop.append("epochs")
     if str(t.get("select_metric", "gain")) != "coverage":

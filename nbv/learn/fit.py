@@ -314,7 +314,7 @@ def _run_training(cfg: DictConfig) -> float:
         secs = hist["epoch_seconds"]
         metrics = {
             "schema": "nbv-train-metrics/1", "model": name, "preset": cfg.preset,
-            "n_params": n_params, "split": split_info, "epochs_run": done,
+            "n_params": n_params, "split": split_info, "seed": seed, "epochs_run": done,
             "epochs_planned": epochs, "stopped_early": stopped_early,
             "seconds_per_epoch": float(np.median(secs)) if secs else None,
             "device": str(device), "threads": torch.get_num_threads(), "precision": precision,

@@ -4,7 +4,8 @@
         results/quick/train/*/*/metrics.json
 
 Writes ``comparison.csv``, ``comparison.md`` and ``curves.png`` (test accuracy solid, training
-accuracy dashed, one colour per network) into ``--out``. With ``--preset`` the job logs an MLflow run
+accuracy dashed, one colour per network; per training when a network was trained with several
+seeds, ``train.dag_seeds``, whose rows then name their seed) into ``--out``. With ``--preset`` the job logs an MLflow run
 ``compare`` in ``nbv-<preset>`` with the three files as artifacts, each network's accuracy curves
 as step metrics (``<network>.<split>.test_acc`` ...) and its chosen figures as metrics.
 """
@@ -38,11 +39,24 @@ def load(paths: list[Path]) -> list[dict]:
     return rows
 
 
+def seeded(metrics: list[dict]) -> bool:
+    """Whether a network was trained more than once on a split (``train.dag_seeds``): the rows,
+    curves and MLflow keys then name each training's seed."""
+    keys = [(m["model"], m["split"]["kind"]) for m in metrics]
+    return len(set(keys)) < len(keys)
+
+
+def run_key(m: dict, with_seed: bool) -> str:
+    """``<network>.<split>``, with ``.seed<S>`` when the comparison holds several seeds."""
+    return f"{m['model']}.{m['split']['kind']}" + (f".seed{m.get('seed')}" if with_seed else "")
+
+
 def table(metrics: list[dict]) -> list[dict]:
     out = []
     for m in metrics:
         out.append({
-            "model": m["model"], "split": m["split"]["kind"], "n_params": m["n_params"],
+            "model": m["model"], "split": m["split"]["kind"], "seed": m.get("seed"),
+            "n_params": m["n_params"],
             "epochs_run": m["epochs_run"], "final_test_acc": m["final"]["test_acc"],
             "best_test_acc": m["best"]["test_acc"], "best_epoch": m["best"]["epoch"],
             "final_test_top3": m["final"]["test_top3"], "final_train_acc": m["final"]["train_acc"],
@@ -63,16 +77,19 @@ def _fmt(k: str, v) -> str:
     return str(v)
 
 
-def write_tables(rows: list[dict], out: Path) -> None:
-    csv = [",".join(COLUMNS)] + [",".join(_fmt(k, r[k]) for k in COLUMNS) for r in rows]
+def write_tables(rows: list[dict], out: Path, with_seed: bool = False) -> None:
+    """comparison.csv and comparison.md; ``with_seed``: a ``seed`` column after ``split``."""
+    cols = COLUMNS[:2] + ["seed"] * with_seed + COLUMNS[2:]
+    csv = [",".join(cols)] + [",".join(_fmt(k, r[k]) for k in cols) for r in rows]
     write_text(out / "comparison.csv", "\n".join(csv) + "\n")
-    head = ["network", "split", "parameters", "epochs", "final test acc", "test acc (chosen)",
+    head = ["network", "split", *["seed"] * with_seed, "parameters", "epochs", "final test acc", "test acc (chosen)",
             "chosen epoch", "final test top-3", "final train acc", "s/epoch", "chosen on",
             "val acc (chosen)", "test gain share (chosen)", "val gain share (chosen)",
             "best test acc (any epoch)"]
     md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [LABELS.get(r["model"], r["model"]), r["split"], f"{r['n_params']:,}",
+        cells = [LABELS.get(r["model"], r["model"]), r["split"],
+                 *[_fmt("seed", r["seed"])] * with_seed, f"{r['n_params']:,}",
                  str(r["epochs_run"]), *(_fmt(k, r[k]) for k in COLUMNS[4:])]
         md.append("| " + " | ".join(cells) + " |")
     write_text(out / "comparison.md", "\n".join(md) + "\n")
@@ -85,9 +102,10 @@ def plot_curves(metrics: list[dict], out: Path, preset: str | None = None) -> No
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
+    with_seed = seeded(metrics)
     for i, m in enumerate(metrics):
-        h, c = m["history"], f"C{i}"
-        label = LABELS.get(m["model"], m["model"])
+        h, c = m["history"], f"C{i % 10}"
+        label = LABELS.get(m["model"], m["model"]) + (f" seed {m.get('seed')}" if with_seed else "")
         ax.plot(h["epoch"], h["test_acc"], color=c, lw=1.6, label=f"{label} test")
         ax.plot(h["epoch"], h["train_acc"], color=c, lw=1.0, ls="--", label=f"{label} train")
     splits = sorted({m["split"]["kind"] for m in metrics})
@@ -107,13 +125,14 @@ def log_comparison(run, metrics: list[dict], rows: list[dict], out: Path) -> Non
     step metrics and its chosen figures as metrics, keyed ``<network>.<split>.<metric>``."""
     for f in ("comparison.csv", "comparison.md", "curves.png"):
         run.artifact(out / f)
+    with_seed = seeded(metrics)
     for m in metrics:
-        key = f"{m['model']}.{m['split']['kind']}"
+        key = run_key(m, with_seed)
         h = m["history"]
         for i, ep in enumerate(h["epoch"]):
             run.metrics({f"{key}.{k}": h[k][i] for k in ("train_acc", "test_acc", "val_gain")
                          if k in h and i < len(h[k])}, step=int(ep))
-    run.metrics({f"{r['model']}.{r['split']}.{k}": r[k] for r in rows
+    run.metrics({f"{run_key(m, with_seed)}.{k}": r[k] for m, r in zip(metrics, rows)
                  for k in ("best_test_acc", "max_test_acc", "test_gain", "val_gain")
                  if r.get(k) is not None})
 
@@ -131,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         metrics = load(a.metrics)
         a.out.mkdir(parents=True, exist_ok=True)
         rows = table(metrics)
-        write_tables(rows, a.out)
+        write_tables(rows, a.out, with_seed=seeded(metrics))
         # Fig. 5 shows one curve per network: the example split where there is one
         ex = [m for m in metrics if m["split"]["kind"] == "example"] or metrics
         plot_curves(ex, a.out, preset=a.preset)

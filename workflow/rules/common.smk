@@ -48,6 +48,7 @@ wildcard_constraints:
     object=r"[A-Za-z0-9][A-Za-z0-9._-]*",
     model=nw.model_re(),
     split=r"example|object",
+    seed=r"[0-9]+",
 
 
 def hydra_args_of(stage):
@@ -187,6 +188,34 @@ def dagger_inputs(wildcards):
     )
 
 
+def selection_inputs(wildcards):
+    """The training objects' meshes and surface samples, which a training that chooses its
+    checkpoint by its own episodes on the validation objects (train.select_metric=coverage) reads;
+    nothing otherwise."""
+    if not nw.coverage_selection(wildcards.preset, config):
+        return []
+    objs = screened_objects(wildcards.preset)
+    return expand(
+        "results/{preset}/objects/{object}/{f}",
+        preset=wildcards.preset,
+        object=objs,
+        f=["mesh.ply", "surface.npz"],
+    )
+
+
+def train_runs(preset, split, model):
+    """The training folders of ``model`` on ``split``: train/<split>/<model>/, or one
+    train/<split>/<model>/seed<S>/ per seed of train.dag_seeds (nw.train_seeds)."""
+    base = f"results/{preset}/train/{split}/{model}"
+    seeds = nw.train_seeds(preset, config)
+    return [f"{base}/seed{s}" for s in seeds] if seeds else [base]
+
+
+def train_seed_arg(wildcards):
+    """`train.seed=S` of a training of train.dag_seeds (the seed{S} folder's wildcard)."""
+    return f"train.seed={wildcards.seed}"
+
+
 def train_targets():
     """Comparison outputs, as templates over {preset} (see `targets` in common.smk)."""
     return [
@@ -199,31 +228,39 @@ def train_targets():
 def train_metrics(wildcards):
     """metrics.json of every network of the preset on every split of the preset's train.dag_splits
     (compare_models)."""
-    return expand(
-        "results/{preset}/train/{split}/{model}/metrics.json",
-        preset=wildcards.preset,
-        split=nw.train_splits(wildcards.preset, config),
-        model=models_of(wildcards.preset),
-    )
+    return [
+        f"{run}/metrics.json"
+        for split in nw.train_splits(wildcards.preset, config)
+        for model in models_of(wildcards.preset)
+        for run in train_runs(wildcards.preset, split, model)
+    ]
 
 
 # --- evaluation (rules in evaluate.smk) ---
 
 
+def _eval_checkpoints(preset):
+    """{network: its example-split best.pt files} (one, or one per seed of train.dag_seeds)."""
+    return {
+        m: [f"{run}/best.pt" for run in train_runs(preset, "example", m)]
+        for m in models_of(preset)
+    }
+
+
 def _eval_models(wildcards):
-    return expand(
-        "results/{preset}/train/example/{model}/best.pt",
-        preset=wildcards.preset,
-        model=models_of(wildcards.preset),
-    )
+    return [p for ps in _eval_checkpoints(wildcards.preset).values() for p in ps]
 
 
 def eval_model_args(wildcards, input):
-    """`++eval.models.NAME=best.pt` for every network of the preset, and `eval.planners` without
-    the networks it does not train."""
+    """`++eval.models.NAME=best.pt` for every network of the preset (with train.dag_seeds, the
+    list of its seeds' best.pt: their ensemble plans), and `eval.planners` without the networks it
+    does not train."""
     models = models_of(wildcards.preset)
-    args = [f"++eval.models.{m}={p}" for m, p in zip(models, input.models)]
-    return " ".join(args + [nw.quote([nw.planners_override(wildcards.preset, config, models)])])
+    args = [
+        f"++eval.models.{m}={ps[0]}" if len(ps) == 1 else f"++eval.models.{m}=[{','.join(ps)}]"
+        for m, ps in _eval_checkpoints(wildcards.preset).items()
+    ]
+    return nw.quote(args + [nw.planners_override(wildcards.preset, config, models)])
 
 
 def _eval_dirs(wildcards):

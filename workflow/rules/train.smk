@@ -9,6 +9,8 @@ rule train_model:
         index="results/{preset}/dataset/index.json",
         # train.dagger_at: the training objects' renders and surfaces (else nothing)
         dagger=dagger_inputs,
+        # train.select_metric=coverage: the objects' meshes and surfaces (else nothing)
+        selection=selection_inputs,
     output:
         # last.pt (and .best-state.pt, which best.pt is a hard link to) are deliberately not
         # outputs: Snakemake deletes a job's outputs before rerunning it, and the app resumes
@@ -27,6 +29,7 @@ rule train_model:
         out=subpath(output.metrics, parent=True),
         split=train_split_args,
         epochs=train_epochs_override,
+        seed="",
     # before the dataset summary when both are ready: it waits for no figure
     priority: 10
     threads: config.get("threads_train", 2)
@@ -39,7 +42,27 @@ rule train_model:
     shell:
         "python -m nbv.stages.train {params.hydra} model={wildcards.model} io.index={input.index} "
         "io.out={params.out} {params.split} train.threads={threads} train.progress=false "
-        "{params.epochs} > {log} 2>&1"
+        "{params.epochs} {params.seed} > {log} 2>&1"
+
+
+# train.dag_seeds: the same training once per seed, in a seed<S>/ folder (see train_runs).
+use rule train_model as train_model_seed with:
+    output:
+        metrics="results/{preset}/train/{split}/{model}/seed{seed}/metrics.json",
+        best="results/{preset}/train/{split}/{model}/seed{seed}/best.pt",
+        confusion="results/{preset}/train/{split}/{model}/seed{seed}/confusion.csv",
+        confusion_png="results/{preset}/train/{split}/{model}/seed{seed}/confusion.png",
+    log:
+        "results/{preset}/logs/train/{split}/{model}/seed{seed}.log",
+    benchmark:
+        "results/{preset}/benchmarks/train/{split}/{model}/seed{seed}.tsv"
+    params:
+        hydra=hydra_args_of("train"),
+        config=config_of("train"),
+        out=subpath(output.metrics, parent=True),
+        split=train_split_args,
+        epochs=train_epochs_override,
+        seed=train_seed_arg,
 
 
 rule compare_models:

@@ -268,13 +268,16 @@ def test_training_seed_apart_from_the_data_seed(dataset, results, tmp_path):
     from nbv.io import NBVError
     from nbv.learn.checkpoints import _fingerprint
     from nbv.learn.fit import training_seed
+    from nbv.learn.runs import train_run_name
 
     common = ["tracking=false", "train.log_model=false"]
     a, b = tmp_path / "seed1", tmp_path / "train_seed1"
     run(train_cfg(dataset, a, "nbvnet", 2, "seed=1", *common))
     run(train_cfg(dataset, b, "nbvnet", 2, "seed=0", "train.seed=1", *common))
-    ha, hb = (json.loads((d / "metrics.json").read_text())["history"] for d in (a, b))
+    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
+    ha, hb = ma["history"], mb["history"]
     assert ha["train_loss"] == hb["train_loss"] and ha["test_acc"] == hb["test_acc"]
+    assert ma["seed"] == mb["seed"] == 1          # metrics.json records the training's seed
     sa, sb = (torch.load(d / "best.pt", map_location="cpu", weights_only=False)["model"]
               for d in (a, b))
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
@@ -284,6 +287,11 @@ def test_training_seed_apart_from_the_data_seed(dataset, results, tmp_path):
     assert training_seed(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.seed=7")) == 7
     fp = json.loads(_fingerprint(plain))
     assert "seed" not in fp["train"] and fp["seed"] == 0      # as before train.seed existed
+    # train.dag_seeds (which trainings the DAG runs) is not part of what a checkpoint resumes
+    assert _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.dag_seeds=[0,1]")) \
+        == _fingerprint(plain)
+    assert train_run_name("nbvnet", "example") == "train/nbvnet/example"
+    assert train_run_name("nbvnet", "example", None, 3) == "train/nbvnet/example/seed3"
     assert _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.seed=1")) \
         != _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=1"))
     for bad in ("-1", "'x'", "1.5"):

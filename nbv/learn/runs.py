@@ -51,9 +51,12 @@ def _trial_number() -> int | None:
     return int(hc.job.num) if hc is not None else None
 
 
-def train_run_name(name: str, split: str, trial: int | None = None) -> str:
-    """``train/<network>/<split>``, with ``/trial-<n>`` for the jobs of a sweep."""
-    return f"train/{name}/{split}" + (f"/trial-{trial}" if trial is not None else "")
+def train_run_name(name: str, split: str, trial: int | None = None,
+                   seed: int | None = None) -> str:
+    """``train/<network>/<split>``, with ``/seed<S>`` for a training of an explicit
+    ``train.seed`` (the DAG's ``train.dag_seeds``) and ``/trial-<n>`` for the jobs of a sweep."""
+    return (f"train/{name}/{split}" + (f"/seed{seed}" if seed is not None else "")
+            + (f"/trial-{trial}" if trial is not None else ""))
 
 
 @contextlib.contextmanager
@@ -64,9 +67,11 @@ def open_run(cfg: DictConfig, name: str, run_id: str | None, params: dict):
             "off", "0", "false"):
         split = str(cfg.train.split)
         trial = _trial_number()
-        wc = {"model": name, "split": split, **({"trial": str(trial)} if trial is not None else {})}
+        seed = cfg.train.get("seed")
+        wc = {"model": name, "split": split, **({"seed": str(seed)} if seed is not None else {}),
+              **({"trial": str(trial)} if trial is not None else {})}
         with tracking.job_run("train", cfg.preset, cfg=params, wildcards=wc,
-                              run_name=train_run_name(name, split, trial),
+                              run_name=train_run_name(name, split, trial, seed),
                               enabled=enabled, flush=False) as run:
             yield run
         return

@@ -186,6 +186,17 @@ def extra_overrides(config: dict) -> list[str]:
     return extra
 
 
+_DAG_KEYS = re.compile(r"^[+~]*train\.dag_(models|splits|seeds)=")
+
+
+def job_overrides(overrides: list[str]) -> list[str]:
+    """``--config hydra=`` overrides less ``train.dag_models|dag_splits|dag_seeds``: those choose
+    which jobs the DAG runs (as ``--config models=`` does), not what any job computes, so they name
+    no results folder and reach no job's command line (another list of seeds trains only the new
+    seeds)."""
+    return [e for e in overrides if not _DAG_KEYS.match(e)]
+
+
 def overrides_digest(overrides: list[str]) -> str:
     """First 8 hex digits of the SHA-256 of the sorted overrides, one per line."""
     return hashlib.sha256("\n".join(sorted(overrides)).encode()).hexdigest()[:8]
@@ -212,7 +223,7 @@ def folder_of(preset: str, config: dict) -> str:
                            f"--config name={name} names the folder of {default_preset(config)}, "
                            f"not of {preset}")
         return name
-    extra = extra_overrides(config)
+    extra = job_overrides(extra_overrides(config))
     return f"{preset}-{overrides_digest(extra)}" if extra else preset
 
 
@@ -247,7 +258,8 @@ def hydra_overrides(folder: str, config: dict, stage: str | None = None) -> list
     """Hydra overrides that the steps writing ``results/<folder>/`` get. With ``stage`` (``data``
     | ``train`` | ``eval``), less the ``--config hydra=`` overrides of config groups that stage
     does not read (``_STAGE_SKIPS``): ``hydra=["train.epochs=5"]`` reruns the training and what
-    follows it, not the data stages. The results folder still names every override."""
+    follows it, not the data stages; and less the ``train.dag_*`` overrides, which choose jobs
+    (:func:`job_overrides`). The results folder names every other override."""
     preset = preset_of(folder, config)
     if preset in PRESETS:
         ov = [f"experiment={preset}"]
@@ -257,8 +269,10 @@ def hydra_overrides(folder: str, config: dict, stage: str | None = None) -> list
               f"objects.dir={Path(config['meshes']).resolve()}"]
     if folder != preset or preset not in PRESETS:
         ov.append(f"preset={folder}")      # results/<folder>/ and the MLflow experiment nbv-<folder>
-    skip = set(_STAGE_SKIPS[stage]) if stage else set()
-    return ov + [e for e in extra_overrides(config)
+    if not stage:
+        return ov + extra_overrides(config)
+    skip = set(_STAGE_SKIPS[stage])
+    return ov + [e for e in job_overrides(extra_overrides(config))
                  if (m := re.match(r"^[+~]*([A-Za-z_][\w-]*)", e)) is None or m.group(1) not in skip]
 
 

@@ -257,14 +257,17 @@ def test_models_come_from_conf_model(tmp_path):
     p = dry(tmp_path, "--config", 'hydra=["train.dag_splits=[object]"]', ok=False)
     assert "train.dag_splits=['object']" in p.stdout + p.stderr
     # train.dag_seeds: one training per seed, and the evaluation plans with their ensemble
-    p = dry(tmp_path, "--config", 'hydra=["train.dag_seeds=[3,0]"]')
+    # (train.dag_* choose jobs, like models=: they name no folder and reach no job's command)
+    p = dry(tmp_path, "--config", 'hydra=["train.dag_seeds=[3,0]","train.epochs=3"]')
     assert job_counts(p.stdout)["train_model_seed"] == "2" and "train_model " not in p.stdout
+    t = f"results/quick-{digest(['train.epochs=3'])}/train/example/nbvnet"
     for s in (3, 0):
-        assert (f"io.out=results/quick-{digest(['train.dag_seeds=[3,0]'])}/train/example/nbvnet/"
-                f"seed{s} train.split=example train.threads=2 train.progress=false  "
+        assert (f"python -m nbv.stages.train experiment=quick preset=quick-{digest(['train.epochs=3'])}"
+                f" train.epochs=3 model=nbvnet io.index=") in p.stdout
+        assert (f"io.out={t}/seed{s} train.split=example train.threads=2 train.progress=false  "
                 f"train.seed={s} >") in p.stdout
-    t = f"results/quick-{digest(['train.dag_seeds=[3,0]'])}/train/example/nbvnet"
     assert f"'++eval.models.nbvnet=[{t}/seed3/best.pt,{t}/seed0/best.pt]'" in p.stdout
+    assert not [ln for ln in p.stdout.splitlines() if "python -m nbv" in ln and "dag_" in ln]
     for bad in ("[]", "[1,1]", "[-2]", "[a]"):
         p = dry(tmp_path, "--config", f'hydra=["train.dag_seeds={bad}"]', ok=False)
         assert "train.dag_seeds=" in p.stdout + p.stderr and "distinct" in p.stdout + p.stderr

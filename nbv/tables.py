@@ -177,6 +177,12 @@ def write_table(base: Path, header: list[str], rows: list[list]) -> str:
     return md
 
 
+def _ratio(r: float) -> str:
+    """A speed-up for the decision-time table: whole numbers from 10, else two significant
+    digits (an ensemble slower than a utility shows 0.39×, not 0×)."""
+    return f"{r:.0f}" if r >= 10 else f"{r:.2g}"
+
+
 def timing_rows(evals: list[dict], planners: list[str]) -> tuple[list[list], dict]:
     """Median decision time per planner over every decision of every object (steps.csv)."""
     med = {}
@@ -187,7 +193,7 @@ def timing_rows(evals: list[dict], planners: list[str]) -> tuple[list[list], dic
             med[p] = float(np.median(t))
     rows = []
     for p, m in med.items():
-        sp = [f"{med[c] / m:.0f}× vs {c}" for c in CLASSIC if c in med and p in NETWORKS]
+        sp = [f"{_ratio(med[c] / m)}× vs {c}" for c in CLASSIC if c in med and p in NETWORKS]
         rows.append([p, _fmt(m, 3), "; ".join(sp) or "–"])
     return rows, med
 

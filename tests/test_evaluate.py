@@ -290,6 +290,9 @@ def test_report_on_a_tiny_fake_result_set(tmp_path):
     assert "93.18 ± 3.44" in text and "70.00 ± 14.14" in text          # the paper's beside ours
     # nbvnet decisions 0.5, 0.7, 0.9 (x 8 episodes): median 0.7; unknown_voxels 10 -> 14x
     assert "| nbvnet | 0.700 | 14× vs unknown_voxels |" in text
+    from nbv.tables import _ratio
+
+    assert [_ratio(r) for r in (14.3, 10.0, 5.25, 0.388)] == ["14", "10", "5.2", "0.39"]
     for f in ("table1.csv", "table1.md", "paper_vs_ours.csv", "decision_time.csv",
               "fig6_coverage.png", "fig7_grids.png"):
         assert (tmp_path / "report" / f).stat().st_size > 0

@@ -416,15 +416,14 @@ def train_seeds(preset: str, config: dict) -> list[int]:
     per seed, in ``train/<split>/<model>/seed<S>/`` with ``train.seed=S``, and the evaluation
     plans with the ensemble of those networks (the mean of their log-softmax) under the network's
     name."""
+    from omegaconf import OmegaConf
+
     seeds = compose_preset(preset, config).train.get("dag_seeds")
     if seeds is None:
         return []
-    try:
-        out = [int(s) for s in seeds]
-        ok = bool(out) and all(str(s).lstrip("-").isdigit() and int(s) >= 0 for s in seeds)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok or len(set(out)) != len(out):
+    out = list(seeds) if OmegaConf.is_list(seeds) else []
+    if not out or len(set(out)) != len(out) or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in out):
         raise NBVError(f"train.dag_seeds={seeds!r}: expected null or a non-empty list of distinct "
                        "non-negative integers (one training per seed, evaluated as an ensemble)")
     return out

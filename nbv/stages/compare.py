@@ -5,9 +5,10 @@
 
 Writes ``comparison.csv``, ``comparison.md`` and ``curves.png`` (test accuracy solid, training
 accuracy dashed, one colour per network; per training when a network was trained with several
-seeds, ``train.dag_seeds``, whose rows then name their seed) into ``--out``. With ``--preset`` the job logs an MLflow run
-``compare`` in ``nbv-<preset>`` with the three files as artifacts, each network's accuracy curves
-as step metrics (``<network>.<split>.test_acc`` ...) and its chosen figures as metrics.
+seeds, ``train.dag_seeds``, whose rows then name their seed) into ``--out``. With ``--preset``
+the job logs an MLflow run ``compare`` in ``nbv-<preset>`` with the three files as artifacts,
+each network's accuracy curves as step metrics (``<network>.<split>.test_acc`` ...) and its
+chosen figures as metrics.
 """
 
 from __future__ import annotations
@@ -82,8 +83,8 @@ def write_tables(rows: list[dict], out: Path, with_seed: bool = False) -> None:
     cols = COLUMNS[:2] + ["seed"] * with_seed + COLUMNS[2:]
     csv = [",".join(cols)] + [",".join(_fmt(k, r[k]) for k in cols) for r in rows]
     write_text(out / "comparison.csv", "\n".join(csv) + "\n")
-    head = ["network", "split", *["seed"] * with_seed, "parameters", "epochs", "final test acc", "test acc (chosen)",
-            "chosen epoch", "final test top-3", "final train acc", "s/epoch", "chosen on",
+    head = ["network", "split", *["seed"] * with_seed, "parameters", "epochs", "final test acc",
+            "test acc (chosen)", "chosen epoch", "final test top-3", "final train acc", "s/epoch", "chosen on",
             "val acc (chosen)", "test gain share (chosen)", "val gain share (chosen)",
             "best test acc (any epoch)"]
     md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

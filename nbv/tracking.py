@@ -313,11 +313,30 @@ def end_parent(run_id: str, ok: bool) -> None:
     retry(lambda: MlflowClient().set_terminated(run_id, "FINISHED" if ok else "FAILED"))
 
 
-def _invocation_parent(exp_id: str, invocation: str, preset: str, targets: str | None = None) -> str:
-    """The parent run of (experiment, invocation), created once under a file lock."""
+def _driver() -> dict[str, str] | None:
+    """This process's workflow driver (``NBV_DRIVER_*``: the Snakemake process), or None."""
+    if not os.environ.get("NBV_DRIVER_PID"):
+        return None
+    return {"pid": os.environ["NBV_DRIVER_PID"], "start": os.environ.get("NBV_DRIVER_START", ""),
+            "host": os.environ.get("NBV_DRIVER_HOST", "")}
+
+
+def _invocation_parent(exp_id: str, invocation: str, preset: str, targets: str | None = None,
+                       driver: dict[str, str] | None = None) -> str:
+    """The parent run of (experiment, invocation), created once under a file lock.
+
+    ``driver`` is the invocation's Snakemake process (a journal record's); without it, this
+    process's own when ``invocation`` is this process's. A parent created for another invocation
+    (a flush of a killed invocation's records) carries that invocation's driver, not this one's,
+    and is ended KILLED at once when that driver is known to be gone (or unknown): otherwise it
+    would stay RUNNING, tagged with a process that is still alive. An invocation that does still
+    run ends its parent itself (:func:`workflow_end`)."""
     import fcntl
+    import socket
 
     from mlflow.tracking import MlflowClient
+
+    from .app import process_alive
 
     client = MlflowClient()
     locks = results_root() / ".locks"
@@ -328,18 +347,23 @@ def _invocation_parent(exp_id: str, invocation: str, preset: str, targets: str |
         found = retry(lambda: client.search_runs([exp_id], filter_string=flt, max_results=1))
         if found:
             return found[0].info.run_id
-        import socket
-
-        targets = targets or os.environ.get("NBV_TARGETS")
+        own = invocation == os.environ.get("NBV_INVOCATION")
+        if driver is None and own:
+            driver = _driver()
+        host = socket.gethostname()
+        targets = targets or (os.environ.get("NBV_TARGETS") if own else None)
         tags = {"nbv.invocation": invocation, "nbv.preset": preset, "nbv.rule": "workflow",
-                "nbv.git_commit": git_commit(), "nbv.host": socket.gethostname()}
-        if os.environ.get("NBV_DRIVER_PID"):       # the Snakemake process of the invocation
-            tags["nbv.pid"] = os.environ["NBV_DRIVER_PID"]
-            tags["nbv.pid_start"] = os.environ.get("NBV_DRIVER_START", "")
+                "nbv.git_commit": git_commit(), "nbv.host": (driver or {}).get("host") or host}
+        if driver:                                 # the Snakemake process of the invocation
+            tags["nbv.pid"], tags["nbv.pid_start"] = driver["pid"], driver.get("start", "")
         if targets:
             tags["nbv.targets"] = targets
         run = retry(lambda: client.create_run(exp_id, run_name=" ".join(
             ["workflow", *([targets] if targets else []), invocation]), tags=tags))
+        gone = driver is None or (tags["nbv.host"] == host and str(driver["pid"]).isdigit()
+                                  and not process_alive(int(driver["pid"]), driver.get("start") or None))
+        if not own and gone:
+            retry(lambda: client.set_terminated(run.info.run_id, "KILLED"))
         return run.info.run_id
 
 
@@ -473,7 +497,7 @@ def _journal_run(stage: str, preset: str, cfg: dict[str, Any] | None, tags: dict
     rid = f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{random.getrandbits(32):08x}"
     rec = {"schema": "nbv-journal/1", "id": rid, "uri": tracking_uri(), "preset": preset,
            "stage": stage, "name": name, "invocation": os.environ.get("NBV_INVOCATION"),
-           "parent": os.environ.get("NBV_PARENT_RUN_ID"), "status": "RUNNING",
+           "parent": os.environ.get("NBV_PARENT_RUN_ID"), "driver": _driver(), "status": "RUNNING",
            "start_ms": _now_ms(), "end_ms": None, "tags": dict(tags), "params": {},
            "metrics": [], "artifacts": []}
     r = JournalRun(d / f"{rid}.json", rec)
@@ -563,7 +587,8 @@ def flush_journal(block: bool = True) -> int:
             if not parent and rec.get("invocation"):
                 key = (exp, rec["invocation"])
                 if key not in parents:
-                    parents[key] = _invocation_parent(exp, rec["invocation"], preset)
+                    parents[key] = _invocation_parent(exp, rec["invocation"], preset,
+                                                      driver=rec.get("driver"))
                 parent = parents[key]
             if parent:
                 tags["mlflow.parentRunId"] = parent

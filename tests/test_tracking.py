@@ -46,9 +46,14 @@ JOB = textwrap.dedent("""
 """)
 
 
-def job(res: Path, art: Path, mode: str = "ok"):
+def job(res: Path, art: Path, mode: str = "ok", invocation: str = "inv-test", driver=None):
     env = {**os.environ, "NBV_RESULTS": str(res), "NBV_TRACKING_JOURNAL": "1",
-           "NBV_INVOCATION": "inv-test"}
+           "NBV_INVOCATION": invocation}
+    if driver is not None:                 # the workflow (Snakemake) process the job belongs to
+        from nbv.app import process_start
+
+        env.update(NBV_DRIVER_PID=str(driver.pid), NBV_DRIVER_START=process_start(driver.pid),
+                   NBV_DRIVER_HOST=__import__("socket").gethostname())
     cmd = [sys.executable, "-c", JOB, str(art), mode]
     if mode == "hang":
         return subprocess.Popen(cmd, cwd=REPO, env=env, text=True, stdout=subprocess.PIPE)
@@ -150,3 +155,49 @@ def test_without_the_journal_a_job_logs_at_once(results, tmp_path):
     assert not tracking.journal_dir().exists()
     _, found = runs(results)
     assert [r.info.status for r in found if r.data.tags["nbv.rule"] == "prepare"] == ["FINISHED"]
+
+
+def test_a_killed_invocations_parent_is_ended_killed_by_the_next_invocations_flush(results, tmp_path):
+    """A Snakemake killed before any flush leaves only records; the next invocation's flush
+    creates the killed invocation's parent run. It carries that invocation's driver (not the
+    flushing one's) and is KILLED at once; the parent of an invocation that still runs stays
+    RUNNING with its own driver's pid, for that invocation to end."""
+    from nbv import tracking
+
+    art = tmp_path / "box.json"
+    art.write_text("{}")
+    dead, live = (subprocess.Popen(["sleep", "600"]) for _ in range(2))
+    try:
+        assert job(results, art, invocation="inv-killed", driver=dead).returncode == 0
+        assert job(results, art, invocation="inv-live", driver=live).returncode == 0
+        dead.kill()
+        dead.wait(timeout=30)
+        me = subprocess.Popen(["sleep", "600"])       # the flushing invocation's own driver
+        try:
+            from nbv.app import process_start
+
+            os.environ.update(NBV_DRIVER_PID=str(me.pid), NBV_DRIVER_START=process_start(me.pid),
+                              NBV_DRIVER_HOST=__import__("socket").gethostname())
+            assert tracking.flush_journal() == 2
+        finally:
+            for k in ("NBV_DRIVER_PID", "NBV_DRIVER_START", "NBV_DRIVER_HOST"):
+                os.environ.pop(k, None)
+            me.kill()
+            me.wait(timeout=30)
+        _, found = runs(results)
+        parents = {r.data.tags["nbv.invocation"]: r for r in found if r.data.tags["nbv.rule"] == "workflow"}
+        assert set(parents) == {"inv-killed", "inv-live"}
+        assert parents["inv-killed"].info.status == "KILLED"
+        assert parents["inv-killed"].data.tags["nbv.pid"] == str(dead.pid)
+        assert parents["inv-live"].info.status == "RUNNING"
+        assert parents["inv-live"].data.tags["nbv.pid"] == str(live.pid)
+        assert all("nbv.targets" not in r.data.tags for r in parents.values())
+        children = [r for r in found if r.data.tags["nbv.rule"] == "label"]
+        assert sorted(r.data.tags["mlflow.parentRunId"] for r in children) == \
+            sorted(r.info.run_id for r in parents.values())
+    finally:
+        for p in (dead, live):
+            p.kill()
+            p.wait(timeout=30)
+    # once the live invocation's driver is gone, the next start marks its parent KILLED too
+    assert parents["inv-live"].info.run_id in tracking.mark_killed_runs()

@@ -287,9 +287,10 @@ def test_training_seed_apart_from_the_data_seed(dataset, results, tmp_path):
     assert training_seed(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.seed=7")) == 7
     fp = json.loads(_fingerprint(plain))
     assert "seed" not in fp["train"] and fp["seed"] == 0      # as before train.seed existed
-    # train.dag_seeds (which trainings the DAG runs) is not part of what a checkpoint resumes
-    assert _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.dag_seeds=[0,1]")) \
-        == _fingerprint(plain)
+    # train.dag_* (which trainings the DAG runs) is not part of what a checkpoint resumes
+    for dag in ("train.dag_seeds=[0,1]", "train.dag_models=[fc]", "train.dag_splits=[object]"):
+        assert _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=0", dag)) == _fingerprint(plain)
+    assert not {"dag_models", "dag_splits", "dag_seeds"} & set(fp["train"])
     assert train_run_name("nbvnet", "example") == "train/nbvnet/example"
     assert train_run_name("nbvnet", "example", None, 3) == "train/nbvnet/example/seed3"
     assert _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.seed=1")) \

@@ -49,7 +49,8 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 def _fingerprint(cfg: DictConfig) -> str:
-    """What must match to resume: the model and training settings except the epoch budget.
+    """What must match to resume: the model and training settings except the epoch budget and
+    the ``dag_*`` lists (which trainings the DAG runs, not what one of them trains).
 
     Under ``lr_schedule: cosine`` every epoch's rate depends on the budget, so there the budget is
     part of it too: another ``train.epochs`` trains from scratch (resuming would splice two
@@ -57,7 +58,7 @@ def _fingerprint(cfg: DictConfig) -> str:
     ``select_metric: coverage`` count only under it."""
     t = OmegaConf.to_container(cfg.train, resolve=True)
     drop = ["progress", "stop_after", "checkpoint_every", "log_model", "resume",
-            "early_stopping", "threads", "device", "dag_seeds"]
+            "early_stopping", "threads", "device", "dag_models", "dag_splits", "dag_seeds"]
     if str(t.get("lr_schedule", "constant")) != "cosine":
         drop.append("epochs")
     if str(t.get("select_metric", "gain")) != "coverage":

@@ -155,7 +155,7 @@ def cmd_reconstruct(a) -> dict:
     mesh_path = Path(a.mesh)
     name = mesh_path.stem
     out = Path(a.out or f"reconstruct-{name}-{a.planner}")
-    mesh = load_mesh(mesh_path)
+    mesh = load_mesh(mesh_path, watertight=False)
     W = sample_surface(mesh, float(cfg.oracle.surface_spacing), seed=int(cfg.seed))
     world = World(mesh, W, cfg, name)
     planner = make_planner(a.planner, a.model, cfg, world.spec, world.camera, np.zeros(3)) \

@@ -32,6 +32,21 @@ def test_formats_clean_and_centre(tmp_path, ext):
     assert m.area() == pytest.approx(0.06, rel=1e-5)   # float32 formats
 
 
+def test_watertight_check_can_be_skipped_without_changing_the_mesh(tmp_path):
+    box = write_box(tmp_path / "box.ply")
+    open_box = tmp_path / "open.ply"
+    m = o3d.io.read_triangle_mesh(str(box))
+    m.triangles = o3d.utility.Vector3iVector(np.asarray(m.triangles)[:-1])   # one face missing
+    assert o3d.io.write_triangle_mesh(str(open_box), m)
+    assert load_mesh(box).watertight is True and load_mesh(open_box).watertight is False
+    for p in (box, open_box):
+        full, fast = load_mesh(p), load_mesh(p, watertight=False)
+        assert fast.watertight is None
+        np.testing.assert_array_equal(full.vertices, fast.vertices)
+        np.testing.assert_array_equal(full.triangles, fast.triangles)
+        np.testing.assert_array_equal(full.offset, fast.offset)
+
+
 def test_surface_sample_is_dense_and_deterministic(tmp_path):
     m = load_mesh(write_box(tmp_path / "b.ply"))
     a, b = sample_surface(m, 0.0025, seed=1), sample_surface(m, 0.0025, seed=1)

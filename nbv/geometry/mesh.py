@@ -55,7 +55,7 @@ class CleanMesh:
 
     vertices: np.ndarray      # (V, 3)
     triangles: np.ndarray     # (T, 3) int
-    watertight: bool
+    watertight: bool | None   # None: not checked (``load_mesh(..., watertight=False)``)
     removed_components: int
     removed_faces: int
     offset: np.ndarray        # translation applied after ``scale`` (file -> canonical), metres
@@ -196,7 +196,7 @@ def _read_obj_f64(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
 
 def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float = 0.005,
               max_extent: float = 2.0, scale: float | str | None = None,
-              auto_extent: float = 0.166) -> CleanMesh:
+              auto_extent: float = 0.166, watertight: bool = True) -> CleanMesh:
     """Read, validate, clean, scale and centre a mesh.
 
     Cleaning: merge duplicate vertices, drop degenerate/duplicate triangles and unreferenced
@@ -207,6 +207,8 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
     :class:`NBVError` naming the file for a missing, empty, non-mesh, NaN, zero-area,
     too-far-from-the-origin (float32 files) or absurdly scaled (largest extent outside
     [min_extent, max_extent] metres after ``scale``) input, with the unit its extent suggests.
+    ``watertight=False`` skips Open3D's watertightness test (its self-intersection search takes
+    about a second on a 16k-face mesh) for readers that do not record it: ``.watertight`` is None.
     """
     path = Path(path)
     if not path.is_file():
@@ -290,8 +292,8 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
         raise NBVError(f"mesh {path}: degenerate geometry (flat with no area)")
     offset = -(v.max(0) + v.min(0)) / 2
     v = v + offset
-    watertight = bool(m.is_watertight())
-    out = CleanMesh(v, t, watertight, int(len(small)), int(n_faces0 - len(t)),
+    tight = bool(m.is_watertight()) if watertight else None
+    out = CleanMesh(v, t, tight, int(len(small)), int(n_faces0 - len(t)),
                     (offset - centre * factor))
     out.scale = factor
     return out

@@ -52,7 +52,7 @@ class ValidationEpisodes:
                                f"{mesh_p} (set train.val_meshes to the folder holding "
                                "<object>/mesh.ply and surface.npz)")
             W = load_npz(surf_p, what="surface sample")["points"]
-            self.worlds.append(World(load_mesh(mesh_p), W, cfg, o))
+            self.worlds.append(World(load_mesh(mesh_p, watertight=False), W, cfg, o))
         self.budget = max(self.views)
 
     def coverage(self, model) -> dict[str, float]:

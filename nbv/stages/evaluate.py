@@ -45,7 +45,7 @@ def run_object(cfg: DictConfig, name: str, mesh_path: Path, surface: np.ndarray 
     with tracking.job_run("evaluate", cfg.preset, to_dict(cfg), {"object": name},
                           enabled=cfg.tracking) as run_:
         with t("load"):
-            mesh = load_mesh(mesh_path)
+            mesh = load_mesh(mesh_path, watertight=False)
             W = surface if surface is not None else sample_surface(
                 mesh, float(cfg.oracle.surface_spacing), seed=int(cfg.seed))
         episodes, world, planners = evaluate_object(mesh, W, cfg, name, planners, timer=t)

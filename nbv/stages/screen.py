@@ -36,7 +36,8 @@ def screen_folder(cfg: DictConfig) -> dict:
     for name, path in sorted(meshes.items()):
         try:
             mesh = load_mesh(path, scale=scale,
-                             auto_extent=float(cfg.objects.get("auto_extent") or 0.166))
+                             auto_extent=float(cfg.objects.get("auto_extent") or 0.166),
+                             watertight=False)
             check_fits_viewsphere(mesh, path, float(cfg.viewsphere.radius),
                                   float(cfg.viewsphere.min_clearance), scale)
             accepted.append(name)

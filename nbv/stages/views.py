@@ -30,7 +30,7 @@ def run(cfg: DictConfig) -> dict:
     with tracking.job_run("render", cfg.preset, to_dict(cfg), {"object": name},
                           enabled=cfg.tracking, journal=True) as run_:
         with t("load"):
-            mesh = load_mesh(mesh_path)
+            mesh = load_mesh(mesh_path, watertight=False)
         arrays, dropped = render_object(mesh, cfg, name, timer=t)
         with t("write"):
             save_npz(out, **arrays)

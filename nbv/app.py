@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import re
 import sys
 import time
 import zlib
@@ -31,6 +32,78 @@ def clean_errors(fn: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]
             sys.exit(1)
 
     return wrapper
+
+
+# ------------------------------------------------------------------------------ Hydra apps
+
+MODE_KEY = re.compile(r"^\s*mode\s*:", re.M)
+OTHER_CONFIG_FLAGS = ("--config-dir", "-cd", "--config-path", "-cp", "--config-name", "-cn")
+
+
+@functools.lru_cache(maxsize=1)
+def _conf_sets_a_mode() -> bool:
+    """Whether any YAML file under ``conf/`` has a ``mode:`` key (where ``hydra.mode`` could be
+    set; any other ``mode:`` key counts too, to err on Hydra's side)."""
+    return any(MODE_KEY.search(p.read_text(errors="replace"))
+               for p in Path(CONF_DIR).rglob("*.yaml"))
+
+
+def mode_may_be_set(overrides: list[str], argv: list[str] | None = None) -> bool:
+    """Whether ``hydra.mode`` could come from somewhere other than the command line's ``-m``:
+    an override that names it (or the search path, or a ``hydra/`` group), another config
+    folder or primary config on the command line, or a ``mode:`` key in ``conf/``."""
+    argv = sys.argv[1:] if argv is None else argv
+    if any("hydra.mode" in o or "hydra.searchpath" in o or o.lstrip("+~").startswith("hydra/")
+           for o in overrides):
+        return True
+    if any(a.split("=", 1)[0] in OTHER_CONFIG_FLAGS for a in argv):
+        return True
+    return _conf_sets_a_mode()
+
+
+@contextlib.contextmanager
+def _compose_once():
+    """Within it, Hydra's run composes the config once instead of twice. Hydra 1.3 first composes
+    the whole config only to read ``hydra.mode`` (``Hydra.get_mode``; about half a second of
+    every stage job's start), then again for the job. Where nothing but ``-m`` can set the mode
+    (:func:`mode_may_be_set`), that first composition is skipped and ``get_mode`` answers None,
+    which is what it returns for a config that leaves the mode unset: ``-m`` decides. Anywhere
+    else Hydra's own ``get_mode`` runs."""
+    try:
+        from hydra._internal.hydra import Hydra
+    except ImportError:                       # not Hydra 1.3's layout: leave it alone
+        yield
+        return
+    original = getattr(Hydra, "get_mode", None)
+    if original is None:
+        yield
+        return
+
+    def get_mode(self, config_name, overrides):
+        if mode_may_be_set(list(overrides)):
+            return original(self, config_name, overrides)
+        return None
+
+    Hydra.get_mode = get_mode
+    try:
+        yield
+    finally:
+        Hydra.get_mode = original
+
+
+def hydra_app(task: Callable[[DictConfig], Any]) -> Callable[..., Any]:
+    """``hydra.main`` of an nbv app (``conf/config.yaml``, ``version_base="1.3"``; the task must
+    live in a module of ``nbv/stages/``), composing the config once per run (:func:`_compose_once`)."""
+    import hydra
+
+    main = hydra.main(version_base="1.3", config_path="../../conf", config_name="config")(task)
+
+    @functools.wraps(task)
+    def run(*args, **kwargs):
+        with _compose_once():
+            return main(*args, **kwargs)
+
+    return run
 
 
 def to_dict(cfg: DictConfig) -> dict:

@@ -22,12 +22,11 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import hydra
 import numpy as np
 from omegaconf import DictConfig
 
 from .. import tracking
-from ..app import Timer, clean_errors, need, to_dict, use_kernels
+from ..app import Timer, clean_errors, hydra_app, need, to_dict, use_kernels
 from ..figures import plot_object_coverage
 from ..geometry.mesh import list_mesh_dir, load_mesh, sample_surface
 from ..io import load_npz
@@ -100,7 +99,7 @@ def run(cfg: DictConfig) -> list[dict]:
     return [run_object(cfg, name, Path(need(cfg, "io.mesh")), W, out)]
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@hydra_app
 def main(cfg: DictConfig) -> None:
     for s in run(cfg):
         print(f"evaluated {s['object']} (reference {s['reference']}, {s['reference_points']} points):")

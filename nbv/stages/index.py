@@ -12,11 +12,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hydra
 from omegaconf import DictConfig
 
 from .. import tracking
-from ..app import clean_errors, need, to_dict
+from ..app import clean_errors, hydra_app, need, to_dict
 from ..io import NBVError
 from ..shards import refused_meshes, write_index
 
@@ -39,7 +38,7 @@ def run(cfg: DictConfig) -> dict:
     return idx
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@hydra_app
 def main(cfg: DictConfig) -> None:
     idx = run(cfg)
     print(f"dataset index: {idx['n_examples']} examples in {len(idx['shards'])} shards")

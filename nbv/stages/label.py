@@ -7,12 +7,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hydra
 import numpy as np
 from omegaconf import DictConfig
 
 from .. import tracking
-from ..app import Timer, clean_errors, need, to_dict
+from ..app import Timer, clean_errors, hydra_app, need, to_dict
 from ..io import NBVError, load_npz
 from ..recon.label import label_object, shard_arrays
 from ..recon.renders import load_renders
@@ -57,7 +56,7 @@ def run(cfg: DictConfig) -> dict:
     return side
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@hydra_app
 def main(cfg: DictConfig) -> None:
     side = run(cfg)
     st = side["stats"]

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hydra
 from omegaconf import DictConfig
 
 from .. import tracking
-from ..app import Timer, clean_errors, need, to_dict
+from ..app import Timer, clean_errors, hydra_app, need, to_dict
 from ..io import atomic_path, save_npz, sha256_file, write_json
 from ..checks import check_data_config, check_objects
 from ..geometry.mesh import check_fits_viewsphere, load_mesh, o3d, resolve_object, sample_surface
@@ -67,7 +66,7 @@ def prepare(cfg: DictConfig) -> dict:
     return info
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@hydra_app
 @clean_errors
 def main(cfg: DictConfig) -> None:
     info = prepare(cfg)

@@ -11,11 +11,10 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import hydra
 from omegaconf import DictConfig
 
 from .. import tracking
-from ..app import clean_errors, need, to_dict
+from ..app import clean_errors, hydra_app, need, to_dict
 from ..report import build_report
 
 
@@ -63,7 +62,7 @@ def log_report(run_, out: Path) -> None:
             run_.artifact(f, "report")
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@hydra_app
 def main(cfg: DictConfig) -> None:
     run(cfg)
     print(f"wrote {cfg.io.out}")

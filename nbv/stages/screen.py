@@ -16,11 +16,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hydra
 from omegaconf import DictConfig
 
 from .. import tracking
-from ..app import clean_errors, need, to_dict
+from ..app import clean_errors, hydra_app, need, to_dict
 from ..checks import check_data_config, check_objects
 from ..geometry.mesh import check_fits_viewsphere, list_mesh_dir, load_mesh
 from ..io import NBVError, write_json
@@ -67,7 +66,7 @@ def run(cfg: DictConfig) -> dict:
     return s
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@hydra_app
 def main(cfg: DictConfig) -> None:
     s = run(cfg)
     print(f"screened {len(s['accepted']) + len(s['refused'])} meshes: {len(s['accepted'])} "

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hydra
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from omegaconf import DictConfig
 
 from .. import NUM_CLASSES, tracking
-from ..app import clean_errors, need, to_dict
+from ..app import clean_errors, hydra_app, need, to_dict
 from ..figures import grid_panel, save
 from ..io import NBVError, write_text
 from ..shards import dequantise, read_shard, refused_meshes
@@ -188,7 +187,7 @@ def run(cfg: DictConfig) -> dict:
     return {"n_examples": n_total, "objects": len(shards)}
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@hydra_app
 def main(cfg: DictConfig) -> None:
     s = run(cfg)
     print(f"dataset summary: {s['n_examples']} examples from {s['objects']} objects")

@@ -15,17 +15,16 @@ the shuffling and dropout of epoch e depend only on (seed, e).
 
 from __future__ import annotations
 
-import hydra
 from omegaconf import DictConfig
 
-from ..app import watch_driver
+from ..app import hydra_app, watch_driver
 from ..io import NBVError
 from ..learn.fit import run_training
 
 __all__ = ["main", "run_training"]
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@hydra_app
 def main(cfg: DictConfig) -> float:
     watch_driver()
     try:

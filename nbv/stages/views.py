@@ -8,12 +8,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hydra
 import numpy as np
 from omegaconf import DictConfig
 
 from .. import tracking
-from ..app import Timer, clean_errors, need, to_dict
+from ..app import Timer, clean_errors, hydra_app, need, to_dict
 from ..geometry.mesh import load_mesh
 from ..checks import check_data_config
 from ..io import save_npz
@@ -44,7 +43,7 @@ def run(cfg: DictConfig) -> dict:
     return summary
 
 
-@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+@hydra_app
 def main(cfg: DictConfig) -> None:
     s = run(cfg)
     print(f"rendered {cfg.object}: {s['views']} views, {s['points_per_view_mean']:.0f} points/view, "

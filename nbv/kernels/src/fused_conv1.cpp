@@ -9,6 +9,20 @@ typedef float v16u __attribute__((vector_size(64), aligned(4)));
 typedef int32_t i16 __attribute__((vector_size(64)));
 enum { W = 32, W2 = 16, L = 17 };
 
+/* Channels per register block of the forward. fwd_row<CC> keeps 3 x CC vectors live (sum,
+   maximum, its position): with AVX-512 (32 registers of 16 floats) 10 channels fit; with AVX2 a
+   vector is two of its 16 registers, and 10 channels spill to the stack on every tap (2 channels:
+   1.8 x faster there). The backward keeps CC sums live only and takes 10 everywhere. Each
+   channel's sums run in the same order whatever the block: the results are the same bits. */
+#ifndef NBV_CONV1_BLOCK
+#if defined(__AVX512F__)
+#define NBV_CONV1_BLOCK 10
+#else
+#define NBV_CONV1_BLOCK 2
+#endif
+#endif
+enum { CB = NBV_CONV1_BLOCK };
+
 static inline v16 loadu(const float* p) { return *(const v16u*)p; }
 
 /* buf[(dz*4+dy)*2+e][j]: padded input row (z = 2pz-1+dz, y = 2py-1+dy) at padded x = 2j+e */
@@ -117,8 +131,8 @@ void fused1_forward(const float* x, int nb, int D, int H, const float* w, const 
             build_buf(xb, D, H, pz, py, buf);
             const long base = (((long)b * D2 + pz) * H2 + py) * W2;
             int c0 = 0;
-            for (; c0 + 10 <= C; c0 += 10) fwd_row<10>(buf, w, bias, C, c0, out, idx, base);
-            for (; c0 + 4 <= C; c0 += 4) fwd_row<4>(buf, w, bias, C, c0, out, idx, base);
+            for (; c0 + CB <= C; c0 += CB) fwd_row<CB>(buf, w, bias, C, c0, out, idx, base);
+            for (; c0 + 2 <= C; c0 += 2) fwd_row<2>(buf, w, bias, C, c0, out, idx, base);
             for (; c0 < C; c0 += 1) fwd_row<1>(buf, w, bias, C, c0, out, idx, base);
         }
     }

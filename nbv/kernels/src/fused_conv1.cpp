@@ -1,29 +1,35 @@
-// C++ with GCC/Clang vector extensions: one 16-float vector = the 16 pooled x positions of a row
-// (AVX-512 register; two AVX2 registers elsewhere). Requires W == 32 (the grids' size).
+// C++ with GCC/Clang vector extensions. A row of 16 pooled x positions is NH vectors of VW
+// floats: one AVX-512 register (VW 16), or two AVX2 registers (VW 8) each worked on alone, so
+// that the live vectors of a block fit the 16 registers instead of spilling to the stack. Every
+// lane sees the same operations in the same order whatever VW and the blocks: the same bits.
+// Requires W == 32 (the grids' size).
 #include <stdint.h>
 #include <string.h>
 #include <math.h>
 
-typedef float v16 __attribute__((vector_size(64)));
-typedef float v16u __attribute__((vector_size(64), aligned(4)));
-typedef int32_t i16 __attribute__((vector_size(64)));
-enum { W = 32, W2 = 16, L = 17 };
+#if defined(__AVX512F__)
+enum { VW = 16 };
+#else
+enum { VW = 8 };
+#endif
+typedef float vf __attribute__((vector_size(VW * 4)));
+typedef float vfu __attribute__((vector_size(VW * 4), aligned(4)));
+typedef int32_t vi __attribute__((vector_size(VW * 4)));
+enum { W = 32, W2 = 16, L = 17, NH = W2 / VW };
 
-/* Channels per register block of the forward. fwd_row<CC> keeps 3 x CC vectors live (sum,
-   maximum, its position): with AVX-512 (32 registers of 16 floats) 10 channels fit; with AVX2 a
-   vector is two of its 16 registers, and 10 channels spill to the stack on every tap (2 channels:
-   1.8 x faster there). The backward keeps CC sums live only and takes 10 everywhere. Each
-   channel's sums run in the same order whatever the block: the results are the same bits. */
+/* Channels per block of the forward: fwd_row<CC> keeps 3 x CC vectors live (sum, maximum, its
+   position), 30 of AVX-512's 32 registers at 10; 12 of AVX2's 16 at 4. The backward keeps CC
+   sums live and takes 10 (AVX2: 10 of 16). */
 #ifndef NBV_CONV1_BLOCK
 #if defined(__AVX512F__)
 #define NBV_CONV1_BLOCK 10
 #else
-#define NBV_CONV1_BLOCK 2
+#define NBV_CONV1_BLOCK 4
 #endif
 #endif
 enum { CB = NBV_CONV1_BLOCK };
 
-static inline v16 loadu(const float* p) { return *(const v16u*)p; }
+static inline vf loadu(const float* p) { return *(const vfu*)p; }
 
 /* buf[(dz*4+dy)*2+e][j]: padded input row (z = 2pz-1+dz, y = 2py-1+dy) at padded x = 2j+e */
 static void build_buf(const float* xb, int D, int H, int pz, int py, float* buf) {
@@ -47,13 +53,6 @@ static void build_buf(const float* xb, int D, int H, int pz, int py, float* buf)
     }
 }
 
-static inline const float* tap_unused(const float* buf, int s, int t) {
-    const int sz = s >> 2, sy = (s >> 1) & 1, sx = s & 1;
-    const int tz = t / 9, ty = (t / 3) % 3, tx = t % 3;
-    const int u = sx + tx;
-    return buf + (((sz + tz) * 4 + (sy + ty)) * 2 + (u & 1)) * L + (u >> 1);
-}
-
 static int OFF[8][27];
 static void init_off() {
     static int done = 0;
@@ -68,49 +67,53 @@ static void init_off() {
     done = 1;
 }
 
-/* One pooled row (b, pz, py): the 8 sub-positions x 27 taps for CC channels in registers. */
+/* One pooled row (b, pz, py), lanes h*VW.. of it: the 8 sub-positions x 27 taps for CC
+   channels in registers. */
 template <int CC>
 static void fwd_row(const float* buf, const float* w, const float* bias, int C, int c0,
-                    float* out, uint8_t* idx, long base) {
-    v16 best[CC], acc[CC];
-    i16 bk[CC];
+                    float* out, uint8_t* idx, long base, int h) {
+    vf best[CC], acc[CC];
+    vi bk[CC];
+    const float* bh = buf + h * VW;
     for (int s = 0; s < 8; s++) {
-        for (int c = 0; c < CC; c++) acc[c] = (v16){0};
+        for (int c = 0; c < CC; c++) acc[c] = (vf){0};
         const int* off = OFF[s];
 #pragma GCC unroll 27
         for (int t = 0; t < 27; t++) {
-            const v16 v = loadu(buf + off[t]);
+            const vf v = loadu(bh + off[t]);
             for (int c = 0; c < CC; c++) acc[c] += w[(c0 + c) * 27 + t] * v;
         }
         for (int c = 0; c < CC; c++) {
-            const v16 a = acc[c] + bias[c0 + c];
-            if (s == 0) { best[c] = a; bk[c] = (i16){0}; continue; }
-            const i16 gt = a > best[c];
+            const vf a = acc[c] + bias[c0 + c];
+            if (s == 0) { best[c] = a; bk[c] = (vi){0}; continue; }
+            const vi gt = a > best[c];
             best[c] = gt ? a : best[c];
-            bk[c] = gt ? (i16){0} + s : bk[c];
+            bk[c] = gt ? (vi){0} + s : bk[c];
         }
     }
     for (int c = 0; c < CC; c++)
-        for (int p = 0; p < W2; p++) {
-            const float v = best[c][p];
-            out[(base + p) * C + c0 + c] = v > 0.0f ? v : 0.0f;
-            idx[(base + p) * C + c0 + c] = v > 0.0f ? (uint8_t)bk[c][p] : 8;
+        for (int l = 0; l < VW; l++) {
+            const long p = base + h * VW + l;
+            const float v = best[c][l];
+            out[p * C + c0 + c] = v > 0.0f ? v : 0.0f;
+            idx[p * C + c0 + c] = v > 0.0f ? (uint8_t)bk[c][l] : 8;
         }
 }
 
-/* Weight-gradient partial sums of one row: for each tap, CC register accumulators over s. */
+/* Weight-gradient partial sums of one row's lanes (buf already offset to them): for each tap,
+   CC register accumulators over s. */
 template <int CC>
-static void bwd_row(const float* buf, const v16* gs, v16* acc, int c0, unsigned present) {
+static void bwd_row(const float* buf, const vf* gs, vf* acc, int c0, unsigned present) {
     for (int t = 0; t < 27; t++) {
-        v16 a[CC];
-        for (int c = 0; c < CC; c++) a[c] = (v16){0};
+        vf a[CC];
+        for (int c = 0; c < CC; c++) a[c] = (vf){0};
         for (int s = 0; s < 8; s++) {
             if (!(present & (1u << s))) continue;
-            const v16 v = loadu(buf + OFF[s][t]);
-            const v16* g = gs + s * 64 + c0;
+            const vf v = loadu(buf + OFF[s][t]);
+            const vf* g = gs + s * 64 + c0;
             for (int c = 0; c < CC; c++) a[c] += g[c] * v;
         }
-        v16* dst = acc + t * 64 + c0;
+        vf* dst = acc + t * 64 + c0;
         for (int c = 0; c < CC; c++) dst[c] += a[c];
     }
 }
@@ -130,10 +133,12 @@ void fused1_forward(const float* x, int nb, int D, int H, const float* w, const 
         for (int py = 0; py < H2; py++) {
             build_buf(xb, D, H, pz, py, buf);
             const long base = (((long)b * D2 + pz) * H2 + py) * W2;
-            int c0 = 0;
-            for (; c0 + CB <= C; c0 += CB) fwd_row<CB>(buf, w, bias, C, c0, out, idx, base);
-            for (; c0 + 2 <= C; c0 += 2) fwd_row<2>(buf, w, bias, C, c0, out, idx, base);
-            for (; c0 < C; c0 += 1) fwd_row<1>(buf, w, bias, C, c0, out, idx, base);
+            for (int h = 0; h < NH; h++) {
+                int c0 = 0;
+                for (; c0 + CB <= C; c0 += CB) fwd_row<CB>(buf, w, bias, C, c0, out, idx, base, h);
+                for (; c0 + 2 <= C; c0 += 2) fwd_row<2>(buf, w, bias, C, c0, out, idx, base, h);
+                for (; c0 < C; c0 += 1) fwd_row<1>(buf, w, bias, C, c0, out, idx, base, h);
+            }
         }
     }
 }
@@ -144,11 +149,13 @@ void fused1_backward(const float* x, int nb, int D, int H, const float* g, const
     init_off();
     const int D2 = D / 2, H2 = H / 2;
     float buf[32 * L + 16];
-    static thread_local v16 acc[27 * 64], dbacc[64], gs[8 * 64];
-    static thread_local v16 gc[64];
-    static thread_local i16 ic[64];
-    for (int k = 0; k < 27 * 64; k++) acc[k] = (v16){0};
-    for (int c = 0; c < C; c++) dbacc[c] = (v16){0};
+    static thread_local vf acc[NH][27 * 64], dbacc[NH][64], gs[NH][8 * 64];
+    static thread_local vf gc[NH][64];
+    static thread_local vi ic[NH][64];
+    for (int h = 0; h < NH; h++) {
+        for (int k = 0; k < 27 * 64; k++) acc[h][k] = (vf){0};
+        for (int c = 0; c < C; c++) dbacc[h][c] = (vf){0};
+    }
     for (int b = 0; b < nb; b++) {
         const float* xb = x + (long)b * D * H * W;
         for (int pz = 0; pz < D2; pz++) {
@@ -158,34 +165,43 @@ void fused1_backward(const float* x, int nb, int D, int H, const float* g, const
                 for (int p = 0; p < W2; p++)
                     for (int c = 0; c < C; c++) {
                         const int k = idx[(base + p) * C + c];
-                        ic[c][p] = k;
-                        gc[c][p] = g[(base + p) * C + c];
+                        ic[p / VW][c][p % VW] = k;
+                        gc[p / VW][c][p % VW] = g[(base + p) * C + c];
                         present |= 1u << k;
                     }
                 present &= 0xFFu;
                 if (!present) continue;
                 build_buf(xb, D, H, pz, py, buf);
-                for (int c = 0; c < C; c++) dbacc[c] += (ic[c] < 8) ? gc[c] : (v16){0};
-                for (int s = 0; s < 8; s++)
-                    for (int c = 0; c < C; c++) gs[s * 64 + c] = (ic[c] == s) ? gc[c] : (v16){0};
-                int c0 = 0;
-                for (; c0 + 10 <= C; c0 += 10) bwd_row<10>(buf, gs, acc, c0, present);
-                for (; c0 + 4 <= C; c0 += 4) bwd_row<4>(buf, gs, acc, c0, present);
-                for (; c0 < C; c0 += 1) bwd_row<1>(buf, gs, acc, c0, present);
+                for (int h = 0; h < NH; h++) {
+                    for (int c = 0; c < C; c++)
+                        dbacc[h][c] += (ic[h][c] < 8) ? gc[h][c] : (vf){0};
+                    for (int s = 0; s < 8; s++)
+                        for (int c = 0; c < C; c++)
+                            gs[h][s * 64 + c] = (ic[h][c] == s) ? gc[h][c] : (vf){0};
+                    int c0 = 0;
+                    for (; c0 + 10 <= C; c0 += 10)
+                        bwd_row<10>(buf + h * VW, gs[h], acc[h], c0, present);
+                    for (; c0 + 4 <= C; c0 += 4)
+                        bwd_row<4>(buf + h * VW, gs[h], acc[h], c0, present);
+                    for (; c0 < C; c0 += 1)
+                        bwd_row<1>(buf + h * VW, gs[h], acc[h], c0, present);
+                }
             }
-            /* flush the float partial sums to double once per z slab */
+            /* flush the float partial sums to double once per z slab, lanes in x order */
             for (int t = 0; t < 27; t++)
                 for (int c = 0; c < C; c++) {
                     double st = 0.0;
-                    for (int p = 0; p < W2; p++) st += acc[t * 64 + c][p];
+                    for (int h = 0; h < NH; h++)
+                        for (int l = 0; l < VW; l++) st += acc[h][t * 64 + c][l];
                     dw[c * 27 + t] += st;
-                    acc[t * 64 + c] = (v16){0};
+                    for (int h = 0; h < NH; h++) acc[h][t * 64 + c] = (vf){0};
                 }
             for (int c = 0; c < C; c++) {
                 double sb = 0.0;
-                for (int p = 0; p < W2; p++) sb += dbacc[c][p];
+                for (int h = 0; h < NH; h++)
+                    for (int l = 0; l < VW; l++) sb += dbacc[h][c][l];
                 db[c] += sb;
-                dbacc[c] = (v16){0};
+                for (int h = 0; h < NH; h++) dbacc[h][c] = (vf){0};
             }
         }
     }

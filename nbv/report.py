@@ -81,15 +81,20 @@ def _train_info(train_dir: Path) -> dict:
     return info
 
 
-def _train_line(m: str, i: dict) -> str:
-    """The report's settings line of network ``m``'s training (one, or an ensemble of seeds)."""
+ENSEMBLE_WORDS = {"mean": "the mean of their log-softmax",
+                  "vote": "a vote: the class most of them rank first, ties by their mean log-softmax"}
+
+
+def _train_line(m: str, i: dict, rule: str = "mean") -> str:
+    """The report's settings line of network ``m``'s training (one, or an ensemble of seeds
+    combined by ``rule``, ``eval.ensemble``)."""
     if "members" in i:
         ms = i["members"]
         accs = [x["best_test_acc"] for x in ms if x["best_test_acc"] is not None]
         spe = [x["seconds_per_epoch"] for x in ms if x["seconds_per_epoch"] is not None]
         return (f"- {m}: **an ensemble of {len(ms)} trainings** (seeds "
-                f"{', '.join(str(x['seed']) for x in ms)}; it plans by the mean of their "
-                f"log-softmax), each {i['epochs']} epochs; chosen epochs "
+                f"{', '.join(str(x['seed']) for x in ms)}; it plans by "
+                f"{ENSEMBLE_WORDS.get(rule, rule)}), each {i['epochs']} epochs; chosen epochs "
                 f"{', '.join(str(x['best_epoch']) for x in ms)} (chosen on the "
                 f"{i.get('selected_on') or 'test set'}); their test accuracies "
                 + (f"{min(accs):.3f}–{max(accs):.3f} (mean {statistics.fmean(accs):.3f})" if accs else "–")
@@ -224,7 +229,8 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
                      f"budget {cfg.train.get('dagger_budget', 5)}, labelled by the oracle)"
                      if cfg.train.get("dagger_at") else "") + "."]
     for m, i in tinfo.items():
-        lines.append(_train_line(m, i))
+        lines.append(_train_line(m, i, str(cfg.eval.get("ensemble", "mean"))
+                                 if cfg is not None else "mean"))
     if cfg is not None and tinfo:
         short = {m: i["epochs"] for m, i in tinfo.items() if i["epochs"] != int(cfg.train.epochs)}
         if short:

@@ -260,3 +260,57 @@ def test_ensemble_of_checkpoints_plans_by_mean_log_softmax(repo, tmp_path):
     assert not isinstance(one, EnsemblePlanner)
     with pytest.raises(NBVError, match="empty model source"):
         load_network(" + ", "none")
+
+
+def test_vote_scores_by_hand():
+    """Three members' log-softmax over 4 classes: members 0 and 1 rank class 2 first, member 2
+    class 0; the vote takes class 2 although the mean log-softmax ranks class 0 first."""
+    from nbv.planning.network import vote_scores
+
+    p = np.array([[0.40, 0.05, 0.50, 0.05],
+                  [0.40, 0.05, 0.45, 0.10],
+                  [0.90, 0.04, 0.03, 0.03]])
+    logps = list(np.log(p))
+    mean = np.log(p).mean(0)
+    assert int(np.argmax(mean)) == 0
+    s = vote_scores(logps)
+    np.testing.assert_allclose(s, np.array([1, 0, 2, 0]) + 0.5 * np.exp(mean))
+    assert int(np.argmax(s)) == 2
+    # with classes 2 and 0 visited, members vote for their best unvisited class:
+    # member 0: 1 or 3 (0.05 each: argmax takes 1), member 1: 3, member 2: 1 -> class 1 (2 votes)
+    sv = vote_scores(logps, visited=(2, 0))
+    np.testing.assert_allclose(sv[[1, 3]], np.array([2, 1]) + 0.5 * np.exp(mean[[1, 3]]))
+    # a tie of votes goes by the mean: two members, one vote each for classes 0 and 2
+    tie = vote_scores(logps[1:])
+    assert int(np.argmax(tie)) == int(np.argmax(np.where([1, 0, 1, 0], np.log(p[1:]).mean(0), -9)))
+
+
+def test_vote_ensemble_never_repeats_a_view_in_the_fixed_budget(repo, tmp_path):
+    import torch
+
+    from nbv.models import build
+    from nbv.planning import make_planners
+    from nbv.planning.base import State
+    from nbv.planning.network import EnsemblePlanner
+
+    paths = []
+    for seed in (0, 1, 2):
+        torch.manual_seed(seed)
+        p = tmp_path / f"m{seed}.pt"
+        torch.save({"model": build("nbvnet").eval().state_dict(), "model_name": "nbvnet"}, p)
+        paths.append(str(p))
+    (ens,) = make_planners(["nbvnet"], {"nbvnet": "+".join(paths)}, None, 14, 0,
+                           use_kernels=False, ensemble="vote")
+    assert isinstance(ens, EnsemblePlanner) and ens.rule == "vote"
+    g = np.load(repo / "tests" / "data" / "shipped_choices.npz")["grids"][0] / 254.0
+    visited: list[int] = []
+    for _ in range(14):
+        a = ens.select(State(g, tuple(visited), 0, None, True))
+        assert a not in visited
+        assert ens.first_choice == int(np.argmax(ens.scores(State(g, (), 0, None, False))))
+        visited.append(a)
+    assert sorted(visited) == list(range(14))
+    # the paper protocol takes the vote over every class, repeat or not
+    assert ens.select(State(g, tuple(visited), 0, None, False)) == ens.first_choice
+    with pytest.raises(NBVError, match="eval.ensemble='median'"):
+        make_planners(["nbvnet"], {"nbvnet": "+".join(paths)}, None, 14, 0, ensemble="median")

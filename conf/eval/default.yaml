@@ -12,6 +12,9 @@ models:              # network name -> checkpoint (best.pt) or MLflow model URI 
   nbvnet: null       # a listed network left null is skipped with a warning; another network:
   voxnet: null       # +eval.models.NAME=PATH, or io.checkpoint=PATH (named after its model)
   fc: null
+ensemble: mean       # a network given several checkpoints (train.dag_seeds, or A.pt+B.pt) plans
+                     # with: mean (argmax of the mean log-softmax) | vote (the class most members
+                     # rank first, their best unvisited one in the fixed budget; ties by the mean)
 n_episodes: 10       # random initial poses per object (the same for every planner)
 seed: 0              # initial poses: seeded by (seed, object name)
 protocols: [paper, budget]

@@ -114,24 +114,59 @@ def load_model(source: str | Path, name: str | None = None):
     raise NBVError(f"model {s}: no such checkpoint file or MLflow model")
 
 
-class EnsemblePlanner(NetworkPlanner):
-    """Several trained networks as one planner: the argmax of their mean log-softmax (the
-    log of the geometric mean of their class distributions) on the quantised grid."""
+ENSEMBLE_RULES = ("mean", "vote")
 
-    def __init__(self, members: list[NetworkPlanner], name: str):
+
+def log_softmax(s: np.ndarray) -> np.ndarray:
+    m = s.max()
+    return s - m - np.log(np.exp(s - m).sum())
+
+
+def vote_scores(logps: list[np.ndarray], visited=()) -> np.ndarray:
+    """Scores of a vote: each member's best class (among the unvisited ones, given ``visited``)
+    gets one vote; a class scores its votes plus half its geometric-mean probability (the exp of
+    the mean log-softmax, in (0, 1]), so that the most voted class wins, ties and unvoted classes
+    go by the mean, and a visited class never outranks an unvisited one by votes."""
+    mean = np.mean(logps, axis=0)
+    votes = np.zeros_like(mean)
+    for lp in logps:
+        votes[best_unvisited(lp, visited)] += 1.0
+    return votes + 0.5 * np.exp(mean)
+
+
+class EnsemblePlanner(NetworkPlanner):
+    """Several trained networks as one planner on the quantised grid. ``rule``: ``mean``, the
+    argmax of their mean log-softmax (the log of the geometric mean of their class
+    distributions); ``vote``, the class most members rank first (:func:`vote_scores`; in the
+    fixed-budget protocol each member votes for its best unvisited class)."""
+
+    def __init__(self, members: list[NetworkPlanner], name: str, rule: str = "mean"):
         if not members:
             raise NBVError(f"ensemble {name}: no member network")
-        self.members, self.name = members, name
+        if rule not in ENSEMBLE_RULES:
+            raise NBVError(f"eval.ensemble={rule!r}: expected one of {', '.join(ENSEMBLE_RULES)}")
+        self.members, self.name, self.rule = members, name, rule
         self.source = " + ".join(m.source for m in members)
         self.path = "+".join(sorted({m.path for m in members}))
         self.model = members[0].model
 
+    def _logps(self, state: State) -> list[np.ndarray]:
+        return [log_softmax(m.scores(state)) for m in self.members]
+
     def scores(self, state: State) -> np.ndarray:
-        out = 0.0
-        for m in self.members:
-            s = m.scores(state)
-            out = out + (s - s.max() - np.log(np.exp(s - s.max()).sum()))
-        return out / len(self.members)
+        """The rule's scores with no class excluded (a vote over every member's own argmax)."""
+        logps = self._logps(state)
+        return vote_scores(logps) if self.rule == "vote" else np.mean(logps, axis=0)
+
+    def select(self, state: State) -> int:
+        if self.rule == "mean":
+            return super().select(state)
+        logps = self._logps(state)
+        s = vote_scores(logps)
+        self.first_choice = int(np.argmax(s))
+        if not state.unvisited_only:
+            return self.first_choice
+        return best_unvisited(vote_scores(logps, state.visited), state.visited)
 
 
 def sources(source) -> list[str]:
@@ -141,15 +176,16 @@ def sources(source) -> list[str]:
     return [str(t) for t in source]
 
 
-def load_network(source, name: str | None = None,
-                 use_kernels: bool | None = None) -> NetworkPlanner:
+def load_network(source, name: str | None = None, use_kernels: bool | None = None,
+                 ensemble: str = "mean") -> NetworkPlanner:
     """A network planner from a checkpoint or MLflow model URI (see :func:`load_model`); several
-    sources (a list, or joined by ``+``) give an :class:`EnsemblePlanner` of them."""
+    sources (a list, or joined by ``+``) give an :class:`EnsemblePlanner` of them, combined by
+    ``ensemble`` (``mean`` | ``vote``)."""
     srcs = sources(source)
     if len(srcs) != 1:
         if not srcs:
             raise NBVError(f"network {name}: empty model source")
         members = [load_network(s, None, use_kernels) for s in srcs]
-        return EnsemblePlanner(members, name or "ensemble")
+        return EnsemblePlanner(members, name or "ensemble", ensemble)
     model, name = load_model(srcs[0], name)
     return NetworkPlanner(model, name, source=srcs[0], use_kernels=use_kernels)

@@ -37,7 +37,8 @@ def evaluate_object(mesh: CleanMesh, W: np.ndarray, cfg, name: str,
             planners = make_planners(list(ev.planners), model_sources(cfg), world.ray_table,
                                      world.n_classes, int(ev.seed), float(ev.unknown_tol),
                                      bool(ev.classic_exclude_visited),
-                                     float(ev.ig_unknown_occupancy))
+                                     float(ev.ig_unknown_occupancy),
+                                     ensemble=str(ev.get("ensemble", "mean")))
     protocols = list(ev.protocols)
     episodes = []
     from tqdm import tqdm
@@ -76,6 +77,8 @@ def planner_meta(planners: list[Planner]) -> dict:
         if getattr(p, "source", None):
             m["source"] = str(p.source)
             m["forward"] = getattr(p, "path", "torch")
+        if hasattr(p, "members"):
+            m["ensemble"], m["members"] = p.rule, len(p.members)
         if hasattr(p, "fallbacks"):
             m["fallbacks"] = p.fallbacks
         meta[p.name] = m

@@ -651,15 +651,16 @@ class Run:
 def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
             wildcards: dict[str, str] | None = None, run_name: str | None = None,
             enabled: bool = True, journal: bool = False,
-            flush: bool = True) -> Iterator[Run | JournalRun | None]:
+            flush: bool | str = True) -> Iterator[Run | JournalRun | None]:
     """Open the MLflow run of one job (child of the invocation's parent when there is one).
 
     Disabled (``enabled=False`` or ``NBV_TRACKING=off``) it yields ``None`` and logs nothing.
     With ``journal`` and a workflow's journal on (:func:`journal_active`) the run is written as a
     record that a later :func:`flush_journal` logs; otherwise the run opens now, after logging
-    the records other jobs left (with ``flush``, unless another process is logging them; the
-    training passes ``flush=False`` and leaves them to the dataset summary and the evaluations,
-    which run after it or beside it).
+    the records other jobs left (with ``flush``, unless another process is logging them).
+    ``flush="background"`` (the training) logs them in a child process instead, beside the
+    job's own work, and waits for it when the job ends: the records of the data stages reach
+    MLflow while the network trains, and nothing is logged in the jobs after it.
     """
     if not enabled or os.environ.get("NBV_TRACKING", "on").lower() in ("off", "0", "false"):
         yield None
@@ -676,7 +677,10 @@ def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
         return
     check_tracking()
     mlflow = _mlflow()
-    if flush and journal_active():
+    flusher = None
+    if flush == "background" and journal_active():
+        flusher = flush_journal_in_background()
+    elif flush and journal_active():
         flush_journal(block=False)
     exp = ensure_experiment(experiment_name(preset))
     parent = os.environ.get("NBV_PARENT_RUN_ID")
@@ -686,8 +690,34 @@ def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
         tags["mlflow.parentRunId"] = parent
     run = retry(lambda: mlflow.start_run(experiment_id=exp, run_name=name, tags=tags))
     r = Run(mlflow, run)
-    with _job_body(r, stage, cfg, lambda ok: retry(lambda: mlflow.end_run("FINISHED" if ok else "FAILED"))):
-        yield r
+    try:
+        with _job_body(r, stage, cfg, lambda ok: retry(lambda: mlflow.end_run("FINISHED" if ok else "FAILED"))):
+            yield r
+    finally:
+        if flusher is not None:
+            wait_flusher(flusher)
+
+
+def flush_journal_in_background() -> subprocess.Popen | None:
+    """Start ``python -m nbv.tracking flush`` (:func:`flush_journal`, not waiting for another
+    flush) at a lower CPU priority; None when there is nothing to log."""
+    d = journal_dir()
+    if not d.is_dir() or not any(d.glob("*.json")):
+        return None
+    try:
+        return subprocess.Popen([sys.executable, "-m", "nbv.tracking", "flush", "--no-wait"],
+                                stdin=subprocess.DEVNULL, preexec_fn=lambda: os.nice(10))
+    except OSError as e:
+        print(f"warning: the journal's records are left to a later flush ({e})", file=sys.stderr)
+        return None
+
+
+def wait_flusher(p: subprocess.Popen) -> None:
+    """Wait for a background flush; a failed one only warns (its records stay in the journal
+    for the next flush: the workflow's end logs them)."""
+    if p.wait() != 0:
+        print(f"warning: the background journal flush exited with {p.returncode}; its records "
+              "stay in the journal for the next flush", file=sys.stderr)
 
 
 try:  # a Hydra callback (conf/config.yaml: hydra.callbacks): one invocation id per multirun
@@ -704,3 +734,25 @@ class SweepInvocation(_HydraCallback):  # type: ignore[misc,valid-type]
     def on_multirun_start(self, config, **kwargs) -> None:
         os.environ.setdefault("NBV_INVOCATION", "sweep-" + time.strftime("%Y%m%d-%H%M%S")
                               + f"-{os.getpid()}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m nbv.tracking flush [--no-wait]``: log the journal's records now."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m nbv.tracking", description=main.__doc__)
+    ap.add_argument("command", choices=["flush"])
+    ap.add_argument("--no-wait", action="store_true",
+                    help="return at once when another process is flushing")
+    a = ap.parse_args(argv)
+    try:
+        n = flush_journal(block=not a.no_wait)
+    except NBVError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"logged {n} journalled run{'s' if n != 1 else ''}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

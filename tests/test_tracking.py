@@ -201,3 +201,45 @@ def test_a_killed_invocations_parent_is_ended_killed_by_the_next_invocations_flu
             p.wait(timeout=30)
     # once the live invocation's driver is gone, the next start marks its parent KILLED too
     assert parents["inv-live"].info.run_id in tracking.mark_killed_runs()
+
+
+def test_the_training_logs_the_journal_in_a_child_process_beside_its_work(results, tmp_path,
+                                                                           monkeypatch):
+    """``flush="background"`` (the training's run): the records other jobs left are logged by a
+    ``python -m nbv.tracking flush`` child while the job's body runs, and the job waits for it;
+    the job's own run is logged at once. A journalled job after it (an evaluation) leaves its
+    record for the workflow's end, which ``python -m nbv.tracking flush`` also logs."""
+    from nbv import tracking
+
+    art = tmp_path / "box.json"
+    art.write_text("{}")
+    assert job(results, art).returncode == 0
+    assert len(list(tracking.journal_dir().glob("*.json"))) == 1
+    monkeypatch.setenv("NBV_TRACKING_JOURNAL", "1")
+    started = []
+    real = tracking.flush_journal_in_background
+
+    def spy():
+        p = real()
+        started.append(p)
+        return p
+
+    monkeypatch.setattr(tracking, "flush_journal_in_background", spy)
+    with tracking.job_run("train", "quick", {"seed": 0}, {"model": "m"}, flush="background") as r:
+        assert isinstance(r, tracking.Run)
+        assert len(started) == 1 and started[0] is not None
+    assert started[0].returncode == 0                   # waited for before the job ended
+    assert not list(tracking.journal_dir().glob("*.json"))
+    _, found = runs(results)
+    assert sorted(r.data.tags["nbv.rule"] for r in found) == ["label", "train", "workflow"]
+
+    with tracking.job_run("evaluate", "quick", {"seed": 0}, {"object": "box"}, journal=True) as r:
+        assert isinstance(r, tracking.JournalRun)
+        r.metrics({"coverage": 0.9})
+    p = subprocess.run([sys.executable, "-m", "nbv.tracking", "flush"], cwd=REPO, text=True,
+                       capture_output=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.strip() == "logged 1 journalled run", p.stderr
+    _, found = runs(results)
+    ev = [r for r in found if r.data.tags["nbv.rule"] == "evaluate"]
+    assert len(ev) == 1 and ev[0].data.metrics["coverage"] == 0.9
+    assert tracking.flush_journal_in_background() is None      # nothing left to log

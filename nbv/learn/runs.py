@@ -72,7 +72,7 @@ def open_run(cfg: DictConfig, name: str, run_id: str | None, params: dict):
               **({"trial": str(trial)} if trial is not None else {})}
         with tracking.job_run("train", cfg.preset, cfg=params, wildcards=wc,
                               run_name=train_run_name(name, split, trial, seed),
-                              enabled=enabled, flush=False) as run:
+                              enabled=enabled, flush="background") as run:
             yield run
         return
     tracking.check_tracking()

@@ -155,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         # Fig. 5 shows one curve per network: the example split where there is one
         ex = [m for m in metrics if m["split"]["kind"] == "example"] or metrics
         plot_curves(ex, a.out, preset=a.preset)
-        with tracking.job_run("compare", a.preset or "", enabled=a.preset is not None) as run:
+        with tracking.job_run("compare", a.preset or "", enabled=a.preset is not None,
+                              journal=True) as run:
             if run is not None:
                 log_comparison(run, metrics, rows, a.out)
     except NBVError as e:

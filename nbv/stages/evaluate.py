@@ -42,7 +42,7 @@ def run_object(cfg: DictConfig, name: str, mesh_path: Path, surface: np.ndarray 
                out: Path, planners: list[Planner] | None = None) -> dict:
     t = Timer()
     with tracking.job_run("evaluate", cfg.preset, to_dict(cfg), {"object": name},
-                          enabled=cfg.tracking) as run_:
+                          enabled=cfg.tracking, journal=True) as run_:
         with t("load"):
             mesh = load_mesh(mesh_path, watertight=False)
             W = surface if surface is not None else sample_surface(

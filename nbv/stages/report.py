@@ -27,7 +27,8 @@ def _default_inputs(cfg) -> list[Path]:
 def run(cfg: DictConfig) -> str:
     out = Path(need(cfg, "io.out"))
     inputs = [Path(p) for p in (cfg.eval.inputs or [])] or _default_inputs(cfg)
-    with tracking.job_run("report", cfg.preset, to_dict(cfg), {}, enabled=cfg.tracking) as run_:
+    with tracking.job_run("report", cfg.preset, to_dict(cfg), {}, enabled=cfg.tracking,
+                          journal=True) as run_:
         text = build_report(cfg, inputs, out)
         if run_:
             log_report(run_, out)

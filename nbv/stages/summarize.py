@@ -166,7 +166,8 @@ def run(cfg: DictConfig) -> dict:
     shard_paths = [Path(p) for p in need(cfg, "io.shards")]
     if not shard_paths:
         raise NBVError("io.shards: no shards to summarise")
-    with tracking.job_run("dataset_summary", cfg.preset, to_dict(cfg), enabled=cfg.tracking) as run_:
+    with tracking.job_run("dataset_summary", cfg.preset, to_dict(cfg), enabled=cfg.tracking,
+                          journal=True) as run_:
         shards = [read_shard(p, resolution=int(cfg.grid.resolution)) for p in shard_paths]
         tabs = tables(shards)
         n_total = sum(s.n for s in shards)

@@ -23,8 +23,8 @@ nw.drop_corrupt_shards(sorted(Path("results").glob("*/shards/*.npz")))
 os.environ.setdefault(
     "NBV_INVOCATION", time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
 )
-# The per-object jobs journal their runs (no MLflow import, ~5 s each); onstart, onsuccess,
-# onerror and the next tracked job log them (nbv.tracking.flush_journal).
+# Every job but the training journals its run (no MLflow import, ~5 s each); onstart,
+# onsuccess, onerror and a child process of the training log them (nbv.tracking.flush_journal).
 os.environ.setdefault(tracking.JOURNAL_ENV, "1")
 # The preset of the default target (quick, paper or custom-<meshes folder>); its results folder
 # is nw.folder_of(DEFAULT, config): the preset, <preset>-<hash of the hydra overrides> or name=.

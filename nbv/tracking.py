@@ -699,14 +699,14 @@ def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
 
 
 def flush_journal_in_background() -> subprocess.Popen | None:
-    """Start ``python -m nbv.tracking flush`` (:func:`flush_journal`, not waiting for another
-    flush) at a lower CPU priority; None when there is nothing to log."""
+    """Start ``python -m nbv.tracking flush --no-wait --nice 10`` (:func:`flush_journal`, not
+    waiting for another flush, at a lower CPU priority); None when there is nothing to log."""
     d = journal_dir()
     if not d.is_dir() or not any(d.glob("*.json")):
         return None
     try:
-        return subprocess.Popen([sys.executable, "-m", "nbv.tracking", "flush", "--no-wait"],
-                                stdin=subprocess.DEVNULL, preexec_fn=lambda: os.nice(10))
+        return subprocess.Popen([sys.executable, "-m", "nbv.tracking", "flush", "--no-wait",
+                                 "--nice", "10"], stdin=subprocess.DEVNULL)
     except OSError as e:
         print(f"warning: the journal's records are left to a later flush ({e})", file=sys.stderr)
         return None
@@ -737,14 +737,18 @@ class SweepInvocation(_HydraCallback):  # type: ignore[misc,valid-type]
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m nbv.tracking flush [--no-wait]``: log the journal's records now."""
+    """``python -m nbv.tracking flush [--no-wait] [--nice N]``: log the journal's records now."""
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m nbv.tracking", description=main.__doc__)
     ap.add_argument("command", choices=["flush"])
     ap.add_argument("--no-wait", action="store_true",
                     help="return at once when another process is flushing")
+    ap.add_argument("--nice", type=int, default=0, metavar="N",
+                    help="lower this process's CPU priority by N first (os.nice)")
     a = ap.parse_args(argv)
+    if a.nice:
+        os.nice(a.nice)
     try:
         n = flush_journal(block=not a.no_wait)
     except NBVError as e:

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from nbv import kernels
-from nbv.kernels import conv1, dropout, infer
+from nbv.kernels import conv1, dropout, infer, pool_conv
 from nbv.kernels.fast import conv
 from nbv.models import FCNet, NBVNet, VoxNet
 from nbv.shards import dequantise, quantise
@@ -45,7 +45,7 @@ def test_sources_ship_as_package_data():
 
     names = sorted(p.name for p in SRC.glob("*.cpp"))
     assert names == ["adam_bf16_shadow.cpp", "fused_conv1.cpp", "leaky_dropout.cpp",
-                     "nbvnet_infer.cpp"]
+                     "nbvnet_infer.cpp", "pool_conv_backward.cpp"]
     import tomllib
     from pathlib import Path
 
@@ -91,6 +91,48 @@ def test_fused_first_layer_matches_float64_reference():
     go = torch.autograd.grad((out * g.float()).sum(), (c.weight, c.bias))
     for a, o in zip(gr, go):
         assert torch.allclose(o.double(), a, rtol=1e-5, atol=1e-6 * a.abs().max().item())
+
+
+@needs_kernels
+@pytest.mark.parametrize("cin,cout,side", [(10, 12, 16), (12, 8, 8), (1, 3, 4), (3, 5, 6)])
+def test_sparse_block_backward_matches_float64_reference(cin, cout, side):
+    """relu(max_pool3d(conv3d(x))) with the backward from the pooling positions: output and the
+    gradients of x, weight and bias against float64 autograd (ties in a constant region, windows
+    that ReLU zeroes); the input gradient is the same bytes on 1 and 2 threads."""
+    if not pool_conv.available():
+        pytest.skip("no C++ compiler")
+    torch.manual_seed(cin * 100 + side)
+    x = torch.randn(3, cin, side, side, side)
+    x[0, :, :side // 2] = 0.25
+    c = torch.nn.Conv3d(cin, cout, 3, padding=1)
+    with torch.no_grad():
+        c.bias -= 1.4 * c.weight.flatten(1).norm(dim=1)     # ReLU zeroes part of the windows
+    xr = x.double().requires_grad_()
+    w, b = (t.detach().double().requires_grad_() for t in (c.weight, c.bias))
+    ref = F.relu(F.max_pool3d(F.conv3d(xr, w, b, padding=1), 2))
+    assert 0.1 < (ref == 0).double().mean().item() < 0.9
+    g = torch.randn(ref.shape, dtype=torch.float64)
+    want = torch.autograd.grad((ref * g).sum(), (xr, w, b))
+    threads = torch.get_num_threads()
+    got = {}
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            xf = x.contiguous(memory_format=torch.channels_last_3d).requires_grad_()
+            assert pool_conv.applies(xf, c)
+            out = pool_conv.ConvPoolReLU.apply(xf, c.weight, c.bias)
+            assert torch.allclose(out.double(), ref, atol=5e-6)
+            got[t] = torch.autograd.grad((out * g.float()).sum(), (xf, c.weight, c.bias))
+    finally:
+        torch.set_num_threads(threads)
+    for a, o in zip(want, got[2]):
+        assert torch.allclose(o.double(), a, rtol=1e-5, atol=2e-6 * a.abs().max().item())
+    assert got[1][0].numpy().tobytes() == got[2][0].numpy().tobytes()
+    assert torch.allclose(got[1][1], got[2][1], rtol=1e-6, atol=1e-7)
+    with torch.no_grad():
+        assert not pool_conv.applies(x, c)                     # inference: the stock block
+    assert not pool_conv.applies(x.requires_grad_(), torch.nn.Conv3d(cin, cout, 3, padding=1,
+                                                                     stride=2))
 
 
 @needs_kernels

@@ -7,6 +7,7 @@ float32 rounding:
 * max-pooling before the (monotone) ReLU / LeakyReLU: ``max(relu(a), relu(b)) == relu(max(a, b))``
   bit for bit, on an 8x smaller tensor;
 * NBV-Net's one-channel first block by the fused C++ kernel (:mod:`.conv1`);
+* the backward of its second and third blocks from the pooling positions (:mod:`.pool_conv`);
 * activation + dropout by one fused pass (:mod:`.dropout`; its masks are other random draws);
 * small inference batches call oneDNN's convolution directly (PyTorch sends batch-1 3-D
   convolutions to a slow im2col kernel: 1.7 ms against 0.4 ms for NBV-Net's second layer);
@@ -21,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from . import conv1, infer
+from . import conv1, infer, pool_conv
 from .dropout import act_dropout
 from .optim import ShadowAdam, ShadowLinear, shadow_of
 
@@ -51,6 +52,14 @@ def _fused_first_block(x: torch.Tensor, layer: nn.Conv3d) -> torch.Tensor | None
     return None
 
 
+def _conv_block(x: torch.Tensor, layer: nn.Conv3d, pool: nn.MaxPool3d) -> torch.Tensor:
+    """relu(pool(layer(x))); in a training step through a stride-1 layer, with the backward from
+    the pooling positions (:mod:`.pool_conv`)."""
+    if not pool.ceil_mode and pool_conv.applies(x, layer):
+        return pool_conv.ConvPoolReLU.apply(x, layer.weight, layer.bias)
+    return F.relu(pool(conv(x, layer)))
+
+
 def nbvnet_forward(m, x: torch.Tensor) -> torch.Tensor:
     if m.stride == 1 and not m.training and tuple(x.shape) == (1, 1, 32, 32, 32) \
             and x.dtype == torch.float32 and x.device.type == "cpu" \
@@ -59,8 +68,8 @@ def nbvnet_forward(m, x: torch.Tensor) -> torch.Tensor:
         return infer.nbvnet_forward(m, x)
     y = _fused_first_block(x, m.conv1) if m.stride == 1 else None
     x = y if y is not None else F.relu(m.pool(conv(x, m.conv1)))
-    x = F.relu(m.pool(conv(x, m.conv2)))
-    x = F.relu(m.pool(conv(x, m.conv3)))
+    x = _conv_block(x, m.conv2, m.pool)
+    x = _conv_block(x, m.conv3, m.pool)
     x = m.conv_drop(x).flatten(1)
     for fc in (m.fc1, m.fc2, m.fc3, m.fc4):
         x = act_dropout(fc(x), m.drop)

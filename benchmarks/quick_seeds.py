@@ -12,9 +12,10 @@ NBV-Net alone on the three held-out objects, with the default run's episodes (sa
 passes when, on every held-out object, NBV-Net's mean coverage after 3 next-best views (fixed
 budget) is at least random's and at most half of its first choices go to one class.
 
-Two jobs run at a time with one thread each (``--jobs``). A network trained with one thread is
-not the network the DAG trains with two (float sums in another order), so seed 0 here is one more
-sample, not the DAG's figure. Everything goes to ``--work`` (default ``results/quick_seeds/<tag>``);
+Two jobs run at a time with one thread each (``--jobs``). With the kernels on, NBV-Net trains
+the same weights on one thread as on the DAG's two (every kernel of its step sums in a fixed
+order: ``tests/test_kernels.py``), so seed 0 here is the DAG's network; other networks, or the
+kernels off, sum in a thread-dependent order and seed 0 is then one more sample. Everything goes to ``--work`` (default ``results/quick_seeds/<tag>``);
 a seed whose evaluation summaries exist is not run again. The table goes to
 ``benchmarks/results/quick_seeds_<tag>.md`` (:mod:`record`).
 """

@@ -263,6 +263,35 @@ def test_both_paths_train_alike(cls):
 
 
 @needs_kernels
+def test_nbvnet_training_gives_the_same_weights_on_one_and_two_threads():
+    """Every kernel of NBV-Net's training step splits the batch and sums the parts in a fixed
+    order (the input gradients per example), so one and two threads train the same weights."""
+    if not (pool_conv.available() and conv1.available()):
+        pytest.skip("no C++ compiler")
+    threads = torch.get_num_threads()
+    got = []
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            torch.manual_seed(0)
+            m = NBVNet().train()
+            fast = kernels.accelerate(m)
+            opt = fast.optimizer("fp32", lr=1e-3)
+            g = torch.Generator().manual_seed(1)
+            for _ in range(3):
+                x = (torch.rand(16, 1, 32, 32, 32, generator=g) > 0.6).float()
+                y = torch.randint(0, 14, (16,), generator=g)
+                opt.zero_grad(set_to_none=True)
+                F.cross_entropy(fast(x.contiguous(memory_format=fast.memory_format)), y).backward()
+                opt.step()
+            got.append(m.state_dict())
+    finally:
+        torch.set_num_threads(threads)
+    for k, v in got[0].items():
+        assert torch.equal(v, got[1][k]), k
+
+
+@needs_kernels
 def test_both_paths_choose_the_same_views():
     """NetworkPlanner: the kernel path and the plain path pick the same class on varied grids."""
     from nbv.planning import NetworkPlanner, State

@@ -11,9 +11,9 @@ used and the results are the reference ones.
     opt = fast.optimizer("fp32", lr=1e-3) if fast else torch.optim.Adam(model.parameters(), lr=1e-3)
 
 The C++ sources are ``src/*.cpp`` (package data), built by :mod:`.build` on first use; what each
-one does is told in :mod:`.conv1`, :mod:`.dropout`, :mod:`.infer` and :mod:`.optim`, and how the
-networks use them in :mod:`.fast`. Without a compiler the PyTorch-level rewrites in :mod:`.fast`
-still apply and the kernels fall back to stock operators.
+one does is told in :mod:`.conv1`, :mod:`.pool_conv`, :mod:`.dropout`, :mod:`.infer` and
+:mod:`.optim`, and how the networks use them in :mod:`.fast`. Without a compiler the
+PyTorch-level rewrites in :mod:`.fast` still apply and the kernels fall back to stock operators.
 """
 
 from __future__ import annotations

@@ -4,9 +4,9 @@ ReLU, forward and weight/bias backward (``src/fused_conv1.cpp``).
 The one-channel 3^3 convolution at 32^3 is NBV-Net's most expensive layer on a CPU, and stock
 operators materialise a B x C x 32^3 activation (262 MB for a batch of 200). The kernel computes
 the 8 conv outputs of every 2x2x2 pooling window in registers (one AVX-512 vector over 16 pooled
-x positions, 10 channels at a time; with AVX2 two 8-float halves, each alone, 4 channels at a
-time, so that the live vectors fit its 16 registers: 3.5 x faster forward and 6 x faster
-backward there than 16-float vectors spilled to the stack), keeps only the window maximum and
+x positions, 10 channels at a time; with AVX2 two 8-float halves, so that the live vectors fit
+its 16 registers: the forward takes both halves of 5 channels at once, each weight broadcast once
+for the two, the backward each half alone, 4 channels at a time), keeps only the window maximum and
 its position (uint8), and the backward accumulates the 27 weight gradients from the input rows
 and that position. Every lane sees the same operations in the same order on both paths. The same maths as the reference:
 the first maximal sub-position wins (as ``max_pool3d`` picks it); only the order of

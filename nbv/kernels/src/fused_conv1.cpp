@@ -100,6 +100,57 @@ static void fwd_row(const float* buf, const float* w, const float* bias, int C, 
         }
 }
 
+/* The row's NH halves at once, for NH > 1 (AVX2): the 27 taps of one sub-position s for CC
+   channels, each channel's weight broadcast once for all halves (AVX2, CC 5: 2 row loads and 5
+   broadcasts per 10 FMAs instead of 1 and 4 per 4), into acc[c * NH + h]. A function of its own
+   so that the window maxima and positions stay in memory and the 2 x CC sums in registers.
+   Every lane sees the operations of fwd_row in the same order: the same bits. */
+template <int CC>
+__attribute__((noinline)) static void taps_all_halves(const float* buf, const int* off,
+                                                     const float* w, vf* acc) {
+    vf a[CC][NH];
+    for (int c = 0; c < CC; c++)
+        for (int h = 0; h < NH; h++) a[c][h] = (vf){0};
+#pragma GCC unroll 27
+    for (int t = 0; t < 27; t++) {
+        vf v[NH];
+        for (int h = 0; h < NH; h++) v[h] = loadu(buf + h * VW + off[t]);
+        for (int c = 0; c < CC; c++) {
+            const float wc = w[c * 27 + t];
+            for (int h = 0; h < NH; h++) a[c][h] += wc * v[h];
+        }
+    }
+    for (int c = 0; c < CC; c++)
+        for (int h = 0; h < NH; h++) acc[c * NH + h] = a[c][h];
+}
+
+template <int CC>
+static void fwd_row_halves(const float* buf, const float* w, const float* bias, int C, int c0,
+                           float* out, uint8_t* idx, long base) {
+    vf best[CC * NH], acc[CC * NH];
+    vi bk[CC * NH];
+    for (int s = 0; s < 8; s++) {
+        taps_all_halves<CC>(buf, OFF[s], w + c0 * 27, acc);
+        for (int c = 0; c < CC; c++)
+            for (int h = 0; h < NH; h++) {
+                const int k = c * NH + h;
+                const vf a = acc[k] + bias[c0 + c];
+                if (s == 0) { best[k] = a; bk[k] = (vi){0}; continue; }
+                const vi gt = a > best[k];
+                best[k] = gt ? a : best[k];
+                bk[k] = gt ? (vi){0} + s : bk[k];
+            }
+    }
+    for (int c = 0; c < CC; c++)
+        for (int h = 0; h < NH; h++)
+            for (int l = 0; l < VW; l++) {
+                const long p = base + h * VW + l;
+                const float v = best[c * NH + h][l];
+                out[p * C + c0 + c] = v > 0.0f ? v : 0.0f;
+                idx[p * C + c0 + c] = v > 0.0f ? (uint8_t)bk[c * NH + h][l] : 8;
+            }
+}
+
 /* Weight-gradient partial sums of one row's lanes (buf already offset to them): for each tap,
    CC register accumulators over s. */
 template <int CC>
@@ -133,6 +184,13 @@ void fused1_forward(const float* x, int nb, int D, int H, const float* w, const 
         for (int py = 0; py < H2; py++) {
             build_buf(xb, D, H, pz, py, buf);
             const long base = (((long)b * D2 + pz) * H2 + py) * W2;
+            if (NH > 1) {
+                int c0 = 0;
+                for (; c0 + 5 <= C; c0 += 5) fwd_row_halves<5>(buf, w, bias, C, c0, out, idx, base);
+                for (; c0 + 2 <= C; c0 += 2) fwd_row_halves<2>(buf, w, bias, C, c0, out, idx, base);
+                for (; c0 < C; c0 += 1) fwd_row_halves<1>(buf, w, bias, C, c0, out, idx, base);
+                continue;
+            }
             for (int h = 0; h < NH; h++) {
                 int c0 = 0;
                 for (; c0 + CB <= C; c0 += CB) fwd_row<CB>(buf, w, bias, C, c0, out, idx, base, h);

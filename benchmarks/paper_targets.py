@@ -16,6 +16,11 @@ held-out object.
     .venv/bin/python benchmarks/paper_targets.py --tag ens --model nbvnet \\
         --ensemble nbvnet_soft_all nbvnet_soft_all_seed1
 
+    # no training: a DAG run's own networks (train.dag_seeds), e.g. on 30 other episodes
+    .venv/bin/python benchmarks/paper_targets.py --tag dag_large72_e4 --model nbvnet \\
+        --results results/paper_large72_e4 --episodes 30 \\
+        --checkpoints results/paper_large72_e4/train/example/nbvnet/seed*/best.pt
+
 Trains ``python -m nbv.stages.train model=M [overrides]`` on ``results/paper/dataset`` (the
 paper preset's 14 objects; the checkpoint chosen on its validation objects), then evaluates the
 chosen checkpoint (``--checkpoint last``: the last epoch's weights, their moving average under
@@ -76,6 +81,10 @@ def main() -> None:
     ap.add_argument("--ensemble", nargs="+", default=None, metavar="TAG",
                     help="train nothing: evaluate the mean log-softmax of these tags' networks "
                          "(their --checkpoint) as one planner named after --model")
+    ap.add_argument("--checkpoints", nargs="+", default=None, metavar="PT",
+                    help="train nothing: evaluate these checkpoint files (one, or the mean "
+                         "log-softmax of several) as one planner named after --model, e.g. the "
+                         "best.pt of a DAG run's train.dag_seeds")
     ap.add_argument("--episodes", type=int, default=None, help="initial views per held-out object "
                     "(eval.n_episodes; default: the preset's 10): other episodes, for every "
                     "planner, in folders and a result file of their own (<tag>_e<N>)")
@@ -102,6 +111,8 @@ def main() -> None:
     base = evaluate(work / "baselines" / f"eval{sfx}", results, list(BASELINES), ep)
     tag = work / a.tag
     train = tag / "train"
+    if a.checkpoints:
+        return checkpoints(a, tag, results, base, log, t0, ep, sfx)
     if a.ensemble:
         return ensemble(a, work, tag, results, base, log, t0, ep, sfx)
     if not (train / "metrics.json").is_file():
@@ -127,19 +138,39 @@ def ensemble(a, work: Path, tag: Path, results: Path, base: dict, log, t0: float
              ep: list[str], sfx: str) -> None:
     """Evaluate the ensemble of ``a.ensemble``'s trained networks as the planner ``a.model``."""
     cks = [work / t / "train" / f"{a.checkpoint}.pt" for t in a.ensemble]
-    for c in cks:
-        if not c.is_file():
-            raise SystemExit(f"{c}: missing; train that tag first")
-    net = evaluate(tag / f"eval_{a.checkpoint}{sfx}", results, [a.model],
-                   [f"++eval.models.{a.model}='{'+'.join(str(c) for c in cks)}'", *ep])
-    epochs = {}
-    for t in a.ensemble:
-        m = json.loads((work / t / "train" / "metrics.json").read_text())
-        epochs[t] = m["best"]["epoch"]
-        log.say(f"member {t}: chosen epoch {m['best']['epoch']} of {m['epochs_run']} "
-                f"(validation gain share {m['best'].get('val_gain', float('nan')):.3f})")
+    net, epochs = members(a, dict(zip(a.ensemble, cks)), tag / f"eval_{a.checkpoint}{sfx}",
+                          results, ep, log, "train that tag first")
     report(a, base, net, {"model": a.model, "checkpoint": a.checkpoint,
                           "ensemble": list(a.ensemble), "chosen_epochs": epochs}, log, t0)
+
+
+def checkpoints(a, tag: Path, results: Path, base: dict, log, t0: float, ep: list[str],
+                sfx: str) -> None:
+    """Evaluate the checkpoint files ``a.checkpoints`` (their mean log-softmax) as ``a.model``."""
+    cks = {str(Path(c)): Path(c).resolve() for c in a.checkpoints}
+    net, epochs = members(a, cks, tag / f"eval{sfx}", results, ep, log, "no such file")
+    report(a, base, net, {"model": a.model, "checkpoints": list(cks), "chosen_epochs": epochs},
+           log, t0)
+
+
+def members(a, cks: dict[str, Path], out: Path, results: Path, ep: list[str], log,
+            missing: str) -> tuple[dict, dict]:
+    """Evaluate the checkpoints ``cks`` (name -> file) as one planner; each one's chosen epoch."""
+    for c in cks.values():
+        if not c.is_file():
+            raise SystemExit(f"{c}: missing; {missing}")
+    net = evaluate(out, results, [a.model],
+                   [f"++eval.models.{a.model}=[{','.join(str(c) for c in cks.values())}]", *ep])
+    epochs = {}
+    for name, c in cks.items():
+        if (c.parent / "metrics.json").is_file():
+            best = json.loads((c.parent / "metrics.json").read_text())
+            epochs[name] = best["best"]["epoch"]
+            log.say(f"member {name}: chosen epoch {best['best']['epoch']} of "
+                    f"{best['epochs_run']} (validation gain share "
+                    f"{best['best'].get('val_gain', float('nan')):.3f}, test top-1 "
+                    f"{best['best'].get('test_acc', float('nan')):.3f})")
+    return net, epochs
 
 
 def report(a, base: dict, net: dict, figures: dict, log, t0: float) -> None:

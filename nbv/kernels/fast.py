@@ -55,7 +55,7 @@ def _fused_first_block(x: torch.Tensor, layer: nn.Conv3d) -> torch.Tensor | None
 def _conv_block(x: torch.Tensor, layer: nn.Conv3d, pool: nn.MaxPool3d) -> torch.Tensor:
     """relu(pool(layer(x))); in a training step through a stride-1 layer, with the backward from
     the pooling positions (:mod:`.pool_conv`)."""
-    if not pool.ceil_mode and pool_conv.applies(x, layer):
+    if pool_conv.applies(x, layer, pool):
         return pool_conv.ConvPoolReLU.apply(x, layer.weight, layer.bias)
     return F.relu(pool(conv(x, layer)))
 

@@ -40,10 +40,21 @@ def available() -> bool:
     return _LIB.get() is not None
 
 
-def applies(x: torch.Tensor, layer: torch.nn.Conv3d) -> bool:
-    """Whether :class:`ConvPoolReLU` computes ``relu(max_pool3d(layer(x), 2))`` for this input: a
-    float32 CPU training step (gradients wanted, no autocast) through a 3^3 stride-1 padding-1
-    convolution with even spatial sizes, and the kernel built."""
+def _is_pool2(pool: torch.nn.MaxPool3d) -> bool:
+    """Whether ``pool`` is ``max_pool3d(., 2)``: 2^3 windows, stride 2, no padding, floor mode."""
+    def three(v):
+        return tuple(v) if isinstance(v, (tuple, list)) else (v,) * 3
+    return (three(pool.kernel_size), three(pool.stride or pool.kernel_size), three(pool.padding),
+            three(pool.dilation), pool.ceil_mode) == ((2,) * 3, (2,) * 3, (0,) * 3, (1,) * 3, False)
+
+
+def applies(x: torch.Tensor, layer: torch.nn.Conv3d, pool: torch.nn.MaxPool3d | None = None) -> bool:
+    """Whether :class:`ConvPoolReLU` computes ``relu(pool(layer(x)))`` (``pool`` default
+    ``max_pool3d(., 2)``) for this input: a float32 CPU training step (gradients wanted, no
+    autocast) through a 3^3 stride-1 padding-1 convolution with even spatial sizes and a 2^3
+    stride-2 pool, and the kernel built."""
+    if pool is not None and not _is_pool2(pool):
+        return False
     w = layer.weight
     if not (torch.is_grad_enabled() and (x.requires_grad or w.requires_grad)):
         return False

@@ -105,38 +105,6 @@ def folder_mesh_files(preset: str, config: dict) -> list[str]:
     return [str(p) for p in list_mesh_dir(config["meshes"], warn=lambda *_: None).values()]
 
 
-def drop_corrupt_shards(paths) -> list[str]:
-    """Remove every existing shard (with its sidecar and its folder's dataset index) whose bytes
-    no longer match the checksum of its sidecar, saying so; the workflow then labels those
-    objects again and rebuilds the dataset. Returns the removed shards."""
-    import json
-
-    from .io import sha256_file
-    from .shards import sidecar_path
-
-    gone = []
-    for p in map(Path, paths):
-        side = sidecar_path(p)
-        if not p.is_file() or not side.is_file():
-            continue
-        try:
-            want = json.loads(side.read_text()).get("sha256")
-        except (OSError, ValueError):
-            want = None
-        if want and sha256_file(p) == want:
-            continue
-        index = p.parent.parent / "dataset" / "index.json"
-        p.unlink(missing_ok=True)
-        side.unlink(missing_ok=True)
-        # the index lists the damaged shard: without it Snakemake would not relabel the object
-        # (a missing intermediate of an up-to-date output is left alone)
-        index.unlink(missing_ok=True)
-        gone.append(str(p))
-        print(f"nbv: {p} does not match the checksum in {side.name} (damaged): removed with "
-              f"{index}; the object is labelled again and the dataset rebuilt", file=sys.stderr)
-    return gone
-
-
 def targets_label(dag_settings) -> str:
     """The targets of an invocation as one short label (``all`` when none were named)."""
     t = sorted(str(x) for x in (getattr(dag_settings, "targets", None) or []))
@@ -212,8 +180,31 @@ def check_name(name) -> str:
     return name
 
 
+# --config keys that change what a results folder holds, beside hydra= (see folder_overrides)
+FOLDER_KEYS = ("objects", "models", "epochs", "settings")
+
+
+def folder_overrides(config: dict) -> list[str]:
+    """Everything of this ``--config`` that changes what a results folder holds, one string each:
+    the ``hydra=`` overrides (``train.dag_*`` included: they choose which networks are trained and
+    evaluated) and ``objects=``, ``models=``, ``epochs=``, ``settings=`` (a user's folder of
+    meshes with other settings than ``quick``) as ``--config KEY=VALUE``. Empty: the preset as
+    shipped, in its own folder."""
+    out = extra_overrides(config)
+    for key in FOLDER_KEYS:
+        v = config.get(key)
+        if v is None or (key == "settings" and v == "quick"):
+            continue
+        if isinstance(v, (list, tuple)):
+            v = "[" + ",".join(map(str, v)) + "]"
+        out.append(f"--config {key}={v}")
+    return out
+
+
 def folder_of(preset: str, config: dict) -> str:
-    """The results folder of ``preset`` under this workflow config."""
+    """The results folder of ``preset`` under this workflow config: ``name=`` when given, the
+    preset's own name when nothing of :func:`folder_overrides` is set, else
+    ``<preset>-<8 hex of those overrides>``. So no override ever writes into a preset's folder."""
     if config.get("name"):
         name = check_name(config["name"])
         if preset != default_preset(config):
@@ -223,7 +214,7 @@ def folder_of(preset: str, config: dict) -> str:
                            f"--config name={name} names the folder of {default_preset(config)}, "
                            f"not of {preset}")
         return name
-    extra = job_overrides(extra_overrides(config))
+    extra = folder_overrides(config)
     return f"{preset}-{overrides_digest(extra)}" if extra else preset
 
 
@@ -245,9 +236,12 @@ def preset_of(folder: str, config: dict) -> str:
             valid.append(f"results/{folder_of(p, config)}/")
         except NBVError:
             pass
-    raise NBVError(f"results/{folder}/ is no results folder of this --config (hydra="
-                   f"{extra_overrides(config)}, name={config.get('name')}): it writes "
-                   f"{' or '.join(valid)}")
+    given = folder_overrides(config)
+    raise NBVError(f"results/{folder}/ is no results folder of this --config "
+                   f"({', '.join(given) or 'no overrides'}; name={config.get('name')}): with it "
+                   f"the workflow writes {' or '.join(valid)} (target that folder's files), and "
+                   "--config name=NAME writes results/NAME/. A preset's own folder is only ever "
+                   "written without overrides (docs/layout.md, Results folders)")
 
 
 def is_custom(folder: str, config: dict) -> bool:

@@ -183,19 +183,25 @@ def test_two_mesh_folders_of_one_name_do_not_share_results(tmp_path):
 # ---------------------------------------------------------------- clear errors, odd folders
 
 def test_zero_examples_is_a_clear_error(tmp_path):
-    """Case 10: min_keypoints=1000 leaves no candidate: the label job says so, writes nothing."""
+    """Case 10: min_keypoints=1000 leaves no candidate: the label job writes a shard of 0
+    examples that says why (case A8: tests/test_no_examples.py), and with no other object the
+    index job fails naming it; no index is written."""
     work = tmp_path / "w"
     make_meshes(work / "meshes", 1)
     p = subprocess.run([SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work), "--cores", "1",
-                        "results/z/shards/box0.npz", "--config", f"meshes={work / 'meshes'}",
+                        "results/z/dataset/index.json", "--config", f"meshes={work / 'meshes'}",
                         "name=z", hydra_list(SMALL + ["oracle.min_keypoints=1000"])],
                        capture_output=True, text=True, env=env_for(work, NBV_TRACKING="off"),
                        timeout=300)
     assert p.returncode != 0
-    log = (work / "results" / "z" / "logs" / "label" / "box0.log").read_text()
-    assert "box0: the oracle labelled no example" in log and "min_keypoints=1000" in log, log
+    z = work / "results" / "z"
+    side = json.loads((z / "shards" / "box0.json").read_text())
+    assert side["n_examples"] == 0 and "min_keypoints=1000" in side["reason"]
+    log = (z / "logs" / "dataset_index.log").read_text()
+    assert "no dataset: none of the 1 objects yields an example; box0: the oracle labelled no " \
+           "example" in log and "min_keypoints=1000" in log, log
     assert "Traceback" not in log
-    assert not (work / "results" / "z" / "shards" / "box0.npz").exists()
+    assert not (z / "dataset" / "index.json").exists()
 
 
 def test_odd_mesh_folders(tmp_path):
@@ -440,34 +446,54 @@ def test_screening_accepts_the_good_meshes_and_with_scale_auto_all(tmp_path):
     assert not (tmp_path / "none.json").exists()
 
 
-def test_a_damaged_shard_is_removed_with_its_index_when_the_dag_is_built(tmp_path, capsys):
-    """Case 12 at the function the workflow calls when it is parsed (the DAG-level relabelling:
-    the slow test below): a flipped byte removes the shard, its sidecar and the folder's index,
-    and says so; an intact shard is left alone."""
-    from nbv.workflow import drop_corrupt_shards
+def test_a_damaged_shard_and_a_damaged_sidecar_are_told_apart_and_set_aside(tmp_path, capsys):
+    """Case 12 at the functions the workflow calls while the DAG is built (the DAG-level route:
+    tests/test_workflow.py): a flipped byte of a shard, a truncated sidecar and a missing sidecar
+    are each named for what they are; finding them reads only; setting them aside moves the pair
+    under damaged/<time>-<what>/ with its bytes, and an intact shard is left alone."""
+    from nbv.damage import DamageLedger, set_aside, shard_damage
 
     from .test_train import make_dataset
 
-    index = make_dataset(tmp_path / "results" / "x" / "shards", n_obj=2, n=5)
-    dataset = tmp_path / "results" / "x" / "dataset"
-    dataset.mkdir()
-    (dataset / "index.json").write_text(index.read_text())
-    a, b = (tmp_path / "results" / "x" / "shards" / f"obj{i}.npz" for i in (0, 1))
-    assert drop_corrupt_shards([a, b]) == []
+    shards = tmp_path / "results" / "x" / "shards"
+    make_dataset(shards, n_obj=4, n=5)
+    a, b, c, d = (shards / f"obj{i}.npz" for i in range(4))
+    assert [shard_damage(p) for p in (a, b, c, d)] == [None] * 4
+    assert shard_damage(shards / "nope.npz") is None
     raw = bytearray(a.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     a.write_bytes(bytes(raw))
-    assert drop_corrupt_shards([a, b]) == [str(a)]
-    assert not a.exists() and not a.with_suffix(".json").exists()
-    assert not (dataset / "index.json").exists() and b.exists()
-    assert "obj0.npz does not match the checksum" in capsys.readouterr().err
+    side_b = b.with_suffix(".json")
+    side_b.write_text(side_b.read_text()[:20])
+    c.with_suffix(".json").unlink()
+    before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in shards.iterdir()}
+    ledger = DamageLedger()
+    found = {p.name: ledger.check(p) for p in (a, b, c, d)}
+    assert found["obj3.npz"] is None
+    assert found["obj0.npz"].kind == "shard-checksum-mismatch"
+    assert found["obj1.npz"].kind == "sidecar-unreadable"
+    assert "obj1.json is unreadable" in found["obj1.npz"].detail
+    assert "passes its own zip CRCs" in found["obj1.npz"].detail     # the shard itself is intact
+    assert found["obj2.npz"].kind == "sidecar-missing"
+    err = capsys.readouterr().err
+    assert "obj0.npz does not match the sha256" in err and "a dry run changes nothing" in err
+    assert {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in shards.iterdir()} == before
+    ledger.check(a)                                   # reported once
+    assert capsys.readouterr().err == ""
+    moved = set_aside([found["obj0.npz"], found["obj1.npz"]], stamp="T")
+    damaged = tmp_path / "results" / "x" / "damaged"
+    assert sorted(p.relative_to(damaged).as_posix() for p in moved) == [
+        "T-shard-checksum-mismatch/obj0.json", "T-shard-checksum-mismatch/obj0.npz",
+        "T-sidecar-unreadable/obj1.json", "T-sidecar-unreadable/obj1.npz"]
+    assert (damaged / "T-shard-checksum-mismatch" / "obj0.npz").read_bytes() == bytes(raw)
+    assert not a.exists() and not b.exists() and d.exists() and c.exists()
 
 
 @pytest.mark.slow
 def test_a_refused_mesh_does_not_block_the_others_and_a_damaged_shard_is_rebuilt(tmp_path):
     """Cases 9 and 12: three good meshes and one normalised to a unit box: the dataset holds the
     three and its summary names the refused one; with objects.scale=auto it holds all four. A
-    shard with a flipped byte is removed when the DAG is built and labelled again (same bytes)."""
+    shard with a flipped byte is set aside when the run starts and labelled again (same bytes)."""
     import open3d as o3d
 
     work = tmp_path / "u"

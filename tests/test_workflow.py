@@ -109,6 +109,59 @@ def test_a_bad_mesh_is_refused_and_the_dag_completes_with_the_others(work):
     assert list(screens["metrics.refused"]) == [1.0, 0.0]
 
 
+def snapshot(root: Path) -> dict[str, tuple[bytes, int]]:
+    """Every file under ``root``: its bytes and mtime (ns)."""
+    return {str(p.relative_to(root)): (p.read_bytes(), p.stat().st_mtime_ns)
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_reading_changes_no_file_and_a_damaged_shard_is_set_aside_by_the_run(work):
+    """Cases D2 and D4: a flipped byte of a shard, then a truncated sidecar beside an intact shard:
+    `snakemake -n`, --summary and --list-changes leave every file's bytes and mtime as they were,
+    name what is damaged (the shard, or the sidecar and not the shard) and plan its label job and
+    what reads it; the run moves the pair under damaged/<time>-<what>/ and labels the object again
+    (the same bytes)."""
+    smk(work)                                                 # up to date (after the test above)
+    out = work / "results" / FOLDER
+    shard = out / "shards" / "box.npz"
+    side = shard.with_suffix(".json")
+    good, good_side = shard.read_bytes(), side.read_bytes()
+    for damage in ("shard", "sidecar"):
+        if damage == "shard":
+            raw = bytearray(good)
+            raw[len(raw) // 2] ^= 0xFF
+            shard.write_bytes(bytes(raw))
+        else:
+            side.write_bytes(good_side[: len(good_side) // 2])
+        before = snapshot(work / "results")
+        for extra in (["-n"], ["--summary"], ["--list-changes", "params"], ["--lint"]):
+            p = subprocess.run(
+                [SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work), "--cores", "2", *extra,
+                 "--config", f"meshes={work / 'meshes'}", f"hydra={SMALL}"],
+                capture_output=True, text=True, timeout=600,
+                env={**os.environ, "NBV_TRACKING": "on", "NBV_RESULTS": str(work / "results")})
+            assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+            assert snapshot(work / "results") == before, extra
+            if extra == ["-n"]:
+                if damage == "shard":
+                    assert "box.npz does not match the sha256 in its sidecar box.json" in p.stderr
+                else:
+                    assert "sidecar box.json is unreadable" in p.stderr
+                    assert "the shard box.npz passes its own zip CRCs" in p.stderr
+                    assert "does not match the sha256" not in p.stderr
+                counts = job_counts(p.stdout)
+                assert counts["label_oracle"] == "1" and counts["dataset_index"] == "1", p.stdout
+                assert "prepare_object" not in counts and "render_views" not in counts
+        smk(work)
+        kind = "shard-checksum-mismatch" if damage == "shard" else "sidecar-unreadable"
+        aside = sorted((out / "damaged").glob(f"*-{kind}"))
+        assert len(aside) == 1 and sorted(f.name for f in aside[0].iterdir()) == ["box.json",
+                                                                                   "box.npz"]
+        assert shard.read_bytes() == good                     # labelled again: the same bytes
+        assert json.loads(side.read_text())["sha256"] == json.loads(good_side)["sha256"]
+        assert "Nothing to be done" in smk(work, "-n").stdout
+
+
 def dry(cwd: Path, *args: str, snakefile: str | None = SNAKEFILE, directory: Path | None = None,
         ok: bool = True) -> subprocess.CompletedProcess:
     """snakemake -n [-s SNAKEFILE] [--directory DIR] ARGS in ``cwd``, tracking off."""

@@ -1,10 +1,10 @@
 # Helpers, paths and wildcard constraints shared by every rule. Logic lives in nbv.workflow.
 import os
 import time
-from pathlib import Path
 
 from nbv import tracking
 from nbv import workflow as nw
+from nbv.damage import DamageLedger
 
 # Rules run `python`: the interpreter of the active software environment (a rule's conda env
 # under --sdm conda). Without one, the driver's interpreter folder comes first on PATH, so a
@@ -12,13 +12,12 @@ from nbv import workflow as nw
 nw.use_driver_python()
 # Results (and the embedded MLflow store) live under the working directory's results/.
 os.environ.setdefault("NBV_RESULTS", os.path.abspath("results"))
-# Jobs stop when this Snakemake process is gone (nbv.app.watch_driver), and locks left by a
-# killed run are removed when no other Snakemake runs here (the same command then resumes).
+# Jobs stop when this Snakemake process is gone (nbv.app.watch_driver).
 os.environ.update(nw.driver_env())
-nw.clear_stale_locks()
-# A shard that no longer matches its checksum (a flipped byte, a truncated copy) is removed before
-# the DAG is built, so that its object is labelled again.
-nw.drop_corrupt_shards(sorted(Path("results").glob("*/shards/*.npz")))
+# Parsing this file reads only. What must act on files waits for the DAG build of a run (locks
+# left by a killed run) or for onstart (damaged shards found while the DAG is built): see
+# label_input_check below and nbv.damage.
+DAMAGE = DamageLedger()
 # One id per workflow invocation groups its MLflow runs (inherited by jobs, also on SLURM).
 os.environ.setdefault(
     "NBV_INVOCATION", time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
@@ -97,6 +96,27 @@ def screen_input(wildcards):
     """screen.json for a user's folder of meshes (it names the refused meshes), else nothing."""
     if nw.is_custom(wildcards.preset, config):
         return checkpoints.screen_meshes.get(preset=wildcards.preset).output
+    return []
+
+
+def executing() -> bool:
+    """Whether this invocation runs jobs (not a dry run, --summary, --report, --lint, ...)."""
+    return (workflow.executor_plugin is not None and not workflow.dryrun and not workflow.touch
+            and not workflow.remote_exec and not workflow.subprocess_exec)
+
+
+def label_input_check(wildcards):
+    """No input: while the DAG is built, the check of the shard that a label job would write.
+    A damaged shard or sidecar (nbv.damage) is reported and its label job forced to rerun; the
+    pair is moved aside at onstart, never deleted. Only the shards of the DAG's own folders are
+    read. In a run (not a dry run), locks left by a killed run are removed first, when no other
+    Snakemake runs here (nw.clear_stale_locks), so that the same command resumes."""
+    if executing() and not getattr(workflow, "_nbv_locks_checked", False):
+        workflow._nbv_locks_checked = True
+        nw.clear_stale_locks()
+    shard = f"results/{wildcards.preset}/shards/{wildcards.object}.npz"
+    if not workflow.remote_exec and DAMAGE.check(shard) is not None:
+        workflow.dag.forcefiles.add(shard)
     return []
 
 
@@ -282,6 +302,7 @@ def eval_targets():
 
 
 onstart:
+    DAMAGE.start()   # damaged shards found while the DAG was built: moved aside, then relabelled
     # (the invocation's targets name its MLflow parent run: "workflow all <id>")
     tracking.workflow_start(nw.targets_label(workflow.dag_settings))
 

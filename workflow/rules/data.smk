@@ -87,6 +87,7 @@ rule label_oracle:
     input:
         renders=rules.render_views.output[0],
         surface=rules.prepare_object.output.surface,
+        checked=label_input_check,
     output:
         shard="results/{preset}/shards/{object}.npz",
         sidecar="results/{preset}/shards/{object}.json",

@@ -27,7 +27,9 @@ Schema ``nbv-shard/1`` (no per-class arrays) is refused with the command that re
 
 ``<object>.json`` sidecar: ``schema``, ``object``, ``n_examples``, ``resolution``, ``grid_scale``
 (254), ``grid_origin`` (world metres of the grid's min corner), ``voxel_size`` (metres),
-``num_classes``, ``reference``, ``sha256`` of the ``.npz`` bytes, and free-form ``stats``.
+``num_classes``, ``reference``, ``sha256`` of the ``.npz`` bytes, and free-form ``stats``; a
+shard of 0 examples (its object's oracle labelled none) has ``reason``, why: it is valid, and the
+dataset index, the summary and the training leave it out (:func:`write_index`).
 """
 
 from __future__ import annotations
@@ -207,15 +209,41 @@ def refused_meshes(screen: str | os.PathLike | None) -> dict[str, str] | None:
     return dict(read_json(screen, what="mesh screening").get("refused") or {})
 
 
+def no_example_objects(sides: list[dict[str, Any]]) -> dict[str, str]:
+    """Object -> why, of the sidecars of shards with 0 examples (the label stage writes one, with
+    its ``reason``, for an object whose oracle labelled no example)."""
+    return {str(s["object"]): str(s.get("reason") or "the oracle labelled no example")
+            for s in sides if not s.get("n_examples")}
+
+
+def no_dataset_error(empty: dict[str, str]) -> NBVError:
+    """The error of a dataset all of whose objects gave 0 examples, naming each with its reason."""
+    return NBVError(f"no dataset: none of the {len(empty)} objects yields an example; "
+                    + "; ".join(f"{n}: {why}" for n, why in sorted(empty.items())))
+
+
 def write_index(path: str | os.PathLike, shards: list[Path], extra: dict[str, Any] | None = None) -> dict:
-    """Write a dataset index over shard files (paths stored relative to the index's folder)."""
+    """Write a dataset index over shard files (paths stored relative to the index's folder).
+
+    Shards of 0 examples are not listed: their objects go under ``refused_meshes`` with the
+    reason in their sidecar (beside the meshes a user's folder's screening refused); all of
+    them empty is an error naming each."""
     base = Path(path).parent.resolve()
-    rows = []
+    rows, sides = [], []
     for s in shards:
         side = read_json(sidecar_path(s), what="shard sidecar")
+        sides.append(side)
+        if not side["n_examples"]:
+            continue
         rows.append({"object": side["object"], "path": os.path.relpath(Path(s).resolve(), base),
                      "sha256": side["sha256"], "n_examples": side["n_examples"]})
+    empty = no_example_objects(sides)
+    if sides and not rows:
+        raise no_dataset_error(empty)
+    extra = dict(extra or {})
+    if empty:
+        extra["refused_meshes"] = {**(extra.get("refused_meshes") or {}), **empty}
     idx = {"schema": "nbv-index/1", "shards": rows,
-           "n_examples": int(sum(r["n_examples"] for r in rows)), **(extra or {})}
+           "n_examples": int(sum(r["n_examples"] for r in rows)), **extra}
     write_json(path, idx)
     return idx

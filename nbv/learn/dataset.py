@@ -66,11 +66,12 @@ class NBVDataset(Dataset):
                            f"{' or '.join(SOFT_CANDIDATES)}")
         self.resolution, self.target = resolution, target
         self.temperature, self.candidates = temperature, candidates
-        shards = [read_shard(p, resolution=resolution) for p in paths]
+        # a shard of 0 examples (an object the oracle labelled none of) is checked, then left out
+        shards = [s for s in (read_shard(p, resolution=resolution) for p in paths) if s.n]
+        if not shards:
+            raise NBVError(f"dataset {source}: the shards hold no examples")
         self.shards = shards
         grids, labels, objects, gains, soft = self._arrays(shards)
-        if len(labels) == 0:
-            raise NBVError(f"dataset {source}: the shards hold no examples")
         self.grids, self.labels, self.objects = grids, labels, objects
         # (N, C) float32 coverage gain of every candidate (schema /2): what choosing it would add
         self.gains = gains
@@ -93,7 +94,7 @@ class NBVDataset(Dataset):
     def add_shards(self, paths: Sequence[str | os.PathLike]) -> torch.Tensor:
         """Append the examples of more shards (read, checked and targeted as the first ones);
         returns their indices."""
-        shards = [read_shard(p, resolution=self.resolution) for p in paths]
+        shards = [s for s in (read_shard(p, resolution=self.resolution) for p in paths) if s.n]
         n0 = len(self)
         if not shards or sum(s.n for s in shards) == 0:
             return torch.arange(n0, n0)

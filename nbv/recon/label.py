@@ -68,9 +68,12 @@ def sequence_lengths(res: OracleResult) -> dict:
             "length_histogram": hist}
 
 
-def shard_arrays(res: OracleResult, n_classes: int, initial_ids: np.ndarray, max_iter: int):
+def shard_arrays(res: OracleResult, n_classes: int, initial_ids: np.ndarray, max_iter: int,
+                 resolution: int = 32):
+    """The shard arrays (grids, fields, visited) of an oracle result; with no example, arrays of
+    length 0 (grids (0, R, R, R) of ``resolution``, the object's grid.resolution)."""
     ex = res.examples
-    grids = np.stack([e.grid for e in ex]) if ex else np.zeros((0, 32, 32, 32), np.uint8)
+    grids = np.stack([e.grid for e in ex]) if ex else np.zeros((0,) + (int(resolution),) * 3, np.uint8)
     visited = np.full((len(ex), max_iter), -1, dtype=np.int16)
     for i, e in enumerate(ex):
         # view ids: class c -> c; initial row n_classes + k -> 14 + initial_ids[k]

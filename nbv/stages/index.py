@@ -1,5 +1,7 @@
 """Step 4, the dataset index: the shards the training reads, with their checksums and example
-counts, and the meshes a user's folder refused.
+counts, and the meshes a user's folder refused. A shard of 0 examples (an object whose oracle
+labelled none) is left out and its object named under ``refused_meshes`` with the reason its
+sidecar gives; every shard empty is an error naming each object.
 
 ``python -m nbv.stages.index io.shards=[a.npz,b.npz] io.out=results/<preset>/dataset``
 
@@ -42,6 +44,8 @@ def run(cfg: DictConfig) -> dict:
 def main(cfg: DictConfig) -> None:
     idx = run(cfg)
     print(f"dataset index: {idx['n_examples']} examples in {len(idx['shards'])} shards")
+    for name, why in (idx.get("refused_meshes") or {}).items():
+        print(f"  left out {name}: {why}")
 
 
 if __name__ == "__main__":

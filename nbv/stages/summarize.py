@@ -3,6 +3,9 @@ iterations per reconstruction (CSV and Markdown), and figures. The index the tra
 :mod:`.index`'s (a job of its own, so that the training need not wait for these figures).
 
 ``python -m nbv.stages.summarize io.shards=[a.npz,b.npz] io.out=results/<preset>/dataset``
+
+Shards of 0 examples are no data here: their objects are named under "Refused meshes" with the
+reason of their sidecar, as the index names them.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from .. import NUM_CLASSES, tracking
 from ..app import clean_errors, hydra_app, need, to_dict
 from ..figures import grid_panel, save
 from ..io import NBVError, write_text
-from ..shards import dequantise, read_shard, refused_meshes
+from ..shards import dequantise, no_dataset_error, no_example_objects, read_shard, refused_meshes
 
 PAPER = {"examples": 15364, "objects": 14, "initial_views": 263,
          "iterations": "3 to 9 per reconstruction, mostly 3 to 5"}
@@ -168,17 +171,24 @@ def run(cfg: DictConfig) -> dict:
         raise NBVError("io.shards: no shards to summarise")
     with tracking.job_run("dataset_summary", cfg.preset, to_dict(cfg), enabled=cfg.tracking,
                           journal=True) as run_:
-        shards = [read_shard(p, resolution=int(cfg.grid.resolution)) for p in shard_paths]
+        read = [read_shard(p, resolution=int(cfg.grid.resolution)) for p in shard_paths]
+        # a shard of 0 examples is no data: its object is named with the refused meshes
+        shards = [s for s in read if s.n]
+        empty = no_example_objects([s.meta for s in read])
+        if not shards:
+            raise no_dataset_error(empty)
         tabs = tables(shards)
         n_total = sum(s.n for s in shards)
         for name, df in tabs.items():
             write_text(out / f"{name}.csv", df.to_csv(index=False))
             write_text(out / f"{name}.md", df.to_markdown(index=False) + "\n")
         figs = figures(shards, tabs, out, preset=str(cfg.preset))
-        refused = refused_meshes(cfg.io.get("screen")) or {}
+        screened = refused_meshes(cfg.io.get("screen"))
+        refused = {**(screened or {}), **empty}
         text = markdown(tabs, n_total, len(shards), cfg.oracle.reference)
         if refused:
-            text += "\n## Refused meshes\n\nThese meshes of the folder are not in the dataset:\n\n" + \
+            whose = "meshes of the folder" if screened is not None else "objects"
+            text += f"\n## Refused meshes\n\nThese {whose} are not in the dataset:\n\n" + \
                 "\n".join(f"- `{n}`: {why}" for n, why in sorted(refused.items())) + "\n"
         write_text(out / "summary.md", text)
         if run_:

@@ -6,14 +6,19 @@
 
 Settings come from ``conf/`` (the paper preset by default, as the shipped model was trained), with
 Hydra overrides after ``--set``. Without ``--model`` the network is the shipped NBV-Net
-(``nbv/data/nbvnet_paper.pt``, see its model card ``nbv/data/MODEL_CARD.md``). Output: JSON
+(``nbv/data/nbvnet_paper.pt``, see its model card ``nbv/data/MODEL_CARD.md``); with it, the
+network its checkpoint records (``--planner``, if given, must name that network). Output: JSON
 on stdout (and in ``--out``). Units: metres, object frame.
+
+Every option and input is checked before any work and before anything is written: a bad one ends
+the command with one ``nbv error:`` line naming it and what is wrong (exit 1).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -47,12 +52,88 @@ def floats(text: str, n: int, what: str) -> np.ndarray:
     return v
 
 
-def make_planner(name: str, model: str | None, cfg, spec=None, camera=None, centre=None):
-    """A planner by name: a network (``nbvnet``/``voxnet``/``fc``/any conf/model name, weights from
-    ``model`` or the shipped NBV-Net), ``random``, or a classic utility (needs the grid's geometry)."""
+def check_settings(cfg, overrides: list[str], eval_too: bool = False) -> None:
+    """The checks the stages run on the composed settings (:mod:`nbv.checks`: sensor, view
+    sphere, grid, oracle; with ``eval_too`` the evaluation's), before any work: a bad value set
+    with ``--set`` is named as that option (``--set viewsphere.radius=-1: ...``)."""
+    from .checks import check_data_config, check_eval_config
+
+    try:
+        check_data_config(cfg)
+        if eval_too:
+            check_eval_config(cfg)
+    except NBVError as e:
+        msg = str(e)
+        key = msg.split("=", 1)[0].split(":", 1)[0]
+        given = [o.lstrip("+~").split("=", 1)[0] for o in overrides]
+        if any(g == key or g.startswith(key + ".") for g in given):
+            msg = f"--set {msg}"
+        raise NBVError(msg) from None
+
+
+def check_out(out: str | None, kind: str) -> None:
+    """``--out`` before any work: plan writes a JSON file there (not an existing folder),
+    reconstruct a folder (not an existing file); the nearest existing folder above it must be a
+    writable folder (the missing ones are made)."""
+    if out is None:
+        return
+    p = Path(out)
+    if kind == "file" and p.is_dir():
+        raise NBVError(f"--out {out}: is a folder; nbv plan writes one JSON file there (give a "
+                       f"file name, e.g. {p / 'plan.json'})")
+    if kind == "folder" and p.exists() and not p.is_dir():
+        raise NBVError(f"--out {out}: is an existing file; nbv reconstruct writes a folder there "
+                       "(give a new or an existing folder)")
+    q = p.absolute().parent
+    while not q.exists() and q != q.parent:
+        q = q.parent
+    if not q.is_dir():
+        raise NBVError(f"--out {out}: {q} is a file, not a folder")
+    if not os.access(q, os.W_OK | os.X_OK):
+        raise NBVError(f"--out {out}: the folder {q} is not writable")
+
+
+def parse_visited(text: str | None, n: int) -> list[int]:
+    """``--visited 3,7``: class indices in 0..n-1 ([] when not given)."""
+    if not text:
+        return []
+    try:
+        v = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise NBVError(f"--visited {text!r}: expected comma-separated class indices in "
+                       f"0..{n - 1} (the view sphere's classes)") from None
+    bad = [c for c in v if not 0 <= c < n]
+    if bad:
+        raise NBVError(f"--visited {text!r}: classes {bad} are not in 0..{n - 1} (expected "
+                       "comma-separated class indices of the view sphere)")
+    return v
+
+
+def check_planner(name: str | None, model: str | None, extra: tuple[str, ...] = ()) -> None:
+    """``--planner`` / ``--model`` before any work: a known planner, and a model only for a
+    network (whether the checkpoint holds that network is checked when it loads)."""
     from .app import model_names
+
+    nets = model_names()
+    if name is not None and name not in (*nets, *OTHER_PLANNERS, *extra):
+        raise NBVError(f"--planner {name!r}: unknown; choose a network ({', '.join(nets)}) or "
+                       f"{', '.join((*OTHER_PLANNERS, *extra))}")
+    if model is not None and name is not None and name not in nets:
+        raise NBVError(f"--planner {name} --model {model}: {name} is not a network and takes no "
+                       "model; drop --model, or name the checkpoint's network (or leave "
+                       "--planner out)")
+
+
+def make_planner(name: str | None, model: str | None, cfg, spec=None, camera=None, centre=None):
+    """A planner by name: a network (``nbvnet``/``voxnet``/``fc``/any conf/model name, weights from
+    ``model`` or the shipped NBV-Net), ``random``, or a classic utility (needs the grid's geometry).
+    ``name`` None: the network the checkpoint ``model`` records (NBV-Net without one); a name
+    the checkpoint contradicts is refused, naming both."""
     from .plan import SHIPPED_MODEL, SHIPPED_WEIGHTS
 
+    check_planner(name, model)
+    if name is None and model is None:
+        name = "nbvnet"
     if name in OTHER_PLANNERS:
         if name in CLASSIC_PLANNERS and spec is None:
             raise NBVError(f"--planner {name}: a classic utility needs the grid's geometry; give "
@@ -72,23 +153,30 @@ def make_planner(name: str, model: str | None, cfg, spec=None, camera=None, cent
         return make_planners([name], {}, rays, int(cfg.viewsphere.n_classes), int(cfg.eval.seed),
                              float(cfg.eval.unknown_tol), True,
                              float(cfg.eval.ig_unknown_occupancy))[0]
-    if name not in model_names():
-        raise NBVError(f"--planner {name!r}: unknown; choose a network ({', '.join(model_names())})"
-                       f" or {', '.join(OTHER_PLANNERS)}")
     if name == "nbvnet" and model is None and SHIPPED_WEIGHTS.is_file():
         # the shipped NBV-Net in NumPy: the same scores (to float32 rounding) without importing
         # torch, which alone takes longer than the whole plan
         from .planning.numpy_net import NumpyNBVNet, NumpyNetworkPlanner
 
         return NumpyNetworkPlanner(NumpyNBVNet.load(SHIPPED_WEIGHTS), "nbvnet", str(SHIPPED_MODEL))
-    from .planning.network import load_network
+    from .planning.network import load_network, recorded_names
 
     src = model or (SHIPPED_MODEL if name == "nbvnet" else None)
     if src is None:
         raise NBVError(f"--planner {name}: no shipped model; give --model best.pt")
     net = load_network(src, name)
-    if net.name != name and model is None:
-        raise NBVError(f"--planner {name}: the shipped model holds {net.name}")
+    held = recorded_names(net)
+    if name is not None and held - {name}:
+        holds = ", ".join(sorted(held))
+        if model is None:
+            raise NBVError(f"--planner {name}: the shipped model holds {holds}")
+        if len(held) > 1:
+            raise NBVError(f"--planner {name} and --model {model} disagree: the checkpoints hold "
+                           f"{holds} (their model_name); give checkpoints of {name} only")
+        raise NBVError(f"--planner {name} and --model {model} disagree: the checkpoint holds "
+                       f"{holds} (its model_name); give --planner {holds}, or leave --planner out")
+    if name is None and len(held) == 1:
+        net.name = held.pop()
     return net
 
 
@@ -97,7 +185,11 @@ def cmd_plan(a) -> dict:
     from .plan import Cube, grid_from_clouds, next_best_view, read_cloud, read_grid
     from .recon.grid import GridSpec
 
+    # every option is checked before any work (and nothing is written before the result)
+    check_planner(a.planner, a.model)
     cfg = compose_cfg(a.preset, a.set)
+    check_settings(cfg, a.set)
+    check_out(a.out, "file")
     r = int(cfg.grid.resolution)
     cube = None
     if a.cube:
@@ -105,21 +197,24 @@ def cmd_plan(a) -> dict:
         if not v[3] > 0:
             raise NBVError(f"--cube {a.cube!r}: the side must be > 0")
         cube = Cube(v[:3], float(v[3]))
-    visited = [int(x) for x in a.visited.split(",")] if a.visited else []
+    visited = parse_visited(a.visited, int(cfg.viewsphere.n_classes))
     if bool(a.grid) == bool(a.cloud):
         raise NBVError("nbv plan: give either a grid file or --cloud FILE --sensor X,Y,Z")
+    if a.cloud and len(a.sensor or []) != len(a.cloud):
+        raise NBVError(f"nbv plan: {len(a.cloud)} --cloud but {len(a.sensor or [])} --sensor; "
+                       "give one sensor position per cloud")
+    sensors = [floats(s, 3, "--sensor") for s in a.sensor or []]
+    # a network needs no geometry: made (its checkpoint checked) before the data are read
+    planner = None if a.planner in CLASSIC_PLANNERS else make_planner(a.planner, a.model, cfg)
     if a.grid:
         prob, rec_visited = read_grid(a.grid, a.index, r)
         # a shard's record starts with the initial view (ids >= C: not a class)
         visited = visited or [v for v in rec_visited if v < int(cfg.viewsphere.n_classes)]
         source = {"grid": str(a.grid), "index": a.index}
     else:
-        if len(a.sensor or []) != len(a.cloud):
-            raise NBVError(f"nbv plan: {len(a.cloud)} --cloud but {len(a.sensor or [])} --sensor; "
-                           "give one sensor position per cloud")
         clouds = [read_cloud(c) for c in a.cloud]
-        sensors = [floats(s, 3, "--sensor") for s in a.sensor]
-        prob, cube = grid_from_clouds(clouds, sensors, cfg, cube, [f"cloud {c}" for c in a.cloud])
+        names = [f"--cloud {c} --sensor {s}" for c, s in zip(a.cloud, a.sensor)]
+        prob, cube = grid_from_clouds(clouds, sensors, cfg, cube, names)
         source = {"clouds": [str(c) for c in a.cloud]}
     spec = camera = None
     centre = np.zeros(3)
@@ -128,7 +223,8 @@ def cmd_plan(a) -> dict:
         spec = GridSpec(tuple(map(float, cube.lo)), cube.side / r, r, float(g.p_hit),
                         float(g.p_miss), float(g.p_min), float(g.p_max))
         camera, centre = Camera.from_cfg(cfg.sensor), cube.centre
-    planner = make_planner(a.planner, a.model, cfg, spec, camera, centre)
+    if planner is None:
+        planner = make_planner(a.planner, a.model, cfg, spec, camera, centre)
     out = next_best_view(prob, planner, cfg, visited, centre, unvisited_only=not a.allow_repeat)
     out["input"] = source
     if cube is not None:
@@ -137,6 +233,27 @@ def cmd_plan(a) -> dict:
 
 
 def cmd_reconstruct(a) -> dict:
+    # every option is checked before any work (and nothing is written before the result)
+    oracles = ("oracle", "oracle_free")
+    check_planner(a.planner, a.model, oracles)
+    if a.budget < 1 or a.episodes < 1:
+        raise NBVError(f"--budget {a.budget} / --episodes {a.episodes}: must be >= 1")
+    cfg = compose_cfg(a.preset, [f"eval.n_episodes={a.episodes}", *a.set])
+    check_settings(cfg, a.set, eval_too=True)
+    check_out(a.out, "folder")
+    mesh_path = Path(a.mesh)
+    name = mesh_path.stem
+    if a.planner in oracles:
+        from .planning.baselines import OraclePlanner
+
+        planner = OraclePlanner(a.planner == "oracle")
+    elif a.planner not in CLASSIC_PLANNERS:       # a network or random: no geometry needed
+        planner = make_planner(a.planner, a.model, cfg)
+    else:
+        planner = None
+    pname = planner.name if planner is not None else a.planner
+    out = Path(a.out or f"reconstruct-{name}-{pname}")
+    check_out(str(out), "folder")
     from tqdm import tqdm
 
     from .figures import grid_panel, plt, save
@@ -144,29 +261,13 @@ def cmd_reconstruct(a) -> dict:
     from .recon.episode import World, run_episode
     from .shards import dequantise
 
-    from .app import model_names
-
-    known = (*model_names(), *OTHER_PLANNERS, "oracle", "oracle_free")
-    if a.planner not in known:
-        raise NBVError(f"--planner {a.planner!r}: unknown; choose one of {', '.join(known)}")
-    if a.budget < 1 or a.episodes < 1:
-        raise NBVError(f"--budget {a.budget} / --episodes {a.episodes}: must be >= 1")
-    cfg = compose_cfg(a.preset, [f"eval.n_episodes={a.episodes}", *a.set])
-    mesh_path = Path(a.mesh)
-    name = mesh_path.stem
-    out = Path(a.out or f"reconstruct-{name}-{a.planner}")
     mesh = load_mesh(mesh_path, watertight=False)
     W = sample_surface(mesh, float(cfg.oracle.surface_spacing), seed=int(cfg.seed))
     world = World(mesh, W, cfg, name)
-    planner = make_planner(a.planner, a.model, cfg, world.spec, world.camera, np.zeros(3)) \
-        if a.planner in CLASSIC_PLANNERS else None
-    if planner is None and a.planner in ("oracle", "oracle_free"):
-        from .planning.baselines import OraclePlanner
-
-        planner = OraclePlanner(a.planner == "oracle")
-    planner = planner or make_planner(a.planner, a.model, cfg)
+    if planner is None:
+        planner = make_planner(a.planner, a.model, cfg, world.spec, world.camera, np.zeros(3))
     rows, eps = [], []
-    for e in tqdm(range(world.n_episodes), desc=f"{name}: {a.planner}", disable=a.quiet):
+    for e in tqdm(range(world.n_episodes), desc=f"{name}: {planner.name}", disable=a.quiet):
         ep = run_episode(world, planner, e, a.protocol, int(a.budget), int(cfg.eval.max_steps))
         eps.append(ep)
         rows += [{"episode": e, "step": i, "view": v, "coverage": round(c, 6)}
@@ -179,7 +280,7 @@ def cmd_reconstruct(a) -> dict:
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for e, g in df.groupby("episode"):
         ax.plot(g.step, 100 * g.coverage, "-o", ms=3, lw=1, label=f"episode {e}")
-    ax.set(title=f"{name}: {a.planner}, {a.protocol} protocol", ylim=(0, 100),
+    ax.set(title=f"{name}: {planner.name}, {a.protocol} protocol", ylim=(0, 100),
            xlabel="next-best views after the initial view", ylabel="coverage of the observable "
            "surface (%)" if cfg.eval.reference == "observable" else "coverage (%)")
     ax.grid(alpha=0.3)
@@ -204,9 +305,10 @@ def parser() -> argparse.ArgumentParser:
                                  "data (a grid or point clouds), or reconstruct a mesh in simulation.")
     sub = ap.add_subparsers(dest="cmd", required=True)
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--planner", default="nbvnet",
-                        help="a network (conf/model/ name), random, unknown_voxels or entropy_ig")
-    common.add_argument("--model", help="checkpoint (best.pt) or MLflow model URI of the network")
+    common.add_argument("--planner", help="a network (conf/model/ name), random, unknown_voxels or "
+                        "entropy_ig (default: the network --model holds; without it nbvnet)")
+    common.add_argument("--model", help="checkpoint (best.pt) or MLflow model URI of the network "
+                        "(its recorded network must be --planner's)")
     common.add_argument("--preset", default="paper", help="conf/experiment/ preset (paper)")
     common.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="Hydra overrides of the settings, e.g. viewsphere.radius=0.5")
@@ -237,7 +339,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = cmd_plan(a) if a.cmd == "plan" else cmd_reconstruct(a)
         if a.out and a.cmd == "plan":
-            write_json(Path(a.out), res)
+            try:
+                write_json(Path(a.out), res)
+            except OSError as e:
+                raise NBVError(f"--out {a.out}: cannot be written ({e.strerror or e})") from None
     except NBVError as e:
         print(f"nbv error: {e}", file=sys.stderr, flush=True)
         return 1

@@ -7,7 +7,9 @@ x right, y down, z forward along the optical axis, which points at the cube's ce
 same as a quaternion (x, y, z, w).
 
 Grids: our ``.npz`` files (a shard's or an evaluation's ``grids``, uint8 p x 254, one picked by
-``index``; or one array), or a ``.npy`` of probabilities in [0, 1] (float) or of uint8 codes.
+``index``; or one array), or a ``.npy`` of probabilities in [0, 1] (a real floating array: float16,
+32 or 64, no NaN) or of uint8 codes; other dtypes (complex, bool, other integers, strings) are
+refused. A cloud's sensor must be within ``sensor.far`` of its nearest point.
 Clouds: PLY / PCD files (Open3D), one per view, with the sensor position of each. Each cloud is
 turned back into a depth image of the configured sensor looking from its position at the cube's
 centre and integrated as in the simulator: voxels with a point are hit, voxels in front of a
@@ -80,6 +82,9 @@ def read_grid(path: str | Path, index: int = 0, resolution: int = 32) -> tuple[n
             raise NBVError(f"grid {p}: expected a .npy or .npz file")
     except (ValueError, OSError) as e:
         raise NBVError(f"grid {p}: cannot be read ({e})") from e
+    if a.dtype != np.uint8 and not np.issubdtype(a.dtype, np.floating):
+        raise NBVError(f"grid {p}: dtype {a.dtype}; expected a real floating array of occupancy "
+                       f"probabilities in [0, 1] (float16/32/64) or uint8 codes (p x {GRID_SCALE})")
     if a.shape != (resolution,) * 3:
         raise NBVError(f"grid {p}: shape {a.shape}, expected ({resolution}, {resolution}, "
                        f"{resolution}) (the network's grid.resolution)")
@@ -87,11 +92,21 @@ def read_grid(path: str | Path, index: int = 0, resolution: int = 32) -> tuple[n
         if a.max() > GRID_SCALE:
             raise NBVError(f"grid {p}: uint8 codes above {GRID_SCALE} (codes are p x {GRID_SCALE})")
         return dequantise(a), visited
-    a = a.astype(np.float32)
-    if not np.isfinite(a).all() or a.min() < 0 or a.max() > 1:
-        raise NBVError(f"grid {p}: values must be occupancy probabilities in [0, 1] "
-                       f"(found {np.nanmin(a):.3g} .. {np.nanmax(a):.3g})")
-    return a, visited
+    check_probabilities(a, f"grid {p}")
+    return a.astype(np.float32), visited
+
+
+def check_probabilities(a: np.ndarray, what: str) -> None:
+    """Occupancy probabilities: every value a number in [0, 1]; NaN and infinities are named as
+    such (checked before any conversion, which would warn)."""
+    for bad, word in ((np.isnan(a), "NaN"), (np.isinf(a), "infinite")):
+        if bad.any():
+            raise NBVError(f"{what}: {int(bad.sum())} of {a.size} values are {word}; values must "
+                           "be occupancy probabilities in [0, 1] (0.5: unknown)")
+    lo, hi = float(a.min()), float(a.max())
+    if lo < 0 or hi > 1:
+        raise NBVError(f"{what}: values must be occupancy probabilities in [0, 1] "
+                       f"(found {lo:.3g} .. {hi:.3g})")
 
 
 def read_cloud(path: str | Path) -> np.ndarray:
@@ -152,9 +167,8 @@ def grid_from_clouds(clouds: list[np.ndarray], sensors: list, cfg, cube: Cube | 
     spec = GridSpec(tuple(map(float, cube.lo)), cube.side / r, r, float(g.p_hit), float(g.p_miss),
                     float(g.p_min), float(g.p_max))
     camera = Camera.from_cfg(cfg.sensor)
-    L = np.zeros(r ** 3, np.float64)
-    centres = spec.centres
-    for pts, s, name in zip(clouds, sensors, names):
+    positions = []
+    for pts, s, name in zip(clouds, sensors, names):       # every cloud checked before any work
         outside = ((pts < cube.lo) | (pts > cube.lo + cube.side)).any(1)
         if outside.any():
             raise NBVError(f"{name}: {int(outside.sum())} of {len(pts)} points lie outside the grid "
@@ -165,10 +179,27 @@ def grid_from_clouds(clouds: list[np.ndarray], sensors: list, cfg, cube: Cube | 
             raise NBVError(f"{name}: sensor position {s!r}: expected three numbers (metres)")
         if np.all((pos >= cube.lo) & (pos <= cube.lo + cube.side)):
             raise NBVError(f"{name}: sensor position {pos.tolist()} lies inside the grid cube")
+        check_reach(pts, pos, camera.far, name)
+        positions.append(pos)
+    L = np.zeros(r ** 3, np.float64)
+    centres = spec.centres
+    for pts, pos in zip(clouds, positions):
         rot = look_at(pos, cube.centre)
         per = Perception(depth_image(pts, pos, rot, camera), pts.astype(np.float32), pos, rot)
         apply_update(spec, L, update_codes(spec, camera, per, centres))
     return probabilities(spec, L).astype(np.float32), cube
+
+
+def check_reach(points: np.ndarray, position: np.ndarray, far: float, what: str) -> None:
+    """The sensor sees no farther than ``sensor.far`` (the simulator drops hits beyond it): a
+    position farther than that from every point of its cloud cannot have taken the cloud (a wrong
+    unit or frame), and planning from it would be planning from nothing."""
+    d = points - np.asarray(position, float)
+    dist = float(np.hypot(np.hypot(d[:, 0], d[:, 1]), d[:, 2]).min())     # hypot: no overflow
+    if dist > far:
+        raise NBVError(f"{what}: the sensor is {dist:.4g} m from the nearest point of its cloud, "
+                       f"beyond the sensor's reach (sensor.far={far:g} m); give the position in "
+                       "metres, object frame (or --set sensor.far=... for a longer reach)")
 
 
 def quaternion(R: np.ndarray) -> list[float]:

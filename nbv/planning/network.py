@@ -82,15 +82,32 @@ def load_model(source: str | Path, name: str | None = None):
             raise NBVError(f"checkpoint {p}: cannot be loaded ({type(e).__name__}: {e})") from e
         if not isinstance(ck, dict) or "model" not in ck:
             raise NBVError(f"checkpoint {p}: no 'model' state dict (not an nbv training checkpoint)")
-        mname = ck.get("model_name") or name
+        recorded = ck.get("model_name")
         kw = {}
         if ck.get("config"):
-            mc = dict(json.loads(ck["config"]).get("model") or {})
-            mname = mname or mc.get("name")
+            try:
+                mc = dict(json.loads(ck["config"]).get("model") or {})
+            except (ValueError, TypeError, AttributeError) as e:
+                raise NBVError(f"checkpoint {p}: its stored config is not a JSON object of the "
+                               f"settings ({type(e).__name__}: {e})") from None
+            if recorded and mc.get("name") and mc["name"] != recorded:
+                raise NBVError(f"checkpoint {p}: model_name {recorded!r} but its stored config's "
+                               f"model.name is {mc['name']!r}: the checkpoint contradicts itself; "
+                               "use the checkpoint its training wrote")
+            recorded = recorded or mc.get("name")
             kw = {k: v for k, v in mc.items() if k not in ("_target_", "name")}
+        mname = recorded or name
         if not mname:
             raise NBVError(f"checkpoint {p}: does not say which model it holds")
-        model = build(mname, **kw)
+        try:
+            model = build(mname, **kw)
+        except NBVError as e:
+            raise NBVError(f"checkpoint {p}: {e}") from None
+        except (TypeError, ValueError) as e:
+            raise NBVError(f"checkpoint {p}: its stored config's model options "
+                           f"({', '.join(sorted(kw)) or 'none'}) do not build model {mname} "
+                           f"({type(e).__name__}: {e})") from None
+        model.recorded_name = recorded     # what the checkpoint says it holds (None: unsaid)
         weights = ck["model"]
         if isinstance(ck.get("ema"), dict):         # AveragedModel's state: module.<name>
             weights = {k[len("module."):]: v for k, v in ck["ema"].items()
@@ -174,6 +191,13 @@ def sources(source) -> list[str]:
     if isinstance(source, (str, Path)):
         return [t.strip() for t in str(source).split("+") if t.strip()]
     return [str(t) for t in source]
+
+
+def recorded_names(planner) -> set[str]:
+    """The model names the checkpoints of a network planner (or of each ensemble member) record;
+    empty where none says (an MLflow model, an old checkpoint)."""
+    members = getattr(planner, "members", None) or [planner]
+    return {n for m in members if (n := getattr(m.model, "recorded_name", None))}
 
 
 def load_network(source, name: str | None = None, use_kernels: bool | None = None,

@@ -59,6 +59,42 @@ def check_objects(cfg: DictConfig) -> None:
     _num(cfg, "objects.auto_extent", 0.0, strict_lo=True, optional=True)
 
 
+MIN_SPAN_VOXELS = 8
+"""Voxels the object must span along its largest extent (at 32^3 with the default margin 0.05 it
+spans 29 and fills about 1,400 voxels; 8 across leaves a sphere about 200 surface voxels)."""
+
+
+def check_grid_margin(margin) -> float:
+    """``grid.margin`` (a fraction of the object's largest extent added on each side of the grid's
+    cube): the object spans ``resolution / (1 + 2 margin)`` voxels, at least
+    :data:`MIN_SPAN_VOXELS` of them, or the grid cannot see it (coverage reads ~0.8 whatever a
+    planner does)."""
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or margin != margin:
+        raise NBVError(f"grid.margin={margin!r}: expected a number")
+    hi = (GRID_RESOLUTION / MIN_SPAN_VOXELS - 1) / 2
+    if not 0.0 <= margin <= hi:
+        span = GRID_RESOLUTION / (1 + 2 * margin) if margin > -0.5 else float("nan")
+        raise NBVError(f"grid.margin={margin!r}: expected a fraction in [0, {hi:g}]; the object "
+                       f"would span {span:.2g} of the {GRID_RESOLUTION} voxels along its largest "
+                       f"extent (at least {MIN_SPAN_VOXELS}, so that it fills a few hundred voxels)")
+    return float(margin)
+
+
+def check_model_config(mcfg: DictConfig) -> None:
+    """``model.*``: every drop probability (one number, or one per layer) in [0, 1): 1 drops every
+    activation (a network that cannot learn), above 1 is no probability."""
+    name = mcfg.get("name", "model")
+    d = mcfg.get("dropout")
+    values = list(d) if OmegaConf.is_list(d) or isinstance(d, (list, tuple)) else [d]
+    for v in values:
+        if v is None and d is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or not 0.0 <= v < 1.0:
+            raise NBVError(f"model.dropout={OmegaConf.to_container(d) if OmegaConf.is_config(d) else d!r} "
+                           f"({name}): expected drop probabilities in [0, 1) (1 drops every "
+                           "activation: the network cannot learn)")
+
+
 def check_data_config(cfg: DictConfig) -> None:
     """The sensor, view sphere, grid and oracle options the data stages read."""
     for k in ("width", "height"):
@@ -90,7 +126,7 @@ def check_data_config(cfg: DictConfig) -> None:
     if r != GRID_RESOLUTION:
         raise NBVError(f"grid.resolution={r}: the networks take {GRID_RESOLUTION}^3 grids (the "
                        f"paper); only {GRID_RESOLUTION} is supported")
-    _num(cfg, "grid.margin", 0.0)
+    check_grid_margin(cfg.grid.margin)
     for k in ("p_hit", "p_miss", "p_min", "p_max"):
         _num(cfg, f"grid.{k}", 0.0, 1.0, strict_lo=True)
     g = cfg.grid
@@ -169,6 +205,9 @@ def check_train_config(tcfg: DictConfig) -> None:
         v = tcfg.get(key)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or v < 0:
             bad(key, v, "a non-negative number")
+    if not float(tcfg.lr) > 0:
+        bad("lr", tcfg.lr, "a learning rate > 0 (0 never changes a weight: the network cannot "
+                           "learn), e.g. 0.001")
     if not 0.0 < float(tcfg.test_fraction) < 1.0:
         bad("test_fraction", tcfg.test_fraction, "a fraction strictly between 0 and 1")
     for key, choices in _TRAIN_CHOICES.items():
@@ -177,12 +216,16 @@ def check_train_config(tcfg: DictConfig) -> None:
             bad(key, v, " | ".join(choices))
 
 
-def check_config(cfg: DictConfig, stages: tuple[str, ...] = ("data", "train", "eval")) -> None:
-    """Every check of the stages ``stages`` reads (all by default: what the workflow runs)."""
+def check_config(cfg: DictConfig, stages: tuple[str, ...] = ("data", "train", "eval"),
+                 model: bool = True) -> None:
+    """Every check of the stages ``stages`` reads (all by default: what the workflow runs);
+    ``model``: the ``model.*`` options too (the config composed for one network's training)."""
     check_objects(cfg)
     if "data" in stages:
         check_data_config(cfg)
     if "train" in stages:
         check_train_config(cfg.train)
+        if model and "model" in cfg:
+            check_model_config(cfg.model)
     if "eval" in stages:
         check_eval_config(cfg)

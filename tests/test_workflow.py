@@ -183,6 +183,7 @@ def job_counts(stdout: str) -> dict[str, str]:
 def test_dry_run_of_reproduce_paper_lists_paper_scale_jobs(tmp_path):
     # no --cores: the default workflow profile next to workflow/Snakefile is used
     p = dry(tmp_path, "reproduce_paper", "--config", "epochs=10")
+    paper = f"paper-{digest(['--config epochs=10'])}"     # epochs= names its own folder
     assert "workflow/profiles/default" in p.stderr
     counts = job_counts(p.stdout)
     assert counts["prepare_object"] == "17"       # 14 training + 3 held-out objects
@@ -191,14 +192,15 @@ def test_dry_run_of_reproduce_paper_lists_paper_scale_jobs(tmp_path):
     assert counts["train_model"] == "6" and "train_model_object_split" not in p.stdout
     for split in ("example", "object"):
         for m in ("nbvnet", "voxnet", "fc"):
-            assert f"results/paper/train/{split}/{m}/metrics.json" in p.stdout
-            assert f"results/paper/logs/train/{split}/{m}.log" in p.stdout
+            assert f"results/{paper}/train/{split}/{m}/metrics.json" in p.stdout
+            assert f"results/{paper}/logs/train/{split}/{m}.log" in p.stdout
     assert "train.split=object train.log_model=false" in p.stdout
     assert "train.split=example train.threads" in p.stdout
-    # evaluation uses the example split's checkpoints; epochs=N keeps the paper folder
-    assert "++eval.models.voxnet=results/paper/train/example/voxnet/best.pt" in p.stdout
+    # evaluation uses the example split's checkpoints
+    assert f"++eval.models.voxnet=results/{paper}/train/example/voxnet/best.pt" in p.stdout
     assert "train.epochs=10" in p.stdout
-    assert "results/paper/shards/077_rubiks_cube.npz" in p.stdout
+    assert f"results/{paper}/shards/077_rubiks_cube.npz" in p.stdout
+    assert "results/paper/" not in p.stdout
     assert "python -m nbv.stages.train" in p.stdout          # the environment's python
 
 
@@ -247,7 +249,7 @@ def test_hydra_overrides_write_to_their_own_folder(tmp_path):
 def test_a_stage_gets_only_the_overrides_of_what_it_reads(tmp_path):
     # a training or evaluation override reruns the training and what follows, never the data
     # stages: their command lines (Snakemake's params) stay those without it
-    ov = ["oracle.gap=0.006", "train.epochs=3", "+train.extra=1", "model=voxnet", "eval.n_episodes=2"]
+    ov = ["oracle.gap=0.006", "train.epochs=3", "train.lr=0.002", "model=voxnet", "eval.n_episodes=2"]
     folder = f"quick-{digest(ov)}"
     p = dry(tmp_path, "--config", "hydra=[" + ",".join(ov) + "]")
     cmds = {m: [ln for ln in p.stdout.splitlines() if f"python -m nbv.stages.{m} " in ln]
@@ -260,10 +262,10 @@ def test_a_stage_gets_only_the_overrides_of_what_it_reads(tmp_path):
             assert base in ln and "train." not in ln.split(base)[1].split(" io.")[0]
             assert "model=voxnet" not in ln and "eval.n_episodes" not in ln
     for ln in cmds["train"]:
-        assert f"{base} train.epochs=3 +train.extra=1 model=voxnet" in ln and "eval.n_" not in ln
+        assert f"{base} train.epochs=3 train.lr=0.002 model=voxnet" in ln and "eval.n_" not in ln
     for m in ("evaluate", "report"):
         for ln in cmds[m]:
-            assert f"{base} train.epochs=3 +train.extra=1 model=voxnet eval.n_episodes=2" in ln
+            assert f"{base} train.epochs=3 train.lr=0.002 model=voxnet eval.n_episodes=2" in ln
     # every stage still writes to the folder that names all of them
     assert f"results/{folder}/REPORT.md" in p.stdout
 
@@ -288,11 +290,12 @@ def test_models_come_from_conf_model(tmp_path):
 
     assert "nbvnet_stride2" in model_names()
     p = dry(tmp_path, "--config", "models=[nbvnet,nbvnet_stride2]")
+    q = f"quick-{digest(['--config models=[nbvnet,nbvnet_stride2]'])}"   # models= names a folder
     assert job_counts(p.stdout)["train_model"] == "2"      # quick: train.dag_splits=[example]
-    assert "results/quick/train/example/nbvnet_stride2/metrics.json" in p.stdout
-    assert "results/quick/train/object/" not in p.stdout
-    assert "++eval.models.nbvnet_stride2=results/quick/train/example/nbvnet_stride2/best.pt" in p.stdout
-    assert "results/quick/train/example/voxnet" not in p.stdout
+    assert f"results/{q}/train/example/nbvnet_stride2/metrics.json" in p.stdout
+    assert "results/quick/" not in p.stdout and f"results/{q}/train/object/" not in p.stdout
+    assert f"++eval.models.nbvnet_stride2=results/{q}/train/example/nbvnet_stride2/best.pt" in p.stdout
+    assert f"results/{q}/train/example/voxnet" not in p.stdout
     p = dry(tmp_path, "--config", "models=[nbvnet,nbvnet_stride2]",
             'hydra=["train.dag_splits=[example,object]"]')
     assert job_counts(p.stdout)["train_model"] == "4"
@@ -305,17 +308,19 @@ def test_models_come_from_conf_model(tmp_path):
     assert "'eval.planners=[nbvnet,oracle,oracle_free,random,unknown_voxels,entropy_ig]'" \
         in p.stdout
     p = dry(tmp_path, "--config", "models=[nbvnet,fc]")
-    assert "results/quick/train/example/fc/best.pt" in p.stdout and "/voxnet/" not in p.stdout
+    q = f"quick-{digest(['--config models=[nbvnet,fc]'])}"
+    assert f"results/{q}/train/example/fc/best.pt" in p.stdout and "/voxnet/" not in p.stdout
     assert "'eval.planners=[nbvnet,fc,oracle," in p.stdout
     p = dry(tmp_path, "--config", 'hydra=["train.dag_splits=[object]"]', ok=False)
     assert "train.dag_splits=['object']" in p.stdout + p.stderr
     # train.dag_seeds: one training per seed, and the evaluation plans with their ensemble
-    # (train.dag_* choose jobs, like models=: they name no folder and reach no job's command)
+    # (train.dag_* choose jobs, like models=: they name the folder but reach no job's command)
     p = dry(tmp_path, "--config", 'hydra=["train.dag_seeds=[3,0]","train.epochs=3"]')
     assert job_counts(p.stdout)["train_model_seed"] == "2" and "train_model " not in p.stdout
-    t = f"results/quick-{digest(['train.epochs=3'])}/train/example/nbvnet"
+    q = f"quick-{digest(['train.dag_seeds=[3,0]', 'train.epochs=3'])}"
+    t = f"results/{q}/train/example/nbvnet"
     for s in (3, 0):
-        assert (f"python -m nbv.stages.train experiment=quick preset=quick-{digest(['train.epochs=3'])}"
+        assert (f"python -m nbv.stages.train experiment=quick preset={q}"
                 f" train.epochs=3 model=nbvnet io.index=") in p.stdout
         assert (f"io.out={t}/seed{s} train.split=example train.threads=2 train.progress=false  "
                 f"train.seed={s} >") in p.stdout
@@ -330,6 +335,55 @@ def test_models_come_from_conf_model(tmp_path):
     # a network outside conf/model/ matches no rule either
     p = dry(tmp_path, "results/quick/train/example/resnet50/best.pt", ok=False)
     assert "MissingRuleException" in p.stdout + p.stderr
+
+
+@pytest.mark.parametrize("config", [
+    ("objects=[025_mug]",), ("models=[voxnet]",), ("epochs=2",),
+    ('hydra=["train.dag_seeds=[1,2]"]',), ('hydra=["train.dag_models=[fc]"]',),
+    ('hydra=["train.dag_splits=[example,object]"]',)])
+def test_an_override_never_writes_a_presets_folder(tmp_path, config):
+    """Cases B16, B17: each --config override that changes what a folder holds plans every job in
+    results/quick-<8 hex>/ (none in results/quick/), and a target in results/quick/ with it is
+    refused before any job, naming the folder the command writes."""
+    import yaml
+
+    from nbv.workflow import folder_of
+
+    key, _, val = config[0].partition("=")          # as Snakemake reads --config KEY=VALUE
+    folder = folder_of("quick", {"preset": "quick", "meshes": None, key: yaml.safe_load(val)})
+    assert folder.startswith("quick-") and len(folder) == len("quick-") + 8
+    p = dry(tmp_path, "-p", "--config", *config)
+    outs = [ln for ln in p.stdout.splitlines() if ln.strip().startswith(("output:", "log:"))]
+    assert outs and all(f"results/{folder}/" in ln for ln in outs), outs[:3]
+    assert "results/quick/" not in p.stdout
+    for target in ("results/quick/dataset/index.json", "results/quick/REPORT.md"):
+        p = dry(tmp_path, target, "--config", *config, ok=False)
+        assert f"results/{folder}/" in p.stdout + p.stderr and "name=NAME" in p.stdout + p.stderr
+    assert not (tmp_path / "results").exists()
+
+
+@pytest.mark.parametrize("override,message", [
+    ("train.lr=0", "train.lr=0: expected a learning rate > 0"),
+    ("train.lr=-0.1", "train.lr=-0.1: expected a non-negative number"),
+    ("model.dropout=1.0", "model.dropout=1.0 (nbvnet): expected drop probabilities in [0, 1)"),
+    ("model.dropout=1.5", "model.dropout=1.5 (nbvnet): expected drop probabilities in [0, 1)"),
+    ("grid.margin=50", "grid.margin=50: expected a fraction in [0, 1.5]; the object would span 0.32"),
+    ("+train.foo=1", "'+train.foo=1': train.foo is no option of the config (train: batch_size"),
+    ("++model.dropuot=0.2", "model.dropuot is no option of the config"),
+])
+def test_configs_that_cannot_learn_or_see_are_refused_before_any_job(tmp_path, override, message):
+    """Cases B8-B11, B13: refused while the DAG is built (a dry run), by option, value and range;
+    a model option is checked for each network the folder trains (voxnet's per-layer list too)."""
+    p = dry(tmp_path, "--config", f'hydra=["{override}"]', ok=False)
+    assert message in p.stdout + p.stderr, (p.stdout + p.stderr)[-2000:]
+    assert not (tmp_path / "results").exists()
+
+
+def test_each_trained_networks_options_are_checked_and_existing_keys_pass(tmp_path):
+    p = dry(tmp_path, "--config", "models=[voxnet]", 'hydra=["model.dropout=[0.2,1.0,0.4]"]',
+            ok=False)
+    assert "model.dropout=[0.2, 1.0, 0.4] (voxnet)" in p.stdout + p.stderr
+    dry(tmp_path, "--config", 'hydra=["++train.lr=0.002","model.dropout=0.0"]')    # existing keys
 
 
 def test_config_digest_follows_what_each_stage_reads():

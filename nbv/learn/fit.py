@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .. import NUM_CLASSES, kernels, tracking
 from ..app import use_kernels
-from ..checks import check_train_config
+from ..checks import check_model_config, check_train_config
 from ..figures import save_confusion
 from ..io import NBVError, write_json
 from ..models import count_parameters
@@ -101,6 +101,7 @@ def _run_training(cfg: DictConfig) -> float:
     Optuna sweeper maximises."""
     tcfg = cfg.train
     check_train_config(tcfg)
+    check_model_config(cfg.model)
     use_kernels(cfg)
     name = model_name(cfg)
     retain_freed_memory()

@@ -14,13 +14,15 @@ from typing import Any, Callable
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from .io import NBVError
+from .io import NBVError, no_room
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
 
 def clean_errors(fn: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
-    """Turn :class:`NBVError` into a one-line message on stderr and exit status 1."""
+    """Turn :class:`NBVError` into a one-line message on stderr and exit status 1; so too a write
+    that a full disk or a file size limit refused (:func:`nbv.io.no_room`; the atomic writers of
+    nbv.io name their file themselves and leave no partial one), naming the file."""
 
     @functools.wraps(fn)
     def wrapper(cfg: DictConfig):
@@ -29,6 +31,13 @@ def clean_errors(fn: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]
             return fn(cfg)
         except NBVError as e:
             print(f"nbv error: {e}", file=sys.stderr, flush=True)
+            sys.exit(1)
+        except Exception as e:
+            full = no_room(e)
+            if full is None:
+                raise
+            where = full[1] or f"a file of this job (its output: {OmegaConf.select(cfg, 'io.out')})"
+            print(f"nbv error: writing {where}: {full[0]}", file=sys.stderr, flush=True)
             sys.exit(1)
 
     return wrapper
@@ -93,17 +102,92 @@ def _compose_once():
 
 def hydra_app(task: Callable[[DictConfig], Any]) -> Callable[..., Any]:
     """``hydra.main`` of an nbv app (``conf/config.yaml``, ``version_base="1.3"``; the task must
-    live in a module of ``nbv/stages/``), composing the config once per run (:func:`_compose_once`)."""
+    live in a module of ``nbv/stages/``), composing the config once per run (:func:`_compose_once`),
+    with non-ASCII paths quoted (:func:`quote_non_ascii`)."""
     import hydra
 
     main = hydra.main(version_base="1.3", config_path="../../conf", config_name="config")(task)
 
     @functools.wraps(task)
     def run(*args, **kwargs):
+        sys.argv[1:] = quote_non_ascii(sys.argv[1:])
         with _compose_once():
             return main(*args, **kwargs)
 
     return run
+
+
+# ------------------------------------------------------------- user strings in Hydra overrides
+
+@functools.lru_cache(maxsize=1)
+def _override_parser():
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    return OverridesParser.create()
+
+
+def _read_back(text: str):
+    """What an app reads from the override value ``text``: Hydra's parse, then OmegaConf's
+    escapes and interpolations (None: no string, or an error)."""
+    try:
+        v = _override_parser().parse_override(f"k={text}").value()
+        return OmegaConf.create({"k": v}).k if isinstance(v, str) else None
+    except Exception:
+        return None
+
+
+@functools.lru_cache(maxsize=4096)
+def hydra_str(value: str, quoted: bool = False) -> str:
+    """A user's string (a folder, an object name) as the value of a Hydra override ``KEY=VALUE``
+    that the app reads back as exactly this text, never as an expression: Hydra's grammar
+    (``,`` a sweep, ``[...]`` a list, ``=``, quotes, ``\\``, ``(``) and OmegaConf's interpolation
+    (``${...}``, kept as ``\\${``) leave it alone. As it is where Hydra already reads it so (a plain
+    path, as the workflow has always passed it; ``quoted``: never), else single-quoted with
+    Hydra's escapes. Shell quoting is another step (``nbv.workflow.quote``). A string that still
+    would not come back as itself is refused, naming it (NBVError)."""
+    value = str(value)
+    if not quoted and "${" not in value and _read_back(value) == value:
+        return value
+    from hydra.core.override_parser.types import Quote, QuotedString
+
+    # OmegaConf: `\${` is a literal `${`, and backslashes before it are escapes too
+    text = re.sub(r"(\\*)\$\{", lambda m: m.group(1) * 2 + "\\${", value)
+    out = QuotedString(text=text, quote=Quote.single).with_quotes()
+    if _read_back(out) != value:
+        raise NBVError(f"{value!r} cannot be passed to the apps as a Hydra override value (it "
+                       "would not read back as itself); rename it")
+    return out
+
+
+def quote_non_ascii(args: list[str]) -> list[str]:
+    """Hydra overrides (a command line) with every unquoted value item that holds a non-ASCII
+    character quoted (:func:`hydra_str`): Hydra 1.3's lexer refuses any such character outside
+    quotes, and the workflow's rules pass paths that hold object names (``io.out=results/
+    custom-x/shards/杯子.npz``, lists of them). Only an override that would not parse is
+    rewritten, and only into one that parses; the rest stay as they are."""
+    out = []
+    for a in args:
+        key, eq, val = a.partition("=")
+        if a.isascii() or not eq or a.startswith("-") or not key.isascii() or "'" in val \
+                or '"' in val:
+            out.append(a)
+            continue
+        try:
+            _override_parser().parse_override(a)
+            out.append(a)
+            continue
+        except Exception:
+            pass
+        parts = re.split(r"([\[\],])", val)
+        try:
+            new = f"{key}=" + "".join(
+                p if p.isascii() else p[:len(p) - len(p.lstrip())]
+                + hydra_str(p.strip(), quoted=True) + p[len(p.rstrip()):] for p in parts)
+            _override_parser().parse_override(new)
+        except Exception:
+            new = a                              # Hydra names what is wrong with the original
+        out.append(new)
+    return out
 
 
 def to_dict(cfg: DictConfig) -> dict:

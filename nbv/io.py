@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -29,11 +30,49 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+# a write the disk or a limit refused: what it says
+_NO_ROOM = {errno.EFBIG: "file too large (a file size limit: `ulimit -f`, or the file system's)",
+            errno.ENOSPC: "no space left on device", errno.EDQUOT: "disk quota exceeded"}
+
+
+def no_room(e: BaseException) -> tuple[str, str | None] | None:
+    """(what, file name or None) when ``e`` or an error it arose from (torch wraps the OSError of a
+    full disk in a RuntimeError) is a write the disk refused: file too large (EFBIG, as under
+    ``ulimit -f``), no space left on device (ENOSPC), disk quota exceeded (EDQUOT); else None."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in _NO_ROOM:
+            return _NO_ROOM[e.errno], e.filename
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def short_write(path: str | os.PathLike) -> str:
+    """Why a writer that raises no error of its own (a C library: Open3D) left ``path`` short or
+    unwritten: a file size limit it reached, a full disk, else that it is incomplete."""
+    import resource
+
+    p = Path(path)
+    size = p.stat().st_size if p.is_file() else 0
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and size >= limit:
+        return _NO_ROOM[errno.EFBIG]
+    try:
+        st = os.statvfs(p.parent)
+        if st.f_bavail * st.f_frsize < (1 << 20):
+            return _NO_ROOM[errno.ENOSPC]
+    except OSError:
+        pass
+    return f"the file is incomplete ({size} bytes written)"
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary sibling path; rename it onto ``path`` only if the block succeeds.
 
     Nothing half-written is ever visible under ``path``: on error the temporary file is removed.
+    A full disk or a file size limit (:func:`no_room`) raises :class:`NBVError` naming ``path``.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -43,6 +82,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except Exception as e:
+        full = None if isinstance(e, NBVError) else no_room(e)
+        if full is None:
+            raise
+        raise NBVError(f"writing {path}: {full[0]}") from None
     finally:
         if tmp.exists():
             tmp.unlink()

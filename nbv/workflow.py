@@ -32,8 +32,23 @@ SPLITS = ("example", "object")
 
 
 def custom_name(meshes: str) -> str:
-    base = re.sub(r"[^A-Za-z0-9_-]", "_", Path(meshes).resolve().name) or "meshes"
-    return f"custom-{base}"
+    """The results folder of a user's folder of meshes: ``custom-<folder name>``, every character
+    but ASCII letters, digits, ``_`` and ``-`` spelt ``_`` (``my meshes``: ``custom-my_meshes``).
+    A name of another script loses its accents (``tasses_à_café``: ``custom-tasses_a_cafe``); where
+    letters remain that ASCII cannot spell, 8 hex digits of the name follow (``杯子``:
+    ``custom-<8 hex>``), so that two such folders get two results folders."""
+    name = Path(meshes).resolve().name
+    if name.isascii():
+        return "custom-" + (re.sub(r"[^A-Za-z0-9_-]", "_", name) or "meshes")
+    import unicodedata
+
+    plain = "".join(c for c in unicodedata.normalize("NFKD", name) if not unicodedata.combining(c))
+    base = re.sub(r"[^A-Za-z0-9_-]", "_", plain)
+    if not plain.isascii():
+        tag = hashlib.sha256(unicodedata.normalize("NFC", name).encode(
+            "utf-8", "surrogateescape")).hexdigest()[:8]
+        base = "-".join(x for x in (re.sub(r"_+", "_", base).strip("_"), tag) if x)
+    return f"custom-{base or 'meshes'}"
 
 
 def default_preset(config: dict) -> str:
@@ -260,7 +275,7 @@ def hydra_overrides(folder: str, config: dict, stage: str | None = None) -> list
     else:
         settings = config.get("settings", "quick")
         ov = [f"experiment={settings}", "objects=dir",
-              f"objects.dir={Path(config['meshes']).resolve()}"]
+              f"objects.dir={hydra_str(str(Path(config['meshes']).resolve()))}"]
     if folder != preset or preset not in PRESETS:
         ov.append(f"preset={folder}")      # results/<folder>/ and the MLflow experiment nbv-<folder>
     if not stage:
@@ -449,9 +464,20 @@ def mesh_source(preset: str, name: str, config: dict) -> list[str]:
 
 
 def quote(args: list[str]) -> str:
+    """Hydra overrides as words of a shell command (each one shell-quoted; a user's string in a
+    value is escaped for Hydra first, :func:`hydra_str`)."""
     import shlex
 
     return " ".join(shlex.quote(a) for a in args)
+
+
+def hydra_str(value: str, quoted: bool = False) -> str:
+    """A user's string (a folder, an object name) as a Hydra override value that the apps read as
+    this literal text, never as an expression (:func:`nbv.app.hydra_str`; refused by name when it
+    cannot be)."""
+    from .app import hydra_str as escape
+
+    return escape(value, quoted)
 
 
 def preset_models(preset: str, config: dict) -> list[str]:

@@ -245,20 +245,25 @@ def test_unreachable_tracking_uri_fails_before_any_work(tmp_path):
 # ----------------------------------------------------------------------------- security basics
 
 def test_paths_cannot_escape_results(tmp_path):
+    from nbv.geometry.mesh import NAME_PATTERN
     from nbv.io import NBVError
-    from nbv.workflow import PRESET_RE, custom_name, object_sets
+    from nbv.workflow import PRESET_RE, custom_name, folder_of, object_sets
 
-    obj_re = r"[A-Za-z0-9][A-Za-z0-9._-]*"      # the object wildcard constraint (common.smk)
+    obj_re = NAME_PATTERN      # the object wildcard constraint (common.smk)
     common = (REPO / "workflow" / "rules" / "common.smk").read_text()
-    assert f'object=r"{obj_re}"' in common and "preset=nw.PRESET_RE" in common
-    for bad in ("../x", "a/b", "..", "/etc/passwd", ".hidden", "a/../../b"):
+    assert "object=NAME_PATTERN," in common and "preset=nw.PRESET_RE" in common
+    for bad in ("../x", "a/b", "..", "/etc/passwd", ".hidden", "a/../../b", "-rf", "a b", "a;b",
+                "$(id)", "a\n", "a\u202eb", "a\u00a0b", "a\udce9", "\u0301a", "a" * 101):
         assert not re.fullmatch(obj_re, bad), bad
+    for good in ("025_mug", "tasse_à_café", "杯子", "cafe\u0301", "हिन्दी", "a.pose1"):
+        assert re.fullmatch(obj_re, good), good
     for bad in ("../quick", "custom-a/../../x", "quick/.."):
         assert not re.fullmatch(PRESET_RE, bad)
     assert re.fullmatch(PRESET_RE, custom_name("/tmp/my meshes/evil;rm -rf"))
     assert "/" not in custom_name("/tmp/a/..") and ";" not in custom_name("/x/evil;rm")
+    config = {"objects": ["../../etc/passwd"], "hydra": []}   # (objects= has a folder of its own)
     with pytest.raises(NBVError, match="not a valid object name"):
-        object_sets("quick", {"objects": ["../../etc/passwd"], "hydra": []})
+        object_sets(folder_of("quick", config), config)
     # a target outside results/ or through .. matches no rule
     p = subprocess.run([SNAKEMAKE, "-s", str(REPO / "workflow" / "Snakefile"), "--directory", str(tmp_path), "-n",
                         "results/quick/objects/../../../outside/info.json"],

@@ -18,7 +18,26 @@ import numpy as np
 from ..io import NBVError
 
 MESH_EXTENSIONS = (".obj", ".ply", ".stl", ".off")
-NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
+# An object name (a mesh file's stem): it names folders, files and MLflow runs, and reaches shell
+# commands and Hydra overrides. A letter or digit of any script first, then up to 99 of: ASCII
+# letters, digits, '.', '_', '-', and non-ASCII characters (letters, digits and marks of any
+# script: `tasse_à_café`, `杯子`) other than whitespace, control and format characters (bidi
+# overrides, zero-width), surrogates (undecodable bytes of the file name), private use and tags.
+# So no name holds '/', a shell or Hydra character, or starts with '.' or '-'. NAME_PATTERN is also
+# the `object` wildcard constraint of the workflow (workflow/rules/common.smk).
+NAME_PATTERN = (r"[^\W_](?:[A-Za-z0-9._-]|[^\x00-\x9f\s\u00ad\u061c\u180e\u200b-\u200f"
+                r"\u2028-\u202e\u2060-\u206f\ufeff\ufff0-\uffff\ud800-\udfff\ue000-\uf8ff"
+                r"\U000e0000-\U0010ffff]){0,99}")
+NAME_RE = re.compile(rf"^{NAME_PATTERN}\Z")      # (\Z: no trailing newline either)
+# an object's longest derived file name is its stem and about 20 bytes (`.NAME.tmp-PID.npz`), and
+# a file name has at most 255 bytes
+NAME_MAX_BYTES = 200
+
+
+def valid_name(name) -> bool:
+    """Whether ``name`` can be an object name (:data:`NAME_RE`, at most NAME_MAX_BYTES of UTF-8)."""
+    name = str(name)
+    return bool(NAME_RE.match(name)) and len(name.encode("utf-8")) <= NAME_MAX_BYTES
 
 
 def _skip_plotly_viewer() -> None:
@@ -93,9 +112,11 @@ def ycb_mesh_dir() -> Path:
 
 def list_mesh_dir(d: str | Path, warn=None) -> dict[str, Path]:
     """Object name (file stem) -> mesh path for every supported mesh file in ``d`` (not in its
-    subfolders). A file that cannot be an object (a dangling link, a name with characters other
-    than letters, digits, ``.``, ``_``, ``-``) is skipped with a warning naming it (``warn(file
-    name, message)``, default: the message on stderr); a folder with no mesh says where its subfolders hold some."""
+    subfolders). A file that cannot be an object (a dangling link, a name that is no object name:
+    :data:`NAME_RE`, e.g. with a space or a shell character) is skipped with a warning naming it
+    (``warn(file name, message)``, default: the message on stderr); a folder with no usable mesh
+    says why: its meshes' names, or where its subfolders hold some. Names of any script are
+    objects (``tasse_à_café.stl``, ``杯子.ply``)."""
     import sys
 
     d = Path(d)
@@ -103,6 +124,7 @@ def list_mesh_dir(d: str | Path, warn=None) -> dict[str, Path]:
         raise NBVError(f"meshes={d}: not a folder")
     say = warn or (lambda _file, msg: print(f"nbv warning: {msg}", file=sys.stderr))
     found: dict[str, Path] = {}
+    misnamed: list[str] = []
     for p in sorted(d.iterdir()):
         if p.suffix.lower() not in MESH_EXTENSIONS:
             continue
@@ -111,15 +133,24 @@ def list_mesh_dir(d: str | Path, warn=None) -> dict[str, Path]:
             continue
         if not p.is_file():
             continue
-        if not NAME_RE.match(p.stem):
-            say(p.name, f"meshes={d}: file name {p.name!r} is not a valid object name (letters, digits, "
-                "'.', '_', '-'; it names folders and MLflow runs): skipped; rename it to include it")
+        if not valid_name(p.stem):
+            why = (f"longer than {NAME_MAX_BYTES} bytes" if NAME_RE.match(p.stem) else
+                   "letters and digits of any script, '.', '_', '-'; starting with a letter or digit")
+            say(p.name, f"meshes={d}: file name {p.name!r} is not a valid object name ({why}; it "
+                "names folders and MLflow runs): skipped; rename it to include it")
+            misnamed.append(p.name)
             continue
         if p.stem in found:
             raise NBVError(f"meshes={d}: two meshes named {p.stem!r} ({found[p.stem].name}, {p.name})")
         found[p.stem] = p
+    if not found and misnamed:
+        raise NBVError(f"meshes={d}: none of its {len(misnamed)} mesh file(s) has a valid object "
+                       f"name ({', '.join(map(repr, misnamed[:3]))}{' ...' if len(misnamed) > 3 else ''}: "
+                       "letters and digits of any script, '.', '_', '-', starting with a letter or "
+                       "digit); rename them")
     if not found:
-        nested = sorted(q for q in d.rglob("*") if q.suffix.lower() in MESH_EXTENSIONS)
+        nested = sorted(q for q in d.rglob("*")
+                        if q.suffix.lower() in MESH_EXTENSIONS and q.parent != d)
         hint = ""
         if nested:
             subs = sorted({str(q.parent.relative_to(d)) for q in nested})
@@ -133,7 +164,7 @@ def list_mesh_dir(d: str | Path, warn=None) -> dict[str, Path]:
 
 def resolve_object(name: str, source: str, folder: str | None) -> Path:
     """Path of the mesh file of object ``name`` for an ``objects`` config."""
-    if not NAME_RE.match(str(name)):
+    if not valid_name(name):
         raise NBVError(f"object={name!r}: not a valid object name")
     if source == "ycb":
         p = ycb_mesh_dir() / f"{name}.stl"

@@ -14,7 +14,7 @@ from omegaconf import DictConfig
 
 from .. import tracking
 from ..app import Timer, clean_errors, hydra_app, need, to_dict
-from ..io import atomic_path, save_npz, sha256_file, write_json
+from ..io import NBVError, atomic_path, save_npz, sha256_file, short_write, write_json
 from ..checks import check_data_config, check_objects
 from ..geometry.mesh import check_fits_viewsphere, load_mesh, o3d, resolve_object, sample_surface
 from ..geometry.poses import pose_rotation, posed, split_pose
@@ -53,9 +53,16 @@ def prepare(cfg: DictConfig) -> dict:
                 "object_base": base, "pose": pose, "pose_rotation": rot.round(9).tolist(),
                 "scale": factor, "scale_option": scale, "bounding_radius_m": round(reach, 6)}
         with t("write"):
+            m = mesh.to_o3d()
             with atomic_path(out / "mesh.ply") as tmp:
-                if not o3d().io.write_triangle_mesh(str(tmp), mesh.to_o3d(), write_ascii=False):
-                    raise OSError(f"could not write {tmp}")
+                # Open3D may report success for a file it could not finish (a full disk, a file
+                # size limit): read it back
+                ok = o3d().io.write_triangle_mesh(str(tmp), m, write_ascii=False)
+                back = o3d().io.read_triangle_mesh(str(tmp), enable_post_processing=False) \
+                    if ok else None
+                if back is None or (len(back.vertices), len(back.triangles)) != \
+                        (len(m.vertices), len(m.triangles)):
+                    raise NBVError(f"writing {out / 'mesh.ply'}: {short_write(tmp)}")
             save_npz(out / "surface.npz", points=W)
             write_json(out / "info.json", info)
         if run:

@@ -4,6 +4,7 @@ import time
 
 from nbv import tracking
 from nbv import workflow as nw
+from nbv.geometry.mesh import NAME_PATTERN
 from nbv.damage import DamageLedger
 
 # Rules run `python`: the interpreter of the active software environment (a rule's conda env
@@ -44,7 +45,7 @@ def models_of(preset):
 
 wildcard_constraints:
     preset=nw.PRESET_RE,
-    object=r"[A-Za-z0-9][A-Za-z0-9._-]*",
+    object=NAME_PATTERN,  # letters and digits of any script, '.', '_', '-' (nbv.geometry.mesh)
     model=nw.model_re(),
     split=r"example|object",
     seed=r"[0-9]+",
@@ -63,8 +64,9 @@ def config_of(stage):
 
 
 def object_arg(wildcards):
-    """`object='NAME'` quoted for Hydra, so that names like `nan`, `true` or `1e3` stay strings."""
-    return nw.quote([f"object='{wildcards.object}'"])
+    """`object='NAME'` quoted for Hydra, so that names like `nan`, `true` or `1e3` stay strings
+    (and escaped, nw.hydra_str: a name reaches the app as data)."""
+    return nw.quote([f"object={nw.hydra_str(wildcards.object, quoted=True)}"])
 
 
 def train_objects(preset):

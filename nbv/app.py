@@ -306,8 +306,156 @@ def watch_driver(interval: float = 1.0) -> bool:
                 os._exit(70)
 
     threading.Thread(target=loop, name="nbv-watch-driver", daemon=True).start()
+    exit_on_interrupt()
     _WATCHING = True
     return True
 
 
 _WATCHING = False
+
+
+# ------------------------------------------------------------------- Ctrl-C (SIGINT) of a run
+#
+# Ctrl-C in a terminal sends SIGINT to the whole foreground process group: Snakemake and every
+# job it started (they share its group). `kill -INT` of Snakemake alone reaches Snakemake only:
+# its scheduler turns the KeyboardInterrupt into "Terminating processes on user request" and waits
+# for the running jobs (the local executor's cancel() shuts its thread pool down, with no signal
+# to the jobs), then runs onerror. The workflow's driver therefore passes SIGINT on to its
+# processes, as a terminal would (stop_jobs_on_interrupt, from onstart), and each job stops at
+# once on the first SIGINT it gets (exit_on_interrupt, from watch_driver).
+
+def descendants(pid: int) -> list[int]:
+    """The live processes below ``pid`` (children, theirs, ...; no zombies), from /proc."""
+    import os
+
+    children: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat", "rb") as f:
+                state, ppid = f.read().rsplit(b")", 1)[1].split()[:2]
+        except (OSError, ValueError):
+            continue
+        if state != b"Z":
+            children.setdefault(int(ppid), []).append(int(d))
+    out, todo = [], [int(pid)]
+    while todo:
+        kids = children.get(todo.pop(), [])
+        out += kids
+        todo += kids
+    return out
+
+
+_INTERRUPTS = 0
+
+
+def interrupted() -> bool:
+    """Whether this workflow driver got SIGINT (:func:`stop_jobs_on_interrupt`)."""
+    return _INTERRUPTS > 0
+
+
+def stop_jobs_on_interrupt(grace: float = 3.0) -> bool:
+    """In a workflow's driver (Snakemake's ``onstart``): on SIGINT (Ctrl-C, ``kill -INT``) the
+    driver's processes (the jobs' shells, the jobs, their children) get SIGINT too, those still
+    alive ``grace`` seconds later SIGKILL, and Snakemake then gets its KeyboardInterrupt as
+    before: it waits for the jobs, which are gone by then, and runs ``onerror``. A second SIGINT
+    sends SIGKILL at once (and raises nothing: ``onerror`` still closes the MLflow runs); a
+    third is Python's plain KeyboardInterrupt. Returns whether the handler is installed: not
+    outside the main thread, nor where SIGINT has another handler or is ignored (a driver
+    started in the background by a script)."""
+    import os
+    import signal
+    import threading
+
+    me = os.getpid()
+
+    def send(pids, sig) -> None:
+        for p in pids:
+            try:
+                os.kill(p, sig)
+            except OSError:
+                pass
+
+    def deadline() -> None:
+        # jobs the scheduler was starting at the moment of the signal get it too
+        seen = set(descendants(me))
+        end = time.monotonic() + grace
+        while time.monotonic() < end:
+            time.sleep(0.1)
+            now = set(descendants(me))
+            if not now:
+                return
+            send(now - seen, signal.SIGINT)
+            seen |= now
+        send(descendants(me), signal.SIGKILL)
+
+    def on_sigint(signum, frame):
+        global _INTERRUPTS
+        _INTERRUPTS += 1
+        if _INTERRUPTS == 1:
+            send(descendants(me), signal.SIGINT)
+            threading.Thread(target=deadline, name="nbv-stop-jobs", daemon=True).start()
+            # (os.write: print could land inside the main thread's own write to stderr)
+            os.write(2, f"nbv: interrupted: the jobs got SIGINT too (SIGKILL in {grace:g} s)\n"
+                     .encode())
+            raise KeyboardInterrupt
+        send(descendants(me), signal.SIGKILL)
+        if _INTERRUPTS > 2:
+            raise KeyboardInterrupt
+
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        return False
+    try:
+        signal.signal(signal.SIGINT, on_sigint)
+    except ValueError:          # not the main thread
+        return False
+    return True
+
+
+def exit_by_sigint() -> None:
+    """End this process now as killed by SIGINT (what a shell expects of a command that
+    Ctrl-C stopped), after the ``atexit`` functions and with the std streams flushed, but
+    without Python's interpreter teardown (seconds once torch and MLflow are imported)."""
+    import atexit
+    import os
+    import signal
+
+    try:
+        atexit._run_exitfuncs()
+        for s in (sys.stdout, sys.stderr):
+            s.flush()
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGINT)
+        os._exit(130)
+
+
+def exit_on_interrupt() -> None:
+    """In a workflow's job (and the journal's flush): the first SIGINT raises KeyboardInterrupt
+    (the job's MLflow run or journal record ends FAILED as it unwinds), later ones are ignored
+    (Ctrl-C in a terminal and the driver passing it on both send one), and the uncaught
+    KeyboardInterrupt ends the process at once (:func:`exit_by_sigint`). A handler of the app's
+    own, or an ignored SIGINT, is left alone."""
+    import signal
+
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        return
+
+    def on_sigint(signum, frame):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        raise KeyboardInterrupt
+
+    previous = sys.excepthook
+
+    def hook(kind, value, tb):
+        if not issubclass(kind, KeyboardInterrupt):
+            return previous(kind, value, tb)
+        print("nbv: interrupted (SIGINT): stopping", file=sys.stderr, flush=True)
+        exit_by_sigint()
+
+    try:
+        signal.signal(signal.SIGINT, on_sigint)
+    except ValueError:          # not the main thread
+        return
+    sys.excepthook = hook

@@ -416,7 +416,12 @@ def mark_killed_runs() -> list[str]:
 
 
 def workflow_end(ok: bool) -> None:
-    """Snakemake ``onsuccess``/``onerror``: close the invocation's parent runs."""
+    """Snakemake ``onsuccess``/``onerror``: close the invocation's parent runs (KILLED after a
+    Ctrl-C, :func:`nbv.app.interrupted`). After a failure, also the runs of jobs that ended
+    without closing theirs (SIGKILL, :func:`mark_killed_runs`): Snakemake has waited for every
+    job by then, so none stays RUNNING."""
+    from .app import interrupted
+
     inv = os.environ.get("NBV_INVOCATION")
     if not inv or os.environ.get("NBV_TRACKING", "on").lower() in ("off", "0", "false"):
         return
@@ -424,14 +429,17 @@ def workflow_end(ok: bool) -> None:
     from mlflow.tracking import MlflowClient
 
     flush_journal()               # the invocation's journalled jobs, before its parent closes
+    if not ok:
+        mark_killed_runs()
     client = MlflowClient()
     exps = [e.experiment_id for e in retry(lambda: client.search_experiments())
             if e.name.startswith("nbv-")]
     if not exps:
         return
+    status = "FINISHED" if ok else "KILLED" if interrupted() else "FAILED"
     flt = f"tags.`nbv.invocation` = '{inv}' and tags.`nbv.rule` = 'workflow'"
     for r in retry(lambda: client.search_runs(exps, filter_string=flt)):
-        retry(lambda: client.set_terminated(r.info.run_id, "FINISHED" if ok else "FAILED"))
+        retry(lambda: client.set_terminated(r.info.run_id, status))
 
 
 JOURNAL_ENV = "NBV_TRACKING_JOURNAL"
@@ -759,4 +767,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from .app import exit_on_interrupt
+
+    exit_on_interrupt()     # Ctrl-C: out at once; the records wait for the next flush (onerror's)
     raise SystemExit(main())

@@ -21,6 +21,7 @@ from pathlib import Path
 from hydra import compose, initialize_config_dir
 
 from .app import CONF_DIR, driver_env, model_names  # noqa: F401 (driver_env: common.smk)
+from .app import stop_jobs_on_interrupt  # noqa: F401 (common.smk: onstart)
 from .io import NBVError
 from .geometry.mesh import NAME_RE, list_mesh_dir, resolve_object
 from .geometry.poses import base_name, instances

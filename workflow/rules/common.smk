@@ -304,6 +304,9 @@ def eval_targets():
 
 
 onstart:
+    # Ctrl-C / kill -INT of this process: its jobs get SIGINT too, SIGKILL 3 s later, and onerror
+    # ends the MLflow runs (nbv.app.stop_jobs_on_interrupt); SIGTERM keeps Snakemake's meaning
+    nw.stop_jobs_on_interrupt()
     DAMAGE.start()   # damaged shards found while the DAG was built: moved aside, then relabelled
     # (the invocation's targets name its MLflow parent run: "workflow all <id>")
     tracking.workflow_start(nw.targets_label(workflow.dag_settings))

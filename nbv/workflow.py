@@ -3,11 +3,10 @@ object and model lists, paths.
 
 Vocabulary: a *preset* is what a results folder is computed with (``quick``, ``paper`` or
 ``custom-<dir>`` for a user's folder of meshes); its *folder* is ``results/<folder>/`` and the
-MLflow experiment ``nbv-<folder>``. The folder is the preset's name when no extra Hydra overrides
-are given, ``<preset>-<8 hex>`` (see :func:`overrides_digest`) when ``--config hydra=[...]`` is,
-and ``--config name=NAME`` when the user names it, so that overrides that change the results never
-overwrite a preset's own results. ``--config epochs=N`` keeps the folder (REPORT.md says that the
-training was shortened).
+MLflow experiment ``nbv-<folder>``. The folder is the preset's name when no override is given,
+``<preset>-<8 hex>`` (see :func:`folder_overrides`, :func:`overrides_digest`) when any of
+``hydra=``, ``objects=``, ``models=``, ``epochs=`` or ``settings=`` is, and ``--config name=NAME``
+when the user names it, so that an override never writes over a preset's own results.
 """
 
 from __future__ import annotations
@@ -334,20 +333,52 @@ _NOT_RESULTS = ("io", "object", "tracking", "kernels", "paths", "hydra", "preset
 _STAGE_SKIPS = {"data": ("train", "model", "eval"), "train": ("eval",), "eval": ()}
 
 
-def compose_preset(preset: str, config: dict):
+def _compose(overrides: list[str]):
+    with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
+        return compose("config", overrides=overrides)
+
+
+# keys a `+`/`++` override may add: the workflow's own ++eval.models.NAME (open dicts)
+_OPEN_KEYS = re.compile(r"^eval\.models\.")
+
+
+def check_added_keys(base: list[str], extra: list[str]) -> None:
+    """Refuse a ``+KEY=``/``++KEY=`` override of ``hydra=`` that adds an option no stage reads (a
+    typo would otherwise pass silently and only rename the results folder)."""
+    from omegaconf import OmegaConf
+
+    adds = [(e, m.group(1)) for e in extra
+            if (m := re.match(r"^\+\+?([A-Za-z_][\w.-]*)=", e)) and not m.group(1).startswith("hydra.")
+            and not _OPEN_KEYS.match(m.group(1))]
+    if not adds:
+        return
+    cfg = _compose(base)
+    for e, key in adds:
+        if OmegaConf.select(cfg, key, default="__missing__") == "__missing__":
+            parent = key.rpartition(".")[0]
+            node = OmegaConf.select(cfg, parent) if parent else cfg
+            known = sorted(node.keys()) if OmegaConf.is_dict(node) else []
+            raise NBVError(f"hydra: {e!r}: {key} is no option of the config"
+                           + (f" ({parent}: {', '.join(map(str, known))})" if known else "")
+                           + "; set an existing one without '+'")
+
+
+def compose_preset(preset: str, config: dict, model: str | None = None):
     """The Hydra config of the jobs writing results folder ``preset`` (composed once per set of
-    overrides; treat it as read-only)."""
-    overrides = hydra_overrides(preset, config)
+    overrides; treat it as read-only); ``model``: that network's training jobs' config."""
+    overrides = hydra_overrides(preset, config) + ([f"model={model}"] if model else [])
     key = "\n".join(overrides)
     if key not in _COMPOSED:
         from .checks import check_config
 
-        with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
-            cfg = compose("config", overrides=overrides)
+        if model is None:
+            extra = extra_overrides(config)
+            check_added_keys(overrides[: len(overrides) - len(extra)], extra)
+        cfg = _compose(overrides)
         # every option a job of this folder will read is checked now, when the DAG is built:
         # before Snakemake deletes any job's old outputs
         try:
-            check_config(cfg)
+            check_config(cfg, model=model is not None)
         except NBVError as e:
             raise NBVError(f"results/{preset}/: {e}") from None
         _COMPOSED[key] = cfg
@@ -483,10 +514,15 @@ def hydra_str(value: str, quoted: bool = False) -> str:
 
 def preset_models(preset: str, config: dict) -> list[str]:
     """The networks the DAG trains and evaluates in results folder ``preset``: ``--config
-    models=[...]`` when given, else the preset's ``train.dag_models``."""
+    models=[...]`` when given, else the preset's ``train.dag_models``. Each one's ``model.*``
+    options (with the folder's overrides) are checked now, before any job runs."""
     if config.get("models"):
-        return check_models(config["models"])
-    return check_models(list(compose_preset(preset, config).train.get("dag_models") or []))
+        models = check_models(config["models"])
+    else:
+        models = check_models(list(compose_preset(preset, config).train.get("dag_models") or []))
+    for m in models:
+        compose_preset(preset, config, model=m)
+    return models
 
 
 def planners_override(preset: str, config: dict, models: list[str]) -> str:

@@ -78,6 +78,7 @@ def test_objects(preset):
 
 
 def source_mesh(wildcards):
+    at_dag_build()
     return nw.mesh_source(wildcards.preset, wildcards.object, config)
 
 
@@ -91,6 +92,7 @@ def screened_objects(preset):
 
 def folder_meshes(wildcards):
     """The mesh files of a user's folder (inputs of screen_meshes)."""
+    at_dag_build()
     return nw.folder_mesh_files(wildcards.preset, config)
 
 
@@ -107,15 +109,22 @@ def executing() -> bool:
             and not workflow.remote_exec and not workflow.subprocess_exec)
 
 
+def at_dag_build():
+    """Once per invocation, from the input functions of the first jobs (screen_meshes,
+    prepare_object, label_oracle): in a run (not a dry run), the locks left by a killed run are
+    removed when no other Snakemake runs here (nw.clear_stale_locks), so that the same command
+    resumes; Snakemake takes its lock only after the DAG is built."""
+    if executing() and not getattr(workflow, "_nbv_locks_checked", False):
+        workflow._nbv_locks_checked = True
+        nw.clear_stale_locks()
+
+
 def label_input_check(wildcards):
     """No input: while the DAG is built, the check of the shard that a label job would write.
     A damaged shard or sidecar (nbv.damage) is reported and its label job forced to rerun; the
     pair is moved aside at onstart, never deleted. Only the shards of the DAG's own folders are
-    read. In a run (not a dry run), locks left by a killed run are removed first, when no other
-    Snakemake runs here (nw.clear_stale_locks), so that the same command resumes."""
-    if executing() and not getattr(workflow, "_nbv_locks_checked", False):
-        workflow._nbv_locks_checked = True
-        nw.clear_stale_locks()
+    read."""
+    at_dag_build()
     shard = f"results/{wildcards.preset}/shards/{wildcards.object}.npz"
     if not workflow.remote_exec and DAMAGE.check(shard) is not None:
         workflow.dag.forcefiles.add(shard)

@@ -90,14 +90,17 @@ def test_unknown_object_cli(tmp_path):
 
 def test_unknown_object_in_dag_and_empty_meshes_folder(tmp_path):
     # --config objects=[...] with a name that is no YCB object: its prepare job fails, named
+    from nbv.workflow import folder_of
+
     work = tmp_path / "w1"
+    folder = folder_of("quick", {"preset": "quick", "meshes": None, "objects": ["999_teapot"]})
     p = subprocess.run([SNAKEMAKE, "-s", str(REPO / "workflow" / "Snakefile"), "--directory", str(work), "--cores", "1",
-                        "results/quick/objects/999_teapot/info.json", "--config", "objects=[999_teapot]"],
+                        f"results/{folder}/objects/999_teapot/info.json", "--config", "objects=[999_teapot]"],
                        capture_output=True, text=True, env=env_for(work, NBV_TRACKING="off"), timeout=300)
     msg = refused(p)
-    log = (work / "results" / "quick" / "logs" / "prepare" / "999_teapot.log").read_text()
+    log = (work / "results" / folder / "logs" / "prepare" / "999_teapot.log").read_text()
     assert "999_teapot" in log and "not a YCB object" in log, msg[-2000:] + log
-    no_output(work / "results" / "quick" / "objects")
+    no_output(work / "results" / folder / "objects")
     # a meshes folder without meshes: refused while the DAG is built, naming the folder
     empty = tmp_path / "nomeshes"
     empty.mkdir()

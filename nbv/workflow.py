@@ -233,6 +233,19 @@ def folder_of(preset: str, config: dict) -> str:
     return f"{preset}-{overrides_digest(extra)}" if extra else preset
 
 
+def say_folders(default: str, config: dict) -> None:
+    """Tell (stderr) which results folders this ``--config`` writes, when its overrides move
+    them away from the presets' own (``results/quick/`` and ``results/paper/`` stay untouched)."""
+    given = folder_overrides(config)
+    if not given or config.get("name"):
+        return
+    where = [f"results/{folder_of(default, config)}/"]
+    if default != "paper":
+        where.append(f"results/{folder_of('paper', config)}/ (reproduce_paper)")
+    print(f"nbv: with {', '.join(given)} the results go to {' and '.join(where)}",
+          file=sys.stderr)
+
+
 def preset_of(folder: str, config: dict) -> str:
     """The preset that results folder ``folder`` is computed with under this config (the inverse
     of :func:`folder_of`); a folder of another config is refused, naming this config's folder."""

@@ -33,6 +33,7 @@ nw.check_config_args(workflow.config_settings.config_args or [])
 DEFAULT = nw.default_preset(config)
 if config.get("name"):
     nw.check_name(config["name"])
+nw.say_folders(DEFAULT, config)   # where the overrides of this --config write (stderr only)
 # The networks that the DAG trains and evaluates: names of conf/model/*.yaml (checked here).
 if config.get("models") is not None:
     nw.check_models(config["models"])   # a bad list fails before any job

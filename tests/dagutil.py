@@ -15,7 +15,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 SNAKEMAKE = str(BIN / "snakemake")
-SNAKEFILE = str(REPO / "workflow" / "Snakefile")
+SNAKEFILE = str(REPO / "Snakefile")
 # the results folder of these tests' runs: a user's folder `meshes` with extra Hydra overrides would
 # go to results/custom-meshes-<hash>/; smk_cmd names it `custom-meshes` (--config name=...)
 FOLDER = "custom-meshes"

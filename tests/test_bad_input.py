@@ -94,7 +94,7 @@ def test_unknown_object_in_dag_and_empty_meshes_folder(tmp_path):
 
     work = tmp_path / "w1"
     folder = folder_of("quick", {"preset": "quick", "meshes": None, "objects": ["999_teapot"]})
-    p = subprocess.run([SNAKEMAKE, "-s", str(REPO / "workflow" / "Snakefile"), "--directory", str(work), "--cores", "1",
+    p = subprocess.run([SNAKEMAKE, "-s", str(REPO / "Snakefile"), "--directory", str(work), "--cores", "1",
                         f"results/{folder}/objects/999_teapot/info.json", "--config", "objects=[999_teapot]"],
                        capture_output=True, text=True, env=env_for(work, NBV_TRACKING="off"), timeout=300)
     msg = refused(p)
@@ -268,7 +268,7 @@ def test_paths_cannot_escape_results(tmp_path):
     with pytest.raises(NBVError, match="not a valid object name"):
         object_sets(folder_of("quick", config), config)
     # a target outside results/ or through .. matches no rule
-    p = subprocess.run([SNAKEMAKE, "-s", str(REPO / "workflow" / "Snakefile"), "--directory", str(tmp_path), "-n",
+    p = subprocess.run([SNAKEMAKE, "-s", str(REPO / "Snakefile"), "--directory", str(tmp_path), "-n",
                         "results/quick/objects/../../../outside/info.json"],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode != 0 and "MissingRuleException" in p.stdout + p.stderr

@@ -18,7 +18,7 @@ from nbv.io import NBVError
 from .dagutil import REPO, SMALL, SNAKEMAKE, env_for, hydra_list, make_meshes
 from .test_bad_input import app, box, no_output, refused
 
-SNAKEFILE = str(REPO / "workflow" / "Snakefile")
+SNAKEFILE = str(REPO / "Snakefile")
 
 
 def sphere(path: Path, radius: float, offset=(0.0, 0.0, 0.0)) -> Path:

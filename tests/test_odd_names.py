@@ -21,7 +21,7 @@ from .dagutil import REPO, SMALL, SNAKEFILE, SNAKEMAKE, env_for, hydra_list, mak
 
 def run_smk(work: Path, meshes: Path, *args: str, config: tuple[str, ...] = (), ulimit_f: int = 0,
             timeout: float = 300) -> subprocess.CompletedProcess:
-    """snakemake -s workflow/Snakefile --directory WORK ARGS --config meshes=MESHES CONFIG (under
+    """snakemake -s Snakefile --directory WORK ARGS --config meshes=MESHES CONFIG (under
     ``ulimit -f ULIMIT_F``, in KiB, when given)."""
     cmd = [SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work), *args, "--config",
            f"meshes={meshes}", *config]

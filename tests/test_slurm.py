@@ -21,7 +21,7 @@ import pytest
 from .dagutil import REPO, SMALL, TINY_TRAIN, env_for, make_meshes, smk_cmd
 
 UP, DOWN = REPO / "scripts" / "slurm" / "up.sh", REPO / "scripts" / "slurm" / "down.sh"
-PROFILE = REPO / "workflow" / "profiles" / "slurm"
+PROFILE = REPO / "profiles" / "slurm"
 # test-cluster settings on top of the profile: no accounting there (so squeue, not sacct), fast
 # polling, kept logs, short latency-wait (a local disk), no retries (a failure must show)
 FAST = ["--slurm-status-command", "squeue", "--slurm-init-seconds-before-status-checks", "2",

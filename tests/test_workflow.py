@@ -16,7 +16,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 SNAKEMAKE = str(Path(sys.executable).parent / "snakemake")
-SNAKEFILE = str(REPO / "workflow" / "Snakefile")
+SNAKEFILE = str(REPO / "Snakefile")
 SMALL_LIST = ["viewsphere.n_initial=6", "sensor.width=160", "sensor.height=120", "sensor.fx=131.25",
               "sensor.fy=131.25"]
 SMALL = "[" + ",".join(f'"{o}"' for o in SMALL_LIST) + "]"
@@ -181,10 +181,10 @@ def job_counts(stdout: str) -> dict[str, str]:
 
 
 def test_dry_run_of_reproduce_paper_lists_paper_scale_jobs(tmp_path):
-    # no --cores: the default workflow profile next to workflow/Snakefile is used
+    # no --cores: the default workflow profile next to the Snakefile (profiles/default) is used
     p = dry(tmp_path, "reproduce_paper", "--config", "epochs=10")
     paper = f"paper-{digest(['--config epochs=10'])}"     # epochs= names its own folder
-    assert "workflow/profiles/default" in p.stderr
+    assert f"profile {REPO / 'profiles' / 'default'}" in p.stderr
     counts = job_counts(p.stdout)
     assert counts["prepare_object"] == "17"       # 14 training + 3 held-out objects
     assert counts["render_views"] == "14" and counts["label_oracle"] == "14"
@@ -205,18 +205,18 @@ def test_dry_run_of_reproduce_paper_lists_paper_scale_jobs(tmp_path):
 
 
 def test_bare_snakemake_uses_the_default_profile(tmp_path):
-    # `snakemake` in the repository, no -s, no --cores: workflow/Snakefile and its profile (cores:
+    # `snakemake` in the repository, no -s, no --cores: ./Snakefile and its profile (cores:
     # all, rerun-incomplete). A real (not dry) run gets past the cores check to the DAG.
     env = {**os.environ, "NBV_TRACKING": "off", "NBV_RESULTS": str(tmp_path / "results")}
     cmd = [SNAKEMAKE, "--directory", str(tmp_path), "results/no/such/target.txt"]
     p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
     out = p.stdout + p.stderr
-    assert "workflow specific profile workflow/profiles/default" in out, out[-2000:]
+    assert "workflow specific profile profiles/default " in out, out[-2000:]
     assert "cores have to be specified" not in out and "MissingRuleException" in out, out[-2000:]
     p = subprocess.run(cmd + ["--workflow-profile", "none"], cwd=REPO, capture_output=True,
                        text=True, timeout=300, env=env)
     assert "cores have to be specified" in p.stdout + p.stderr       # what the profile prevents
-    prof = (REPO / "workflow" / "profiles" / "default" / "config.yaml").read_text()
+    prof = (REPO / "profiles" / "default" / "config.yaml").read_text()
     assert re.search(r"^rerun-incomplete: true", prof, flags=re.M)
     assert re.search(r"^cores: all", prof, flags=re.M)
     p = dry(REPO, snakefile=None, directory=tmp_path)          # the quick preset, no --cores

@@ -1,5 +1,5 @@
 # Snakemake configuration (validated against workflow/schemas/config.schema.yaml).
-# Override on the command line: snakemake --config meshes=DIR (cores etc.: workflow/profiles/default)
+# Override on the command line: snakemake --config meshes=DIR (cores etc.: profiles/default)
 preset: quick      # preset of the default target `all`: quick | paper (reproduce_paper is always paper)
 meshes: null       # a folder of your own meshes (OBJ/PLY/STL/OFF, metres) -> results/custom-<folder>/
 settings: quick    # the preset whose settings a folder of meshes runs with
@@ -13,4 +13,4 @@ models: null       # networks trained and evaluated (conf/model/ names); null: t
 epochs: null       # training epochs, overriding the preset's (e.g. a shorter reproduce_paper); keeps
                    # the results folder, and REPORT.md says that the training was shortened
 threads_train: 2   # threads per training job
-gpus_train: 0      # GPUs per training job (portable `gpu` resource; see workflow/profiles/)
+gpus_train: 0      # GPUs per training job (portable `gpu` resource; see profiles/)

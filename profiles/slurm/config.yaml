@@ -1,5 +1,5 @@
 # SLURM through snakemake-executor-plugin-slurm 2.8 (in requirements.lock; or pip install -e '.[slurm]'):
-#   snakemake --workflow-profile workflow/profiles/slurm reproduce_paper
+#   snakemake --workflow-profile profiles/slurm reproduce_paper
 # Cluster details live here; the rules only declare portable resources: threads (-> --cpus-per-task),
 # mem_mb (-> --mem), runtime in minutes (-> -t) and gpu (-> --gpus, train_model only, from
 # --config gpus_train=N). Every option below can be overridden on the command line, e.g.

@@ -1,6 +1,6 @@
 # Local runs: used by a bare `snakemake` in the repository (Snakemake picks up profiles/default
-# next to the Snakefile, workflow/Snakefile); skip it with --workflow-profile none, or replace it
-# with --workflow-profile workflow/profiles/slurm. Command-line options override these.
+# next to the Snakefile, ./Snakefile); skip it with --workflow-profile none, or replace it
+# with --workflow-profile profiles/slurm. Command-line options override these.
 cores: all
 rerun-incomplete: true
 printshellcmds: false

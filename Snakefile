@@ -1,7 +1,7 @@
 # nbv: meshes -> view-sphere renders -> oracle-labelled shards -> trained networks -> coverage
 # evaluation. Default target: the quick preset end to end. `reproduce_paper`: the paper preset.
 # The workflow's one entry: it only declares (config, schema, report, targets) and includes the
-# rules of workflow/rules/; their logic lives in the nbv package (nbv.workflow). A bare
+# rules of workflow/rules/; their logic lives in nbv (nbv.folders, nbv.workflow). A bare
 # `snakemake` in the repository finds this file and its workflow profile profiles/default
 # (Snakemake looks for profiles/default in the working directory and next to the Snakefile).
 import os

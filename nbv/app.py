@@ -143,7 +143,7 @@ def hydra_str(value: str, quoted: bool = False) -> str:
     (``,`` a sweep, ``[...]`` a list, ``=``, quotes, ``\\``, ``(``) and OmegaConf's interpolation
     (``${...}``, kept as ``\\${``) leave it alone. As it is where Hydra already reads it so (a plain
     path, as the workflow has always passed it; ``quoted``: never), else single-quoted with
-    Hydra's escapes. Shell quoting is another step (``nbv.workflow.quote``). A string that still
+    Hydra's escapes. Shell quoting is another step (``nbv.folders.quote``). A string that still
     would not come back as itself is refused, naming it (NBVError)."""
     value = str(value)
     if not quoted and "${" not in value and _read_back(value) == value:

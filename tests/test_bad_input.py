@@ -90,7 +90,7 @@ def test_unknown_object_cli(tmp_path):
 
 def test_unknown_object_in_dag_and_empty_meshes_folder(tmp_path):
     # --config objects=[...] with a name that is no YCB object: its prepare job fails, named
-    from nbv.workflow import folder_of
+    from nbv.folders import folder_of
 
     work = tmp_path / "w1"
     folder = folder_of("quick", {"preset": "quick", "meshes": None, "objects": ["999_teapot"]})
@@ -250,11 +250,12 @@ def test_unreachable_tracking_uri_fails_before_any_work(tmp_path):
 def test_paths_cannot_escape_results(tmp_path):
     from nbv.geometry.mesh import NAME_PATTERN
     from nbv.io import NBVError
-    from nbv.workflow import PRESET_RE, custom_name, folder_of, object_sets
+    from nbv.folders import PRESET_RE, custom_name, folder_of
+    from nbv.workflow import object_sets
 
     obj_re = NAME_PATTERN      # the object wildcard constraint (common.smk)
     common = (REPO / "workflow" / "rules" / "common.smk").read_text()
-    assert "object=NAME_PATTERN," in common and "preset=nw.PRESET_RE" in common
+    assert "object=NAME_PATTERN," in common and "preset=folders.PRESET_RE" in common
     for bad in ("../x", "a/b", "..", "/etc/passwd", ".hidden", "a/../../b", "-rf", "a b", "a;b",
                 "$(id)", "a\n", "a\u202eb", "a\u00a0b", "a\udce9", "\u0301a", "a" * 101):
         assert not re.fullmatch(obj_re, bad), bad

@@ -52,7 +52,7 @@ def test_non_ascii_mesh_names_are_objects(tmp_path):
 
     from nbv.app import quote_non_ascii
     from nbv.geometry.mesh import list_mesh_dir
-    from nbv.workflow import PRESET_RE, custom_name
+    from nbv.folders import PRESET_RE, custom_name
 
     d = tmp_path / "w" / "tasses à café"
     d.mkdir(parents=True)
@@ -103,7 +103,7 @@ def test_odd_folder_name_composes_literally(tmp_path, odd):
     from hydra import compose, initialize_config_dir
 
     from nbv.app import CONF_DIR
-    from nbv.workflow import custom_name, hydra_overrides
+    from nbv.folders import custom_name, hydra_overrides
 
     folder = tmp_path / f"m{odd}x"
     config = {"meshes": str(folder), "hydra": [], "settings": "quick"}
@@ -117,7 +117,7 @@ def test_odd_folder_name_composes_literally(tmp_path, odd):
 def test_odd_folder_name_plans_and_runs(tmp_path):
     """G2: `;`, `$(…)`, `,`, `'`, `[`, `]`, `=`, space and `"` in the folder's name: the DAG is
     planned and the screening job reads the folder (nothing is run by the shell)."""
-    from nbv.workflow import custom_name
+    from nbv.folders import custom_name
 
     work = tmp_path / "w"
     d = make_meshes(work / """a;b $(touch PWNED),c'd[e]f=g "h" i""", 2)
@@ -145,7 +145,7 @@ def test_hydra_str_reads_back_or_refuses():
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from omegaconf import OmegaConf
 
-    from nbv.workflow import hydra_str
+    from nbv.folders import hydra_str
 
     assert hydra_str("025_mug", quoted=True) == "'025_mug'"
     assert hydra_str("/data/my meshes") == "/data/my meshes"           # Hydra reads it so already

@@ -347,7 +347,7 @@ def test_an_override_never_writes_a_presets_folder(tmp_path, config):
     refused before any job, naming the folder the command writes."""
     import yaml
 
-    from nbv.workflow import folder_of
+    from nbv.folders import folder_of
 
     key, _, val = config[0].partition("=")          # as Snakemake reads --config KEY=VALUE
     folder = folder_of("quick", {"preset": "quick", "meshes": None, key: yaml.safe_load(val)})
@@ -389,7 +389,8 @@ def test_each_trained_networks_options_are_checked_and_existing_keys_pass(tmp_pa
 def test_config_digest_follows_what_each_stage_reads():
     # a rule's `config` param: Snakemake reruns a job when the composed config its stage reads
     # changes (an edit under conf/ as much as a --config hydra= override)
-    from nbv.workflow import config_digest, folder_of
+    from nbv.folders import folder_of
+    from nbv.workflow import config_digest
 
     base = {"preset": "quick", "hydra": [], "meshes": None, "models": None}
 

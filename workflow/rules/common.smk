@@ -1,8 +1,10 @@
-# Helpers, paths and wildcard constraints shared by every rule. Logic lives in nbv.workflow.
+# Helpers, paths and wildcard constraints shared by every rule. Logic lives in nbv: results
+# folders and overrides in nbv.folders, the composed configs and what the DAG reads from them in
+# nbv.workflow, processes and stale locks in nbv.processes.
 import os
 import time
 
-from nbv import tracking
+from nbv import app, folders, processes, tracking
 from nbv import workflow as nw
 from nbv.geometry.mesh import NAME_PATTERN
 from nbv.damage import DamageLedger
@@ -10,11 +12,11 @@ from nbv.damage import DamageLedger
 # Rules run `python`: the interpreter of the active software environment (a rule's conda env
 # under --sdm conda). Without one, the driver's interpreter folder comes first on PATH, so a
 # plain `.venv/bin/snakemake` runs the jobs with the venv's Python without activating it.
-nw.use_driver_python()
+processes.use_driver_python()
 # Results (and the embedded MLflow store) live under the working directory's results/.
 os.environ.setdefault("NBV_RESULTS", os.path.abspath("results"))
 # Jobs stop when this Snakemake process is gone (nbv.app.watch_driver).
-os.environ.update(nw.driver_env())
+os.environ.update(app.driver_env())
 # Parsing this file reads only. What must act on files waits for the DAG build of a run (locks
 # left by a killed run) or for onstart (damaged shards found while the DAG is built): see
 # label_input_check below and nbv.damage.
@@ -27,13 +29,13 @@ os.environ.setdefault(
 # onsuccess, onerror and a child process of the training log them (nbv.tracking.flush_journal).
 os.environ.setdefault(tracking.JOURNAL_ENV, "1")
 # The preset of the default target (quick, paper or custom-<meshes folder>); its results folder
-# is nw.folder_of(DEFAULT, config): the preset, <preset>-<hash of the hydra overrides> or name=.
+# is folders.folder_of(DEFAULT, config): the preset, <preset>-<hash of the overrides> or name=.
 # (`--config meshes=` arrives as None, like no meshes at all: the raw arguments tell them apart)
-nw.check_config_args(workflow.config_settings.config_args or [])
-DEFAULT = nw.default_preset(config)
+folders.check_config_args(workflow.config_settings.config_args or [])
+DEFAULT = folders.default_preset(config)
 if config.get("name"):
-    nw.check_name(config["name"])
-nw.say_folders(DEFAULT, config)   # where the overrides of this --config write (stderr only)
+    folders.check_name(config["name"])
+folders.say_folders(DEFAULT, config)   # where the overrides of this --config write (stderr only)
 # The networks that the DAG trains and evaluates: names of conf/model/*.yaml (checked here).
 if config.get("models") is not None:
     nw.check_models(config["models"])   # a bad list fails before any job
@@ -45,7 +47,7 @@ def models_of(preset):
 
 
 wildcard_constraints:
-    preset=nw.PRESET_RE,
+    preset=folders.PRESET_RE,
     object=NAME_PATTERN,  # letters and digits of any script, '.', '_', '-' (nbv.geometry.mesh)
     model=nw.model_re(),
     split=r"example|object",
@@ -55,8 +57,8 @@ wildcard_constraints:
 def hydra_args_of(stage):
     """The Hydra overrides of a ``stage`` job (data | train | eval) of its results folder: the
     folder's, less --config hydra= overrides of groups the stage does not read
-    (nw.hydra_overrides)."""
-    return lambda wildcards: nw.quote(nw.hydra_overrides(wildcards.preset, config, stage))
+    (folders.hydra_overrides)."""
+    return lambda wildcards: folders.quote(folders.hydra_overrides(wildcards.preset, config, stage))
 
 
 def config_of(stage):
@@ -66,8 +68,8 @@ def config_of(stage):
 
 def object_arg(wildcards):
     """`object='NAME'` quoted for Hydra, so that names like `nan`, `true` or `1e3` stay strings
-    (and escaped, nw.hydra_str: a name reaches the app as data)."""
-    return nw.quote([f"object={nw.hydra_str(wildcards.object, quoted=True)}"])
+    (and escaped, folders.hydra_str: a name reaches the app as data)."""
+    return folders.quote([f"object={folders.hydra_str(wildcards.object, quoted=True)}"])
 
 
 def train_objects(preset):
@@ -86,7 +88,7 @@ def source_mesh(wildcards):
 def screened_objects(preset):
     """The training objects of ``preset``: for a user's folder of meshes, those the
     screen_meshes checkpoint accepted (the refused ones are named in the dataset summary)."""
-    if nw.is_custom(preset, config):
+    if folders.is_custom(preset, config):
         return nw.accepted_objects(checkpoints.screen_meshes.get(preset=preset).output[0])
     return train_objects(preset)
 
@@ -99,7 +101,7 @@ def folder_meshes(wildcards):
 
 def screen_input(wildcards):
     """screen.json for a user's folder of meshes (it names the refused meshes), else nothing."""
-    if nw.is_custom(wildcards.preset, config):
+    if folders.is_custom(wildcards.preset, config):
         return checkpoints.screen_meshes.get(preset=wildcards.preset).output
     return []
 
@@ -113,11 +115,11 @@ def executing() -> bool:
 def at_dag_build():
     """Once per invocation, from the input functions of the first jobs (screen_meshes,
     prepare_object, label_oracle): in a run (not a dry run), the locks left by a killed run are
-    removed when no other Snakemake runs here (nw.clear_stale_locks), so that the same command
-    resumes; Snakemake takes its lock only after the DAG is built."""
+    removed when no other Snakemake runs here (processes.clear_stale_locks), so that the same
+    command resumes; Snakemake takes its lock only after the DAG is built."""
     if executing() and not getattr(workflow, "_nbv_locks_checked", False):
         workflow._nbv_locks_checked = True
-        nw.clear_stale_locks()
+        processes.clear_stale_locks()
 
 
 def label_input_check(wildcards):
@@ -164,9 +166,9 @@ def data_targets(preset):
 
 def targets(preset):
     """Every output of ``preset`` (quick, paper or custom-<dir>), in its folder of this config."""
-    folder = nw.folder_of(preset, config)
+    folder = folders.folder_of(preset, config)
     out = data_targets(folder)
-    if not nw.is_custom(folder, config):
+    if not folders.is_custom(folder, config):
         out += [t.format(preset=folder) for t in train_targets() + eval_targets()]
     return out
 
@@ -186,7 +188,7 @@ _TRAIN_RUNTIME = {
 
 
 def _train_runtime(wildcards):
-    table = _TRAIN_RUNTIME.get(nw.preset_of(wildcards.preset, config), _TRAIN_RUNTIME["paper"])
+    table = _TRAIN_RUNTIME.get(folders.preset_of(wildcards.preset, config), _TRAIN_RUNTIME["paper"])
     return table.get(wildcards.model, max(table.values()))
 
 
@@ -292,7 +294,7 @@ def eval_model_args(wildcards, input):
         f"++eval.models.{m}={ps[0]}" if len(ps) == 1 else f"++eval.models.{m}=[{','.join(ps)}]"
         for m, ps in _eval_checkpoints(wildcards.preset).items()
     ]
-    return nw.quote(args + [nw.planners_override(wildcards.preset, config, models)])
+    return folders.quote(args + [nw.planners_override(wildcards.preset, config, models)])
 
 
 def _eval_dirs(wildcards):
@@ -316,7 +318,7 @@ def eval_targets():
 onstart:
     # Ctrl-C / kill -INT of this process: its jobs get SIGINT too, SIGKILL 3 s later, and onerror
     # ends the MLflow runs (nbv.app.stop_jobs_on_interrupt); SIGTERM keeps Snakemake's meaning
-    nw.stop_jobs_on_interrupt()
+    app.stop_jobs_on_interrupt()
     DAMAGE.start()   # damaged shards found while the DAG was built: moved aside, then relabelled
     # (the invocation's targets name its MLflow parent run: "workflow all <id>")
     tracking.workflow_start(nw.targets_label(workflow.dag_settings))

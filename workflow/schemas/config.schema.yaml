@@ -21,7 +21,7 @@ properties:
       type: string
   name:
     type: [string, "null"]
-    pattern: "^[A-Za-z0-9_-]+$"   # and not quick/paper (nbv.workflow.check_name)
+    pattern: "^[A-Za-z0-9_-]+$"   # and not quick/paper (nbv.folders.check_name)
   models:
     type: [array, "null"]
     minItems: 1

@@ -85,12 +85,12 @@ def time_panels(runs: int) -> tuple[float, float, str]:
 
 FLUSH = """
 import sys, time
-from nbv import tracking
+from nbv import mlflow_store, tracking
 cfg = {"seed": 0, "oracle": {"gap": 0.005, "s_cov": 0.95}, "sensor": {"width": 320}}
 for i in range(int(sys.argv[1])):
     with tracking.job_run("label", "bench", cfg, {"object": f"o{i}"}, journal=True) as r:
         r.metrics({f"m{k}": float(k) for k in range(12)})
-tracking._mlflow()
+mlflow_store.open_store()
 tracking.ensure_experiment("nbv-bench")
 t0 = time.perf_counter()
 n = tracking.flush_journal()

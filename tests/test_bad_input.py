@@ -277,7 +277,7 @@ def test_paths_cannot_escape_results(tmp_path):
 
 
 def test_secrets_are_redacted():
-    from nbv.tracking import redact_uri, safe_params
+    from nbv.mlflow_store import redact_uri, safe_params
 
     p = safe_params({"db": {"password": "hunter2", "uri": "http://bob:hunter2@127.0.0.1:5000/x"},
                      "api_key": "k-123", "token": "t", "sensor": {"width": 160}})

@@ -68,21 +68,21 @@ def runs(res: Path):
 
 
 def test_a_journalled_job_skips_mlflow_and_its_flush_logs_the_run(results, tmp_path):
-    from nbv import tracking
+    from nbv import journal
 
     art = tmp_path / "box.json"
     art.write_text('{"n": 7}')
     p = job(results, art)
     assert p.returncode == 0, p.stderr
     assert p.stdout.strip() == "False"                  # the job never imported MLflow
-    recs = sorted(tracking.journal_dir().glob("*.json"))
+    recs = sorted(journal.journal_dir().glob("*.json"))
     assert len(recs) == 1
     rec = json.loads(recs[0].read_text())
     assert rec["status"] == "FINISHED" and rec["end_ms"] >= rec["start_ms"]
     assert not (results / "mlflow.db").exists()
 
-    assert tracking.flush_journal() == 1
-    assert not list(tracking.journal_dir().glob("*.json"))
+    assert journal.flush_journal() == 1
+    assert not list(journal.journal_dir().glob("*.json"))
     client, found = runs(results)
     by_rule = {r.data.tags["nbv.rule"]: r for r in found}
     assert set(by_rule) == {"label", "workflow"}        # the run and its invocation's parent
@@ -96,11 +96,11 @@ def test_a_journalled_job_skips_mlflow_and_its_flush_logs_the_run(results, tmp_p
     assert [m.step for m in client.get_metric_history(r.info.run_id, "loss")] == [2]
     assert r.data.tags["output.shard.bytes"] == "8" and len(r.data.tags["output.shard.sha256"]) == 64
     assert [a.path for a in client.list_artifacts(r.info.run_id)] == ["box.json"]
-    assert tracking.flush_journal() == 0                # nothing twice
+    assert journal.flush_journal() == 0                # nothing twice
 
 
 def test_a_killed_job_is_logged_killed_and_a_running_one_waits(results, tmp_path):
-    from nbv import tracking
+    from nbv import journal
 
     art = tmp_path / "box.json"
     art.write_text("{}")
@@ -110,8 +110,8 @@ def test_a_killed_job_is_logged_killed_and_a_running_one_waits(results, tmp_path
             assert p.stdout.readline().strip() == "started"
         procs[0].kill()
         procs[0].wait(timeout=30)
-        assert tracking.flush_journal() == 1            # the killed one; the other still runs
-        assert len(list(tracking.journal_dir().glob("*.json"))) == 1
+        assert journal.flush_journal() == 1            # the killed one; the other still runs
+        assert len(list(journal.journal_dir().glob("*.json"))) == 1
         _, found = runs(results)
         killed = [r for r in found if r.data.tags["nbv.rule"] == "label"]
         assert [r.info.status for r in killed] == ["KILLED"]
@@ -120,27 +120,27 @@ def test_a_killed_job_is_logged_killed_and_a_running_one_waits(results, tmp_path
         for p in procs:
             p.kill()
             p.wait(timeout=30)
-    assert tracking.flush_journal() == 1
+    assert journal.flush_journal() == 1
     _, found = runs(results)
     assert sorted(r.info.status for r in found if r.data.tags["nbv.rule"] == "label") == ["KILLED"] * 2
 
 
 def test_a_flush_interrupted_after_creating_the_run_does_not_log_it_twice(results, tmp_path):
-    from nbv import tracking
+    from nbv import journal, mlflow_store
 
     art = tmp_path / "box.json"
     art.write_text("{}")
     assert job(results, art).returncode == 0
-    rec_path = next(tracking.journal_dir().glob("*.json"))
+    rec_path = next(journal.journal_dir().glob("*.json"))
     rec = json.loads(rec_path.read_text())
     # the state a flush leaves when killed right after create_run: the record names the run
-    tracking._mlflow()
+    mlflow_store.open_store()
     from mlflow.tracking import MlflowClient
 
-    exp = tracking.ensure_experiment("nbv-quick")
+    exp = mlflow_store.ensure_experiment("nbv-quick")
     rec["run_id"] = MlflowClient().create_run(exp, start_time=rec["start_ms"]).info.run_id
     rec_path.write_text(json.dumps(rec))
-    assert tracking.flush_journal() == 1
+    assert journal.flush_journal() == 1
     _, found = runs(results)
     labels = [r for r in found if r.data.tags.get("nbv.rule") == "label"]
     assert len(labels) == 1 and labels[0].info.run_id == rec["run_id"]
@@ -148,11 +148,11 @@ def test_a_flush_interrupted_after_creating_the_run_does_not_log_it_twice(result
 
 
 def test_without_the_journal_a_job_logs_at_once(results, tmp_path):
-    from nbv import tracking
+    from nbv import journal, tracking
 
     with tracking.job_run("prepare", "quick", {"seed": 0}, {"object": "box"}, journal=True) as r:
         assert isinstance(r, tracking.Run)
-    assert not tracking.journal_dir().exists()
+    assert not journal.journal_dir().exists()
     _, found = runs(results)
     assert [r.info.status for r in found if r.data.tags["nbv.rule"] == "prepare"] == ["FINISHED"]
 
@@ -162,7 +162,7 @@ def test_a_killed_invocations_parent_is_ended_killed_by_the_next_invocations_flu
     creates the killed invocation's parent run. It carries that invocation's driver (not the
     flushing one's) and is KILLED at once; the parent of an invocation that still runs stays
     RUNNING with its own driver's pid, for that invocation to end."""
-    from nbv import tracking
+    from nbv import journal, tracking
 
     art = tmp_path / "box.json"
     art.write_text("{}")
@@ -178,7 +178,7 @@ def test_a_killed_invocations_parent_is_ended_killed_by_the_next_invocations_flu
 
             os.environ.update(NBV_DRIVER_PID=str(me.pid), NBV_DRIVER_START=process_start(me.pid),
                               NBV_DRIVER_HOST=__import__("socket").gethostname())
-            assert tracking.flush_journal() == 2
+            assert journal.flush_journal() == 2
         finally:
             for k in ("NBV_DRIVER_PID", "NBV_DRIVER_START", "NBV_DRIVER_HOST"):
                 os.environ.pop(k, None)
@@ -209,12 +209,12 @@ def test_the_training_logs_the_journal_in_a_child_process_beside_its_work(result
     ``python -m nbv.tracking flush`` child while the job's body runs, and the job waits for it;
     the job's own run is logged at once. A journalled job after it (an evaluation) leaves its
     record for the workflow's end, which ``python -m nbv.tracking flush`` also logs."""
-    from nbv import tracking
+    from nbv import journal, tracking
 
     art = tmp_path / "box.json"
     art.write_text("{}")
     assert job(results, art).returncode == 0
-    assert len(list(tracking.journal_dir().glob("*.json"))) == 1
+    assert len(list(journal.journal_dir().glob("*.json"))) == 1
     monkeypatch.setenv("NBV_TRACKING_JOURNAL", "1")
     started = []
     real = tracking.flush_journal_in_background
@@ -229,12 +229,12 @@ def test_the_training_logs_the_journal_in_a_child_process_beside_its_work(result
         assert isinstance(r, tracking.Run)
         assert len(started) == 1 and started[0] is not None
     assert started[0].returncode == 0                   # waited for before the job ended
-    assert not list(tracking.journal_dir().glob("*.json"))
+    assert not list(journal.journal_dir().glob("*.json"))
     _, found = runs(results)
     assert sorted(r.data.tags["nbv.rule"] for r in found) == ["label", "train", "workflow"]
 
     with tracking.job_run("evaluate", "quick", {"seed": 0}, {"object": "box"}, journal=True) as r:
-        assert isinstance(r, tracking.JournalRun)
+        assert isinstance(r, journal.JournalRun)
         r.metrics({"coverage": 0.9})
     p = subprocess.run([sys.executable, "-m", "nbv.tracking", "flush"], cwd=REPO, text=True,
                        capture_output=True, timeout=120)

@@ -159,7 +159,7 @@ def test_logged_mlflow_model_loads_and_predicts(dataset, results, tmp_path, mode
     weights are not part of the pickled module. (FC's bf16 weight copy: the ShadowAdam test.)"""
     import mlflow
 
-    from nbv import tracking
+    from nbv import mlflow_store
     from nbv.planning import load_network
 
     out = tmp_path / model
@@ -167,7 +167,7 @@ def test_logged_mlflow_model_loads_and_predicts(dataset, results, tmp_path, mode
     run(train_cfg(dataset, out, model, 1, *extra))
     m = json.loads((out / "metrics.json").read_text())
     assert m["mlflow_model_uri"]
-    mlflow.set_tracking_uri(tracking.tracking_uri())
+    mlflow.set_tracking_uri(mlflow_store.tracking_uri())
     a = load_network(m["mlflow_model_uri"], model)
     b = load_network(out / "best.pt", model)
     from nbv.planning import State
@@ -181,7 +181,7 @@ def test_train_metrics_checkpoints_mlflow(dataset, results, tmp_path):
     import mlflow
     import mlflow.pytorch
 
-    from nbv import tracking
+    from nbv import mlflow_store
 
     out = tmp_path / "voxnet"
     best = run(train_cfg(dataset, out, "voxnet", 3))
@@ -211,8 +211,8 @@ def test_train_metrics_checkpoints_mlflow(dataset, results, tmp_path):
     vm = VoxNet()
     vm.load_state_dict(bk["model"])
     # MLflow: step metrics, logged + registered model, models:/ URI
-    mlflow.set_tracking_uri(tracking.tracking_uri())
-    assert tracking.tracking_uri().startswith(f"sqlite:///{results}")
+    mlflow.set_tracking_uri(mlflow_store.tracking_uri())
+    assert mlflow_store.tracking_uri().startswith(f"sqlite:///{results}")
     client = mlflow.MlflowClient()
     hist = client.get_metric_history(m["mlflow_run_id"], "test_acc")
     assert [x.step for x in hist] == [1, 2, 3]
@@ -235,7 +235,7 @@ def test_learns_a_simple_function_quickly(results, tmp_path):
 def test_resume_equals_uninterrupted_and_seed_determinism(dataset, results, tmp_path):
     import mlflow
 
-    from nbv import tracking
+    from nbv import mlflow_store
 
     common = ["train.log_model=false"]
     a = tmp_path / "a"
@@ -253,7 +253,7 @@ def test_resume_equals_uninterrupted_and_seed_determinism(dataset, results, tmp_
         assert ha["history"][k] == hb["history"][k], k
         assert ha["history"][k] == pytest.approx(hc["history"][k], rel=1e-6, abs=1e-7), k
     assert hc["mlflow_run_id"] == json.loads((c / "metrics.json").read_text())["mlflow_run_id"]
-    mlflow.set_tracking_uri(tracking.tracking_uri())
+    mlflow.set_tracking_uri(mlflow_store.tracking_uri())
     steps = [x.step for x in mlflow.MlflowClient().get_metric_history(hc["mlflow_run_id"],
                                                                         "train_loss")]
     assert steps == [1, 2, 3]

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from .. import tracking
+from .. import mlflow_store, tracking
 from ..io import NBVError
 from .loop import model_name
 
@@ -75,14 +75,14 @@ def open_run(cfg: DictConfig, name: str, run_id: str | None, params: dict):
                               enabled=enabled, flush="background") as run:
             yield run
         return
-    tracking.check_tracking()
-    mlflow = tracking._mlflow()
+    mlflow_store.check_tracking()
+    mlflow = mlflow_store.open_store()
     try:
-        active = tracking.retry(lambda: mlflow.start_run(run_id=run_id))
+        active = mlflow_store.retry(lambda: mlflow.start_run(run_id=run_id))
     except Exception as e:
         raise NBVError(f"resume: MLflow run {run_id} of the checkpoint cannot be reopened in "
-                       f"{tracking.redact_uri(tracking.tracking_uri())} ({e}); delete last.pt to "
-                       "start over") from e
+                       f"{mlflow_store.redact_uri(mlflow_store.tracking_uri())} ({e}); delete "
+                       "last.pt to start over") from e
     run = tracking.Run(mlflow, active)
     run.tags({"nbv.resumed": "true", **tracking.scheduler_tags()})   # this process now
     ok = False
@@ -90,7 +90,7 @@ def open_run(cfg: DictConfig, name: str, run_id: str | None, params: dict):
         yield run
         ok = True
     finally:
-        tracking.retry(lambda: mlflow.end_run("FINISHED" if ok else "FAILED"))
+        mlflow_store.retry(lambda: mlflow.end_run("FINISHED" if ok else "FAILED"))
 
 
 def _ensure_parent_for_multirun(cfg: DictConfig) -> None:
@@ -132,7 +132,7 @@ def _log_model(run, model: torch.nn.Module, preset: str, name: str, register: bo
         out = model(torch.from_numpy(example)).numpy()
     sig = infer_signature(example, out)
     reg = registered_name(preset, name, split) if register else None
-    info = tracking.retry(lambda: mlflow.pytorch.log_model(
+    info = mlflow_store.retry(lambda: mlflow.pytorch.log_model(
         model, name=f"{name}-{preset}-{split}", signature=sig, input_example=example, registered_model_name=reg,
         serialization_format="pickle",
         pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"]))

@@ -120,9 +120,9 @@ def load_model(source: str | Path, name: str | None = None):
     if p.is_dir() or "://" in s or s.startswith(("runs:/", "models:/")):
         import mlflow.pytorch
 
-        from .. import tracking
+        from .. import mlflow_store
 
-        tracking._mlflow()
+        mlflow_store.open_store()
         try:
             model = mlflow.pytorch.load_model(s, map_location="cpu")
         except Exception as e:

@@ -7,7 +7,7 @@ sidecar gives; every shard empty is an error naming each object.
 
 Reads only the shards' JSON sidecars, so the training can start while :mod:`.summarize` draws
 the dataset's tables and figures. Its run is journalled like the per-object jobs' (no MLflow
-import; :func:`nbv.tracking.flush_journal`).
+import; :func:`nbv.journal.flush_journal`).
 """
 
 from __future__ import annotations

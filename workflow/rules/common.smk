@@ -4,7 +4,7 @@
 import os
 import time
 
-from nbv import app, folders, processes, tracking
+from nbv import app, folders, journal, processes, tracking
 from nbv import workflow as nw
 from nbv.geometry.mesh import NAME_PATTERN
 from nbv.damage import DamageLedger
@@ -26,8 +26,8 @@ os.environ.setdefault(
     "NBV_INVOCATION", time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
 )
 # Every job but the training journals its run (no MLflow import, ~5 s each); onstart,
-# onsuccess, onerror and a child process of the training log them (nbv.tracking.flush_journal).
-os.environ.setdefault(tracking.JOURNAL_ENV, "1")
+# onsuccess, onerror and a child process of the training log them (nbv.journal.flush_journal).
+os.environ.setdefault(journal.JOURNAL_ENV, "1")
 # The preset of the default target (quick, paper or custom-<meshes folder>); its results folder
 # is folders.folder_of(DEFAULT, config): the preset, <preset>-<hash of the overrides> or name=.
 # (`--config meshes=` arrives as None, like no meshes at all: the raw arguments tell them apart)

@@ -162,6 +162,49 @@ def test_reading_changes_no_file_and_a_damaged_shard_is_set_aside_by_the_run(wor
         assert "Nothing to be done" in smk(work, "-n").stdout
 
 
+def test_reading_the_snakefile_changes_no_file(tmp_path):
+    """Parsing the Snakefile and building the DAG without running a job (`snakemake -n`,
+    --summary, --lint) in a directory that holds a small results folder of the quick preset: a
+    damaged shard, a shard without its sidecar, an object's info.json, the journal record of a
+    killed job and a lock left by a killed run all keep their bytes and mtimes, and no file
+    appears outside Snakemake's own .snakemake/ (no MLflow store, no other results folder). No
+    job runs, so this needs no DAG run first (the custom-folder case after a run:
+    test_reading_changes_no_file_and_a_damaged_shard_is_set_aside_by_the_run)."""
+    from nbv.workflow import object_sets
+
+    a, b = object_sets("quick", {"preset": "quick"})[0][:2]
+    out = tmp_path / "results" / "quick"
+    files = {
+        out / "shards" / f"{a}.npz": b"not the shard the sidecar names",
+        out / "shards" / f"{a}.json": json.dumps({"sha256": "0" * 64}).encode(),
+        out / "shards" / f"{b}.npz": b"a shard without its sidecar",
+        out / "objects" / a / "info.json": json.dumps({"name": a}).encode(),
+        tmp_path / "results" / ".mlflow-journal" / "killed.json": json.dumps(
+            {"schema": "nbv-journal/1", "status": "RUNNING", "tags": {"nbv.pid": "1"}}).encode(),
+        tmp_path / ".snakemake" / "locks" / "0.input.lock": b"/nowhere/input\n",
+    }
+    for f, data in files.items():
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_bytes(data)
+        os.utime(f, ns=(1_600_000_000_000_000_000, 1_600_000_000_000_000_000))
+    before = snapshot(tmp_path)
+    env = {**os.environ, "NBV_TRACKING": "on", "NBV_RESULTS": str(tmp_path / "results")}
+    for k in ("MLFLOW_TRACKING_URI", "NBV_INVOCATION", "NBV_PARENT_RUN_ID"):
+        env.pop(k, None)
+    for extra in (["-n"], ["--summary"], ["--lint"]):
+        p = subprocess.run([SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(tmp_path), "--cores", "2",
+                            *extra], capture_output=True, text=True, timeout=600, env=env)
+        assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+        after = snapshot(tmp_path)
+        assert {f: after.get(f) for f in before} == before, extra
+        new = sorted(set(after) - set(before))
+        assert all(f.startswith(".snakemake/") for f in new), (extra, new)
+        if extra == ["-n"]:
+            assert f"{a}.npz does not match the sha256 in its sidecar {a}.json" in p.stderr
+            assert f"{b}.json is missing beside {b}.npz" in p.stderr
+            assert "(a dry run changes nothing)" in p.stderr
+
+
 def dry(cwd: Path, *args: str, snakefile: str | None = SNAKEFILE, directory: Path | None = None,
         ok: bool = True) -> subprocess.CompletedProcess:
     """snakemake -n [-s SNAKEFILE] [--directory DIR] ARGS in ``cwd``, tracking off."""

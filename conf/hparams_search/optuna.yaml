@@ -1,5 +1,5 @@
 # @package _global_
-# Hyperparameter search with the Optuna sweeper: python -m nbv.train -m hparams_search=optuna
+# Hyperparameter search with the Optuna sweeper: python -m nbv.stages.train -m hparams_search=optuna
 # The app returns the chosen checkpoint's score on the validation objects (train.select_metric;
 # test top-1 without validation objects), which the sweeper maximises.
 defaults:

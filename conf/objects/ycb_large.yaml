@@ -4,8 +4,9 @@
 # the bleach cleanser and the windex bottle, are bottles of other profiles and stay in.
 # At the paper's settings (640x480, S_cov 0.95) three small objects, 062_dice, 072-d_toy_airplane
 # and 072-e_toy_airplane, give no example: too small for 3 ISS keypoints (12 mm radii) in the
-# overlap of any candidate, every reconstruction ends with no valid candidate; their label job
-# stops with that message; `objects=ycb_large_paper` leaves them out (docs/method.md).
+# overlap of any candidate, every reconstruction ends with no valid candidate; their label jobs
+# write shards of 0 examples with the reason, and the dataset is built from the other objects and
+# names them under refused meshes; `objects=ycb_large_paper` leaves them out (docs/method.md).
 defaults:
   - ycb_paper
   - _self_

@@ -23,7 +23,7 @@ train:
   - 051_large_clamp
   - 061_foam_brick
   - 077_rubiks_cube
-# Held out, mirroring the paper's bottle, iron and telephone (see README "Objects").
+# Held out, mirroring the paper's bottle, iron and telephone (docs/method.md, "Objects").
 test:
   - 006_mustard_bottle
   - 035_power_drill

@@ -1,5 +1,6 @@
 # Evaluation stages: reconstruct each held-out test object with every planner, then the report.
-# Uses hydra_args_of, MODELS and the input helpers from common.smk, and train.smk's outputs.
+# Uses hydra_args_of, the input helpers from common.smk (the networks of models_of and their
+# checkpoints: _eval_models, eval_model_args), and train.smk's outputs.
 
 rule evaluate_object:
     input:

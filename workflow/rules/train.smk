@@ -1,5 +1,6 @@
 # Training stages: one job per network and split on the preset's dataset, then the comparison.
-# Uses hydra_args_of, MODELS, the split/epochs overrides and the resource helpers from common.smk.
+# Uses hydra_args_of, the split/epochs/seed overrides, the DAgger and selection inputs,
+# train_metrics (the networks of models_of) and the resource helpers from common.smk.
 # {split}: `example` (the paper's 80/20 of examples; evaluated, logged and registered in MLflow)
 # or `object` (whole objects held out; compared only, not logged as a model).
 

@@ -1,6 +1,6 @@
 # Hydra multirun sweeps as SLURM jobs, through hydra-submitit-launcher 1.2 (in requirements.lock):
-#   python -m nbv.train -m hydra/launcher=slurm model=nbvnet,voxnet,fc io.index=results/paper/dataset/index.json
-#   python -m nbv.train -m hydra/launcher=slurm hparams_search=optuna ...      # Optuna trials as jobs
+#   python -m nbv.stages.train -m hydra/launcher=slurm model=nbvnet,voxnet,fc io.index=results/paper/dataset/index.json
+#   python -m nbv.stages.train -m hydra/launcher=slurm hparams_search=optuna ...      # Optuna trials as jobs
 # Each sweep job is one SLURM job (a job array); the launcher waits for all of them and the sweep's
 # MLflow runs are grouped under one parent as with the basic launcher. Site settings on the command
 # line: hydra.launcher.partition=gpu hydra.launcher.account=myproj hydra.launcher.gpus_per_node=1

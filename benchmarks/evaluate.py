@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/evaluate.py [--preset quick] [--object 006_mustard_bottle]
                                             [--states 40] [--repeats 5] [--threads 1]
+                                            [--objects DIR] [--train DIR] [overrides ...]
 
 * Decision time: the median over ``--states`` reconstruction states (the grids met along the
   oracle's and the random planner's episodes of the object, so every planner sees the same
@@ -14,10 +15,14 @@
   median and max wall time over the object's initial poses (11 renders each: the initial view
   and 10 next-best views, repeated poses rendered again, as a real sensor would).
 
-Networks: ``results/<preset>/train/example/<model>/best.pt`` when it exists, else a randomly initialised
-network of the same architecture (the time of a forward pass does not depend on the weights; the
-output says which). The figures go to ``benchmarks/results/evaluate.md`` (:mod:`record`); the last
-line printed is their JSON.
+The object: ``<--objects>/<object>/mesh.ply`` and ``surface.npz`` (default
+``results/<preset>/objects``, else the prepared object of any results folder). Networks
+(``--models``, default the paper DAG's): ``<--train>/<model>/best.pt`` (default
+``results/<preset>/train/example``) when it exists, else a randomly initialised network of the
+same architecture (the time of a forward pass does not depend on the weights; the output says
+which). Positional arguments are Hydra overrides of the preset (e.g. ``eval.n_episodes=2``). The
+figures go to ``benchmarks/results/evaluate.md`` (:mod:`record`; ``--out``: another folder); the
+last line printed is their JSON.
 """
 
 from __future__ import annotations
@@ -35,6 +40,14 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 
+def shown(path: Path) -> str:
+    """``path`` relative to the repository where it lies inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="quick")
@@ -43,6 +56,14 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--budget", type=int, default=10)
+    ap.add_argument("--objects", type=Path, default=None,
+                    help="folder of prepared objects (<object>/mesh.ply, surface.npz)")
+    ap.add_argument("--train", type=Path, default=None, help="folder of <model>/best.pt")
+    ap.add_argument("--models", default=None, help="comma-separated networks (default: the DAG's)")
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides of the preset")
+    import record
+
+    record.add_out(ap)
     a = ap.parse_args()
 
     import torch
@@ -59,9 +80,10 @@ def main() -> None:
 
     set_threads(a.threads)
     with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
-        cfg = compose("config", overrides=[f"experiment={a.preset}", "tracking=false"])
-    obj_dir = REPO / "results" / a.preset / "objects" / a.object
-    if not (obj_dir / "mesh.ply").is_file():   # the prepared mesh does not depend on the preset
+        cfg = compose("config", overrides=[f"experiment={a.preset}", "tracking=false", *a.overrides])
+    obj_dir = (a.objects or REPO / "results" / a.preset / "objects") / a.object
+    if a.objects is None and not (obj_dir / "mesh.ply").is_file():
+        # the prepared mesh does not depend on the preset
         found = sorted((REPO / "results").glob(f"*/objects/{a.object}/mesh.ply"))
         obj_dir = found[0].parent if found else obj_dir
     if not (obj_dir / "mesh.ply").is_file():
@@ -74,11 +96,12 @@ def main() -> None:
     rays = world.ray_table()
 
     nets, sources = [], {}
-    for n in dag_models():
-        ck = REPO / "results" / a.preset / "train" / "example" / n / "best.pt"
+    train = a.train or REPO / "results" / a.preset / "train" / "example"
+    for n in (a.models.split(",") if a.models else dag_models()):
+        ck = train / n / "best.pt"
         if ck.is_file():
             nets.append(load_network(ck, n))
-            sources[n] = str(ck.relative_to(REPO))
+            sources[n] = shown(ck)
         else:
             torch.manual_seed(0)
             nets.append(NetworkPlanner(build(n), n))
@@ -144,12 +167,10 @@ def main() -> None:
         load = os.getloadavg()[0]
     except OSError:
         pass
-    import record
-
     log = record.Log()
     say = log.say
 
-    say(f"object {a.object} ({obj_dir.relative_to(REPO)}; {a.preset} preset, {cfg.sensor.width}x{cfg.sensor.height}), "
+    say(f"object {a.object} ({shown(obj_dir)}; {a.preset} preset, {cfg.sensor.width}x{cfg.sensor.height}), "
           f"{len(states)} states x {a.repeats} calls, {a.threads} thread(s), load avg {load}")
     say(f"world (renders, masks, keypoints) built in {t_world:.2f} s; ray table "
           f"{rays.idx.shape} (candidates, rays, voxels per ray)")
@@ -160,9 +181,10 @@ def main() -> None:
     for n in nets:
         say(f"  {n.name} is {med['unknown_voxels'] / med[n.name]:.1f}x faster than unknown_voxels and "
               f"{med['entropy_ig'] / med[n.name]:.1f}x faster than entropy_ig")
-    say(f"NBV-Net under 1 ms: {'yes' if med['nbvnet'] < 1.0 else 'NO'} ({med['nbvnet']:.3f} ms; "
-          f"forward by the {nets[0].path} path, fixed by the kernels switch)")
-    say(f"episode of {a.budget} next-best views with NBV-Net, rendering included: median "
+    if "nbvnet" in med:
+        say(f"NBV-Net under 1 ms: {'yes' if med['nbvnet'] < 1.0 else 'NO'} ({med['nbvnet']:.3f} ms; "
+            f"forward by the {nets[0].path} path, fixed by the kernels switch)")
+    say(f"episode of {a.budget} next-best views with {nbv.name}, rendering included: median "
           f"{np.median(ep_s):.3f} s, max {np.max(ep_s):.3f} s over {len(ep_s)} initial poses "
           f"({a.budget + 1} renders each; per episode: render {parts['render']:.3f} s, grid + P_acu "
           f"{parts['grid']:.3f} s, decisions {parts['decide']:.3f} s); under 1 s: "
@@ -173,7 +195,7 @@ def main() -> None:
                       "episode_s_median": float(np.median(ep_s)), "episode_s_max": float(np.max(ep_s)),
                       "episode_views": a.budget, "episode_parts_s": parts, "network_sources": sources,
                       "nbvnet_forward": nets[0].path}
-    say(f"written to {log.write('evaluate', figures)}")
+    say(f"written to {log.write('evaluate', figures, a.out)}")
     print(json.dumps(figures, sort_keys=True))
 
 

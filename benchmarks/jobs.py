@@ -8,11 +8,15 @@ Times, as medians of ``--runs`` fresh processes:
   viewer, ``nbv.geometry.mesh.o3d``);
 - one ``prepare`` job of the quick preset (``python -m nbv.stages.prepare``) with tracking off,
   logging its run at once (as outside Snakemake), and journalling it (as under Snakemake); then
-  one process that logs the journalled runs (``flush_journal``), and a flush of 40 records per
-  run (MLflow imported, store open);
+  one process that logs the journalled runs (``flush_journal``), and a flush of
+  ``--flush-records`` (40) records, per run (MLflow imported, store open);
 - in this process, drawing four 32^3 occupancy grids (the dataset summary's ``grids.png``) with
   ``Axes3D.voxels`` and with ``nbv.figures.draw_grid`` (one collection of visible faces).
-Writes benchmarks/results/jobs.md.
+
+``--cases`` picks the tracking cases of the prepare job (default ``off,live,journal``) and
+``--panels`` the ways of drawing the grids (default ``voxels,faces``; ``Axes3D.voxels`` takes
+minutes on the synthetic grid drawn when the quick preset's shards are absent).
+Writes benchmarks/results/jobs.md (``--out``: another folder).
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from record import Log, wall  # noqa: E402
+from record import Log, add_out, wall  # noqa: E402
 
 
 
@@ -50,7 +54,7 @@ def grids_for_panel():
     return [g] * 4, "a synthetic grid"
 
 
-def time_panels(runs: int) -> tuple[float, float, str]:
+def time_panels(runs: int, ways: list[str]) -> tuple[dict[str, float], str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -71,6 +75,8 @@ def time_panels(runs: int) -> tuple[float, float, str]:
     out = {}
     with tempfile.TemporaryDirectory() as d:
         for name, draw in (("voxels", old), ("faces", figures.draw_grid)):
+            if name not in ways:
+                continue
             ts = []
             for _ in range(runs):
                 t0 = time.perf_counter()
@@ -80,7 +86,7 @@ def time_panels(runs: int) -> tuple[float, float, str]:
                 figures.save(fig, Path(d) / f"{name}.png")
                 ts.append(time.perf_counter() - t0)
             out[name] = statistics.median(ts)
-    return out["voxels"], out["faces"], what
+    return out, what
 
 
 FLUSH = """
@@ -98,22 +104,34 @@ print((time.perf_counter() - t0) / n)
 """
 
 
-def flush_per_run(n: int) -> float:
-    """Milliseconds per run of one flush of ``n`` journal records (MLflow imported, store open)."""
-    with tempfile.TemporaryDirectory() as d:
-        env = {**os.environ, "NBV_RESULTS": d, "NBV_INVOCATION": "bench", "NBV_TRACKING_JOURNAL": "1"}
-        p = subprocess.run([sys.executable, "-c", FLUSH, str(n)], cwd=REPO, env=env,
-                           capture_output=True, text=True)
-        if p.returncode != 0:
-            raise SystemExit(p.stderr[-2000:])
-        return 1000 * float(p.stdout.split()[-1])
+def flush_per_run(n: int, results: Path) -> float:
+    """Milliseconds per run of one flush of ``n`` journal records (MLflow imported, the store of
+    ``results`` open; the store is created first if it is not there, untimed)."""
+    env = {**os.environ, "NBV_RESULTS": str(results), "NBV_INVOCATION": "bench",
+           "NBV_TRACKING_JOURNAL": "1"}
+    p = subprocess.run([sys.executable, "-c", FLUSH, str(n)], cwd=REPO, env=env,
+                       capture_output=True, text=True)
+    if p.returncode != 0:
+        raise SystemExit(p.stderr[-2000:])
+    return 1000 * float(p.stdout.split()[-1])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--object", default="025_mug")
+    ap.add_argument("--flush-records", type=int, default=40,
+                    help="journal records of the timed flush (per-run milliseconds)")
+    ap.add_argument("--cases", default="off,live,journal",
+                    help="tracking cases of the timed prepare job (off, live, journal)")
+    ap.add_argument("--panels", default="voxels,faces",
+                    help="ways of drawing the grid panel (voxels: Axes3D.voxels; faces: draw_grid)")
+    add_out(ap)
     a = ap.parse_args()
+    cases_run = [c for c in a.cases.split(",") if c]
+    panels = [p for p in a.panels.split(",") if p]
+    if bad := set(cases_run) - {"off", "live", "journal"} or set(panels) - {"voxels", "faces"}:
+        raise SystemExit(f"unknown --cases/--panels: {sorted(bad)}")
     log = Log()
     py = sys.executable
     figs: dict = {}
@@ -130,11 +148,14 @@ def main() -> None:
         job = [py, "-m", "nbv.stages.prepare", "experiment=quick", "preset=bench", f"object={a.object}",
                f"io.out={d}/objects/{a.object}"]
         base = {"NBV_RESULTS": str(res), "NBV_INVOCATION": "bench"}
-        for k in ("MLFLOW_TRACKING_URI", "NBV_PARENT_RUN_ID", "NBV_TRACKING_JOURNAL"):
-            os.environ.pop(k, None)
-        wall(job, 1, {**base})                      # creates the store (its schema migration)
+        for k in ("MLFLOW_TRACKING_URI", "NBV_PARENT_RUN_ID", "NBV_TRACKING_JOURNAL", "NBV_TRACKING"):
+            os.environ.pop(k, None)             # each case sets its own tracking
+        if "live" in cases_run:
+            wall(job, 1, {**base})                  # creates the store (its schema migration)
         cases = (("off", {"NBV_TRACKING": "off"}), ("live", {}), ("journal", {"NBV_TRACKING_JOURNAL": "1"}))
         for name, env in cases:
+            if name not in cases_run:
+                continue
             t = statistics.median(wall(job, a.runs, {**base, **env}))
             figs[f"prepare_{name}_s"] = t
             log.say(f"prepare job, tracking {name:8s}        {t:6.2f} s  ({t / floor:4.1f}x the floor)")
@@ -142,13 +163,18 @@ def main() -> None:
         t = wall([py, "-c", "from nbv import tracking; print(tracking.flush_journal())"], 1, base)[0]
         figs["flush_s"], figs["flush_runs"] = t, n
         log.say(f"flush_journal of {n} runs, one process  {t:6.2f} s  (import mlflow included)")
-    per_run = flush_per_run(40)
-    figs["flush_per_run_ms"] = per_run
-    log.say(f"flush_journal, per run (40 records, store open) {per_run:5.0f} ms")
-    v, f, what = time_panels(a.runs)
-    figs.update({"panel_voxels_s": v, "panel_faces_s": f, "panel_grids": what})
-    log.say(f"4 grids ({what}): Axes3D.voxels {v:.2f} s, draw_grid {f:.2f} s ({v / f:.1f}x faster)")
-    log.write("jobs", figs)
+        per_run = flush_per_run(a.flush_records, res)       # the store of the flush above
+        figs["flush_per_run_ms"] = per_run
+        log.say(f"flush_journal, per run ({a.flush_records} records, store open) {per_run:5.0f} ms")
+    t, what = time_panels(a.runs, panels)
+    figs.update({f"panel_{k}_s": v for k, v in t.items()} | {"panel_grids": what})
+    if "voxels" in t and "faces" in t:
+        log.say(f"4 grids ({what}): Axes3D.voxels {t['voxels']:.2f} s, draw_grid {t['faces']:.2f} s "
+                f"({t['voxels'] / t['faces']:.1f}x faster)")
+    else:
+        log.say(f"4 grids ({what}): " + ", ".join(
+            f"{'Axes3D.voxels' if k == 'voxels' else 'draw_grid'} {v:.2f} s" for k, v in t.items()))
+    log.say(f"written to {log.write('jobs', figs, a.out)}")
 
 
 if __name__ == "__main__":

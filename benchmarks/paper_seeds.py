@@ -6,7 +6,7 @@ seed meets, each cell's range and mean over the seeds, and whether the mean meet
 
 Reads ``benchmarks/results/paper_targets_<tag>.md`` (and ``..._e<N>.md`` with ``--episodes N``)
 for every seed, trains and evaluates nothing, and writes
-``benchmarks/results/paper_seeds_<name>[_e<N>].md``. A cell is met within 1 point of
+``benchmarks/results/paper_seeds_<name>[_e<N>].md`` (``--out``: another folder, for both). A cell is met within 1 point of
 ``unknown_voxels`` and 3 of the oracle (:func:`nbv.tables.target_cells`).
 """
 
@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from record import REPO, Log  # noqa: E402
+from record import Log, add_out  # noqa: E402
 
 from nbv.tables import target_cells  # noqa: E402
 
@@ -49,13 +49,13 @@ def main() -> None:
     ap.add_argument("--tag", required=True, help="paper_targets tag with {seed} in it")
     ap.add_argument("--seeds", type=int, nargs="+", required=True)
     ap.add_argument("--episodes", type=int, default=None, help="read the --episodes N results")
+    add_out(ap)
     a = ap.parse_args()
     if "{seed}" not in a.tag:
         raise SystemExit(f"--tag {a.tag!r}: needs {{seed}} where the seed goes")
     sfx = f"_e{a.episodes}" if a.episodes else ""
     log = Log()
-    figs = {s: figures_of(REPO / "benchmarks" / "results"
-                          / f"paper_targets_{a.tag.format(seed=s)}{sfx}.md") for s in a.seeds}
+    figs = {s: figures_of(a.out / f"paper_targets_{a.tag.format(seed=s)}{sfx}.md") for s in a.seeds}
     model = {f["model"] for f in figs.values()}
     if len(model) != 1:
         raise SystemExit(f"the seeds' results are of different networks: {sorted(model)}")
@@ -98,7 +98,7 @@ def main() -> None:
     out = log.write(f"paper_seeds_{a.name}{sfx}",
                     {"tag": a.tag, "seeds": a.seeds, "model": model, "episodes": a.episodes or 10,
                      "per_seed": {str(k): v for k, v in per_seed.items()}, "cells": summary,
-                     "seeds_all_six": all6, "mean_cells_met": mean_met})
+                     "seeds_all_six": all6, "mean_cells_met": mean_met}, a.out)
     print(out)
 
 

@@ -28,7 +28,7 @@ chosen checkpoint (``--checkpoint last``: the last epoch's weights, their moving
 (``unknown_voxels``, the oracle, ``oracle_free``, ``random``) are evaluated once into
 ``<work>/baselines`` and shared by every tag.
 A step whose outputs exist is not run again. The table goes to
-``benchmarks/results/paper_targets_<tag>.md`` (:mod:`record`).
+``benchmarks/results/paper_targets_<tag>.md`` (:mod:`record`; ``--out``: another folder).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from record import REPO, Log, run_logged as run  # noqa: E402
+from record import REPO, Log, add_out, run_logged as run  # noqa: E402
 
 from nbv.tables import target_cells  # noqa: E402
 
@@ -89,6 +89,7 @@ def main() -> None:
                     "(eval.n_episodes; default: the preset's 10): other episodes, for every "
                     "planner, in folders and a result file of their own (<tag>_e<N>)")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides for training")
+    add_out(ap)
     a = ap.parse_args()
     results, work = Path(a.results), Path(a.work)
     index = REPO / (a.index or results / "dataset" / "index.json")
@@ -102,7 +103,8 @@ def main() -> None:
                          "same --config as the data stages: bash scripts/run.sh <that --config> "
                          + " ".join(str(f) for f in held if f.suffix == ".npz"))
     log = Log()
-    log.say(f"{index.relative_to(REPO)}, {a.model} ({a.checkpoint} checkpoint), overrides: "
+    shown = index.relative_to(REPO) if index.is_relative_to(REPO) else index
+    log.say(f"{shown}, {a.model} ({a.checkpoint} checkpoint), overrides: "
             f"{' '.join(a.overrides) or '(none)'}")
     t0 = time.perf_counter()
     ep = [f"eval.n_episodes={a.episodes}"] if a.episodes else []
@@ -198,7 +200,7 @@ def report(a, base: dict, net: dict, figures: dict, log, t0: float) -> None:
     log.say(f"all targets {'met' if met else 'not met'}; {time.perf_counter() - t0:.0f} s")
     figures["met"] = met
     figures["episodes"] = a.episodes or 10
-    print(log.write(a.result, figures))
+    print(log.write(a.result, figures, a.out))
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ The clouds are rendered here from a box at the paper preset's sensor (two views)
 NBV-Net runs in NumPy (`nbv.planning.numpy_net`); `--model nbv/data/nbvnet_paper.pt` forces the
 PyTorch path, timed too. As this machine's floor it times a bare `python -c "import numpy"`
 (interpreter and NumPy start-up, which every run pays) and, for the PyTorch path, a bare
-`python -c "import torch"`. Writes benchmarks/results/plan.md.
+`python -c "import torch"`. Writes benchmarks/results/plan.md (``--out``: another folder).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from record import Log, wall  # noqa: E402
+from record import Log, add_out, wall  # noqa: E402
 
 
 
@@ -53,7 +53,9 @@ def clouds(folder: Path) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--grid", default="results/quick/shards/025_mug.npz")
+    ap.add_argument("--grid", default="results/quick/shards/025_mug.npz",
+                    help="a shard (or .npz of grids) with at least 6 grids: grid 5 is planned for")
+    add_out(ap)
     a = ap.parse_args()
     log = Log()
     nbv = [sys.executable, "-m", "nbv.cli", "plan"]
@@ -76,7 +78,7 @@ def main() -> None:
                     f"{min(w):.2f} s) = {m / figs['import_numpy_s']:.1f} x the bare `import numpy` "
                     f"({figs['import_numpy_s']:.2f} s), {m / figs['import_torch_s']:.2f} x the bare "
                     f"`import torch` ({figs['import_torch_s']:.2f} s)")
-    log.write("plan", figs)
+    log.say(f"written to {log.write('plan', figs, a.out)}")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,12 @@ stated against two floors timed here before the DAG starts:
 Per stage it sums the job seconds of the rules' ``benchmark:`` files. The criteria, read from
 the evaluation summaries: on every held-out object each network's mean coverage after 3
 next-best views (fixed budget) is at least ``random``'s, and at most half of its first choices
-go to one class. The table goes to ``benchmarks/results/quick_dag.md`` (:mod:`record`).
+go to one class. The table goes to ``benchmarks/results/quick_dag.md`` (:mod:`record`; ``--out``:
+another folder). Snakemake's output is kept in ``results/<name>/snakemake.log``.
+
+``--from DIR`` runs no DAG: it reports on a finished run's folder (its ``snakemake.log``, the
+rules' ``benchmarks/`` files and ``eval/*/summary.json``; a run kept with ``--keep``, or the
+stub folder of ``tests/test_benchmarks.py``), the floors measured as always.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from record import REPO, Log, wall  # noqa: E402
+from record import REPO, Log, add_out, wall  # noqa: E402
 
 STAMP = re.compile(r"^\[(\w{3} \w{3} +\d+ \d\d:\d\d:\d\d \d{4})\]$")
 
@@ -87,35 +92,54 @@ def criteria(results: Path) -> dict:
     return out
 
 
+def run_dag(results: Path, name: str, cores: int) -> tuple[float, str]:
+    """Build the default target into an empty ``results`` (``--config name=<name>``): the
+    command's seconds and Snakemake's output (also kept in ``results/snakemake.log``)."""
+    shutil.rmtree(results, ignore_errors=True)
+    t0 = time.perf_counter()
+    p = subprocess.run([str(REPO / ".venv" / "bin" / "snakemake"), "--cores", str(cores),
+                        "--config", f"name={name}"], cwd=REPO, capture_output=True, text=True)
+    total = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise SystemExit(f"snakemake failed:\n{p.stderr[-3000:]}")
+    output = p.stdout + "\n" + p.stderr
+    results.mkdir(parents=True, exist_ok=True)
+    (results / "snakemake.log").write_text(output)
+    return total, output
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--name", default="quick_dag", help="results/<name>: removed, then built")
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--target-s", type=float, default=300.0, help="the DAG time target")
     ap.add_argument("--keep", action="store_true", help="keep results/<name> afterwards")
+    ap.add_argument("--from", dest="done", type=Path, default=None, metavar="DIR",
+                    help="run nothing: report on the finished run's folder DIR")
+    add_out(ap)
     a = ap.parse_args()
-    if not re.fullmatch(r"[A-Za-z0-9_.-]+", a.name) or a.name == "quick":
+    if a.done is None and (not re.fullmatch(r"[A-Za-z0-9_.-]+", a.name) or a.name == "quick"):
         raise SystemExit(f"--name {a.name!r}: a plain folder name other than 'quick' (the "
                          "default run's own folder is not removed)")
-    results = REPO / "results" / a.name
+    results = a.done or REPO / "results" / a.name
     log = Log()
     floor = statistics.median(wall([sys.executable, "-c", "import numpy"], 5))
     gemm = gemm_seconds(a.cores)
     gflops = 2 * 1024 ** 3 / gemm / 1e9
     log.say(f"process floor (python -c 'import numpy'): {floor:.2f} s; compute floor (1024^3 "
             f"float32 GEMM, {a.cores} threads): {1000 * gemm:.1f} ms = {gflops:.0f} GFLOP/s")
-    shutil.rmtree(results, ignore_errors=True)
-    t0 = time.perf_counter()
-    p = subprocess.run([str(REPO / ".venv" / "bin" / "snakemake"), "--cores", str(a.cores),
-                        "--config", f"name={a.name}"], cwd=REPO, capture_output=True, text=True)
-    total = time.perf_counter() - t0
-    if p.returncode != 0:
-        raise SystemExit(f"snakemake failed:\n{p.stderr[-3000:]}")
-    span = span_seconds(p.stdout + "\n" + p.stderr)
-    jobs = len(re.findall(r"^Finished job", p.stdout + p.stderr, flags=re.M))
+    if a.done is None:
+        total, output = run_dag(results, a.name, a.cores)
+    else:
+        if not (results / "snakemake.log").is_file():
+            raise SystemExit(f"{results}/snakemake.log: missing; --from needs a finished run's folder")
+        total, output = None, (results / "snakemake.log").read_text()
+    span = span_seconds(output)
+    jobs = len(re.findall(r"^Finished job", output, flags=re.M))
     stages = job_seconds(results / "benchmarks")
-    log.say(f"DAG: {jobs} jobs, {span:.0f} s from the first job to the last ({total:.0f} s for "
-            f"the command) = {span / floor:.0f} x the process floor, {span / gemm:.0f} x the "
+    command = f"{total:.0f} s for the command" if total is not None else f"run in {results}"
+    log.say(f"DAG: {jobs} jobs, {span:.0f} s from the first job to the last ({command}) = "
+            f"{span / floor:.0f} x the process floor, {span / gemm:.0f} x the "
             f"compute floor; target {a.target_s:.0f} s: {'met' if span <= a.target_s else 'not met'}")
     log.say("job seconds by stage: " + ", ".join(f"{k} {v:.0f} s" for k, v in stages.items()))
     crit = criteria(results)
@@ -133,8 +157,8 @@ def main() -> None:
                "span_over_floor": span / floor, "span_over_gemm": span / gemm,
                "target_s": a.target_s, "time_met": span <= a.target_s, "criteria": crit,
                "criteria_met": ok}
-    print(log.write("quick_dag", figures))
-    if not a.keep:
+    print(log.write("quick_dag", figures, a.out))
+    if a.done is None and not a.keep:
         shutil.rmtree(results, ignore_errors=True)
 
 

@@ -17,7 +17,7 @@ the same weights on one thread as on the DAG's two (every kernel of its step sum
 order: ``tests/test_kernels.py``), so seed 0 here is the DAG's network; other networks, or the
 kernels off, sum in a thread-dependent order and seed 0 is then one more sample. Everything goes to ``--work`` (default ``results/quick_seeds/<tag>``);
 a seed whose evaluation summaries exist is not run again. The table goes to
-``benchmarks/results/quick_seeds_<tag>.md`` (:mod:`record`).
+``benchmarks/results/quick_seeds_<tag>.md`` (:mod:`record`; ``--out``: another folder).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from record import REPO, Log, run_logged as run  # noqa: E402
+from record import REPO, Log, add_out, run_logged as run  # noqa: E402
 
 OBJECTS = ("006_mustard_bottle", "035_power_drill", "038_padlock")
 
@@ -73,6 +73,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--model", default="nbvnet", help="the network to train (conf/model/<name>)")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides for training and evaluation")
+    add_out(ap)
     a = ap.parse_args()
     results = Path(a.results)
     random = {}
@@ -104,7 +105,7 @@ def main() -> None:
             for o in OBJECTS) + f" | {'yes' if ok else 'no'} |")
     log.say(f"{passed} of {len(rows)} seeds meet both criteria on all three objects")
     path = log.write(f"quick_seeds_{a.tag}", {"model": a.model, "overrides": a.overrides, "random": random,
-                                              "rows": rows, "passed": passed})
+                                              "rows": rows, "passed": passed}, a.out)
     print(path)
 
 

@@ -2,6 +2,8 @@
 
 Every benchmark script prints as it goes and ends by calling :func:`write`, which replaces the
 file with this run's figures: the text lines it printed and the JSON object of every figure.
+Every script takes ``--out DIR`` (:func:`add_out`): the folder of its result file, by default
+``benchmarks/results`` (the tests write into a temporary folder instead).
 """
 
 from __future__ import annotations
@@ -16,6 +18,13 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+RESULTS = REPO / "benchmarks" / "results"
+
+
+def add_out(ap) -> None:
+    """The ``--out DIR`` option of every benchmark script: where its result file goes."""
+    ap.add_argument("--out", type=Path, default=RESULTS,
+                    help="folder of the result file (default: benchmarks/results)")
 
 
 def machine() -> str:
@@ -42,8 +51,9 @@ def commit() -> str:
         return "unknown"
 
 
-def write(name: str, lines: list[str], figures: dict) -> Path:
-    out = REPO / "benchmarks" / "results" / f"{name}.md"
+def write(name: str, lines: list[str], figures: dict, folder: Path | None = None) -> Path:
+    """Replace ``<folder>/<name>.md`` (default folder: benchmarks/results) with these figures."""
+    out = Path(folder or RESULTS) / f"{name}.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     cmd = " ".join([Path(sys.executable).name, *sys.argv])
@@ -66,8 +76,8 @@ class Log:
         print(text, flush=True)
         self.lines.extend(text.split("\n"))
 
-    def write(self, name: str, figures: dict) -> Path:
-        return write(name, self.lines, figures)
+    def write(self, name: str, figures: dict, folder: Path | None = None) -> Path:
+        return write(name, self.lines, figures, folder)
 
 
 def wall(cmd: list[str], runs: int, env: dict | None = None) -> list[float]:

@@ -13,7 +13,8 @@ grids converted per batch, fused Adam, the accelerated forward of :func:`nbv.ker
 ones (0.5 background, occupied and free blobs). Then the latency of one prediction (a single grid ->
 class; median of many). Each epoch is also stated as a ratio to this machine's compute floor (the
 network's training FLOPs at the measured 2048^3 GEMM rate), measured in the same run. The figures
-go to ``benchmarks/results/train.md`` (:mod:`record`); the last line printed is their JSON.
+go to ``benchmarks/results/train.md`` (:mod:`record`; ``--name`` names the file, ``--out`` the
+folder); the last line printed is their JSON.
 """
 
 from __future__ import annotations
@@ -92,17 +93,16 @@ def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast:
     opt = optimizer(model, precision, fused, acc)
     avg = weight_average(model, ema)
     after = avg.update_parameters if avg is not None else None
-    mem = acc.memory_format if acc is not None else torch.contiguous_format
     dev = torch.device("cpu")
     n = len(data)
     idx = torch.arange(n)
     # warm-up: oneDNN primitive creation, first-touch of the optimiser state
-    train_epoch(model, acc or model, opt, data, idx[:batch * 2], batch, 0, 0, dev, mem, precision,
-                False, "", after_step=after)
+    train_epoch(acc or model, opt, data, idx[:batch * 2], batch, 0, 0, dev, precision, False, "",
+                after_step=after)
     scale = 1.0 if steps is None else n / (batch * steps)
     sub = idx if steps is None else idx[:batch * steps]
     t0, c0 = time.perf_counter(), time.process_time()
-    train_epoch(model, acc or model, opt, data, sub, batch, 0, 1, dev, mem, precision, False, "",
+    train_epoch(acc or model, opt, data, sub, batch, 0, 1, dev, precision, False, "",
                 after_step=after)
     return (time.perf_counter() - t0) * scale, (time.process_time() - c0) * scale
 
@@ -244,6 +244,7 @@ def main() -> None:
                     help="skip the GEMM-rate measurement and the compute floor per epoch")
     ap.add_argument("--no-record", action="store_true",
                     help="do not write benchmarks/results/train.md")
+    record.add_out(ap)
     ap.add_argument("--no-retain", action="store_true",
                     help="leave glibc's malloc thresholds alone (what nbv.stages.train changes)")
     a = ap.parse_args()
@@ -273,17 +274,21 @@ def main() -> None:
                  "params": {}, "baseline_epoch_s": {}, "kernels": kernels.enabled(),
                  "load_avg_1min": os.getloadavg()[0], "retain_freed_memory": retained}
     if not a.no_floor:
-        rates = {"fp32": gemm_gflops(torch.float32), "bf16": gemm_gflops(torch.bfloat16)}
+        # the bf16 rate only where a network trains in bf16: without native bf16 (AVX512-BF16,
+        # AMX) one 2048^3 bf16 product takes minutes
+        rates = {"fp32": gemm_gflops(torch.float32)}
+        if any(p != "fp32" for p in prec.values()):
+            rates["bf16"] = gemm_gflops(torch.bfloat16)
         res["gemm_gflops"] = {k: round(v, 1) for k, v in rates.items()}
-        say(f"matrix product 2048^3 at {a.threads} threads: fp32 {rates['fp32']:.0f} GFLOP/s, "
-              f"bf16 {rates['bf16']:.0f} GFLOP/s")
+        say(f"matrix product 2048^3 at {a.threads} threads: "
+            + ", ".join(f"{k} {v:.0f} GFLOP/s" for k, v in rates.items()))
         for m in models:
             f = training_flops(m) * a.examples
-            fl = {k: round(f / (r * 1e9), 1) for k, r in rates.items()}
+            fl = {k: round(f / (r * 1e9), 3) for k, r in rates.items()}
             res.setdefault("train_tflop_per_epoch", {})[m] = round(f / 1e12, 2)
             res.setdefault("floor_epoch_s", {})[m] = fl
-            say(f"  {m:13s} {f / 1e12:5.2f} TFLOP per epoch: no faster than {fl['fp32']:5.1f} s "
-                f"in fp32, {fl['bf16']:5.1f} s in bf16 at those rates")
+            say(f"  {m:13s} {f / 1e12:5.2f} TFLOP per epoch: no faster than "
+                + ", ".join(f"{v:5.1f} s in {k}" for k, v in fl.items()) + " at those rates")
     for m in models:
         s, cpu = epoch_seconds(m, data, a.batch, prec[m], steps=a.steps)
         res.setdefault("epoch_cpu_s", {})[m] = round(cpu, 2)
@@ -334,7 +339,7 @@ def main() -> None:
     res["load_avg_1min_end"] = os.getloadavg()[0]
     if not a.no_record:
         name = a.name or ("train_ema" if a.ema is not None else "train")
-        say(f"written to {log.write(name, res)}")
+        say(f"written to {log.write(name, res, a.out)}")
     print(json.dumps(res, sort_keys=True))
 
 

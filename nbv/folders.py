@@ -109,9 +109,9 @@ _DAG_KEYS = re.compile(r"^[+~]*train\.dag_(models|splits|seeds)=")
 
 def job_overrides(overrides: list[str]) -> list[str]:
     """``--config hydra=`` overrides less ``train.dag_models|dag_splits|dag_seeds``: those choose
-    which jobs the DAG runs (as ``--config models=`` does), not what any job computes, so they name
-    no results folder and reach no job's command line (another list of seeds trains only the new
-    seeds)."""
+    which jobs the DAG runs (as ``--config models=`` does), not what any job computes, so they reach
+    no job's command line; like every override they name the results folder
+    (:func:`folder_overrides`)."""
     return [e for e in overrides if not _DAG_KEYS.match(e)]
 
 
@@ -211,7 +211,7 @@ def hydra_overrides(folder: str, config: dict, stage: str | None = None) -> list
     | ``train`` | ``eval``), less the ``--config hydra=`` overrides of config groups that stage
     does not read (``STAGE_SKIPS``): ``hydra=["train.epochs=5"]`` reruns the training and what
     follows it, not the data stages; and less the ``train.dag_*`` overrides, which choose jobs
-    (:func:`job_overrides`). The results folder names every other override."""
+    (:func:`job_overrides`). The results folder names every override (:func:`folder_overrides`)."""
     preset = preset_of(folder, config)
     if preset in PRESETS:
         ov = [f"experiment={preset}"]

@@ -9,8 +9,9 @@ hydra: []          # extra Hydra overrides for every step, e.g. ["sensor.noise.b
 name: null         # results/<name>/ (and MLflow experiment nbv-<name>) instead: [A-Za-z0-9_-]+,
                    # not quick/paper; it names the folder of `preset` (or of the meshes folder)
 models: null       # networks trained and evaluated (conf/model/ names); null: the preset's
-                   # train.dag_models (quick: nbvnet, voxnet; paper: nbvnet, voxnet, fc)
-epochs: null       # training epochs, overriding the preset's (e.g. a shorter reproduce_paper); keeps
-                   # the results folder, and REPORT.md says that the training was shortened
+                   # train.dag_models (quick: nbvnet; paper: nbvnet, voxnet, fc); a list gives
+                   # the run its own results folder (docs/layout.md, "Results folders")
+epochs: null       # training epochs, overriding the preset's (e.g. a shorter reproduce_paper): its
+                   # own results folder, and REPORT.md says that the training was shortened
 threads_train: 2   # threads per training job
 gpus_train: 0      # GPUs per training job (portable `gpu` resource; see profiles/)

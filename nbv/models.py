@@ -23,7 +23,9 @@ Conventions
 
 These modules are the reference. Faster ways to compute the same functions (fused C++ kernels,
 pool-before-activation) live in :mod:`nbv.kernels`, which reads these modules' parameters and is
-entered through :func:`nbv.kernels.accelerate`; nothing here imports it.
+entered through :func:`nbv.kernels.accelerate`; nothing here imports it. Beside this file,
+:mod:`nbv.models_numpy` runs the stride-1 NBV-Net's forward in NumPy from these modules' weights
+(for ``nbv plan``, which does not import PyTorch).
 """
 
 from __future__ import annotations

@@ -71,8 +71,11 @@ def main() -> None:
             g = z["grids"]
             grids += [g[i] for i in np.linspace(0, len(g) - 1, a.grids // 4).astype(int)]
     grids = np.stack(grids)
-    net = load_network(SHIPPED_MODEL, "nbvnet", use_kernels=False)
-    scores = [net.scores(State(g / 254.0, (), 0, None, False)) for g in grids]
+    from nbv import kernels
+
+    with kernels.switched(False):                 # the recorded choices: the plain module's
+        net = load_network(SHIPPED_MODEL, "nbvnet")
+        scores = [net.scores(State(g / 254.0, (), 0, None, False)) for g in grids]
     out = REPO / "tests" / "data" / "shipped_choices.npz"
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out, grids=grids, choices=np.array([int(np.argmax(s)) for s in scores]),

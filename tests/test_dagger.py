@@ -83,6 +83,7 @@ def test_policy_rollouts_label_the_planners_own_states_as_the_direct_oracle(mug_
 
 def test_network_policy_takes_what_the_network_planner_takes(mug_truth):
     """The batched policy of a network is the fixed-budget network planner's choice."""
+    from nbv import kernels
     from nbv.learn.dagger import network_policy
     from nbv.models import build
     from nbv.planning.base import State
@@ -92,7 +93,8 @@ def test_network_policy_takes_what_the_network_planner_takes(mug_truth):
     torch.manual_seed(0)
     net = build("nbvnet")
     pol = network_policy(net)
-    planner = NetworkPlanner(net, "n", use_kernels=False)
+    with kernels.switched(False):                 # the plain module's choices
+        planner = NetworkPlanner(net, "n")
     initial = list(range(r.n_classes, r.n_views))
     shown: list = []
 

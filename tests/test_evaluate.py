@@ -174,7 +174,8 @@ def test_network_planner_path_is_fixed_and_matches_the_plain_network():
     rng = np.random.default_rng(0)
     pl = NetworkPlanner(m, "nbvnet")
     assert pl.path == ("kernel" if kernels.enabled() else "torch")
-    assert NetworkPlanner(m, "nbvnet", use_kernels=False).path == "torch"
+    with kernels.switched(False):
+        assert NetworkPlanner(m, "nbvnet").path == "torch"
     for g in (rng.random((32, 32, 32)), np.full((32, 32, 32), 0.5)):
         with torch.no_grad():
             ref = m(torch.from_numpy(dequantise(quantise(g)))[None, None]).numpy()[0]

@@ -1,6 +1,7 @@
-"""The speed door (nbv.kernels): each fast piece against the plain PyTorch reference, and the two
-paths end to end (losses, planner choices). With NBV_KERNELS=0 the C++ tests skip; the plain
-path is then what every other test runs."""
+"""The speed door (nbv.kernels): each fast piece against the plain PyTorch reference, the two
+paths end to end (losses, planner choices), one switch and one door (no module outside
+nbv/kernels/ imports it at its top). With NBV_KERNELS=0 the C++ tests skip; the plain path is
+then what every other test runs."""
 
 import io
 import pickle
@@ -38,6 +39,36 @@ def test_switch_follows_the_environment_and_the_override(monkeypatch):
         assert not kernels.enabled()
     finally:
         kernels.set_enabled(None)
+
+
+def test_switched_forces_the_switch_inside_a_block_only(monkeypatch):
+    monkeypatch.setenv("NBV_KERNELS", "1")
+    kernels.set_enabled(None)
+    with kernels.switched(False):
+        assert not kernels.enabled() and kernels.accelerate(NBVNet()) is None
+        with kernels.switched(True):
+            assert kernels.enabled()
+        assert not kernels.enabled()
+    assert kernels.enabled()
+    monkeypatch.setenv("NBV_KERNELS", "0")
+    with pytest.raises(RuntimeError), kernels.switched(True):
+        assert kernels.enabled()
+        raise RuntimeError
+    assert not kernels.enabled()
+
+
+def test_one_door_imported_where_it_is_used():
+    """Planning, the training loop and the training run import nbv.kernels only inside the
+    functions that use it; the registry names the networks with a fast path."""
+    import subprocess
+    import sys
+
+    code = ("import sys, nbv.planning.network, nbv.planning, nbv.learn.loop, nbv.learn.fit, "
+            "nbv.learn.dagger, nbv.learn.closed_loop; "
+            "assert not any(m.startswith('nbv.kernels') for m in sys.modules), "
+            "sorted(m for m in sys.modules if m.startswith('nbv.kernels'))")
+    subprocess.run([sys.executable, "-c", code], check=True)
+    assert [r[0] for r in kernels.registry()] == [NBVNet, VoxNet, FCNet]
 
 
 def test_sources_ship_as_package_data():
@@ -300,7 +331,9 @@ def test_both_paths_choose_the_same_views():
     rng = np.random.default_rng(7)
     for cls in (NBVNet, VoxNet, FCNet):
         m = cls().eval()
-        fast, plain = NetworkPlanner(m, "n", use_kernels=True), NetworkPlanner(m, "n", use_kernels=False)
+        fast = NetworkPlanner(m, "n")
+        with kernels.switched(False):
+            plain = NetworkPlanner(m, "n")
         assert plain.path == "torch" and fast.path == "kernel"
         for _ in range(20):
             p = np.full((32, 32, 32), 0.5)
@@ -309,3 +342,25 @@ def test_both_paths_choose_the_same_views():
             st = State(p)
             np.testing.assert_allclose(fast.scores(st), plain.scores(st), rtol=1e-4, atol=1e-5)
             assert fast.select(st) == plain.select(st)
+
+
+@needs_kernels
+def test_planner_one_grid_kernel_is_the_accelerated_forward_bit_for_bit():
+    """The planner's one-grid entry (a probability grid, quantised while copied in) gives the
+    bytes of the accelerated forward on the quantised grid: one rule, two doors closed."""
+    from nbv.planning import NetworkPlanner, State
+
+    if not infer.available():
+        pytest.skip("no C++ compiler")
+    torch.manual_seed(8)
+    m = NBVNet().eval()
+    pl = NetworkPlanner(m, "n")
+    assert pl._one_grid is not None and pl.path == "kernel"
+    assert kernels.accelerate(NBVNet(stride=2)).grid_scorer() is None
+    assert kernels.accelerate(VoxNet()).grid_scorer() is None
+    fast = kernels.accelerate(m)
+    rng = np.random.default_rng(8)
+    for p in (rng.random((32, 32, 32)), np.full((32, 32, 32), 0.5)):
+        with torch.no_grad():
+            want = fast(torch.from_numpy(dequantise(quantise(p)))[None, None])[0].double().numpy()
+        assert pl.scores(State(p)).tobytes() == want.tobytes()

@@ -151,6 +151,35 @@ def test_plain_models_do_not_import_the_kernels():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
+def test_numpy_forward_beside_the_module_equals_it_without_torch():
+    """nbv.models_numpy: NBV-Net's forward in NumPy from the module's own weights gives its
+    logits (float32 rounding: the order of the additions differs), and importing it (or the
+    planner of `nbv plan` over it) pulls in no torch."""
+    import subprocess
+    import sys
+
+    from nbv.models_numpy import NumpyNBVNet
+    from nbv.planning.numpy_net import NumpyNBVNet as Reexported
+
+    assert Reexported is NumpyNBVNet
+    torch.manual_seed(2)
+    m = NBVNet().eval()
+    net = NumpyNBVNet.from_module(m)
+    rng = np.random.default_rng(2)
+    for g in (rng.random((32, 32, 32)).astype(np.float32), np.full((32,) * 3, 0.5, np.float32)):
+        with torch.no_grad():
+            want = m(torch.from_numpy(g)[None, None])[0].numpy()
+        got = net.logits(g)
+        assert got.dtype == np.float32
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+        assert int(np.argmax(got)) == int(np.argmax(want))
+    with pytest.raises(NBVError, match="stride-1"):
+        NumpyNBVNet.from_module(NBVNet(stride=2))
+    code = ("import sys, nbv.models_numpy, nbv.planning.numpy_net; "
+            "assert 'torch' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
 def test_nbvnet_trains_under_bf16_autocast():
     """train.precision=bf16 with the plain NBV-Net: its first layer's gradient follows fp32's."""
     torch.manual_seed(0)

@@ -143,19 +143,21 @@ def test_shipped_model_loads_and_keeps_its_recorded_choices(repo):
     the stored grids are the recorded ones (tests/data/shipped_choices.npz)."""
     import torch
 
+    from nbv import kernels
     from nbv.planning.base import State
     from nbv.planning.network import load_network
 
     ck = torch.load(SHIPPED_MODEL, map_location="cpu", weights_only=True)
     assert set(ck["model"]) and all(isinstance(v, torch.Tensor) for v in ck["model"].values())
     rec = np.load(repo / "tests" / "data" / "shipped_choices.npz")
-    for use_kernels in (False, True):
-        net = load_network(SHIPPED_MODEL, "nbvnet", use_kernels=use_kernels)
-        got = [int(np.argmax(net.scores(State(g / 254.0, (), 0, None, False))))
-               for g in rec["grids"]]
-        assert got == rec["choices"].tolist()
-        s = net.scores(State(rec["grids"][0] / 254.0, (), 0, None, False))
-        assert np.allclose(s, rec["scores0"], atol=1e-3)
+    for on in (False, kernels.enabled()):
+        with kernels.switched(on):
+            net = load_network(SHIPPED_MODEL, "nbvnet")
+            got = [int(np.argmax(net.scores(State(g / 254.0, (), 0, None, False))))
+                   for g in rec["grids"]]
+            assert got == rec["choices"].tolist()
+            s = net.scores(State(rec["grids"][0] / 254.0, (), 0, None, False))
+            assert np.allclose(s, rec["scores0"], atol=1e-3)
     card = (SHIPPED_MODEL.parent / "MODEL_CARD.md").read_text()
     for word in ("commit", "epochs", "accuracy", "snakemake reproduce_paper"):
         assert word in card
@@ -231,6 +233,7 @@ def test_ensemble_of_checkpoints_plans_by_mean_log_softmax(repo, tmp_path):
     of the members' log-softmax, computed here directly with torch."""
     import torch
 
+    from nbv import kernels
     from nbv.models import build
     from nbv.planning.base import State
     from nbv.planning.network import EnsemblePlanner, load_network
@@ -244,7 +247,8 @@ def test_ensemble_of_checkpoints_plans_by_mean_log_softmax(repo, tmp_path):
         paths.append(str(p)); mods.append(m)
     rec = np.load(repo / "tests" / "data" / "shipped_choices.npz")
     for src in ("+".join(paths), paths):
-        ens = load_network(src, "both", use_kernels=False)
+        with kernels.switched(False):
+            ens = load_network(src, "both")
         assert isinstance(ens, EnsemblePlanner) and ens.name == "both"
         assert ens.source == " + ".join(paths)
         for g in rec["grids"][:3]:
@@ -256,7 +260,8 @@ def test_ensemble_of_checkpoints_plans_by_mean_log_softmax(repo, tmp_path):
             assert np.allclose(got, want.numpy(), atol=1e-9)
             assert ens.select(State(prob, (int(np.argmax(got)),), 0, None, True)) \
                 != int(np.argmax(got))
-    one = load_network(paths[0], "one", use_kernels=False)
+    with kernels.switched(False):
+        one = load_network(paths[0], "one")
     assert not isinstance(one, EnsemblePlanner)
     with pytest.raises(NBVError, match="empty model source"):
         load_network(" + ", "none")
@@ -288,6 +293,7 @@ def test_vote_scores_by_hand():
 def test_vote_ensemble_never_repeats_a_view_in_the_fixed_budget(repo, tmp_path):
     import torch
 
+    from nbv import kernels
     from nbv.models import build
     from nbv.planning import make_planners
     from nbv.planning.base import State
@@ -299,8 +305,9 @@ def test_vote_ensemble_never_repeats_a_view_in_the_fixed_budget(repo, tmp_path):
         p = tmp_path / f"m{seed}.pt"
         torch.save({"model": build("nbvnet").eval().state_dict(), "model_name": "nbvnet"}, p)
         paths.append(str(p))
-    (ens,) = make_planners(["nbvnet"], {"nbvnet": "+".join(paths)}, None, 14, 0,
-                           use_kernels=False, ensemble="vote")
+    with kernels.switched(False):
+        (ens,) = make_planners(["nbvnet"], {"nbvnet": "+".join(paths)}, None, 14, 0,
+                               ensemble="vote")
     assert isinstance(ens, EnsemblePlanner) and ens.rule == "vote"
     g = np.load(repo / "tests" / "data" / "shipped_choices.npz")["grids"][0] / 254.0
     visited: list[int] = []

@@ -574,13 +574,13 @@ def test_gain_share_by_hand():
         def batch(self, idx, device, memory_format):
             return torch.zeros(len(idx), 1, 2, 2, 2), self.labels.index_select(0, idx)
 
-    def always_class0(x):
-        out = torch.zeros(len(x), 14)
-        out[:, 0] = 1.0
-        return out
+    class AlwaysClass0(torch.nn.Module):
+        def forward(self, x):
+            out = torch.zeros(len(x), 14)
+            out[:, 0] = 1.0
+            return out
 
-    m, conf = evaluate(torch.nn.Identity(), always_class0, Data(), torch.arange(3), 2, "cpu",
-                       torch.contiguous_format, "fp32")
+    m, conf = evaluate(AlwaysClass0(), Data(), torch.arange(3), 2, "cpu", "fp32")
     # example 0: label 0 (1.0); example 1: 0.05 / 0.1 = 0.5; example 2: min(1, 0.3 / 0.2) = 1
     assert m["test_gain"] == pytest.approx((1.0 + 0.5 + 1.0) / 3)
     assert m["test_acc"] == pytest.approx(1 / 3) and int(conf.sum()) == 3

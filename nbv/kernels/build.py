@@ -9,6 +9,7 @@ library cannot be built, :meth:`LazyLibrary.get` is None and callers use plain P
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import logging
@@ -41,6 +42,19 @@ def set_enabled(on: bool | None) -> None:
     environment decides again."""
     global _override
     _override = None if on is None else bool(on)
+
+
+@contextlib.contextmanager
+def switched(on: bool | None):
+    """The switch forced to ``on`` (None: the environment decides) inside the block and put back
+    as it was after it (for tests and scripts; the apps use the config key ``kernels``)."""
+    global _override
+    before = _override
+    set_enabled(on)
+    try:
+        yield
+    finally:
+        _override = before
 
 
 def _cpu_tag() -> str:

@@ -76,6 +76,14 @@ def nbvnet_forward(m, x: torch.Tensor) -> torch.Tensor:
     return m.fc5(x)
 
 
+def nbvnet_one_grid(m):
+    """The stride-1 NBV-Net's one-grid kernel on probability grids (its weights packed now:
+    :meth:`.infer.PackedNBVNet.from_prob`), or None where it does not apply or is not built."""
+    if m.stride == 1 and infer.available():
+        return infer.packed_for(m).from_prob
+    return None
+
+
 def voxnet_forward(m, x: torch.Tensor) -> torch.Tensor:
     x = act_dropout(conv(x, m.conv1), m.drop1, m.slope)
     x = act_dropout(m.pool(conv(x, m.conv2)), m.drop2, m.slope).flatten(1)

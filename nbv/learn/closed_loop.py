@@ -64,7 +64,7 @@ class ValidationEpisodes:
         from ..recon.episode import run_episode
 
         net = copy.deepcopy(model).to("cpu").float().eval()
-        pl = NetworkPlanner(net, "validation", use_kernels=False)
+        pl = NetworkPlanner(net, "validation")
         per = {k: [] for k in self.views}
         with torch.no_grad():
             for w in self.worlds:

@@ -96,7 +96,7 @@ def inputs_of(folder: Path, instance: str) -> tuple[Path, Path]:
     return r, s
 
 
-def network_policy(model, use_kernels: bool | None = None):
+def network_policy(model):
     """A batched fixed-budget policy of ``model`` (CPU, eval mode, a copy; through the CPU
     kernels' forward when they are on): uint8 grids (B, R, R, R) and visited classes -> each
     state's best-scoring unvisited class."""
@@ -106,8 +106,7 @@ def network_policy(model, use_kernels: bool | None = None):
     from ..planning.base import best_unvisited
 
     net = copy.deepcopy(model).to("cpu").float().eval()
-    on = kernels.enabled() if use_kernels is None else bool(use_kernels) and kernels.enabled()
-    fast = kernels.accelerate(net) if on else None
+    fast = kernels.accelerate(net)
     forward = fast or net
     mem = fast.memory_format if fast is not None else torch.contiguous_format
 

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from .. import NUM_CLASSES, kernels, tracking
+from .. import NUM_CLASSES, tracking
 from ..app import use_kernels
 from ..checks import check_model_config, check_train_config
 from ..figures import save_confusion
@@ -99,6 +99,8 @@ def _run_training(cfg: DictConfig) -> float:
     """Train per ``cfg``; return the selection accuracy of the chosen checkpoint (validation
     objects when ``train.val_fraction``/``val_objects`` hold some out, else test): what the
     Optuna sweeper maximises."""
+    from .. import kernels
+
     tcfg = cfg.train
     check_train_config(tcfg)
     check_model_config(cfg.model)
@@ -158,7 +160,6 @@ def _run_training(cfg: DictConfig) -> float:
         pass
     fast = kernels.accelerate(model)      # None with the kernels off: the plain module
     forward = fast or model
-    mem = fast.memory_format if fast is not None else torch.contiguous_format
     opt = make_optimizer(model, tcfg, fast)
     # train.ema: the moving average of the weights is what is evaluated, chosen and saved as
     # best.pt; last.pt keeps the trained weights (to resume) and the average beside them
@@ -252,17 +253,17 @@ def _run_training(cfg: DictConfig) -> float:
             lr = epoch_lr(tcfg, epoch, epochs)
             for g in opt.param_groups:        # a function of the epoch alone: resumes exactly
                 g["lr"] = lr
-            m = train_epoch(model, forward, opt, data, tr_idx, bs, seed, epoch, device, mem,
-                            precision, bool(tcfg.progress), f"{name} epoch {epoch}/{epochs}",
+            m = train_epoch(forward, opt, data, tr_idx, bs, seed, epoch, device, precision,
+                            bool(tcfg.progress), f"{name} epoch {epoch}/{epochs}",
                             after_step=ema.update_parameters if ema is not None else None)
             secs = time.perf_counter() - t0
-            te, conf = evaluate(scored, score_forward, data, te_idx, int(tcfg.eval_batch_size),
-                                device, mem, precision)
+            te, conf = evaluate(score_forward, data, te_idx, int(tcfg.eval_batch_size), device,
+                                precision)
             m.update(te)
             m["lr"] = lr
             if len(va_idx):
-                va, _ = evaluate(scored, score_forward, data, va_idx, int(tcfg.eval_batch_size),
-                                 device, mem, precision)
+                va, _ = evaluate(score_forward, data, va_idx, int(tcfg.eval_batch_size), device,
+                                 precision)
                 m.update({k.replace("test_", "val_"): v for k, v in va.items()})
             if episodes is not None:
                 m.update({f"val_{k}": v for k, v in episodes.coverage(scored).items()})

@@ -1,8 +1,9 @@
 """The training loop's pieces: device and memory set-up, precision, the optimizer, one epoch,
 the test pass, and the model built from its config (``_target_`` of ``conf/model/``).
 
-``forward`` is the model's plain forward or its accelerated one (:func:`nbv.kernels.accelerate`):
-both read the same parameters. Shuffling and dropout of epoch e depend only on (seed, e).
+The epoch and the test pass take one ``forward``: the plain model or its accelerated forward
+(:func:`nbv.kernels.accelerate`, which reads the same parameters and names the batch memory format
+it prefers). Shuffling and dropout of epoch e depend only on (seed, e).
 """
 
 from __future__ import annotations
@@ -12,16 +13,20 @@ import ctypes
 import ctypes.util
 import math
 import os
+from typing import TYPE_CHECKING
 
 import hydra
 import torch
 import torch.nn.functional as F
 from omegaconf import DictConfig, OmegaConf
 
-from .. import NUM_CLASSES, kernels
+from .. import NUM_CLASSES
 from ..app import model_names
 from ..io import NBVError
 from .dataset import NBVDataset
+
+if TYPE_CHECKING:
+    from ..kernels import Accelerated
 
 
 def retain_freed_memory() -> bool:
@@ -102,7 +107,7 @@ def precision_ctx(precision: str, device: torch.device):
         raise NBVError(f"train.precision={precision!r}: expected fp32, bf16 or bf16_onednn")
 
 
-def make_optimizer(model: torch.nn.Module, tcfg, fast: kernels.Accelerated | None) -> torch.optim.Optimizer:
+def make_optimizer(model: torch.nn.Module, tcfg, fast: Accelerated | None) -> torch.optim.Optimizer:
     """Adam (the paper's), from the plain model's parameters; the accelerated path's factory gives
     the same update (under bf16 with a bfloat16 weight shadow, :mod:`nbv.kernels.optim`)."""
     if tcfg.optimizer != "adam":
@@ -123,12 +128,22 @@ def topk_correct(logits: torch.Tensor, labels: torch.Tensor) -> tuple[int, int]:
 
 # ------------------------------------------------------------------------------ the loops
 
-def train_epoch(model, forward, opt, data: NBVDataset, idx: torch.Tensor, batch_size: int, seed: int,
-                epoch: int, device, memory_format, precision: str, progress: bool, desc: str,
-                after_step=None):
-    """One epoch of ``forward`` (the model's plain or accelerated forward); shuffling and dropout
-    depend only on (seed, epoch). ``after_step(model)`` runs after every optimizer step (the
-    weight average of ``train.ema``)."""
+def module_of(forward) -> tuple[torch.nn.Module, torch.memory_format]:
+    """(plain module, batch memory format) of a forward: a model itself (contiguous batches) or
+    its :class:`nbv.kernels.Accelerated` (the module it reads, the format it prefers)."""
+    from ..kernels import Accelerated
+
+    if isinstance(forward, Accelerated):
+        return forward.model, forward.memory_format
+    return forward, torch.contiguous_format
+
+
+def train_epoch(forward, opt, data: NBVDataset, idx: torch.Tensor, batch_size: int, seed: int,
+                epoch: int, device, precision: str, progress: bool, desc: str, after_step=None):
+    """One epoch of ``forward`` (the model, or its accelerated forward: :func:`module_of`);
+    shuffling and dropout depend only on (seed, epoch). ``after_step(model)`` runs after every
+    optimizer step (the weight average of ``train.ema``)."""
+    model, memory_format = module_of(forward)
     model.train()
     g = torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch)
     torch.manual_seed(int(seed) * 1_000_033 + epoch)
@@ -163,12 +178,14 @@ def train_epoch(model, forward, opt, data: NBVDataset, idx: torch.Tensor, batch_
 
 
 @torch.no_grad()
-def evaluate(model, forward, data: NBVDataset, idx: torch.Tensor, batch_size: int, device, memory_format,
+def evaluate(forward, data: NBVDataset, idx: torch.Tensor, batch_size: int, device,
              precision: str):
     """Test loss, top-1, top-3, gain share and the confusion matrix (rows: true class, columns:
-    predicted). The gain share is the mean of min(1, g(predicted) / g(label)): how much of the
-    oracle's coverage gain the network's choice would give (1: as good as the label; near-ties
-    between good views count as nearly right, unlike top-1)."""
+    predicted) of ``forward`` (the model or its accelerated forward: :func:`module_of`). The gain
+    share is the mean of min(1, g(predicted) / g(label)): how much of the oracle's coverage gain
+    the network's choice would give (1: as good as the label; near-ties between good views count
+    as nearly right, unlike top-1)."""
+    model, memory_format = module_of(forward)
     model.eval()
     tot_loss, c1, c3, share = 0.0, 0, 0, 0.0
     conf = torch.zeros(NUM_CLASSES, NUM_CLASSES, dtype=torch.int64)

@@ -35,8 +35,7 @@ __all__ = ["Planner", "State", "Truth", "OraclePlanner", "RandomPlanner", "Netwo
 
 def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
                   unknown_tol: float = 0.01, exclude_visited: bool = True,
-                  ig_unknown_occupancy: float = 0.2,
-                  use_kernels: bool | None = None, ensemble: str = "mean") -> list[Planner]:
+                  ig_unknown_occupancy: float = 0.2, ensemble: str = "mean") -> list[Planner]:
     """Planners by name, in order; ``models`` maps a network name to its checkpoint / MLflow URI
     (names of the list that are neither a known planner nor in ``models`` are skipped with a
     warning); ``rays_factory()`` builds the shared :class:`RayTable` on first use. A network given
@@ -62,12 +61,12 @@ def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
             out.append(UtilityPlanner(rays, n, unknown_tol, exclude_visited=exclude_visited,
                                       unknown_occupancy=ig_unknown_occupancy))
         elif models.get(n):
-            out.append(load_network(models[n], n, use_kernels=use_kernels, ensemble=ensemble))
+            out.append(load_network(models[n], n, ensemble=ensemble))
         else:
             log.warning("planner %s: no model given (eval.models.%s=PATH); skipped", n, n)
     for n, src in models.items():      # networks given but not listed
         if src and n not in names:
-            out.append(load_network(src, n, use_kernels=use_kernels, ensemble=ensemble))
+            out.append(load_network(src, n, ensemble=ensemble))
     if not out:
         raise NBVError("no planner to evaluate: check eval.planners and eval.models")
     return out

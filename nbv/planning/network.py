@@ -1,11 +1,11 @@
 """The network planner: argmax of a trained network's logits on the grid, quantised as in training
 (in the fixed-budget protocol, the best-scoring unvisited class, as every planner takes).
 
-One forward path, fixed when the planner is made and recorded in ``path``: ``torch`` (the plain
-module of :mod:`nbv.models`, the reference) or, with the kernels on (:mod:`nbv.kernels`),
-``kernel``: for the stride-1 NBV-Net the one-grid C++ inference kernel, which quantises the
-probability grid while copying it in (bit-identical to ``dequantise(quantise(p))``), and for
-the other networks their accelerated forward.
+One forward path, fixed when the planner is made and recorded in ``path``, by the rule of
+:mod:`nbv.kernels` (the one switch and the model, the same as training's): ``torch``, the plain
+module of :mod:`nbv.models` (the reference), or ``kernel``, its accelerated forward; for the
+stride-1 NBV-Net that is the one-grid C++ inference kernel, which quantises the probability grid
+while copying it in (bit-identical to ``dequantise(quantise(p))``).
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import kernels
 from ..io import NBVError
 from ..shards import dequantise, quantise
 from .base import Planner, State, best_unvisited
@@ -26,26 +25,17 @@ class NetworkPlanner(Planner):
 
     kind = "network"
 
-    def __init__(self, model, name: str, source: str = "", use_kernels: bool | None = None):
+    def __init__(self, model, name: str, source: str = ""):
         import torch
+
+        from .. import kernels
 
         self.model, self.name, self.source = model.eval(), name, source
         self._torch = torch
-        on = kernels.enabled() if use_kernels is None else bool(use_kernels) and kernels.enabled()
-        self._packed = None
-        self._forward = model
-        self.path = "torch"
-        if on:
-            from ..kernels import infer
-
-            if type(model).__name__ == "NBVNet" and getattr(model, "stride", 1) == 1 \
-                    and infer.available():
-                self._packed = infer.packed_for(model)
-                self.path = "kernel"
-            else:
-                fast = kernels.accelerate(model)
-                if fast is not None:
-                    self._forward, self.path = fast, "kernel"
+        fast = kernels.accelerate(model)          # None with the kernels off or for ViewNet
+        self._forward = fast or model
+        self._one_grid = fast.grid_scorer() if fast is not None else None
+        self.path = "torch" if fast is None else "kernel"
 
     def select(self, state: State) -> int:
         """argmax of the logits; among the unvisited classes when ``state.unvisited_only``.
@@ -55,8 +45,8 @@ class NetworkPlanner(Planner):
         return best_unvisited(s, state.visited) if state.unvisited_only else int(np.argmax(s))
 
     def scores(self, state: State) -> np.ndarray:
-        if self._packed is not None:
-            return self._packed.from_prob(state.prob).astype(np.float64)
+        if self._one_grid is not None:
+            return self._one_grid(state.prob).astype(np.float64)
         x = dequantise(quantise(state.prob))
         with self._torch.no_grad():
             t = self._torch.from_numpy(np.ascontiguousarray(x, np.float32))[None, None]
@@ -200,8 +190,7 @@ def recorded_names(planner) -> set[str]:
     return {n for m in members if (n := getattr(m.model, "recorded_name", None))}
 
 
-def load_network(source, name: str | None = None, use_kernels: bool | None = None,
-                 ensemble: str = "mean") -> NetworkPlanner:
+def load_network(source, name: str | None = None, ensemble: str = "mean") -> NetworkPlanner:
     """A network planner from a checkpoint or MLflow model URI (see :func:`load_model`); several
     sources (a list, or joined by ``+``) give an :class:`EnsemblePlanner` of them, combined by
     ``ensemble`` (``mean`` | ``vote``)."""
@@ -209,7 +198,7 @@ def load_network(source, name: str | None = None, use_kernels: bool | None = Non
     if len(srcs) != 1:
         if not srcs:
             raise NBVError(f"network {name}: empty model source")
-        members = [load_network(s, None, use_kernels) for s in srcs]
+        members = [load_network(s) for s in srcs]
         return EnsemblePlanner(members, name or "ensemble", ensemble)
     model, name = load_model(srcs[0], name)
-    return NetworkPlanner(model, name, source=srcs[0], use_kernels=use_kernels)
+    return NetworkPlanner(model, name, source=srcs[0])

@@ -50,6 +50,10 @@ def check_objects(cfg: DictConfig) -> None:
         raise NBVError(f"objects: {', '.join(leak)} is both a training object and a held-out test "
                        "object (objects.test): the evaluation would measure objects the networks "
                        "saw; remove it from the training objects")
+    if o.get("source") == "pybullet":     # the benchmark's test objects never train
+        from .geometry.sources import check_not_test
+
+        check_not_test(train, "objects.train")
     _num(cfg, "objects.poses", 1, integer=True, optional=True)
     s = o.get("scale")
     if s is not None and s != "auto":

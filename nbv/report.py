@@ -13,6 +13,7 @@ import json
 import statistics
 from pathlib import Path
 
+from .benchmark import report_section
 from .figures import plot_fig6, plot_fig7
 from .io import NBVError, write_text
 from .tables import (NETWORKS, _fmt, choice_rows, load_eval, table1_rows, target_rows,
@@ -285,6 +286,7 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
               "candidates through the grid; the networks do one forward pass. Measured inside the "
               "evaluation jobs, which may run in parallel with other jobs on a loaded machine; "
               "`benchmarks/evaluate.py` measures all planners interleaved in one process.", "", mdt]
+    lines += report_section(root)      # `snakemake benchmark` (nbv.benchmark), when it ran
     comp = train_dir / "comparison.md"
     lines += ["## Classification (training)", ""]
     if comp.is_file():

@@ -176,7 +176,11 @@ def resolve_object(name: str, source: str, folder: str | None) -> Path:
         if name not in meshes:
             raise NBVError(f"object={name!r}: no mesh of that name in {folder}")
         return meshes[name]
-    raise NBVError(f"objects.source={source!r}: expected 'ycb' or 'dir'")
+    if source == "pybullet":    # the out-of-distribution benchmark's meshes (nbv.geometry.sources)
+        from .sources import mesh_path
+
+        return mesh_path(name)
+    raise NBVError(f"objects.source={source!r}: expected 'ycb', 'dir' or 'pybullet'")
 
 
 # units a mesh's largest extent may be in, with the factor to metres; an extent that lands in

@@ -46,6 +46,7 @@ rule build_report:
         evals=_eval_dirs,
         comparison="results/{preset}/train/comparison.md",
         curves="results/{preset}/train/curves.png",
+        benchmark=lambda w: bench_report_input(w),   # benchmark_common.smk: once it ran
     output:
         report="results/{preset}/REPORT.md",
         table1=report(

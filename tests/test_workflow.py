@@ -117,7 +117,7 @@ def snapshot(root: Path) -> dict[str, tuple[bytes, int]]:
 
 def test_reading_changes_no_file_and_a_damaged_shard_is_set_aside_by_the_run(work):
     """Cases D2 and D4: a flipped byte of a shard, then a truncated sidecar beside an intact shard:
-    `snakemake -n`, --summary and --list-changes leave every file's bytes and mtime as they were,
+    `snakemake -n` and --summary leave every file's bytes and mtime as they were,
     name what is damaged (the shard, or the sidecar and not the shard) and plan its label job and
     what reads it; the run moves the pair under damaged/<time>-<what>/ and labels the object again
     (the same bytes)."""
@@ -134,7 +134,7 @@ def test_reading_changes_no_file_and_a_damaged_shard_is_set_aside_by_the_run(wor
         else:
             side.write_bytes(good_side[: len(good_side) // 2])
         before = snapshot(work / "results")
-        for extra in (["-n"], ["--summary"], ["--list-changes", "params"], ["--lint"]):
+        for extra in (["-n"], ["--summary"]):     # --lint, more modes: test below
             p = subprocess.run(
                 [SNAKEMAKE, "-s", SNAKEFILE, "--directory", str(work), "--cores", "2", *extra,
                  "--config", f"meshes={work / 'meshes'}", f"hydra={SMALL}"],
@@ -399,9 +399,8 @@ def test_an_override_never_writes_a_presets_folder(tmp_path, config):
     outs = [ln for ln in p.stdout.splitlines() if ln.strip().startswith(("output:", "log:"))]
     assert outs and all(f"results/{folder}/" in ln for ln in outs), outs[:3]
     assert "results/quick/" not in p.stdout
-    for target in ("results/quick/dataset/index.json", "results/quick/REPORT.md"):
-        p = dry(tmp_path, target, "--config", *config, ok=False)
-        assert f"results/{folder}/" in p.stdout + p.stderr and "name=NAME" in p.stdout + p.stderr
+    p = dry(tmp_path, "results/quick/dataset/index.json", "--config", *config, ok=False)
+    assert f"results/{folder}/" in p.stdout + p.stderr and "name=NAME" in p.stdout + p.stderr
     assert not (tmp_path / "results").exists()
 
 

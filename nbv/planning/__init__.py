@@ -19,18 +19,20 @@ log = logging.getLogger("nbv.planning")
 # `nbv plan` needs it, does not pull in torch through the network planner
 _LAZY = {"OraclePlanner": "baselines", "RandomPlanner": "baselines", "NetworkPlanner": "network",
          "load_network": "network", "CLASSIC": "utilities", "RayTable": "utilities",
-         "UtilityPlanner": "utilities", "entropy": "utilities"}
+         "UtilityPlanner": "utilities", "entropy": "utilities", "LookaheadPlanner": "lookahead"}
 
 
 def __getattr__(name: str):
     if name in _LAZY:
         return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-BASELINES = ("oracle", "oracle_free", "random")
-"""Planner names that need no model (with :data:`CLASSIC`); any other name is a network."""
+BASELINES = ("oracle", "oracle_free", "random", "lookahead", "lookahead_free")
+"""Planner names that need no model (with :data:`CLASSIC`, and ``lookahead[_free]_dD_bK`` of
+:mod:`.lookahead`); any other name is a network."""
 
 __all__ = ["Planner", "State", "Truth", "OraclePlanner", "RandomPlanner", "NetworkPlanner",
-           "load_network", "RayTable", "UtilityPlanner", "entropy", "CLASSIC", "BASELINES", "make_planners"]
+           "load_network", "RayTable", "UtilityPlanner", "entropy", "CLASSIC", "BASELINES", "make_planners",
+           "LookaheadPlanner"]
 
 
 def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
@@ -41,6 +43,7 @@ def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
     warning); ``rays_factory()`` builds the shared :class:`RayTable` on first use. A network given
     several checkpoints is their ensemble, combined by ``ensemble`` (``mean`` | ``vote``)."""
     from .baselines import OraclePlanner, RandomPlanner
+    from .lookahead import LookaheadPlanner, parse_name
     from .network import ENSEMBLE_RULES, load_network
     from .utilities import CLASSIC, UtilityPlanner
 
@@ -54,6 +57,8 @@ def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
             out.append(OraclePlanner(True))
         elif n == "oracle_free":
             out.append(OraclePlanner(False))
+        elif parse_name(n):
+            out.append(LookaheadPlanner(**parse_name(n), name=n))
         elif n == "random":
             out.append(RandomPlanner(n_classes, seed))
         elif n in CLASSIC:

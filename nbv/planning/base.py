@@ -33,6 +33,7 @@ class Truth:
     acc_seen: np.ndarray
     acc_near: np.ndarray
     params: OracleParams
+    near: np.ndarray | None = None   # (C, |U|/8) the cells within gap of each class view (lookahead)
 
     def gains(self) -> np.ndarray:
         """(C,) number of reference points each candidate would add to P_acu."""

@@ -154,7 +154,8 @@ class Reconstruction:
     def state(self, episode: int, with_truth: bool, unvisited_only: bool = False) -> State:
         truth = None
         if with_truth:
-            truth = Truth(self.w.truth.candidates, self.acc_seen, self.acc_near, self.w.params)
+            truth = Truth(self.w.truth.candidates, self.acc_seen, self.acc_near, self.w.params,
+                          self.w.masks.near[:self.w.n_classes])
         return State(self.prob, tuple(self.visited), episode, truth, unvisited_only)
 
 

@@ -1,0 +1,164 @@
+"""A non-myopic teacher: the next view by the coverage of the best 2- (or 3-) view continuation.
+
+For every first step v, the value is the largest number of reference points P_acu covers after
+z(v) and the best ``depth - 1`` further views, distinct and unvisited (fewer where fewer remain or,
+constrained, where none passes the test), computed from the same per-candidate visibility bit
+masks the oracle's gains use (:class:`nbv.recon.oracle.Candidates` ``seen``, already AND the
+reference). The choice is the first step of largest value; ties go to the lowest class index, as
+the oracle's. The first steps searched are the unvisited classes (all of them once every class is
+visited); ``beam`` keeps the top-k of them by their one-step gain (ties: lowest index; ``None``:
+all); the continuations are searched exhaustively.
+
+``lookahead`` (``constrain="all"``)
+    Every step of the continuation passes Algorithm 1's candidate test where it is taken
+    (overlap > thresh and >= min_keypoints keypoints with P_acu as it is after the steps before
+    it, gain > 0; P_acu's near cells grow by each class view's ``Truth.near`` row): the teacher
+    plans only sequences the constrained oracle could execute. Its first step passes the test.
+``lookahead_first`` (``constrain="first"``)
+    The test on the first step only, the continuation free. It plans towards views the test
+    then refuses: on the mustard bottle (quick preset, 10 episodes, fixed budget) it reached
+    86.1 % after 3 views, ``lookahead`` 93.4 %, the oracle 98.5 %.
+
+Replanned at every step (receding horizon), a teacher that maximises the coverage two views ahead
+keeps setting up a next step it then replaces, and on that object it is below the greedy oracles
+after every number of views 1..6 (docs/evaluation.md): it is the brute-force optimum of its
+objective, not yet a stronger teacher.
+``lookahead_free`` (``constrain=None``)
+    No test, as ``oracle_free``.
+
+Where no first step qualifies, a constrained teacher falls back to the free one (counted in
+``fallbacks``, as the oracle's). With ``depth=1`` the choice is the greedy oracle's (where some
+unvisited class gains something; the oracle may otherwise name a visited one).
+
+``scores(state)`` are the values' gains over the current coverage (points); first steps not
+searched score -1. Names in :func:`nbv.planning.make_planners`: ``lookahead``,
+``lookahead_first``, ``lookahead_free``, each with ``_dD`` (depth D) and / or ``_bK`` (beam K)
+after it, e.g. ``lookahead_d3_b5``, ``lookahead_free_d3``.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from ..io import NBVError
+from .base import Planner, State
+
+NAME = re.compile(r"^lookahead(?:_(?P<mode>free|first))?(?:_d(?P<depth>[0-9]+))?"
+                  r"(?:_b(?P<beam>[0-9]+))?$")
+CONSTRAIN = ("all", "first", None)
+
+
+def parse_name(name: str) -> dict | None:
+    """``lookahead[_free|_first][_dD][_bK]`` -> dict(constrain, depth, beam), else None."""
+    m = NAME.match(name)
+    if m is None:
+        return None
+    return dict(constrain={None: "all", "first": "first", "free": None}[m["mode"]],
+                depth=int(m["depth"] or 2), beam=int(m["beam"]) if m["beam"] else None)
+
+
+def _popcount(bits: np.ndarray) -> np.ndarray:
+    return np.bitwise_count(bits).sum(axis=-1, dtype=np.int64)
+
+
+def best_continuation(seen: np.ndarray, acc: np.ndarray, allowed: np.ndarray, depth: int,
+                      test=None, acc_near: np.ndarray | None = None,
+                      near: np.ndarray | None = None) -> int:
+    """The most reference points covered after adding up to ``depth`` distinct views of the
+    ``allowed`` (C,) bool rows of ``seen`` (C, nb) to the packed mask ``acc`` (nb,). Coverage
+    never falls by adding a view, so the best uses min(depth, allowed) of them. ``test``:
+    ``test(acc_near) -> (C,) bool`` (the candidate test), applied with gain > 0 at every step,
+    ``acc_near`` growing by the ``near`` row of each step (a step nothing passes ends it)."""
+    idx = np.flatnonzero(allowed)
+    if depth <= 0 or len(idx) == 0:
+        return int(_popcount(acc))
+    U = seen[idx] | acc
+    if test is not None:
+        ok = test(acc_near)[idx] & (_popcount(U) > _popcount(acc))
+        idx, U = idx[ok], U[ok]
+        if len(idx) == 0:
+            return int(_popcount(acc))
+    if depth == 1:
+        return int(_popcount(U).max())
+    best = 0
+    for k, w in enumerate(idx):
+        allowed[w] = False
+        best = max(best, best_continuation(seen, U[k], allowed, depth - 1, test,
+                                           None if test is None else acc_near | near[w], near))
+        allowed[w] = True
+    return best
+
+
+class LookaheadPlanner(Planner):
+    """Best first step of the best ``depth``-view continuation (see the module doc)."""
+
+    kind = "oracle"
+    needs_truth = True
+
+    def __init__(self, constrain: str | None = "all", depth: int = 2, beam: int | None = None,
+                 name: str | None = None):
+        if constrain not in CONSTRAIN:
+            raise NBVError(f"lookahead: constrain={constrain!r}: expected all, first or None")
+        if not 1 <= int(depth) <= 4:
+            raise NBVError(f"lookahead: depth={depth}: expected 1..4 (2 or 3 is what it is for)")
+        if beam is not None and int(beam) < 1:
+            raise NBVError(f"lookahead: beam={beam}: expected >= 1 (or none: every candidate)")
+        self.constrain, self.depth = constrain, int(depth)
+        self.constraints = constrain is not None
+        self.beam = None if beam is None else int(beam)
+        self.name = name or {"all": "lookahead", "first": "lookahead_first",
+                             None: "lookahead_free"}[constrain]
+        self.fallbacks = 0
+
+    def _first_steps(self, state: State, constrained: bool) -> np.ndarray:
+        t = state.truth
+        C = len(t.candidates.n_cells)
+        gain = t.gains()
+        first = np.ones(C, bool)
+        if state.visited and len(set(state.visited)) < C:
+            first[list(state.visited)] = False
+        if constrained:
+            first &= t.valid() & (gain > 0)
+        if self.beam is not None and first.sum() > self.beam:
+            order = np.argsort(-gain[first], kind="stable")        # ties: the lowest index
+            keep = np.flatnonzero(first)[order[:self.beam]]
+            first = np.zeros(C, bool)
+            first[keep] = True
+        return first
+
+    def _values(self, state: State, constrained: bool) -> np.ndarray:
+        if state.truth is None:
+            raise NBVError(f"planner {self.name}: needs the ground truth in the state")
+        t = state.truth
+        seen = t.candidates.seen
+        C = len(seen)
+        first = self._first_steps(state, constrained)
+        allowed = np.ones(C, bool)
+        allowed[list(set(state.visited))] = False
+        cov = int(_popcount(t.acc_seen))
+        test = None
+        if constrained and self.constrain == "all" and self.depth > 1:
+            if t.near is None:
+                raise NBVError(f"planner {self.name}: needs the class views' near cells "
+                               "(Truth.near) to test the continuation")
+            test = lambda acc_near: t.candidates.valid(acc_near, t.params)   # noqa: E731
+        out = np.full(C, -1.0)
+        for v in np.flatnonzero(first):
+            rest = allowed.copy()
+            rest[v] = False
+            out[v] = best_continuation(seen, t.acc_seen | seen[v], rest, self.depth - 1, test,
+                                       None if test is None else t.acc_near | t.near[v],
+                                       t.near) - cov
+        return out
+
+    def scores(self, state: State) -> np.ndarray:
+        return self._values(state, self.constraints)
+
+    def select(self, state: State) -> int:
+        s = self.scores(state)
+        if s.max() < 0:        # no first step passes the test: the free teacher's choice
+            self.fallbacks += 1
+            s = self._values(state, False)
+        return int(np.argmax(s))

@@ -160,6 +160,7 @@ def dagger_cfg(root, out, *extra):
                      "train.dagger_at=[1]", "train.dagger_budget=4", *extra)
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_dagger_round_joins_training_and_resumes_exactly(preset, tmp_path, monkeypatch):
     from nbv.learn.dagger import label_instance, network_policy
     from nbv.learn.fit import run_training

@@ -300,6 +300,7 @@ def test_kill9_then_the_same_command_resumes_and_marks_killed_runs(tmp_path):
     assert "RUNNING" not in status and "KILLED" in status, status
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_a_job_stops_when_its_driver_is_gone_and_a_busy_folder_is_refused(tmp_path):
     """The mechanism of case 8 on its own (fast): a training job started with the NBV_DRIVER_*
     of a stand-in driver process stops within seconds of that process's kill -9; while it runs,

@@ -94,6 +94,7 @@ def test_kill9_dag_then_rerun_incomplete_is_identical(tmp_path_factory, tmp_path
 # curves: tests/test_train.py::test_resume_equals_uninterrupted_and_seed_determinism.
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_kill9_training_mid_epoch_resumes_to_the_same_metrics(tmp_path, monkeypatch):
     """kill -9 of `python -m nbv.stages.train` during an epoch (after >= 1 checkpoint), then the same
     command: it resumes from last.pt and ends with the metrics of an uninterrupted run.

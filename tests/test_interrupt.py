@@ -129,7 +129,8 @@ def _start_training(work: Path, epochs: int) -> tuple[subprocess.Popen, list[str
                          + (work / "snakemake.log").read_text()[-3000:])
 
 
-@pytest.mark.parametrize("to", ["driver", pytest.param("group", marks=pytest.mark.slow)])
+@pytest.mark.slow      # ~30 s each; the default run keeps the stand-in driver test above
+@pytest.mark.parametrize("to", ["driver", "group"])
 def test_sigint_during_training_stops_every_job_and_ends_every_run(tmp_path, to):
     """SIGINT to Snakemake during training (~40 s): within 5 s no job process remains (the
     training, its shell, its background journal flush); Snakemake exits with an error, and no

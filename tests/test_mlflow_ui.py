@@ -98,6 +98,7 @@ def runs_by_name(url: str) -> tuple[str, dict[str, dict]]:
     return exp, named
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_experiment_opens_on_its_runs_and_run_names_are_distinct(store):
     url, _ = store
     exp, named = runs_by_name(url)

@@ -80,6 +80,7 @@ def test_a_zero_example_shard_records_why_and_the_dataset_leaves_it_out(tmp_path
     assert not (tmp_path / "none" / "index.json").exists()
 
 
+@pytest.mark.slow      # a real data DAG (~20-40 s); the library test above covers the stages
 def test_a_mesh_that_yields_no_example_does_not_block_the_folder(tmp_path):
     """Through Snakemake (data targets only): a 0.35 m ball passes the screening, and no
     candidate of it keeps thresh_overlap; beside two good meshes, the dataset holds the two and

@@ -123,6 +123,7 @@ def test_dag_through_slurm_executor(cluster, tmp_path, variant):
     assert (jobs["tags.mlflow.parentRunId"] == parent["run_id"].iloc[0]).all()
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_hydra_multirun_through_submitit(cluster, tmp_path):
     from .test_train import make_dataset
 

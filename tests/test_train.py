@@ -369,6 +369,7 @@ def test_bad_model_options(dataset, results, tmp_path):
 
 # ------------------------------------------------------------------------------ multirun
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_hydra_multirun_two_jobs_one_parent(dataset, results, tmp_path):
     import mlflow
 

@@ -54,6 +54,7 @@ def work(tmp_path_factory):
     return w
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_a_bad_mesh_is_refused_and_the_dag_completes_with_the_others(work):
     out = work / "results" / FOLDER                           # overridden: not custom-meshes/
     smk(work)                                                 # no --keep-going needed
@@ -115,6 +116,8 @@ def snapshot(root: Path) -> dict[str, tuple[bytes, int]]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow      # two real data DAG runs (~45 s); the default run keeps
+# test_reading_the_snakefile_changes_no_file and the set-aside unit test (test_edges.py)
 def test_reading_changes_no_file_and_a_damaged_shard_is_set_aside_by_the_run(work):
     """Cases D2 and D4: a flipped byte of a shard, then a truncated sidecar beside an intact shard:
     `snakemake -n` and --summary leave every file's bytes and mtime as they were,
@@ -313,6 +316,7 @@ def test_a_stage_gets_only_the_overrides_of_what_it_reads(tmp_path):
     assert f"results/{folder}/REPORT.md" in p.stdout
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_name_chooses_the_folder_and_is_validated(tmp_path):
     p = dry(tmp_path, "--config", "name=my_run-2", "hydra=[sensor.noise.base=0.0012]")
     assert "results/my_run-2/REPORT.md" in p.stdout and "preset=my_run-2" in p.stdout
@@ -328,6 +332,7 @@ def test_name_chooses_the_folder_and_is_validated(tmp_path):
     assert not (tmp_path / "results").exists()
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_models_come_from_conf_model(tmp_path):
     from nbv.app import model_names
 
@@ -380,10 +385,14 @@ def test_models_come_from_conf_model(tmp_path):
     assert "MissingRuleException" in p.stdout + p.stderr
 
 
+_SLOW = pytest.mark.slow     # the same route as the cases kept in the default run
+
+
 @pytest.mark.parametrize("config", [
-    ("objects=[025_mug]",), ("models=[voxnet]",), ("epochs=2",),
-    ('hydra=["train.dag_seeds=[1,2]"]',), ('hydra=["train.dag_models=[fc]"]',),
-    ('hydra=["train.dag_splits=[example,object]"]',)])
+    ("objects=[025_mug]",), pytest.param(("models=[voxnet]",), marks=_SLOW),
+    pytest.param(("epochs=2",), marks=_SLOW), ('hydra=["train.dag_seeds=[1,2]"]',),
+    pytest.param(('hydra=["train.dag_models=[fc]"]',), marks=_SLOW),
+    pytest.param(('hydra=["train.dag_splits=[example,object]"]',), marks=_SLOW)])
 def test_an_override_never_writes_a_presets_folder(tmp_path, config):
     """Cases B16, B17: each --config override that changes what a folder holds plans every job in
     results/quick-<8 hex>/ (none in results/quick/), and a target in results/quick/ with it is
@@ -406,12 +415,13 @@ def test_an_override_never_writes_a_presets_folder(tmp_path, config):
 
 @pytest.mark.parametrize("override,message", [
     ("train.lr=0", "train.lr=0: expected a learning rate > 0"),
-    ("train.lr=-0.1", "train.lr=-0.1: expected a non-negative number"),
+    pytest.param("train.lr=-0.1", "train.lr=-0.1: expected a non-negative number", marks=_SLOW),
     ("model.dropout=1.0", "model.dropout=1.0 (nbvnet): expected drop probabilities in [0, 1)"),
-    ("model.dropout=1.5", "model.dropout=1.5 (nbvnet): expected drop probabilities in [0, 1)"),
+    pytest.param("model.dropout=1.5", "model.dropout=1.5 (nbvnet): expected drop probabilities "
+                 "in [0, 1)", marks=_SLOW),
     ("grid.margin=50", "grid.margin=50: expected a fraction in [0, 1.5]; the object would span 0.32"),
     ("+train.foo=1", "'+train.foo=1': train.foo is no option of the config (train: batch_size"),
-    ("++model.dropuot=0.2", "model.dropuot is no option of the config"),
+    pytest.param("++model.dropuot=0.2", "model.dropuot is no option of the config", marks=_SLOW),
 ])
 def test_configs_that_cannot_learn_or_see_are_refused_before_any_job(tmp_path, override, message):
     """Cases B8-B11, B13: refused while the DAG is built (a dry run), by option, value and range;

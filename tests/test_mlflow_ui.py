@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow   # a training and evaluation store built once (~25 s): docs/testing.md
+
 from .dagutil import BIN, kill_group, wait_healthy
 from .test_mlflow_server import free_port
 from .test_train import make_cfg, make_dataset, run, train_cfg
@@ -98,7 +100,6 @@ def runs_by_name(url: str) -> tuple[str, dict[str, dict]]:
     return exp, named
 
 
-@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_experiment_opens_on_its_runs_and_run_names_are_distinct(store):
     url, _ = store
     exp, named = runs_by_name(url)

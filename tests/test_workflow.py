@@ -269,6 +269,7 @@ def test_bare_snakemake_uses_the_default_profile(tmp_path):
     assert job_counts(p.stdout)["train_model"] == "1" and "results/quick/REPORT.md" in p.stdout
 
 
+@pytest.mark.slow      # ~20-30 s of dry runs; the default run keeps test_an_override_never_writes_a_presets_folder
 def test_hydra_overrides_write_to_their_own_folder(tmp_path):
     ov = ["sensor.noise.base=0.0012", "oracle.gap=0.006"]
     folder = f"quick-{digest(ov)}"

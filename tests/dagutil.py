@@ -213,3 +213,27 @@ def reference_run(tmp_path_factory) -> Path:
         smk(work, *REF_TARGETS, overrides=REF_OVERRIDES, config=REF_CONFIG)
         _REFERENCE["work"] = work
     return _REFERENCE["work"]
+
+
+def start_training_dag(work: Path, epochs: int, n_meshes: int = 2, log: Path | None = None):
+    """The DAG of ``n_meshes`` small meshes up to a VoxNet trained for ``epochs`` epochs (tracking
+    on), started in its own process group (as a terminal's foreground job); returns (process,
+    command) once the training job has logged an epoch. ``log``: Snakemake's output there."""
+    import time
+
+    make_meshes(work / "meshes", n_meshes)
+    target = f"results/{FOLDER}/train/example/voxnet/metrics.json"
+    cmd = smk_cmd(work, target, overrides=SMALL + [f"train.epochs={epochs}", "train.batch_size=4",
+                                                   "train.log_model=false", "train.val_fraction=0"],
+                  config=("threads_train=1",))
+    out = open(log, "w") if log else subprocess.DEVNULL
+    proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT if log else subprocess.DEVNULL,
+                            env=env_for(work), start_new_session=True)
+    train_log = work / "results" / FOLDER / "logs" / "train" / "example" / "voxnet.log"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if train_log.is_file() and "epoch 1:" in train_log.read_text(errors="replace"):
+            return proc, cmd
+        time.sleep(0.2)
+    raise AssertionError(f"training did not start (rc {proc.poll()})"
+                         + (":\n" + log.read_text()[-3000:] if log else ""))

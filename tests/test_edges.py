@@ -254,27 +254,9 @@ def _cwd(pid: int) -> Path | None:
 
 
 def _start_training_dag(work: Path, epochs: int, n_meshes: int = 2):
-    """The DAG of one mesh up to a VoxNet trained for ``epochs`` epochs (tracking on), started in
-    its own process group; returns (process, command) once the training job has begun."""
-    import os
-    import time
+    from .dagutil import start_training_dag
 
-    from .dagutil import smk_cmd
-
-    make_meshes(work / "meshes", n_meshes)
-    target = "results/custom-meshes/train/example/voxnet/metrics.json"
-    cmd = smk_cmd(work, target, overrides=SMALL + [f"train.epochs={epochs}", "train.batch_size=4",
-                                                   "train.log_model=false", "train.val_fraction=0"],
-                  config=("threads_train=1",))
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env=env_for(work), start_new_session=True)
-    log = work / "results" / "custom-meshes" / "logs" / "train" / "example" / "voxnet.log"
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        if log.is_file() and "epoch 1:" in log.read_text(errors="replace"):
-            return proc, cmd
-        time.sleep(0.2)
-    raise AssertionError(f"training did not start (rc {proc.poll()})")
+    return start_training_dag(work, epochs, n_meshes)
 
 
 @pytest.mark.slow

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from .dagutil import REPO, SMALL, env_for, kill_group, make_meshes, smk_cmd
+from .dagutil import REPO, kill_group
 
 
 def job_processes(driver: int) -> list[int]:
@@ -110,23 +110,9 @@ def test_sigint_of_a_driver_reaches_its_jobs_and_sigkill_follows(tmp_path, to):
 
 
 def _start_training(work: Path, epochs: int) -> tuple[subprocess.Popen, list[str]]:
-    """The DAG of one mesh up to a VoxNet of ``epochs`` epochs (tracking on), in its own process
-    group (as a terminal's foreground job); returns once the training has logged an epoch."""
-    make_meshes(work / "meshes", 1)
-    target = "results/custom-meshes/train/example/voxnet/metrics.json"
-    cmd = smk_cmd(work, target, overrides=SMALL + [f"train.epochs={epochs}", "train.batch_size=4",
-                                                   "train.log_model=false", "train.val_fraction=0"],
-                  config=("threads_train=1",))
-    proc = subprocess.Popen(cmd, stdout=open(work / "snakemake.log", "w"),
-                            stderr=subprocess.STDOUT, env=env_for(work), start_new_session=True)
-    log = work / "results" / "custom-meshes" / "logs" / "train" / "example" / "voxnet.log"
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        if log.is_file() and "epoch 1:" in log.read_text(errors="replace"):
-            return proc, cmd
-        time.sleep(0.2)
-    raise AssertionError(f"training did not start (rc {proc.poll()}):\n"
-                         + (work / "snakemake.log").read_text()[-3000:])
+    from .dagutil import start_training_dag
+
+    return start_training_dag(work, epochs, 1, log=work / "snakemake.log")
 
 
 @pytest.mark.slow      # ~30 s each; the default run keeps the stand-in driver test above

@@ -148,11 +148,12 @@ def make_planner(name: str | None, model: str | None, cfg, spec=None, camera=Non
             rot = np.stack([look_at(p, centre) for p in pos])
             return RayTable.build(spec, camera, pos, rot, int(cfg.eval.rays.side),
                                   float(cfg.eval.rays.step))
-        from .planning import make_planners
+        from .planning import PlannerSpec, make_planners
 
-        return make_planners([name], {}, rays, int(cfg.viewsphere.n_classes), int(cfg.eval.seed),
-                             float(cfg.eval.unknown_tol), True,
-                             float(cfg.eval.ig_unknown_occupancy))[0]
+        pspec = PlannerSpec((name,), int(cfg.viewsphere.n_classes), seed=int(cfg.eval.seed),
+                            unknown_tol=float(cfg.eval.unknown_tol),
+                            ig_unknown_occupancy=float(cfg.eval.ig_unknown_occupancy))
+        return make_planners(pspec, rays)[0]
     if name == "nbvnet" and model is None and SHIPPED_WEIGHTS.is_file():
         # the shipped NBV-Net in NumPy: the same scores (to float32 rounding) without importing
         # torch, which alone takes longer than the whole plan

@@ -9,7 +9,7 @@ from itertools import permutations
 import numpy as np
 import pytest
 
-from nbv.planning import LookaheadPlanner, OraclePlanner, make_planners
+from nbv.planning import LookaheadPlanner, OraclePlanner, PlannerSpec, make_planners
 from nbv.recon.episode import Reconstruction, World, run_episode
 
 from .conftest import box_mesh, make_cfg
@@ -202,8 +202,8 @@ def test_the_constrained_first_step_passes_the_candidate_test(world):
 
 
 def test_make_planners_names_and_an_episode(world):
-    ps = make_planners(["oracle", "lookahead", "lookahead_free", "lookahead_d3_b5",
-                        "lookahead_free_b4", "lookahead_first_d3"], {}, None, 14, 0)
+    ps = make_planners(PlannerSpec(("oracle", "lookahead", "lookahead_free", "lookahead_d3_b5",
+                                    "lookahead_free_b4", "lookahead_first_d3")), None)
     got = [(p.name, getattr(p, "constrain", "-"), getattr(p, "depth", None),
             getattr(p, "beam", None)) for p in ps]
     assert got == [("oracle", "-", None, None), ("lookahead", "all", 2, None),

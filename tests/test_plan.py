@@ -295,7 +295,7 @@ def test_vote_ensemble_never_repeats_a_view_in_the_fixed_budget(repo, tmp_path):
 
     from nbv import kernels
     from nbv.models import build
-    from nbv.planning import make_planners
+    from nbv.planning import PlannerSpec, make_planners
     from nbv.planning.base import State
     from nbv.planning.network import EnsemblePlanner
 
@@ -306,8 +306,8 @@ def test_vote_ensemble_never_repeats_a_view_in_the_fixed_budget(repo, tmp_path):
         torch.save({"model": build("nbvnet").eval().state_dict(), "model_name": "nbvnet"}, p)
         paths.append(str(p))
     with kernels.switched(False):
-        (ens,) = make_planners(["nbvnet"], {"nbvnet": "+".join(paths)}, None, 14, 0,
-                               ensemble="vote")
+        (ens,) = make_planners(PlannerSpec(("nbvnet",), 14, {"nbvnet": "+".join(paths)},
+                                           ensemble="vote"), None)
     assert isinstance(ens, EnsemblePlanner) and ens.rule == "vote"
     g = np.load(repo / "tests" / "data" / "shipped_choices.npz")["grids"][0] / 254.0
     visited: list[int] = []
@@ -320,4 +320,5 @@ def test_vote_ensemble_never_repeats_a_view_in_the_fixed_budget(repo, tmp_path):
     # the paper protocol takes the vote over every class, repeat or not
     assert ens.select(State(g, tuple(visited), 0, None, False)) == ens.first_choice
     with pytest.raises(NBVError, match="eval.ensemble='median'"):
-        make_planners(["nbvnet"], {"nbvnet": "+".join(paths)}, None, 14, 0, ensemble="median")
+        make_planners(PlannerSpec(("nbvnet",), 14, {"nbvnet": "+".join(paths)},
+                                  ensemble="median"), None)

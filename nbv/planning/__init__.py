@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import importlib
 import logging
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
 
 from ..io import NBVError
 from .base import Planner, State, Truth
@@ -31,22 +33,38 @@ BASELINES = ("oracle", "oracle_free", "random", "lookahead", "lookahead_free")
 :mod:`.lookahead`); any other name is a network."""
 
 __all__ = ["Planner", "State", "Truth", "OraclePlanner", "RandomPlanner", "NetworkPlanner",
-           "load_network", "RayTable", "UtilityPlanner", "entropy", "CLASSIC", "BASELINES", "make_planners",
+           "load_network", "RayTable", "UtilityPlanner", "entropy", "CLASSIC", "BASELINES", "make_planners", "PlannerSpec",
            "LookaheadPlanner"]
 
 
-def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
-                  unknown_tol: float = 0.01, exclude_visited: bool = True,
-                  ig_unknown_occupancy: float = 0.2, ensemble: str = "mean") -> list[Planner]:
-    """Planners by name, in order; ``models`` maps a network name to its checkpoint / MLflow URI
-    (names of the list that are neither a known planner nor in ``models`` are skipped with a
-    warning); ``rays_factory()`` builds the shared :class:`RayTable` on first use. A network given
-    several checkpoints is their ensemble, combined by ``ensemble`` (``mean`` | ``vote``)."""
+@dataclass(frozen=True)
+class PlannerSpec:
+    """Which planners to build and how (``eval.*`` of the config). ``names`` in table order;
+    ``models`` maps a network name to its checkpoint / MLflow URI (or several, an ensemble
+    combined by ``ensemble``: ``mean`` | ``vote``); ``seed`` seeds ``random``; ``unknown_tol``,
+    ``exclude_visited`` and ``ig_unknown_occupancy`` set the classic utilities
+    (:mod:`.utilities`)."""
+
+    names: tuple[str, ...]
+    n_classes: int = 14
+    models: Mapping[str, Any] = field(default_factory=dict)
+    seed: int = 0
+    unknown_tol: float = 0.01
+    exclude_visited: bool = True
+    ig_unknown_occupancy: float = 0.2
+    ensemble: str = "mean"
+
+
+def make_planners(spec: PlannerSpec, rays_factory: Callable[[], Any]) -> list[Planner]:
+    """The planners of ``spec``, in order (names of the list that are neither a known planner
+    nor in ``spec.models`` are skipped with a warning; networks given but not listed follow);
+    ``rays_factory()`` builds the shared :class:`RayTable` on first use."""
     from .baselines import OraclePlanner, RandomPlanner
     from .lookahead import LookaheadPlanner, parse_name
     from .network import ENSEMBLE_RULES, load_network
     from .utilities import CLASSIC, UtilityPlanner
 
+    names, models, ensemble = list(spec.names), dict(spec.models), spec.ensemble
     if ensemble not in ENSEMBLE_RULES:
         raise NBVError(f"eval.ensemble={ensemble!r}: expected one of {', '.join(ENSEMBLE_RULES)}")
 
@@ -60,11 +78,11 @@ def make_planners(names, models: dict, rays_factory, n_classes: int, seed: int,
         elif parse_name(n):
             out.append(LookaheadPlanner(**parse_name(n), name=n))
         elif n == "random":
-            out.append(RandomPlanner(n_classes, seed))
+            out.append(RandomPlanner(spec.n_classes, spec.seed))
         elif n in CLASSIC:
             rays = rays or rays_factory()
-            out.append(UtilityPlanner(rays, n, unknown_tol, exclude_visited=exclude_visited,
-                                      unknown_occupancy=ig_unknown_occupancy))
+            out.append(UtilityPlanner(rays, n, spec.unknown_tol, exclude_visited=spec.exclude_visited,
+                                      unknown_occupancy=spec.ig_unknown_occupancy))
         elif models.get(n):
             out.append(load_network(models[n], n, ensemble=ensemble))
         else:

@@ -7,7 +7,7 @@ import numpy as np
 
 from ..app import Timer
 from ..geometry.mesh import CleanMesh
-from ..planning import OraclePlanner, Planner, make_planners
+from ..planning import OraclePlanner, Planner, make_planners, PlannerSpec
 from ..planning.network import load_model
 from .episode import World, run_episode
 
@@ -34,11 +34,11 @@ def evaluate_object(mesh: CleanMesh, W: np.ndarray, cfg, name: str,
         world = World(mesh, W, cfg, name, timer=t)
     if planners is None:
         with t("planners"):
-            planners = make_planners(list(ev.planners), model_sources(cfg), world.ray_table,
-                                     world.n_classes, int(ev.seed), float(ev.unknown_tol),
-                                     bool(ev.classic_exclude_visited),
-                                     float(ev.ig_unknown_occupancy),
-                                     ensemble=str(ev.get("ensemble", "mean")))
+            spec = PlannerSpec(tuple(ev.planners), world.n_classes, model_sources(cfg),
+                               int(ev.seed), float(ev.unknown_tol),
+                               bool(ev.classic_exclude_visited), float(ev.ig_unknown_occupancy),
+                               str(ev.get("ensemble", "mean")))
+            planners = make_planners(spec, world.ray_table)
     protocols = list(ev.protocols)
     episodes = []
     from tqdm import tqdm

@@ -223,15 +223,11 @@ class Timer:
 
 
 def model_names() -> tuple[str, ...]:
-    """The networks this project defines: the ``name`` of every ``conf/model/*.yaml``, sorted.
-    The one list that the workflow's rules, the report and the benchmarks read."""
-    names = []
-    for p in sorted(Path(CONF_DIR, "model").glob("*.yaml")):
-        name = OmegaConf.load(p).get("name")
-        if name != p.stem:
-            raise NBVError(f"{p}: name {name!r} must equal the file's stem {p.stem!r}")
-        names.append(str(name))
-    return tuple(names)
+    """The networks this project defines (:func:`nbv.networks.model_names`: the registry, checked
+    against ``conf/model/*.yaml``)."""
+    from .networks import model_names as names
+
+    return names()
 
 
 def use_kernels(cfg: DictConfig) -> bool:

@@ -12,19 +12,19 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .io import atomic_path, load_npz, write_text  # noqa: E402
+from .networks import NETWORKS  # noqa: E402
 from .planning.utilities import CLASSIC  # noqa: E402
 from .shards import dequantise  # noqa: E402
 from .tables import curves, read_csv  # noqa: E402
 
 OCCUPIED = (0.12, 0.35, 0.85, 0.9)   # blue, as in the paper's figures
 UNKNOWN = (0.93, 0.62, 0.0, 0.35)    # orange, translucent
-COLORS = {"nbvnet": "#1f5fd9", "voxnet": "#e07b00", "fc": "#7a7a7a", "oracle": "#111111",
-          "oracle_free": "#6b3fa0", "random": "#c9b400", "unknown_voxels": "#2a9d3a",
-          "entropy_ig": "#d62728", "nbvnet_stride2": "#5fa8ff",
-          "viewnet": "#00a5a8"}
+COLORS = {"oracle": "#111111", "oracle_free": "#6b3fa0", "random": "#c9b400",
+          "unknown_voxels": "#2a9d3a", "entropy_ig": "#d62728",
+          **{n.name: n.color for n in NETWORKS.values()}}
 # the networks are drawn last, thicker and with markers, so that one equal to a baseline (or to
 # another network) stays visible
-MARKERS = {"nbvnet": "o", "voxnet": "s", "fc": "^", "nbvnet_stride2": "D", "viewnet": "v"}
+MARKERS = {n.name: n.marker for n in NETWORKS.values()}
 
 
 def save(fig, path) -> None:

@@ -274,7 +274,8 @@ class ViewNet(nn.Module):
 
 MODELS = {"nbvnet": NBVNet, "nbvnet_stride2": nbvnet_stride2, "voxnet": VoxNet, "fc": FCNet,
           "viewnet": ViewNet}
-"""Network name (``model.name`` of ``conf/model/<name>.yaml``) -> constructor."""
+"""Network name (``model.name`` of ``conf/model/<name>.yaml``) -> constructor: one per entry of the
+registry :data:`nbv.networks.NETWORKS` (tests/test_models.py checks the two agree)."""
 
 
 def build(name: str, **kw) -> nn.Module:

@@ -283,3 +283,40 @@ def test_viewnet_heights_and_config_follow_the_view_sphere():
     with torch.no_grad():
         full.fc1.weight[:, -1] = 1.0
     assert not torch.allclose(full(x), flat(x))
+
+
+def test_one_registry_for_configs_models_figures_and_rules(tmp_path, monkeypatch):
+    """nbv/networks.py is the one list of networks: every conf/model/*.yaml is registered with its
+    _target_, MODELS builds each, the figures draw each in its own colour and marker, and the
+    training rule's runtime and memory come from it; a config the registry lacks is refused."""
+    import importlib
+
+    from omegaconf import OmegaConf
+
+    from nbv import figures, networks
+    from nbv.models import MODELS
+
+    names = networks.model_names()
+    assert names == tuple(sorted(MODELS)) == tuple(sorted(networks.NETWORKS))
+    for n in names:
+        doc = OmegaConf.load(networks.CONF_MODEL / f"{n}.yaml")
+        mod, cls = networks.NETWORKS[n].target.rsplit(".", 1)
+        assert doc._target_ == networks.NETWORKS[n].target and hasattr(importlib.import_module(mod), cls)
+        assert figures.COLORS[n] == networks.NETWORKS[n].color and figures.MARKERS[n]
+    assert len({figures.COLORS[n] for n in names}) == len(names)
+    assert networks.train_minutes("nbvnet", "quick") == 30
+    assert networks.train_minutes("nbvnet", "paper-1a2b3c4d") == 900
+    assert networks.train_mem_mb("fc") == 6000 and networks.train_mem_mb("nbvnet") == 4000
+    # a config without a registry entry
+    conf = tmp_path / "model"
+    conf.mkdir()
+    for p in networks.CONF_MODEL.glob("*.yaml"):
+        (conf / p.name).write_text(p.read_text())
+    (conf / "resnet.yaml").write_text("_target_: x.ResNet\nname: resnet\n")
+    monkeypatch.setattr(networks, "CONF_MODEL", conf)
+    networks.model_names.cache_clear()
+    try:
+        with pytest.raises(NBVError, match="resnet.yaml: network 'resnet' is not registered"):
+            networks.model_names()
+    finally:
+        networks.model_names.cache_clear()

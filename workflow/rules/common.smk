@@ -4,7 +4,7 @@
 import os
 import time
 
-from nbv import app, folders, journal, processes, tracking
+from nbv import app, folders, journal, networks, processes, tracking
 from nbv import workflow as nw
 from nbv.geometry.mesh import NAME_PATTERN
 from nbv.damage import DamageLedger
@@ -180,21 +180,13 @@ def paper_targets(wildcards):
 
 # --- training (rules in train.smk) ---
 
-# Minutes per training job (500 epochs on 2 CPU threads for `paper`; a few epochs for `quick`).
-_TRAIN_RUNTIME = {
-    "paper": {"nbvnet": 900, "nbvnet_stride2": 240, "voxnet": 600, "fc": 600, "viewnet": 1800},
-    "quick": {"nbvnet": 30, "nbvnet_stride2": 15, "voxnet": 20, "fc": 20, "viewnet": 60},
-}
-
-
 def _train_runtime(wildcards):
-    table = _TRAIN_RUNTIME.get(folders.preset_of(wildcards.preset, config), _TRAIN_RUNTIME["paper"])
-    return table.get(wildcards.model, max(table.values()))
+    """Minutes of one training job (nbv/networks.py: per network and preset)."""
+    return networks.train_minutes(wildcards.model, folders.preset_of(wildcards.preset, config))
 
 
 def _train_mem(wildcards):
-    # FC: 50 M parameters + Adam moments + gradients ~0.8 GB, plus the uint8 dataset.
-    return 6000 if wildcards.model == "fc" else 4000
+    return networks.train_mem_mb(wildcards.model)
 
 
 def train_split_args(wildcards):

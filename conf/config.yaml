@@ -35,6 +35,7 @@ io:
   shards: null     # list of shard files (summarize)
   checkpoint: null # trained model (evaluate)
   screen: null     # screen.json of a user's folder of meshes (summarize names its refused meshes)
+  metrics: null    # list of training metrics.json files (compare)
 
 hydra:
   run:

@@ -11,8 +11,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from . import NUM_CLASSES  # noqa: E402
 from .io import atomic_path, load_npz, write_text  # noqa: E402
-from .networks import NETWORKS  # noqa: E402
+from .networks import NETWORKS, network_label  # noqa: E402
 from .planning.utilities import CLASSIC  # noqa: E402
 from .shards import dequantise  # noqa: E402
 from .tables import curves, read_csv  # noqa: E402
@@ -225,4 +226,74 @@ def save_confusion(out: Path, conf: np.ndarray, title: str) -> None:
     fig.tight_layout()
     with atomic_path(out / "confusion.png") as tmp:
         fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+
+
+def dataset_figures(shards, tabs, out: Path, n_grids: int = 4, preset: str = "") -> list[Path]:
+    """The dataset summary's figures: the class histogram stacked by object, the reconstruction
+    lengths and the first grid of ``n_grids`` objects (PNG files in ``out``)."""
+    paths = []
+    hist = tabs["class_histogram"].set_index("object").drop(index="TOTAL")
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    bottom = np.zeros(NUM_CLASSES)
+    cmap = plt.get_cmap("tab20" if len(hist) > 10 else "tab10")
+    for k, (obj, row) in enumerate(hist.iterrows()):
+        ax.bar(range(NUM_CLASSES), row.values, bottom=bottom, label=obj, color=cmap(k % cmap.N))
+        bottom += row.values
+    ax.set_xlabel("NBV class (oracle label)")
+    ax.set_ylabel("examples")
+    ax.set_xticks(range(NUM_CLASSES))
+    ax.set_title(f"Oracle labels per class, stacked by object ({preset} preset)")
+    ax.legend(fontsize=6, ncol=2, title="object", title_fontsize=7, loc="upper left",
+              bbox_to_anchor=(1.01, 1.0))
+    save(fig, out / "class_histogram.png")
+    paths.append(out / "class_histogram.png")
+    it = tabs["iterations_histogram"]
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.bar(it["iterations"], it["reconstructions"])
+    ax.set_xlabel("next-best views per reconstruction (examples it gives)")
+    ax.set_ylabel("reconstructions")
+    ax.set_title(f"Oracle reconstruction lengths ({preset} preset)", fontsize=9)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    save(fig, out / "iterations_histogram.png")
+    paths.append(out / "iterations_histogram.png")
+    grids, titles = [], []
+    for s in shards:
+        if len(grids) >= n_grids:
+            break
+        for i in range(min(1, s.n)):
+            grids.append(dequantise(s.grids[i]))
+            titles.append(f"{s.meta['object']} it{s.fields['iteration'][i]} -> v*={s.labels[i]}")
+    if grids:
+        grid_panel(grids[:n_grids], titles[:n_grids], out / "grids.png",
+                   suptitle=f"First example of {min(n_grids, len(grids))} objects ({preset} "
+                   "preset): the grid after the initial view, v* the oracle's label")
+        paths.append(out / "grids.png")
+    return paths
+
+
+def plot_training_curves(metrics: list[dict], out: Path, preset: str | None = None) -> None:
+    """The paper's Fig. 5: test accuracy (solid) and training accuracy (dashed) per epoch, one
+    colour per training, as ``out/curves.png``."""
+    from .tables import seeded
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    with_seed = seeded(metrics)
+    for i, m in enumerate(metrics):
+        h, c = m["history"], f"C{i % 10}"
+        label = network_label(m["model"]) + (f" seed {m.get('seed')}" if with_seed else "")
+        ax.plot(h["epoch"], h["test_acc"], color=c, lw=1.6, label=f"{label} test")
+        ax.plot(h["epoch"], h["train_acc"], color=c, lw=1.0, ls="--", label=f"{label} train")
+    splits = sorted({m["split"]["kind"] for m in metrics})
+    where = f"{preset} preset, " if preset else ""
+    ax.set(xlabel="epoch", ylabel="accuracy (top-1)", ylim=(0, 1),
+           title=f"Training and test accuracy ({where}{'/'.join(splits)} split)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout()
+    with atomic_path(out / "curves.png") as tmp:
+        fig.savefig(tmp, dpi=130, format="png")
     plt.close(fig)

@@ -27,6 +27,7 @@ class Network:
     for ``paper``); ``mem_mb``: its memory (parameters, Adam moments, gradients, the dataset)."""
 
     name: str
+    label: str
     target: str
     color: str
     marker: str
@@ -35,11 +36,16 @@ class Network:
 
 
 NETWORKS: dict[str, Network] = {n.name: n for n in (
-    Network("fc", "nbv.models.FCNet", "#7a7a7a", "^", {"paper": 600, "quick": 20}, mem_mb=6000),
-    Network("nbvnet", "nbv.models.NBVNet", "#1f5fd9", "o", {"paper": 900, "quick": 30}),
-    Network("nbvnet_stride2", "nbv.models.NBVNet", "#5fa8ff", "D", {"paper": 240, "quick": 15}),
-    Network("viewnet", "nbv.models.ViewNet", "#00a5a8", "v", {"paper": 1800, "quick": 60}),
-    Network("voxnet", "nbv.models.VoxNet", "#e07b00", "s", {"paper": 600, "quick": 20}),
+    Network("fc", "FC", "nbv.models.FCNet", "#7a7a7a", "^", {"paper": 600, "quick": 20},
+            mem_mb=6000),
+    Network("nbvnet", "NBV-Net", "nbv.models.NBVNet", "#1f5fd9", "o",
+            {"paper": 900, "quick": 30}),
+    Network("nbvnet_stride2", "NBV-Net (stride 2)", "nbv.models.NBVNet", "#5fa8ff", "D",
+            {"paper": 240, "quick": 15}),
+    Network("viewnet", "ViewNet", "nbv.models.ViewNet", "#00a5a8", "v",
+            {"paper": 1800, "quick": 60}),
+    Network("voxnet", "VoxNet", "nbv.models.VoxNet", "#e07b00", "s",
+            {"paper": 600, "quick": 20}),
 )}
 
 
@@ -69,6 +75,12 @@ def model_names() -> tuple[str, ...]:
         raise NBVError(f"networks {missing} are registered in nbv/networks.py but have no "
                        f"{CONF_MODEL}/<name>.yaml")
     return tuple(sorted(NETWORKS))
+
+
+def network_label(name: str) -> str:
+    """``name``'s label in tables and legends (``NBV-Net``); an unregistered name as it is."""
+    net = NETWORKS.get(name)
+    return net.label if net else name
 
 
 def train_minutes(name: str, preset: str) -> int:

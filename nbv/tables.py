@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .app import model_names
+from .networks import network_label
 from .io import NBVError, read_json, save_npz, write_json, write_text
 from .planning.utilities import CLASSIC
 
@@ -246,3 +247,80 @@ def target_rows(evals: list[dict], networks: list[str], views=(3, 5), near: floa
                 met, n = tally.get(p, (0, 0))
                 tally[p] = (met + c["met"], n + 1)
     return rows, tally
+
+
+# ------------------------------------------------------------ the trained networks compared
+
+COMPARISON_COLUMNS = ["model", "split", "n_params", "epochs_run", "final_test_acc", "best_test_acc",
+           "best_epoch", "final_test_top3", "final_train_acc", "seconds_per_epoch", "selected_on",
+           "val_acc", "test_gain", "val_gain", "max_test_acc"]
+
+
+def load_training_metrics(paths: list[Path]) -> list[dict]:
+    """The ``metrics.json`` of each training (schema ``nbv-train-metrics/1``), in order."""
+    rows = []
+    for p in paths:
+        m = read_json(p, what="training metrics")
+        if m.get("schema") != "nbv-train-metrics/1":
+            raise NBVError(f"{p}: not a training metrics file (schema {m.get('schema')!r})")
+        rows.append(m)
+    if not rows:
+        raise NBVError("io.metrics: no training metrics files given")
+    return rows
+
+
+def seeded(metrics: list[dict]) -> bool:
+    """Whether a network was trained more than once on a split (``train.dag_seeds``): the rows,
+    curves and MLflow keys then name each training's seed."""
+    keys = [(m["model"], m["split"]["kind"]) for m in metrics]
+    return len(set(keys)) < len(keys)
+
+
+def run_key(m: dict, with_seed: bool) -> str:
+    """``<network>.<split>``, with ``.seed<S>`` when the comparison holds several seeds."""
+    return f"{m['model']}.{m['split']['kind']}" + (f".seed{m.get('seed')}" if with_seed else "")
+
+
+def comparison_rows(metrics: list[dict]) -> list[dict]:
+    """One row per training: its size, length, accuracies and gain shares (chosen and final)."""
+    out = []
+    for m in metrics:
+        out.append({
+            "model": m["model"], "split": m["split"]["kind"], "seed": m.get("seed"),
+            "n_params": m["n_params"],
+            "epochs_run": m["epochs_run"], "final_test_acc": m["final"]["test_acc"],
+            "best_test_acc": m["best"]["test_acc"], "best_epoch": m["best"]["epoch"],
+            "final_test_top3": m["final"]["test_top3"], "final_train_acc": m["final"]["train_acc"],
+            "seconds_per_epoch": m["seconds_per_epoch"],
+            "selected_on": "val" if m.get("selected_on") == "validation objects" else "test",
+            "val_acc": m["best"].get("val_acc"),
+            "test_gain": m["best"].get("test_gain"), "val_gain": m["best"].get("val_gain"),
+            "max_test_acc": (m.get("best_on_test") or m["best"])["test_acc"],
+        })
+    return out
+
+
+def _cmp_fmt(k: str, v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.2f}" if k == "seconds_per_epoch" else f"{v:.4f}"
+    return str(v)
+
+
+def write_comparison(rows: list[dict], out: Path, with_seed: bool = False) -> None:
+    """comparison.csv and comparison.md; ``with_seed``: a ``seed`` column after ``split``."""
+    cols = COMPARISON_COLUMNS[:2] + ["seed"] * with_seed + COMPARISON_COLUMNS[2:]
+    csv = [",".join(cols)] + [",".join(_cmp_fmt(k, r[k]) for k in cols) for r in rows]
+    write_text(out / "comparison.csv", "\n".join(csv) + "\n")
+    head = ["network", "split", *["seed"] * with_seed, "parameters", "epochs", "final test acc",
+            "test acc (chosen)", "chosen epoch", "final test top-3", "final train acc", "s/epoch", "chosen on",
+            "val acc (chosen)", "test gain share (chosen)", "val gain share (chosen)",
+            "best test acc (any epoch)"]
+    md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [network_label(r["model"]), r["split"],
+                 *[_cmp_fmt("seed", r["seed"])] * with_seed, f"{r['n_params']:,}",
+                 str(r["epochs_run"]), *(_cmp_fmt(k, r[k]) for k in COMPARISON_COLUMNS[4:])]
+        md.append("| " + " | ".join(cells) + " |")
+    write_text(out / "comparison.md", "\n".join(md) + "\n")

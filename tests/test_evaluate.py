@@ -371,13 +371,13 @@ def test_report_names_an_ensemble_of_seeds_and_compare_names_each_seed(tmp_path)
             "130.0 s/epoch (median)") in text
     runs = sorted((tmp_path / "train").glob("example/nbvnet/seed*/metrics.json"))
     out = tmp_path / "cmp"
-    assert compare.main(["--out", str(out), *map(str, runs)]) == 0
+    compare.run(cfg_small(f"io.out={out}", f"io.metrics=[{','.join(map(str, runs))}]"))
     csv = (out / "comparison.csv").read_text().splitlines()
     assert csv[0].startswith("model,split,seed,n_params,")
     assert sorted(r.split(",")[2] for r in csv[1:]) == ["0", "1", "10"]
     assert "| NBV-Net | example | 10 | 10 |" in (out / "comparison.md").read_text()
     # one training per network: no seed column
-    assert compare.main(["--out", str(out), str(runs[0])]) == 0
+    compare.run(cfg_small(f"io.out={out}", f"io.metrics=[{runs[0]}]"))
     assert (out / "comparison.csv").read_text().startswith("model,split,n_params,")
 
 

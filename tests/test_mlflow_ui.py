@@ -54,8 +54,8 @@ def store(tmp_path_factory):
             outs.append(out / "metrics.json")
         from nbv.stages import compare
 
-        assert compare.main(["--preset", "quick", "--out", str(root / "train"),
-                             *map(str, outs)]) == 0
+        compare.run(make_cfg(["experiment=quick", "tracking=true", f"io.out={root / 'train'}",
+                              f"io.metrics=[{','.join(map(str, outs))}]"]))
         from nbv import tracking
         from nbv.app import to_dict
 

@@ -148,6 +148,11 @@ def shards_arg(wildcards, input):
     return "[" + ",".join(input.shards) + "]"
 
 
+def metrics_arg(wildcards, input):
+    """`io.metrics=[...]`'s list of the compare job's training metrics files."""
+    return "[" + ",".join(input) + "]"
+
+
 def screen_arg(wildcards, input):
     """`io.screen=` the screening of a user's folder of meshes, else nothing."""
     return f"io.screen={input.screen}" if input.screen else ""

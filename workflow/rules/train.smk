@@ -88,6 +88,8 @@ rule compare_models:
     benchmark:
         "results/{preset}/benchmarks/train/compare.tsv"
     params:
+        hydra=hydra_args_of("data"),
+        metrics=metrics_arg,
         out=subpath(output.csv, parent=True),
     threads: 1
     resources:
@@ -96,5 +98,5 @@ rule compare_models:
     conda:
         "../envs/nbv.yaml"
     shell:
-        "python -m nbv.stages.compare --preset {wildcards.preset} --out {params.out} {input} "
-        "> {log} 2>&1"
+        "python -m nbv.stages.compare {params.hydra} 'io.metrics={params.metrics}' "
+        "io.out={params.out} > {log} 2>&1"

@@ -113,13 +113,10 @@ def flush_journal(block: bool = True) -> int:
     record keeps the id of the run it created.
     """
     import fcntl
-    import socket
 
     d = journal_dir()
     if not d.is_dir() or not any(d.glob("*.json")):
         return 0
-    from .app import process_alive
-
     with open(d / ".flush.lock", "w") as lock:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | (0 if block else fcntl.LOCK_NB))
@@ -127,60 +124,87 @@ def flush_journal(block: bool = True) -> int:
             return 0
         uri = tracking_uri()
         open_store()
-        from mlflow.entities import Metric, Param, RunTag
-        from mlflow.tracking import MlflowClient
-
-        client = MlflowClient()
-        host = socket.gethostname()
-        exps: dict[str, str] = {}
-        parents: dict[tuple[str, str], str] = {}
+        flusher = _Flusher()
         done = 0
         for f in sorted(d.glob("*.json")):
             try:
                 rec = json.loads(f.read_text())
             except (OSError, ValueError):
                 continue                    # removed by a concurrent flush
-            if rec.get("uri") != uri:
-                continue
-            status = rec["status"]
-            if status == "RUNNING":
-                t = rec["tags"]
-                if t.get("nbv.host") != host or process_alive(int(t["nbv.pid"]), t.get("nbv.pid_start") or None):
-                    continue
-                status = "KILLED"
-            preset = rec["preset"]
-            if preset not in exps:
-                exps[preset] = ensure_experiment(experiment_name(preset))
-            exp = exps[preset]
-            tags = dict(rec["tags"])
-            parent = rec.get("parent")
-            if not parent and rec.get("invocation"):
-                key = (exp, rec["invocation"])
-                if key not in parents:
-                    parents[key] = invocation_parent(exp, rec["invocation"], preset,
-                                                     driver=rec.get("driver"))
-                parent = parents[key]
-            if parent:
-                tags["mlflow.parentRunId"] = parent
-            run_id = rec.get("run_id")
-            resumed = bool(run_id)       # a flush killed after create_run: tags may be missing
-            if not run_id:
-                run = retry(lambda: client.create_run(exp, start_time=rec["start_ms"], tags=tags,
-                                                      run_name=rec["name"]))
-                run_id = rec["run_id"] = run.info.run_id
-                _write_json(f, rec)
-            # params, metrics (and the tags, which went with create_run unless resumed) in as few
-            # calls as MLflow's limits allow: one for a data job
-            params = list(_chunks([Param(k, v) for k, v in rec["params"].items()], 100))
-            metrics = list(_chunks([Metric(k, v, ts, step) for k, v, ts, step in rec["metrics"]], 1000))
-            tag_chunks = list(_chunks([RunTag(k, v) for k, v in tags.items()], 100)) if resumed else []
-            for i in range(max(len(params), len(metrics), len(tag_chunks))):
-                batch = [c[i] if i < len(c) else [] for c in (params, metrics, tag_chunks)]
-                retry(lambda: client.log_batch(run_id, params=batch[0], metrics=batch[1], tags=batch[2]))
-            for path, subdir in rec["artifacts"]:
-                if Path(path).is_file():
-                    retry(lambda: client.log_artifact(run_id, path, subdir))
-            retry(lambda: client.set_terminated(run_id, status, end_time=rec["end_ms"] or _now_ms()))
-            f.unlink(missing_ok=True)
-            done += 1
+            if rec.get("uri") == uri and flusher.log(f, rec):
+                f.unlink(missing_ok=True)
+                done += 1
         return done
+
+
+class _Flusher:
+    """Logs journal records into the tracking store, one MLflow run each; caches the experiment
+    of each preset and the parent run of each invocation over one flush."""
+
+    def __init__(self):
+        import socket
+
+        from mlflow.tracking import MlflowClient
+
+        self.client = MlflowClient()
+        self.host = socket.gethostname()
+        self.exps: dict[str, str] = {}
+        self.parents: dict[tuple[str, str], str] = {}
+
+    def status(self, rec: dict) -> str | None:
+        """The run's final status; None while its process (on this host, or another's) runs."""
+        from .app import process_alive
+
+        if rec["status"] != "RUNNING":
+            return rec["status"]
+        t = rec["tags"]
+        if t.get("nbv.host") != self.host or process_alive(int(t["nbv.pid"]),
+                                                            t.get("nbv.pid_start") or None):
+            return None
+        return "KILLED"
+
+    def parent(self, exp: str, rec: dict) -> str | None:
+        parent = rec.get("parent")
+        if not parent and rec.get("invocation"):
+            key = (exp, rec["invocation"])
+            if key not in self.parents:
+                self.parents[key] = invocation_parent(exp, rec["invocation"], rec["preset"],
+                                                      driver=rec.get("driver"))
+            parent = self.parents[key]
+        return parent
+
+    def log(self, f: Path, rec: dict) -> bool:
+        """Log the record ``rec`` of the journal file ``f``; False where it must wait."""
+        from mlflow.entities import Metric, Param, RunTag
+
+        status = self.status(rec)
+        if status is None:
+            return False
+        preset, client = rec["preset"], self.client
+        if preset not in self.exps:
+            self.exps[preset] = ensure_experiment(experiment_name(preset))
+        exp = self.exps[preset]
+        tags = dict(rec["tags"])
+        parent = self.parent(exp, rec)
+        if parent:
+            tags["mlflow.parentRunId"] = parent
+        run_id = rec.get("run_id")
+        resumed = bool(run_id)       # a flush killed after create_run: tags may be missing
+        if not run_id:
+            run = retry(lambda: client.create_run(exp, start_time=rec["start_ms"], tags=tags,
+                                                  run_name=rec["name"]))
+            run_id = rec["run_id"] = run.info.run_id
+            _write_json(f, rec)
+        # params, metrics (and the tags, which went with create_run unless resumed) in as few
+        # calls as MLflow's limits allow: one for a data job
+        params = list(_chunks([Param(k, v) for k, v in rec["params"].items()], 100))
+        metrics = list(_chunks([Metric(k, v, ts, step) for k, v, ts, step in rec["metrics"]], 1000))
+        tag_chunks = list(_chunks([RunTag(k, v) for k, v in tags.items()], 100)) if resumed else []
+        for i in range(max(len(params), len(metrics), len(tag_chunks))):
+            batch = [c[i] if i < len(c) else [] for c in (params, metrics, tag_chunks)]
+            retry(lambda: client.log_batch(run_id, params=batch[0], metrics=batch[1], tags=batch[2]))
+        for path, subdir in rec["artifacts"]:
+            if Path(path).is_file():
+                retry(lambda: client.log_artifact(run_id, path, subdir))
+        retry(lambda: client.set_terminated(run_id, status, end_time=rec["end_ms"] or _now_ms()))
+        return True

@@ -85,7 +85,9 @@ def compute(summaries: list[dict], baseline: str = BASELINE, resamples: int = st
             seed: int = stats.SEED, tie: float = stats.TIE_POINTS,
             level: float = stats.LEVEL, order=None) -> dict:
     """Every number of the benchmark (see the module docstring) as one JSON-able dict; ``order``:
-    the planners' order in the tables (:func:`coverage_matrix`)."""
+    the planners' order in the tables (:func:`coverage_matrix`). Beyond the summaries, the
+    parameters are the statistics' settings (:mod:`nbv.stats`), each with its default, named at
+    every call."""
     objects, planners, C = coverage_matrix(summaries, order)
     if baseline not in planners:
         raise NBVError(f"benchmark: the baseline {baseline} was not evaluated (planners: "

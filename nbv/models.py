@@ -210,7 +210,9 @@ class ViewNet(nn.Module):
        views then differ only by what their frames show).
 
     Output: (B, V) logits, like the other networks. Rotations come from the view sphere's class
-    positions (``classes``, ``n_classes``: the data's ``viewsphere`` settings).
+    positions (``classes``, ``n_classes``: the data's ``viewsphere`` settings). The constructor
+    takes one parameter per key of ``conf/model/viewnet.yaml`` (Hydra's ``instantiate`` passes
+    them by name), hence its nine.
     """
 
     def __init__(self, classes: str = "even", n_classes: int = NUM_CLASSES, width: int = 8,

@@ -232,7 +232,9 @@ def job_run(stage: str, preset: str, cfg: dict[str, Any] | None = None,
     the records other jobs left (with ``flush``, unless another process is logging them).
     ``flush="background"`` (the training) logs them in a child process instead, beside the
     job's own work, and waits for it when the job ends: the records of the data stages reach
-    MLflow while the network trains, and nothing is logged in the jobs after it.
+    MLflow while the network trains, and nothing is logged in the jobs after it. (Beyond
+    ``stage`` and ``preset``, the parameters are keyword options with defaults, named at every
+    call site.)
     """
     if not enabled or os.environ.get("NBV_TRACKING", "on").lower() in ("off", "0", "false"):
         yield None

@@ -40,7 +40,8 @@ def adam_shadow_available() -> bool:
 
 
 def adam_shadow_step(p, g, m, v, shadow, beta1, beta2, step_size, bc2_sqrt, eps, wd):
-    """In place over contiguous CPU tensors: p, m, v float32; g, shadow bfloat16."""
+    """In place over contiguous CPU tensors: p, m, v float32; g, shadow bfloat16. (Eleven
+    parameters: the C kernel's own signature, passed through as it is.)"""
     args = [t.data_ptr() for t in (p, g, m, v, shadow)]
     f = [float(x) for x in (beta1, beta2, step_size, bc2_sqrt, eps, wd)]
     lib = _ADAM.get()

@@ -70,7 +70,9 @@ def best_continuation(seen: np.ndarray, acc: np.ndarray, allowed: np.ndarray, de
     ``allowed`` (C,) bool rows of ``seen`` (C, nb) to the packed mask ``acc`` (nb,). Coverage
     never falls by adding a view, so the best uses min(depth, allowed) of them. ``test``:
     ``test(acc_near) -> (C,) bool`` (the candidate test), applied with gain > 0 at every step,
-    ``acc_near`` growing by the ``near`` row of each step (a step nothing passes ends it)."""
+    ``acc_near`` growing by the ``near`` row of each step (a step nothing passes ends it).
+    Seven parameters: the recursion's state (mask, allowed rows, depth) with the optional
+    candidate test's own three, which are None together."""
     idx = np.flatnonzero(allowed)
     if depth <= 0 or len(idx) == 0:
         return int(_popcount(acc))

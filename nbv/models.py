@@ -210,14 +210,14 @@ class ViewNet(nn.Module):
        views then differ only by what their frames show).
 
     Output: (B, V) logits, like the other networks. Rotations come from the view sphere's class
-    positions (``classes``, ``n_classes``: the data's ``viewsphere`` settings). The constructor
-    takes one parameter per key of ``conf/model/viewnet.yaml`` (Hydra's ``instantiate`` passes
-    them by name), hence its nine.
+    positions (``classes``, ``n_classes``: the data's ``viewsphere`` settings).
     """
 
     def __init__(self, classes: str = "even", n_classes: int = NUM_CLASSES, width: int = 8,
                  hidden: int = 128, dropout: float = 0.1, num_classes: int = NUM_CLASSES,
                  init: str = "default", fc_init: str = "default", height: bool = True):
+        """One parameter per key of ``conf/model/viewnet.yaml`` (``instantiate`` passes them by
+        name), hence nine."""
         super().__init__()
         if int(n_classes) != int(num_classes):
             raise NBVError(f"model.n_classes={n_classes}: the networks have {num_classes} classes")

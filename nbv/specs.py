@@ -9,7 +9,7 @@ read-only :class:`Frozen` mappings, so a spec is hashable data that no callee ca
 from __future__ import annotations
 
 import dataclasses
-import types
+from collections.abc import Mapping
 from typing import Any, TypeVar
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -17,8 +17,29 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 T = TypeVar("T")
 
 
-class Frozen(types.MappingProxyType):
-    """A read-only mapping (a frozen spec's mapping-valued field)."""
+class Frozen(Mapping):
+    """A read-only mapping (a frozen spec's mapping-valued field); hashable when its values are.
+    (``types.MappingProxyType`` cannot be subclassed.)"""
+
+    __slots__ = ("_data",)
+
+    def __init__(self, data: Any = ()):
+        self._data = dict(data)
+
+    def __getitem__(self, key):
+        return self._data[key]
+
+    def __iter__(self):
+        return iter(self._data)
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def __hash__(self) -> int:
+        return hash(tuple(self._data.items()))
+
+    def __repr__(self) -> str:
+        return f"Frozen({self._data!r})"
 
 
 def plain(node: Any) -> Any:
@@ -42,7 +63,7 @@ def frozen(value: Any) -> Any:
 def thawed(value: Any) -> Any:
     """The inverse of :func:`frozen`: read-only mappings as dicts, tuples as lists (for JSON,
     MLflow parameters and fingerprints that must read exactly as the config did)."""
-    if isinstance(value, (dict, types.MappingProxyType)):
+    if isinstance(value, Mapping):
         return {k: thawed(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [thawed(v) for v in value]

@@ -12,8 +12,6 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any, TypeVar
 
-from omegaconf import DictConfig, ListConfig, OmegaConf
-
 T = TypeVar("T")
 
 
@@ -45,6 +43,8 @@ class Frozen(Mapping):
 def plain(node: Any) -> Any:
     """A config node (or plain value) as plain Python data: mappings as dicts, lists as lists,
     interpolations resolved."""
+    from omegaconf import DictConfig, ListConfig, OmegaConf    # here: a spec's user needs none
+
     if isinstance(node, (DictConfig, ListConfig)):
         return OmegaConf.to_container(node, resolve=True)
     return node

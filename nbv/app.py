@@ -18,6 +18,12 @@ from .io import NBVError, no_room
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
+# the config groups' types (nbv/schema.py), which conf/<group>/*.yaml extend: in Hydra's config
+# store before anything composes (every entry that composes imports this module for CONF_DIR)
+from . import schema as _schema  # noqa: E402
+
+_schema.register()
+
 
 def clean_errors(fn: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
     """Turn :class:`NBVError` into a one-line message on stderr and exit status 1; so too a write

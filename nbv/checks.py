@@ -1,6 +1,14 @@
 """Checks of a composed config, run before any job starts (the workflow composes every preset's
 config when it builds the DAG) and again by each stage: a bad option is refused by name, with what
-is expected, before any output is touched (Snakemake deletes a job's outputs before running it)."""
+is expected, before any output is touched (Snakemake deletes a job's outputs before running it).
+
+The types are not checked here: the groups' schemas (:mod:`nbv.schema`) have Hydra refuse a value
+of the wrong type when it composes the config, so an integer option holds an integer, a number
+option an int or a float, a list option a list, null only where the schema allows it. What remains
+is what a type cannot say: ranges, the choices of a string option, relations between options, and
+the ``model.*`` options (no schema: each network has its own fields) and ``objects.scale`` (null,
+a factor or ``auto``).
+"""
 
 from __future__ import annotations
 
@@ -13,12 +21,14 @@ GRID_RESOLUTION = 32      # the networks take 32^3 grids (the paper)
 
 
 def _num(cfg, key: str, lo: float | None = None, hi: float | None = None, *, strict_lo=False,
-         integer=False, optional=False):
+         integer=False):
+    """The range of number option ``key`` (its type is the schema's; null, where the schema allows
+    it, passes); ``integer``: worded as an integer option."""
     v = OmegaConf.select(cfg, key, default=None)
-    if v is None and optional:
+    if v is None:
         return None
     want = "an integer" if integer else "a number"
-    if isinstance(v, bool) or not isinstance(v, int if integer else (int, float)) or v != v:
+    if v != v:                                  # NaN: a float, but no number
         raise NBVError(f"{key}={v!r}: expected {want}")
     if lo is not None and (v <= lo if strict_lo else v < lo):
         raise NBVError(f"{key}={v!r}: expected {want} {'>' if strict_lo else '>='} {lo}")
@@ -54,13 +64,13 @@ def check_objects(cfg: DictConfig) -> None:
         from .geometry.sources import check_not_test
 
         check_not_test(train, "objects.train")
-    _num(cfg, "objects.poses", 1, integer=True, optional=True)
-    s = o.get("scale")
+    _num(cfg, "objects.poses", 1, integer=True)
+    s = o.get("scale")            # no type of a schema: null, a number or a word
     if s is not None and s != "auto":
         if isinstance(s, bool) or not isinstance(s, (int, float)) or not s > 0:
             raise NBVError(f"objects.scale={s!r}: expected null (the file is in metres), a factor "
                            "> 0 (0.001 for millimetres, 0.0254 for inches) or auto")
-    _num(cfg, "objects.auto_extent", 0.0, strict_lo=True, optional=True)
+    _num(cfg, "objects.auto_extent", 0.0, strict_lo=True)
 
 
 MIN_SPAN_VOXELS = 8
@@ -72,9 +82,7 @@ def check_grid_margin(margin) -> float:
     """``grid.margin`` (a fraction of the object's largest extent added on each side of the grid's
     cube): the object spans ``resolution / (1 + 2 margin)`` voxels, at least
     :data:`MIN_SPAN_VOXELS` of them, or the grid cannot see it (coverage reads ~0.8 whatever a
-    planner does)."""
-    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or margin != margin:
-        raise NBVError(f"grid.margin={margin!r}: expected a number")
+    planner does). A number (the schema's type)."""
     hi = (GRID_RESOLUTION / MIN_SPAN_VOXELS - 1) / 2
     if not 0.0 <= margin <= hi:
         span = GRID_RESOLUTION / (1 + 2 * margin) if margin > -0.5 else float("nan")
@@ -86,7 +94,8 @@ def check_grid_margin(margin) -> float:
 
 def check_model_config(mcfg: DictConfig) -> None:
     """``model.*``: every drop probability (one number, or one per layer) in [0, 1): 1 drops every
-    activation (a network that cannot learn), above 1 is no probability."""
+    activation (a network that cannot learn), above 1 is no probability. ``model`` has no schema
+    (:mod:`nbv.schema`), so the type is checked here too."""
     name = mcfg.get("name", "model")
     d = mcfg.get("dropout")
     values = list(d) if OmegaConf.is_list(d) or isinstance(d, (list, tuple)) else [d]
@@ -105,8 +114,6 @@ def check_data_config(cfg: DictConfig) -> None:
         _num(cfg, f"sensor.{k}", 1, integer=True)
     for k in ("fx", "fy"):
         _num(cfg, f"sensor.{k}", 0.0, strict_lo=True)
-    for k in ("cx", "cy"):
-        _num(cfg, f"sensor.{k}", optional=True)
     near = _num(cfg, "sensor.near", 0.0, strict_lo=True)
     far = _num(cfg, "sensor.far", 0.0, strict_lo=True)
     if far <= near:
@@ -146,10 +153,10 @@ def check_data_config(cfg: DictConfig) -> None:
     _choice(cfg, "oracle.overlap", ("points", "cells"))
     _num(cfg, "oracle.leaf", 0.0, strict_lo=True)
     _num(cfg, "oracle.surface_spacing", 0.0, strict_lo=True)
-    _num(cfg, "oracle.explore", 0, integer=True, optional=True)
-    _num(cfg, "oracle.explore_follow", 0.0, 1.0, optional=True)
-    _num(cfg, "oracle.explore_seed", 0, integer=True, optional=True)
-    _num(cfg, "oracle.explore_s_cov", 0.0, 1.0, strict_lo=True, optional=True)
+    _num(cfg, "oracle.explore", 0, integer=True)
+    _num(cfg, "oracle.explore_follow", 0.0, 1.0)
+    _num(cfg, "oracle.explore_seed", 0, integer=True)
+    _num(cfg, "oracle.explore_s_cov", 0.0, 1.0, strict_lo=True)
 
 
 def check_eval_config(cfg: DictConfig) -> None:
@@ -162,8 +169,7 @@ def check_eval_config(cfg: DictConfig) -> None:
                        "list of paper | budget")
 
 
-_TRAIN_INT_KEYS = {"batch_size": 1, "epochs": 1, "split_seed": None, "checkpoint_every": 1,
-                   "eval_batch_size": 1}
+_TRAIN_INT_KEYS = {"batch_size": 1, "epochs": 1, "checkpoint_every": 1, "eval_batch_size": 1}
 _TRAIN_OPT_INT_KEYS = {"early_stopping": 1, "threads": 1, "stop_after": 1, "seed": 0}
 _TRAIN_CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"),
                   "split": ("example", "object"), "target": ("hard", "soft"),
@@ -173,7 +179,8 @@ _TRAIN_CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"),
 
 
 def check_ema(decay) -> None:
-    """``train.ema``: null (off) or a decay strictly between 0 and 1."""
+    """``train.ema``: null (off) or a decay strictly between 0 and 1 (its type too: it also checks
+    the argument of :func:`nbv.learn.averaging.weight_average`, which is no config)."""
     if decay is not None and (isinstance(decay, bool) or not isinstance(decay, (int, float))
                               or not 0.0 < decay < 1.0):
         raise NBVError(f"train.ema={decay!r}: expected null (off) or a decay strictly between 0 "
@@ -187,36 +194,34 @@ def check_train_config(tcfg: DictConfig) -> None:
 
     for key, lo in _TRAIN_INT_KEYS.items():
         v = tcfg.get(key)
-        if isinstance(v, bool) or not isinstance(v, int):
-            bad(key, v, "an integer")
-        if lo is not None and v < lo:
+        if v < lo:
             bad(key, v, f"an integer >= {lo}")
     for key, lo in _TRAIN_OPT_INT_KEYS.items():
         v = tcfg.get(key)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
+        if v is not None and v < lo:
             bad(key, v, f"null or an integer >= {lo}")
     from .learn.dagger import dagger_epochs
 
     dagger_epochs(tcfg)
     t = tcfg.get("soft_temperature", 0.25)
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not t > 0:
+    if not t > 0:
         bad("soft_temperature", t, "a number > 0")
     check_ema(tcfg.get("ema"))
     vf = tcfg.get("val_fraction") or 0.0
-    if isinstance(vf, bool) or not isinstance(vf, (int, float)) or not 0.0 <= vf < 1.0:
+    if not 0.0 <= vf < 1.0:
         bad("val_fraction", vf, "a fraction in [0, 1)")
     for key in ("lr", "weight_decay", "test_fraction"):
         v = tcfg.get(key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or v < 0:
+        if v != v or v < 0:
             bad(key, v, "a non-negative number")
     if not float(tcfg.lr) > 0:
         bad("lr", tcfg.lr, "a learning rate > 0 (0 never changes a weight: the network cannot "
                            "learn), e.g. 0.001")
     if not 0.0 < float(tcfg.test_fraction) < 1.0:
         bad("test_fraction", tcfg.test_fraction, "a fraction strictly between 0 and 1")
-    for key, choices in _TRAIN_CHOICES.items():
+    for key, choices in _TRAIN_CHOICES.items():      # strings (the schema), one of these
         v = tcfg.get(key)
-        if key in tcfg and str(v) not in choices:
+        if key in tcfg and v not in choices:
             bad(key, v, " | ".join(choices))
 
 

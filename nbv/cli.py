@@ -38,8 +38,11 @@ def compose_cfg(preset: str, overrides: list[str]):
     try:
         with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
             return compose("config", overrides=[f"experiment={preset}", *overrides])
-    except Exception as e:      # Hydra's override and missing-key errors
-        raise NBVError(f"--set {' '.join(overrides)}: {type(e).__name__}: {e}") from e
+    except Exception as e:      # Hydra's override, type (nbv/schema.py) and missing-key errors
+        from .schema import composition_error
+
+        raise NBVError(f"--set {' '.join(overrides)}: {type(e).__name__}: "
+                       f"{composition_error(e)}") from e
 
 
 def floats(text: str, n: int, what: str) -> np.ndarray:

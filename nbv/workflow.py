@@ -82,8 +82,18 @@ _COMPOSED: dict = {}
 # config keys no stage's results depend on (paths, per-job inputs, switches of speed or logging)
 _NOT_RESULTS = ("io", "object", "tracking", "kernels", "paths", "hydra", "preset", "hparams_search")
 def _compose(overrides: list[str]):
+    from hydra.errors import ConfigCompositionException
+
+    from .schema import composition_error
+
     with initialize_config_dir(version_base="1.3", config_dir=CONF_DIR):
-        return compose("config", overrides=overrides)
+        try:
+            return compose("config", overrides=overrides)
+        except ConfigCompositionException as e:
+            if e.__cause__ is None:          # no value refused (a missing option of a group)
+                raise
+            # a value of the wrong type (nbv/schema.py) or no such option: one line, with why
+            raise NBVError(f"hydra: {composition_error(e)}") from None
 
 
 # keys a `+`/`++` override may add: the workflow's own ++eval.models.NAME (open dicts)

@@ -1,4 +1,7 @@
 # Reconstruction of held-out objects (nbv.evaluate) and the report (nbv.report).
+defaults:     # the types of these options: nbv/schema.py (Hydra checks them as it composes)
+  - /schema/eval@_here_
+  - _self_
 planners:            # in this order in every table; networks come from `models` below
   - nbvnet
   - voxnet

@@ -1,5 +1,8 @@
 # A user's folder of meshes (OBJ, PLY, STL, OFF; metres): every mesh file becomes an object.
 # `objects.dir=/path/to/meshes` (Snakemake: --config meshes=DIR).
+defaults:     # the types of these options: nbv/schema.py (Hydra checks them as it composes)
+  - /schema/objects_dir@_here_
+  - _self_
 source: dir
 dir: ???
 train: []     # filled from the folder's file stems

@@ -1,4 +1,7 @@
 # Algorithm 1 (resolution-optimal NBV) settings.
+defaults:     # the types of these options: nbv/schema.py (Hydra checks them as it composes)
+  - /schema/oracle@_here_
+  - _self_
 gap: 0.005              # metres: correspondence distance for coverage and overlap
 s_cov: 0.95             # stop coverage (the paper gives no value; 0.95 gives its 3-9 NBVs, mostly 3-5)
 max_iter: 10

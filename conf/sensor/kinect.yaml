@@ -1,4 +1,7 @@
 # Pinhole depth camera, Kinect-v1-like: 640x480, fx = fy = 525 px (62.7 deg x 49.1 deg field of view).
+defaults:     # the types of these options: nbv/schema.py (Hydra checks them as it composes)
+  - /schema/sensor@_here_
+  - _self_
 width: 640
 height: 480
 fx: 525.0

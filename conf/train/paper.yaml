@@ -1,4 +1,7 @@
 # The paper's training settings (section 5.2).
+defaults:     # the types of these options: nbv/schema.py (Hydra checks them as it composes)
+  - /schema/train@_here_
+  - _self_
 optimizer: adam
 lr: 1.0e-3
 lr_schedule: constant   # constant (the paper) | cosine: half cosine from lr to lr/100 over the epochs

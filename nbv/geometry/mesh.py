@@ -229,29 +229,66 @@ def _read_obj_f64(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
     return np.asarray(verts, dtype=np.float64), np.asarray(tris, dtype=np.int64)
 
 
-def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float = 0.005,
-              max_extent: float = 2.0, scale: float | str | None = None,
-              auto_extent: float = 0.166, watertight: bool = True) -> CleanMesh:
+@dataclass(frozen=True)
+class MeshLimits:
+    """What :func:`load_mesh` keeps and accepts: connected components of fewer than
+    ``min_component_faces`` faces are dropped (never the largest), and a largest extent outside
+    [``min_extent``, ``max_extent``] metres (after the scale) is refused."""
+
+    min_component_faces: int = 20
+    min_extent: float = 0.005
+    max_extent: float = 2.0
+
+
+def load_mesh(path: str | Path, scale: float | str | None = None, auto_extent: float = 0.166,
+              watertight: bool = True, limits: MeshLimits = MeshLimits()) -> CleanMesh:
     """Read, validate, clean, scale and centre a mesh.
 
     Cleaning: merge duplicate vertices, drop degenerate/duplicate triangles and unreferenced
-    vertices, drop connected components of fewer than ``min_component_faces`` faces (but
+    vertices, drop connected components of fewer than ``limits.min_component_faces`` faces (but
     never the largest). Scale: ``None`` (the file is in metres), a factor (file units -> metres)
     or ``"auto"`` (largest extent -> ``auto_extent`` metres). Text OBJ coordinates are read in
     float64 and the mesh is recentred before anything is rounded to float32. Raises
     :class:`NBVError` naming the file for a missing, empty, non-mesh, NaN, zero-area,
     too-far-from-the-origin (float32 files) or absurdly scaled (largest extent outside
-    [min_extent, max_extent] metres after ``scale``) input, with the unit its extent suggests.
-    ``watertight=False`` skips Open3D's watertightness test (its self-intersection search takes
-    about a second on a 16k-face mesh) for readers that do not record it: ``.watertight`` is None.
+    [limits.min_extent, limits.max_extent] metres after ``scale``) input, with the unit its extent
+    suggests. ``watertight=False`` skips Open3D's watertightness test (its self-intersection
+    search takes about a second on a 16k-face mesh) for readers that do not record it:
+    ``.watertight`` is None.
     """
     path = Path(path)
+    _check_file(path)
+    m, v, t, exact64 = _read(path)
+    centre = _check_coordinates(path, v, t, exact64)
+    # recentre in float64 first: Open3D's cleaning below and every later step may work in float32
+    m.vertices = o3d().utility.Vector3dVector(v - centre)
+    n_faces0 = len(t)
+    n_small = _clean(m, path, limits.min_component_faces)
+    v = np.asarray(m.vertices, dtype=np.float64)
+    t = np.asarray(m.triangles, dtype=np.int64)
+    v, factor = _scaled(path, v, t, scale, auto_extent, limits)
+    offset = -(v.max(0) + v.min(0)) / 2
+    v = v + offset
+    tight = bool(m.is_watertight()) if watertight else None
+    out = CleanMesh(v, t, tight, n_small, int(n_faces0 - len(t)), (offset - centre * factor))
+    out.scale = factor
+    return out
+
+
+def _check_file(path: Path) -> None:
+    """Refuse a missing, unsupported or empty file."""
     if not path.is_file():
         raise NBVError(f"mesh {path}: file not found")
     if path.suffix.lower() not in MESH_EXTENSIONS:
         raise NBVError(f"mesh {path}: unsupported format {path.suffix!r} (use {', '.join(MESH_EXTENSIONS)})")
     if path.stat().st_size == 0:
         raise NBVError(f"mesh {path}: file is empty")
+
+
+def _read(path: Path):
+    """(Open3D mesh, vertices float64, triangles int64, whether the vertices are the file's exact
+    float64 text) of a mesh file: Open3D's reading, or a text OBJ's own float64 values where they
+    agree with it or where Open3D's float32 reading would lose the shape."""
     O = o3d()
     with O.utility.VerbosityContextManager(O.utility.VerbosityLevel.Error):
         m = O.io.read_triangle_mesh(str(path), enable_post_processing=False)
@@ -273,11 +310,16 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
                 v, t, exact64 = v64, t64, True
                 m = o3d().geometry.TriangleMesh()
                 m.triangles = o3d().utility.Vector3iVector(t.astype(np.int32))
+    return m, v, t, exact64
+
+
+def _check_coordinates(path: Path, v: np.ndarray, t: np.ndarray, exact64: bool) -> np.ndarray:
+    """Refuse NaN vertices, out-of-range faces and float32 coordinates too far from the origin
+    for the object's size; returns the bounding-box centre (float64)."""
     if not np.isfinite(v).all():
         raise NBVError(f"mesh {path}: {int((~np.isfinite(v)).any(1).sum())} vertices are NaN or infinite")
     if t.min() < 0 or t.max() >= len(v):
         raise NBVError(f"mesh {path}: triangle indices out of range")
-    # recentre in float64 first: Open3D's cleaning below and every later step may work in float32
     centre = (v.max(0) + v.min(0)) / 2
     ext0 = float((v.max(0) - v.min(0)).max())
     far = float(np.abs(v).max())
@@ -290,9 +332,12 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
                            f"{ext0:.4g} across; at that distance the file's float32 values are "
                            f"{step:.3g} apart, which distorts the shape. Recentre the mesh near "
                            "the origin (or save it as a text OBJ, read in float64)")
-    v = v - centre
-    m.vertices = o3d().utility.Vector3dVector(v)
-    n_faces0 = len(t)
+    return centre
+
+
+def _clean(m, path: Path, min_component_faces: int) -> int:
+    """Open3D's cleaning of ``m`` in place (see :func:`load_mesh`); returns the number of small
+    components dropped."""
     m.remove_duplicated_vertices()
     m.remove_degenerate_triangles()
     m.remove_duplicated_triangles()
@@ -306,8 +351,13 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
     if len(small):
         m.remove_triangles_by_mask(np.isin(clusters, small))
         m.remove_unreferenced_vertices()
-    v = np.asarray(m.vertices, dtype=np.float64)
-    t = np.asarray(m.triangles, dtype=np.int64)
+    return int(len(small))
+
+
+def _scaled(path: Path, v: np.ndarray, t: np.ndarray, scale, auto_extent: float,
+            limits: MeshLimits) -> tuple[np.ndarray, float]:
+    """(vertices after ``scale``, the factor); refuses no area, an absurd scale (with the unit
+    the extent suggests) and flat degenerate geometry."""
     area = triangle_areas(v, t)
     if not area.sum() > 0:
         raise NBVError(f"mesh {path}: zero surface area")
@@ -319,19 +369,14 @@ def load_mesh(path: str | Path, min_component_faces: int = 20, min_extent: float
         factor = float(scale)
     if factor != 1.0:
         v, ext, area = v * factor, ext * factor, area * factor ** 2
-    if ext.max() > max_extent or ext.max() < min_extent:
+    lo, hi = limits.min_extent, limits.max_extent
+    if ext.max() > hi or ext.max() < lo:
         unit = "metres" if factor == 1.0 else f"metres after objects.scale={scale}"
         raise NBVError(f"mesh {path}: absurd scale, largest extent {ext.max():.4g} (expected "
-                       f"{unit}, {min_extent}..{max_extent}); {unit_hint(ext.max() / factor)}")
+                       f"{unit}, {lo}..{hi}); {unit_hint(ext.max() / factor)}")
     if (ext < 1e-9).sum() >= 1 and area.sum() < 1e-12:
         raise NBVError(f"mesh {path}: degenerate geometry (flat with no area)")
-    offset = -(v.max(0) + v.min(0)) / 2
-    v = v + offset
-    tight = bool(m.is_watertight()) if watertight else None
-    out = CleanMesh(v, t, tight, int(len(small)), int(n_faces0 - len(t)),
-                    (offset - centre * factor))
-    out.scale = factor
-    return out
+    return v, factor
 
 
 def check_fits_viewsphere(mesh: CleanMesh, path, radius: float, min_clearance: float,

@@ -7,14 +7,13 @@ import functools
 import re
 import sys
 import time
-import zlib
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from .io import NBVError, no_room
+from .runtime import Timer, object_seed  # noqa: F401 (re-exported: the stages' timers and seeds)
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
@@ -206,26 +205,6 @@ def need(cfg: DictConfig, key: str) -> Any:
     if v is None or v == "":
         raise NBVError(f"option {key} is required (pass {key}=...)")
     return v
-
-
-def object_seed(seed: int, name: str, *extra: int) -> np.random.Generator:
-    """A generator seeded by (seed, object name, extra ints): stable across runs and machines."""
-    return np.random.default_rng([int(seed), zlib.crc32(name.encode()), *map(int, extra)])
-
-
-class Timer:
-    """Named wall-clock sections: ``with t("render"): ...``; ``t.seconds`` holds the totals."""
-
-    def __init__(self):
-        self.seconds: dict[str, float] = {}
-
-    @contextlib.contextmanager
-    def __call__(self, name: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
 
 
 def model_names() -> tuple[str, ...]:

@@ -71,9 +71,10 @@ def main() -> None:
 
     from nbv.app import CONF_DIR
     from nbv.workflow import dag_models
-    from nbv.recon.episode import Reconstruction, World
+    from nbv.recon.episode import Reconstruction, World, WorldSpec
     from nbv.recon.evaluation import set_threads
     from nbv.io import load_npz
+    from nbv.specs import plain
     from nbv.geometry.mesh import load_mesh
     from nbv.models import build
     from nbv.planning import NetworkPlanner, OraclePlanner, RandomPlanner, UtilityPlanner, load_network
@@ -91,7 +92,7 @@ def main() -> None:
     mesh = load_mesh(obj_dir / "mesh.ply")
     W = load_npz(obj_dir / "surface.npz")["points"]
     t0 = time.perf_counter()
-    world = World(mesh, W, cfg, a.object)
+    world = World(mesh, W, WorldSpec.from_config(plain(cfg)), a.object)
     t_world = time.perf_counter() - t0
     rays = world.ray_table()
 

@@ -47,23 +47,25 @@ def core(names: list[str], preset: str) -> dict:
     from nbv.app import Timer
     from nbv.recon.label import label_object
     from nbv.geometry.mesh import load_mesh, resolve_object, sample_surface
-    from nbv.recon.renders import Renders, render_object
+    from nbv.recon.oracle import OracleParams
+    from nbv.recon.renders import Renders, RenderSpec, render_object
+    from nbv.specs import plain
 
     cfg = config(preset)
+    spec, p = RenderSpec.from_config(plain(cfg)), OracleParams.from_config(plain(cfg.oracle))
     t = Timer()
     examples, t0 = 0, time.perf_counter()
     for name in names:
         with t("prepare"):
             mesh = load_mesh(resolve_object(name, "ycb", None))
             W = sample_surface(mesh, float(cfg.oracle.surface_spacing))
-        a, _ = render_object(mesh, cfg, name, progress=False, timer=t)
+        a, _ = render_object(mesh, spec, name, progress=False, timer=t)
         from nbv.recon.grid import GridSpec
-        from nbv.geometry.render import Camera
 
         r = Renders(a["positions"], a["rotations"], int(a["n_classes"]), a["initial_ids"], a["points"],
-                    a["offsets"], a["codes"], GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), cfg.grid),
-                    Camera.from_cfg(cfg.sensor))
-        res, _ = label_object(r, W, cfg, timer=t, progress=False)
+                    a["offsets"], a["codes"], GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), spec.grid),
+                    spec.camera)
+        res, _ = label_object(r, W, p, timer=t, progress=False)
         examples += len(res.examples)
         print(f"  {name}: {len(res.examples)} examples", flush=True)
     wall = time.perf_counter() - t0

@@ -33,13 +33,14 @@ def clouds(folder: Path) -> list[str]:
     from nbv.geometry.mesh import CleanMesh
     from nbv.geometry.render import Camera, Renderer
     from nbv.geometry.viewsphere import look_at
+    from nbv.specs import plain
     from nbv.workflow import compose_preset
 
     m = o3d.geometry.TriangleMesh.create_box(0.12, 0.08, 0.1)
     v = np.asarray(m.vertices) - np.array([0.06, 0.04, 0.05])
     mesh = CleanMesh(v, np.asarray(m.triangles), True, 0, 0, np.zeros(3))
     cfg = compose_preset("paper", {"preset": "paper", "hydra": [], "meshes": None})
-    ren = Renderer(mesh, Camera.from_cfg(cfg.sensor))
+    ren = Renderer(mesh, Camera.from_config(plain(cfg.sensor)))
     args = []
     for i, p in enumerate([np.array([0.3, 0.1, 0.25]), np.array([-0.2, -0.3, 0.1])]):
         per = ren.render(p, look_at(p))

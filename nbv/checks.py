@@ -201,8 +201,9 @@ def check_train_config(tcfg: DictConfig) -> None:
         if v is not None and v < lo:
             bad(key, v, f"null or an integer >= {lo}")
     from .learn.dagger import dagger_epochs
+    from .specs import plain
 
-    dagger_epochs(tcfg)
+    dagger_epochs(plain(tcfg))
     t = tcfg.get("soft_temperature", 0.25)
     if not t > 0:
         bad("soft_temperature", t, "a number > 0")

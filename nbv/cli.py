@@ -226,7 +226,9 @@ def cmd_plan(a) -> dict:
         g = cfg.grid
         spec = GridSpec(tuple(map(float, cube.lo)), cube.side / r, r, float(g.p_hit),
                         float(g.p_miss), float(g.p_min), float(g.p_max))
-        camera, centre = Camera.from_cfg(cfg.sensor), cube.centre
+        from .specs import plain
+
+        camera, centre = Camera.from_config(plain(cfg.sensor)), cube.centre
     if planner is None:
         planner = make_planner(a.planner, a.model, cfg, spec, camera, centre)
     out = next_best_view(prob, planner, cfg, visited, centre, unvisited_only=not a.allow_repeat)
@@ -262,17 +264,19 @@ def cmd_reconstruct(a) -> dict:
 
     from .figures import grid_panel, plt, save
     from .geometry.mesh import load_mesh, sample_surface
-    from .recon.episode import World, run_episode
+    from .recon.episode import Protocol, World, WorldSpec, run_episode
     from .shards import dequantise
+    from .specs import plain
 
     mesh = load_mesh(mesh_path, watertight=False)
     W = sample_surface(mesh, float(cfg.oracle.surface_spacing), seed=int(cfg.seed))
-    world = World(mesh, W, cfg, name)
+    world = World(mesh, W, WorldSpec.from_config(plain(cfg)), name)
     if planner is None:
         planner = make_planner(a.planner, a.model, cfg, world.spec, world.camera, np.zeros(3))
     rows, eps = [], []
     for e in tqdm(range(world.n_episodes), desc=f"{name}: {planner.name}", disable=a.quiet):
-        ep = run_episode(world, planner, e, a.protocol, int(a.budget), int(cfg.eval.max_steps))
+        ep = run_episode(world, planner, e,
+                         Protocol(a.protocol, int(a.budget), int(cfg.eval.max_steps)))
         eps.append(ep)
         rows += [{"episode": e, "step": i, "view": v, "coverage": round(c, 6)}
                  for i, (v, c) in enumerate(zip(ep.views, ep.coverage))]

@@ -166,7 +166,9 @@ def grid_from_clouds(clouds: list[np.ndarray], sensors: list, cfg, cube: Cube | 
     g = cfg.grid
     spec = GridSpec(tuple(map(float, cube.lo)), cube.side / r, r, float(g.p_hit), float(g.p_miss),
                     float(g.p_min), float(g.p_max))
-    camera = Camera.from_cfg(cfg.sensor)
+    from .specs import plain
+
+    camera = Camera.from_config(plain(cfg.sensor))
     positions = []
     for pts, s, name in zip(clouds, sensors, names):       # every cloud checked before any work
         outside = ((pts < cube.lo) | (pts > cube.lo + cube.side)).any(1)

@@ -9,22 +9,22 @@ from nbv.geometry.mesh import load_mesh, resolve_object, sample_surface
 from nbv.io import NBVError, save_npz
 from nbv.planning.base import best_unvisited
 from nbv.recon.label import shard_arrays
-from nbv.recon.oracle import OracleParams, policy_rollouts
+from nbv.recon.oracle import policy_rollouts
 from nbv.recon.renders import load_renders, render_object
 from nbv.recon.truth import build_truth, view_cells
+from nbv.specs import plain
 
 from .conftest import make_cfg
 from .direct_oracle import check_states
-from .test_oracle import SMALL, mug  # noqa: F401 (mug: a fixture)
+from .test_oracle import SMALL, mug, oracle_of, render_spec  # noqa: F401 (mug: a fixture)
 
 @pytest.fixture(scope="module")
 def mug_truth(mug):
     """The mug of the oracle's tests (SMALL renders) with its ground truth."""
     _, r, W, _ = mug
     cfg = make_cfg(*SMALL)
-    p = OracleParams.from_cfg(cfg.oracle)
-    cells, counts = view_cells(r.view_points, r.n_views, p.leaf)
-    gt = build_truth(cells, W, r.n_classes, p, str(cfg.oracle.reference), counts=counts)
+    p = oracle_of(cfg)
+    gt = build_truth(view_cells(r.view_points, r.n_views, p.leaf), W, r.n_classes, p)
     return cfg, r, W, p, gt
 
 
@@ -45,8 +45,8 @@ def test_policy_rollouts_label_the_planners_own_states_as_the_direct_oracle(mug_
     cfg, r, W, p, gt = mug_truth
     initial = list(range(r.n_classes, r.n_views))
     shown: list = []
-    res = policy_rollouts(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p,
-                          scrambled_policy(shown), budget=5, tag=-1)
+    res = policy_rollouts(gt.inputs(r.codes, r.spec), initial, p, scrambled_policy(shown),
+                          budget=5, tag=-1)
     ex = res.examples
     assert ex and {e.rollout for e in ex} == {-1}
     assert res.stats["examples"] == len(ex)
@@ -73,12 +73,11 @@ def test_policy_rollouts_label_the_planners_own_states_as_the_direct_oracle(mug_
     assert (fields["rollout"] == np.array([-1] * len(ex))).all()
     assert (visited[:, 0] >= r.n_classes).all()
     # the same planner gives the same states
-    again = policy_rollouts(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p,
-                            scrambled_policy([]), budget=5, tag=-1)
+    again = policy_rollouts(gt.inputs(r.codes, r.spec), initial, p, scrambled_policy([]),
+                            budget=5, tag=-1)
     assert [e.visited for e in again.examples] == [e.visited for e in ex]
     with pytest.raises(NBVError, match="budget=1"):
-        policy_rollouts(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p,
-                        scrambled_policy([]), budget=1)
+        policy_rollouts(gt.inputs(r.codes, r.spec), initial, p, scrambled_policy([]), budget=1)
 
 
 def test_network_policy_takes_what_the_network_planner_takes(mug_truth):
@@ -103,7 +102,7 @@ def test_network_policy_takes_what_the_network_planner_takes(mug_truth):
         shown.extend(zip(grids, visited, out))
         return out
 
-    res = policy_rollouts(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p, both, 4)
+    res = policy_rollouts(gt.inputs(r.codes, r.spec), initial, p, both, 4)
     assert res.examples and shown
     for g, v, a in shown:
         st = State(probabilities_of(g), tuple(v), 0, None, True)
@@ -134,14 +133,14 @@ def preset(tmp_path_factory):
               "box": box_mesh((0.12, 0.06, 0.04))}
     shards = []
     for name, mesh in meshes.items():
-        arrays, _ = render_object(mesh, cfg, name, progress=False)
+        arrays, _ = render_object(mesh, render_spec(cfg), name, progress=False)
         (root / "renders").mkdir(exist_ok=True)
         save_npz(root / "renders" / f"{name}.npz", **arrays)
         W = sample_surface(mesh, 0.003, seed=0)
         (root / "objects" / name).mkdir(parents=True)
         save_npz(root / "objects" / name / "surface.npz", points=W)
         r = load_renders(root / "renders" / f"{name}.npz")
-        res, _ = label_object(r, W, cfg, progress=False)
+        res, _ = label_object(r, W, oracle_of(cfg), progress=False)
         g, f, v = shard_arrays(res, r.n_classes, r.initial_ids, 10)
         p = root / "shards" / f"{name}.npz"
         p.parent.mkdir(exist_ok=True)
@@ -162,8 +161,8 @@ def dagger_cfg(root, out, *extra):
 
 @pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_dagger_round_joins_training_and_resumes_exactly(preset, tmp_path, monkeypatch):
-    from nbv.learn.dagger import label_instance, network_policy
-    from nbv.learn.fit import run_training
+    from nbv.learn.dagger import DaggerSpec, label_instance, network_policy
+    from nbv.stages.train import run_training
     from nbv.learn.checkpoints import load_checkpoint
     from nbv.models import build
     from nbv.shards import read_shard
@@ -190,9 +189,10 @@ def test_dagger_round_joins_training_and_resumes_exactly(preset, tmp_path, monke
     net = build("nbvnet", **{k: v for k, v in dagger_cfg(preset, c).model.items()
                              if k not in ("_target_", "name")})
     net.load_state_dict(ck["model"])
-    g, f, v, st, _ = label_instance(dagger_cfg(preset, c), network_policy(net),
-                                    preset / "renders" / "box.npz",
-                                    preset / "objects" / "box" / "surface.npz", 4, -1)
+    cc = dagger_cfg(preset, c)
+    spec = DaggerSpec.from_config(plain(cc.train), plain(cc.oracle), preset / "dataset" / "index.json")
+    g, f, v, st, _ = label_instance(spec, network_policy(net), preset / "renders" / "box.npz",
+                                    preset / "objects" / "box" / "surface.npz", -1)
     box = read_shard(rd / "box.npz")
     np.testing.assert_array_equal(g, box.grids)
     np.testing.assert_array_equal(f["labels"], box.labels)
@@ -224,7 +224,7 @@ def test_dagger_round_joins_training_and_resumes_exactly(preset, tmp_path, monke
 
 
 def test_dagger_options_are_checked_by_name(preset, tmp_path, monkeypatch):
-    from nbv.learn.fit import run_training
+    from nbv.stages.train import run_training
 
     monkeypatch.setenv("NBV_RESULTS", str(tmp_path / "results"))
     with pytest.raises(NBVError, match=r"train.dagger_at=\[3\]"):
@@ -238,7 +238,7 @@ def test_dagger_options_are_checked_by_name(preset, tmp_path, monkeypatch):
 
 def test_dagger_starts_spread_along_the_spiral(preset, tmp_path, monkeypatch):
     from nbv.learn.dagger import start_rows
-    from nbv.learn.fit import run_training
+    from nbv.stages.train import run_training
 
     assert start_rows(14, 14 + 263, None) == list(range(14, 277))
     rows = start_rows(14, 14 + 263, 4)

@@ -12,7 +12,7 @@ from hydra import compose, initialize_config_dir
 
 from nbv.app import CONF_DIR
 from nbv.recon.coverage import pack
-from nbv.recon.episode import Episode, Reconstruction, World, run_episode
+from nbv.recon.episode import Episode, Protocol, Reconstruction, World, WorldSpec, run_episode
 from nbv.tables import summarise, write_results
 from nbv.recon.grid import GridSpec, integrate, update_codes
 from nbv.models import build
@@ -20,6 +20,7 @@ from nbv.planning import (NetworkPlanner, OraclePlanner, Planner, RandomPlanner,
                           RayTable, State, UtilityPlanner, entropy, load_network)
 from nbv.geometry.render import Camera
 from nbv.shards import dequantise, quantise
+from nbv.specs import plain
 from nbv.geometry.viewsphere import look_at
 
 
@@ -48,7 +49,7 @@ def box_world():
     cfg = cfg_small()
     mesh = box_mesh()
     W = sample_surface(mesh, 0.004, seed=0)
-    return World(mesh, W, cfg, "box")
+    return World(mesh, W, WorldSpec.from_config(plain(cfg)), "box")
 
 
 # ------------------------------------------------------------------ the loop's stop rules
@@ -82,7 +83,7 @@ def fake_world():
 
 def test_paper_protocol_stops_on_a_repeat_without_moving():
     w = fake_world()
-    e = run_episode(w, Scripted([0, 0]), 0, "paper")
+    e = run_episode(w, Scripted([0, 0]), 0, Protocol("paper"))
     assert e.stop_reason == "repeat"
     assert e.views == [-1, 0] and e.iterations == 1
     assert e.coverage == [0.25, 0.5]
@@ -91,7 +92,7 @@ def test_paper_protocol_stops_on_a_repeat_without_moving():
 
 def test_paper_protocol_stops_when_coverage_does_not_increase():
     w = fake_world()
-    e = run_episode(w, Scripted([0, 1, 2]), 0, "paper")
+    e = run_episode(w, Scripted([0, 1, 2]), 0, Protocol("paper"))
     assert e.stop_reason == "no_gain"
     assert e.views == [-1, 0, 1] and e.iterations == 2   # the non-improving move is made
     assert e.final_coverage == 0.5
@@ -99,19 +100,19 @@ def test_paper_protocol_stops_when_coverage_does_not_increase():
 
 def test_paper_protocol_max_steps():
     w = fake_world()
-    e = run_episode(w, Scripted([2, 0, 1]), 0, "paper", max_steps=1)
+    e = run_episode(w, Scripted([2, 0, 1]), 0, Protocol("paper", max_steps=1))
     assert e.stop_reason == "max_steps" and e.views == [-1, 2]
 
 
 def test_budget_protocol_takes_exactly_k_views_and_repeats_gain_nothing():
     w = fake_world()
-    e = run_episode(w, Scripted([0, 0, 2]), 0, "budget", budget=4)
+    e = run_episode(w, Scripted([0, 0, 2]), 0, Protocol("budget", budget=4))
     assert e.iterations == 4 and e.stop_reason == "budget"
     assert e.views == [-1, 0, 0, 0, 0]          # visited stays [0]: the script keeps repeating
     assert e.repeated == [False, False, True, True, True]
     assert e.coverage == [0.25, 0.5, 0.5, 0.5, 0.5]
     np.testing.assert_array_equal(e.grids[1], e.grids[4])   # a repeat changes nothing
-    e2 = run_episode(w, Scripted([0, 2, 1]), 0, "budget", budget=3)
+    e2 = run_episode(w, Scripted([0, 2, 1]), 0, Protocol("budget", budget=3))
     assert e2.coverage == [0.25, 0.5, 1.0, 1.0]
 
 
@@ -426,16 +427,16 @@ def test_network_never_repeats_in_the_fixed_budget_protocol_while_views_remain(b
     w = box_world
     pl = NetworkPlanner(Fixed(), "fixed")
     ref = OraclePlanner(True, name="ref")
-    e = run_episode(w, pl, 0, "budget", budget=10, reference=ref)
+    e = run_episode(w, pl, 0, Protocol("budget", budget=10), reference=ref)
     assert e.views[1:] == list(range(10)) and not any(e.repeated)
     assert len(e.oracle_choices) == len(e.choices) == 10
-    long = run_episode(w, pl, 0, "budget", budget=16)
+    long = run_episode(w, pl, 0, Protocol("budget", budget=16))
     assert long.views[1:15] == list(range(14)) and long.repeated[15:] == [True, True]
-    p = run_episode(w, pl, 0, "paper")
+    p = run_episode(w, pl, 0, Protocol("paper"))
     assert p.stop_reason in ("repeat", "no_gain") and p.views[1:2] == [0]
     if p.stop_reason == "repeat":
         assert p.choices[-1] in p.views[1:]
-    s = summarise([e, run_episode(w, pl, 1, "budget", budget=10, reference=ref)])
+    s = summarise([e, run_episode(w, pl, 1, Protocol("budget", budget=10), reference=ref)])
     c = s["fixed"]["choices"]["budget"]
     assert c["decisions"] == 20 and 0 <= c["oracle_agreement"] <= 1
     assert c["top_class"] == 0 and c["top_class_share"] == 1.0      # its own pick never moves

@@ -130,19 +130,21 @@ def test_axial_noise_is_seeded_and_has_the_configured_spread():
 
 def test_colliding_class_views_are_refused(cfg_factory):
     from nbv.io import NBVError
-    from nbv.recon.renders import render_object
+    from nbv.recon.renders import RenderSpec, render_object
+    from nbv.specs import plain
 
     cfg = cfg_factory("viewsphere.radius=0.11", "viewsphere.n_initial=4", "sensor.width=64",
                       "sensor.height=48", "sensor.fx=52.5", "sensor.fy=52.5")
     with pytest.raises(NBVError, match="collide with the object"):
-        render_object(box_mesh((0.2, 0.2, 0.2)), cfg, "box", progress=False)
+        render_object(box_mesh((0.2, 0.2, 0.2)), RenderSpec.from_config(plain(cfg)), "box",
+                      progress=False)
 
 
 def test_pose_instances_rotations_and_grouping():
     """objects.poses: instance names, seeded proper rotations (yaw about z; with faces, another
     face down), the mesh rotated about its centre, and splits keeping every pose together."""
     from nbv.geometry.poses import base_name, instances, pose_rotation, posed, split_pose
-    from nbv.learn.splits import make_split
+    from nbv.learn.splits import SplitSpec, make_split
 
     from .conftest import box_mesh
 
@@ -161,7 +163,7 @@ def test_pose_instances_rotations_and_grouping():
     assert np.allclose(m2.vertices.max(0) + m2.vertices.min(0), 0)             # re-centred
     assert np.isclose(m2.extent[2], 0.05) and not np.allclose(m2.extent[:2], [0.2, 0.1])
     objs = np.array([o for o in instances(["a", "b", "c", "d", "e"], 3) for _ in range(4)])
-    tr, te, va, info = make_split("object", objs, 0.2, 0, val_fraction=0.2)
+    tr, te, va, info = make_split(objs, SplitSpec("object", 0.2, 0, val_fraction=0.2))
     for part in (tr, te, va):
         bases = {base_name(o) for o in objs[part.numpy()]}
         for other in (tr, te, va):

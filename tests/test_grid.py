@@ -1,21 +1,23 @@
 """Occupancy-grid semantics on a box seen from above, clamping, and in-order integration."""
 
-import numpy as np
-from omegaconf import OmegaConf
+from dataclasses import replace
 
-from nbv.recon.grid import HIT, MISS, NONE, GridSpec, integrate, probabilities, update_codes
+import numpy as np
+
+from nbv.recon.grid import (HIT, MISS, NONE, GridSettings, GridSpec, integrate, probabilities,
+                            update_codes)
 from nbv.geometry.render import Camera, Renderer
 from nbv.geometry.viewsphere import poses
 
 from .conftest import box_mesh
 
-GCFG = OmegaConf.create(dict(resolution=16, margin=0.0, p_hit=0.7, p_miss=0.4, p_min=0.12, p_max=0.97))
+GCFG = GridSettings(resolution=16, margin=0.0, p_hit=0.7, p_miss=0.4, p_min=0.12, p_max=0.97)
 
 
 def setup_box():
     mesh = box_mesh((0.16, 0.16, 0.16))   # voxel size 0.01 m, grid == the box
     spec = GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0),
-                               OmegaConf.merge(GCFG, {"margin": 0.5}))
+                               replace(GCFG, margin=0.5))
     cam = Camera(320, 240, 300.0, 300.0)
     return mesh, spec, cam
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from nbv.planning import LookaheadPlanner, OraclePlanner, PlannerSpec, make_planners
-from nbv.recon.episode import Reconstruction, World, run_episode
+from nbv.recon.episode import Protocol, Reconstruction, World, WorldSpec, run_episode
+from nbv.specs import plain
 
 from .conftest import box_mesh, make_cfg
 
@@ -24,7 +25,7 @@ def world():
 
     mesh = box_mesh((0.12, 0.07, 0.04))          # unequal sides: greedy and lookahead can differ
     W = sample_surface(mesh, 0.004, seed=0)
-    return World(mesh, W, make_cfg(*SMALL), "slab")
+    return World(mesh, W, WorldSpec.from_config(plain(make_cfg(*SMALL))), "slab")
 
 
 def rec_after(w, episode, views):
@@ -210,6 +211,6 @@ def test_make_planners_names_and_an_episode(world):
                    ("lookahead_free", None, 2, None), ("lookahead_d3_b5", "all", 3, 5),
                    ("lookahead_free_b4", None, 2, 4), ("lookahead_first_d3", "first", 3, None)]
     for p in ps[1:3]:
-        ep = run_episode(world, p, 0, "budget", budget=4)
+        ep = run_episode(world, p, 0, Protocol("budget", budget=4))
         assert len(ep.views) == 5 and len(set(ep.views[1:])) == 4
         assert ep.coverage == sorted(ep.coverage)

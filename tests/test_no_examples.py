@@ -35,12 +35,14 @@ def test_a_zero_example_shard_records_why_and_the_dataset_leaves_it_out(tmp_path
     summary and the training's dataset hold the first alone and name the second."""
     from nbv.geometry.mesh import sample_surface
     from nbv.learn.dataset import NBVDataset
-    from nbv.recon.renders import render_object
+    from nbv.recon.renders import RenderSpec, render_object
+    from nbv.specs import plain
     from nbv.shards import read_shard
     from nbv.stages import index, summarize
 
     mesh = box_mesh((0.12, 0.08, 0.1))
-    arrays, _ = render_object(mesh, make_cfg(*SMALL), "box", progress=False)
+    arrays, _ = render_object(mesh, RenderSpec.from_config(plain(make_cfg(*SMALL))), "box",
+                              progress=False)
     save_npz(tmp_path / "box.npz", **arrays)
     save_npz(tmp_path / "surface.npz", points=sample_surface(mesh, 0.003, seed=0))
     good = _label(tmp_path, "box")

@@ -6,8 +6,9 @@ import pytest
 from nbv.recon.label import label_object, shard_arrays
 from nbv.geometry.mesh import load_mesh, resolve_object
 from nbv.recon.oracle import OracleParams
-from nbv.recon.renders import load_renders, render_object
+from nbv.recon.renders import RenderSpec, load_renders, render_object
 from nbv.io import save_npz
+from nbv.specs import plain
 
 from .conftest import make_cfg
 from .direct_oracle import check_states, direct_oracle
@@ -16,11 +17,19 @@ SMALL = ["sensor.width=160", "sensor.height=120", "sensor.fx=131.25", "sensor.fy
          "viewsphere.n_initial=8"]
 
 
+def oracle_of(cfg) -> OracleParams:
+    return OracleParams.from_config(plain(cfg.oracle))
+
+
+def render_spec(cfg) -> RenderSpec:
+    return RenderSpec.from_config(plain(cfg))
+
+
 @pytest.fixture(scope="module")
 def mug(tmp_path_factory):
     cfg = make_cfg(*SMALL)
     mesh = load_mesh(resolve_object("025_mug", "ycb", None))
-    arrays, dropped = render_object(mesh, cfg, "025_mug", progress=False)
+    arrays, dropped = render_object(mesh, render_spec(cfg), "025_mug", progress=False)
     path = tmp_path_factory.mktemp("r") / "mug.npz"
     save_npz(path, **arrays)
     from nbv.geometry.mesh import sample_surface
@@ -39,8 +48,8 @@ def mug(tmp_path_factory):
 def test_fast_oracle_equals_direct(mug, overrides):
     mesh, r, W, _ = mug
     cfg = make_cfg(*SMALL, *overrides)
-    res, extra = label_object(r, W, cfg, progress=False)
-    p = OracleParams.from_cfg(cfg.oracle)
+    p = oracle_of(cfg)
+    res, extra = label_object(r, W, p, progress=False)
     slow = direct_oracle([r.view_points(v) for v in range(r.n_views)], W, r.codes, r.spec,
                          r.n_classes, list(range(r.n_classes, r.n_views)), p, cfg.oracle.reference)
     assert len(res.examples) == len(slow) > 0
@@ -61,7 +70,7 @@ def mug_fine(tmp_path_factory):
     """The mug at the Kinect's 640x480: several pixels fall in one 2 mm cell."""
     cfg = make_cfg("viewsphere.n_initial=2")
     mesh = load_mesh(resolve_object("025_mug", "ycb", None))
-    arrays, _ = render_object(mesh, cfg, "025_mug", progress=False)
+    arrays, _ = render_object(mesh, render_spec(cfg), "025_mug", progress=False)
     path = tmp_path_factory.mktemp("r") / "mug640.npz"
     save_npz(path, **arrays)
     from nbv.geometry.mesh import sample_surface
@@ -79,9 +88,8 @@ def test_points_and_cells_overlap_decide_differently_where_the_definitions_diffe
     r, W = mug_fine
     out = {}
     for kind in ("points", "cells"):
-        p = OracleParams.from_cfg(make_cfg(f"oracle.overlap={kind}").oracle)
-        cells, counts = view_cells(r.view_points, r.n_views, p.leaf)
-        gt = build_truth(cells, W, r.n_classes, p, "observable", counts=counts)
+        p = oracle_of(make_cfg(f"oracle.overlap={kind}", "oracle.reference=observable"))
+        gt = build_truth(view_cells(r.view_points, r.n_views, p.leaf), W, r.n_classes, p)
         v0 = r.n_classes                                 # the first initial view as P_acu
         out[kind] = gt.candidates.overlap(gt.masks.near[v0])
         # the direct form: points of z' (snapped, with multiplicity) within gap of P_acu's cells
@@ -102,7 +110,7 @@ def test_points_and_cells_overlap_decide_differently_where_the_definitions_diffe
 def test_oracle_examples_follow_algorithm_1(mug):
     _, r, W, dropped = mug
     cfg = make_cfg(*SMALL)
-    res, extra = label_object(r, W, cfg, progress=False)
+    res, extra = label_object(r, W, oracle_of(cfg), progress=False)
     assert dropped == 0 and r.n_views == 14 + 8
     st = res.stats
     assert st["reconstructions"] == 8
@@ -130,7 +138,7 @@ def test_oracle_examples_follow_algorithm_1(mug):
 def test_no_candidate_ends_the_reconstruction(mug):
     _, r, W, _ = mug
     cfg = make_cfg(*SMALL, "oracle.min_keypoints=100000")
-    res, _ = label_object(r, W, cfg, progress=False)
+    res, _ = label_object(r, W, oracle_of(cfg), progress=False)
     assert res.examples == []
     assert res.stats["ended_no_candidate"] == 8
     assert res.stats["rejected_keypoints"] > 0
@@ -141,9 +149,10 @@ def test_exploration_rollouts_are_labelled_as_the_direct_oracle_decides(mug):
     exploration rollout carries the label the direct (KD-tree) oracle gives after the same
     views; the rollouts leave the oracle's path, run past S_cov and repeat with the seed."""
     _, r, W, _ = mug
-    base, _ = label_object(r, W, make_cfg(*SMALL), progress=False)
+    base, _ = label_object(r, W, oracle_of(make_cfg(*SMALL)), progress=False)
     cfg = make_cfg(*SMALL, "oracle.explore=2", "oracle.explore_follow=0.3")
-    res, extra = label_object(r, W, cfg, progress=False)
+    p = oracle_of(cfg)
+    res, extra = label_object(r, W, p, progress=False)
     own = [e for e in res.examples if e.rollout == 0]
     assert [(e.label, e.initial_view, e.iteration) for e in own] == \
         [(e.label, e.initial_view, e.iteration) for e in base.examples]
@@ -157,9 +166,8 @@ def test_exploration_rollouts_are_labelled_as_the_direct_oracle_decides(mug):
     assert off and all(e.visited[-1] not in e.visited[:-1] for e in off)
     # past S_cov (explore_s_cov 1.0): states the paper's loop would not have reached
     assert max(e.coverage_before for e in ex) >= float(cfg.oracle.s_cov)
-    p = OracleParams.from_cfg(cfg.oracle)
     check_states(ex, r, W, p, cfg.oracle.reference)
-    again, _ = label_object(r, W, cfg, progress=False)
+    again, _ = label_object(r, W, p, progress=False)
     assert [e.visited for e in again.examples] == [e.visited for e in res.examples]
     grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, 10)
     np.testing.assert_array_equal(fields["rollout"], [e.rollout for e in res.examples])

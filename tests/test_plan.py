@@ -48,13 +48,15 @@ def test_clouds_give_the_simulators_grid(tmp_path):
     the same renders (depth images recovered from the points themselves)."""
     from nbv.geometry.render import Camera, Renderer
     from nbv.geometry.viewsphere import look_at
-    from nbv.recon.grid import GridSpec, integrate, probabilities, update_codes
+    from nbv.recon.grid import GridSettings, GridSpec, integrate, probabilities, update_codes
+    from nbv.specs import build, plain
 
     cfg = make_cfg("experiment=quick", *SMALL)
     mesh = box_mesh((0.12, 0.08, 0.06))
-    cam = Camera.from_cfg(cfg.sensor)
+    cam = Camera.from_config(plain(cfg.sensor))
     ren = Renderer(mesh, cam)
-    spec = GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), cfg.grid)
+    spec = GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0),
+                               build(GridSettings, cfg.grid))
     cube = Cube(np.asarray(spec.origin), spec.voxel_size * spec.resolution)
     pos = [np.array([0.3, 0.1, 0.25]), np.array([-0.25, -0.2, 0.2])]
     pers = [ren.render(p, look_at(p)) for p in pos]
@@ -81,6 +83,7 @@ def test_plan_cli_for_a_grid_and_a_cloud(tmp_path, capsys):
 
     from nbv.geometry.render import Camera, Renderer
     from nbv.geometry.viewsphere import look_at
+    from nbv.specs import plain
 
     # a grid: the shipped NBV-Net answers with a class, a pose looking at the centre, 14 scores
     g = np.full((32, 32, 32), 0.5, np.float32)
@@ -98,7 +101,8 @@ def test_plan_cli_for_a_grid_and_a_cloud(tmp_path, capsys):
     # a cloud with its sensor position; a classic utility needs (and gets) the cube
     mesh = box_mesh()
     pos = np.array([0.3, 0.1, 0.25])
-    per = Renderer(mesh, Camera.from_cfg(make_cfg("experiment=paper").sensor)).render(pos, look_at(pos))
+    cam = Camera.from_config(plain(make_cfg("experiment=paper").sensor))
+    per = Renderer(mesh, cam).render(pos, look_at(pos))
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(per.points.astype(np.float64)))
     o3d.io.write_point_cloud(str(tmp_path / "v0.ply"), pc)
     for planner in ("nbvnet", "unknown_voxels"):

@@ -751,7 +751,8 @@ def test_checkpoint_chosen_by_the_networks_own_episodes_on_validation_objects(da
     validation objects; the chosen checkpoint is the epoch of best mean coverage after
     select_views, and the evaluation stage's episodes with best.pt give the same figures."""
     from nbv.geometry.mesh import o3d, sample_surface
-    from nbv.recon.evaluation import evaluate_object
+    from nbv.recon.evaluation import EvalSpec, evaluate_object
+    from nbv.specs import plain
 
     from .conftest import box_mesh
 
@@ -782,8 +783,8 @@ def test_checkpoint_chosen_by_the_networks_own_episodes_on_validation_objects(da
     ev_cfg = train_cfg(dataset, out, "nbvnet", 3, *small, "eval.planners=[nbvnet]",
                        f"eval.models.nbvnet={out / 'best.pt'}", "eval.protocols=[budget]",
                        "eval.budget=3")
-    episodes, world, _ = evaluate_object(load_mesh(meshes / "obj2" / "mesh.ply"), W, ev_cfg,
-                                         "obj2")
+    episodes, world, _ = evaluate_object(load_mesh(meshes / "obj2" / "mesh.ply"), W,
+                                         EvalSpec.from_config(plain(ev_cfg)), "obj2")
     got = [np.mean([ep.coverage[k] for ep in episodes]) for k in (2, 3)]
     assert np.allclose(got, [m["best"]["val_coverage_at_2"], m["best"]["val_coverage_at_3"]],
                        atol=1e-12)

@@ -9,6 +9,7 @@ ray parameter of a hit is its z-depth in metres. Range image -> camera-frame poi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Mapping
 
 import numpy as np
 
@@ -40,10 +41,12 @@ class Camera:
         return (self.height - 1) / 2 if self.cy is None else float(self.cy)
 
     @classmethod
-    def from_cfg(cls, s) -> "Camera":
-        c = cls(int(s.width), int(s.height), float(s.fx), float(s.fy),
-                None if s.cx is None else float(s.cx), None if s.cy is None else float(s.cy),
-                float(s.near), float(s.far), float(s.noise.base), float(s.noise.quad))
+    def from_config(cls, s: Mapping) -> "Camera":
+        """The camera of the plain data of ``sensor`` (``noise: {base, quad}`` nested), checked."""
+        c = cls(int(s["width"]), int(s["height"]), float(s["fx"]), float(s["fy"]),
+                None if s["cx"] is None else float(s["cx"]),
+                None if s["cy"] is None else float(s["cy"]), float(s["near"]), float(s["far"]),
+                float(s["noise"]["base"]), float(s["noise"]["quad"]))
         if c.width < 8 or c.height < 8 or c.fx <= 0 or c.fy <= 0:
             raise NBVError(f"sensor: bad intrinsics {c}")
         if not 0 < c.near < c.far:

@@ -6,6 +6,9 @@ camera's x (right), y (down) and z (optical axis) in world coordinates (camera -
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields
+from typing import Mapping
+
 import numpy as np
 
 from ..io import NBVError
@@ -81,9 +84,28 @@ def random_hemisphere(n: int, radius: float, rng: np.random.Generator) -> np.nda
     return radius * np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
-def view_set(cfg) -> tuple[np.ndarray, np.ndarray]:
-    """(class positions, initial positions) of the configured view sphere, metres."""
-    vs = cfg.viewsphere
+@dataclass(frozen=True)
+class ViewSphereSpec:
+    """The view sphere (``viewsphere.*`` of the config): ``n_classes`` class views laid out by
+    ``classes`` (:func:`class_positions`), ``n_initial`` initial views on the spiral, every view
+    ``radius`` metres from the object centre and at least ``min_clearance`` metres from its
+    surface. Values as the config gives them (the users convert)."""
+
+    radius: float = 0.4
+    classes: str = "even"
+    n_classes: int = 14
+    n_initial: int = 263
+    min_clearance: float = 0.02
+
+    @classmethod
+    def from_config(cls, viewsphere: Mapping) -> "ViewSphereSpec":
+        """From the plain data of ``viewsphere`` (keys it has no field for are ignored)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in viewsphere.items() if k in names})
+
+
+def view_set(vs: ViewSphereSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(class positions, initial positions) of the view sphere ``vs``, metres."""
     if float(vs.radius) <= 0:
         raise NBVError(f"viewsphere.radius={vs.radius}: must be > 0")
     return (class_positions(vs.classes, int(vs.n_classes), float(vs.radius)),

@@ -13,38 +13,64 @@ forward passes. The episodes are the evaluation's (``eval.n_episodes`` initial v
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 
 from ..io import NBVError, load_npz
 
+if TYPE_CHECKING:      # (the worlds' modules load Open3D: imported where they are built)
+    from ..recon.episode import WorldSpec
 
-def mesh_folder(cfg, index: Path) -> Path:
+
+def mesh_folder(train: Mapping, index: Path) -> Path:
     """Where the validation objects' ``<object>/mesh.ply`` and ``surface.npz`` are:
     ``train.val_meshes``, else the dataset's preset folder (``<index>/../../objects``)."""
-    given = cfg.train.get("val_meshes")
+    given = train.get("val_meshes")
     return Path(given) if given else Path(index).resolve().parent.parent / "objects"
 
 
-def select_views(cfg) -> list[int]:
+def select_views(train: Mapping) -> list[int]:
     """``train.select_views``: the next-best-view counts whose coverage is averaged (>= 1)."""
-    v = cfg.train.get("select_views") or [3, 5]
+    v = train.get("select_views") or [3, 5]
     v = [v] if isinstance(v, int) else list(v)
     if not v or any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in v):
         raise NBVError(f"train.select_views={v!r}: expected a list of view counts >= 1")
     return sorted(set(int(k) for k in v))
 
 
+@dataclass(frozen=True)
+class SelectionSpec:
+    """Checkpoint selection by planning: the coverage after each of ``views`` next-best views
+    (:func:`select_views`), on worlds of ``world`` (:class:`nbv.recon.episode.WorldSpec`) whose
+    meshes lie in ``folder`` (:func:`mesh_folder`)."""
+
+    views: tuple[int, ...]
+    folder: Path
+    world: WorldSpec
+
+    @classmethod
+    def from_config(cls, train: Mapping, config: Mapping, index: Path) -> "SelectionSpec":
+        """From the plain data of ``train`` and of the config (the world's sections,
+        :meth:`nbv.recon.episode.WorldSpec.from_config`) and the dataset index's path."""
+        from ..recon.episode import WorldSpec
+
+        views = tuple(select_views(train))
+        return cls(views, mesh_folder(train, index), WorldSpec.from_config(config))
+
+
 class ValidationEpisodes:
     """Fixed-budget episodes of a network on the validation objects (worlds built once)."""
 
-    def __init__(self, cfg, objects: list[str], folder: Path, views: list[int]):
+    def __init__(self, spec: SelectionSpec, objects: list[str]):
         from ..geometry.mesh import load_mesh
         from ..recon.episode import World
 
-        self.views, self.objects = list(views), list(objects)
+        self.views, self.objects = list(spec.views), list(objects)
         self.worlds = []
+        folder = spec.folder
         for o in self.objects:
             mesh_p, surf_p = folder / o / "mesh.ply", folder / o / "surface.npz"
             if not mesh_p.is_file():
@@ -52,7 +78,7 @@ class ValidationEpisodes:
                                f"{mesh_p} (set train.val_meshes to the folder holding "
                                "<object>/mesh.ply and surface.npz)")
             W = load_npz(surf_p, what="surface sample")["points"]
-            self.worlds.append(World(load_mesh(mesh_p, watertight=False), W, cfg, o))
+            self.worlds.append(World(load_mesh(mesh_p, watertight=False), W, spec.world, o))
         self.budget = max(self.views)
 
     def coverage(self, model) -> dict[str, float]:
@@ -61,7 +87,7 @@ class ValidationEpisodes:
         import torch
 
         from ..planning.network import NetworkPlanner
-        from ..recon.episode import run_episode
+        from ..recon.episode import Protocol, run_episode
 
         net = copy.deepcopy(model).to("cpu").float().eval()
         pl = NetworkPlanner(net, "validation")
@@ -69,8 +95,8 @@ class ValidationEpisodes:
         with torch.no_grad():
             for w in self.worlds:
                 for e in range(w.n_episodes):
-                    ep = run_episode(w, pl, e, "budget", self.budget, self.budget,
-                                     keep_grids=False)
+                    ep = run_episode(w, pl, e, Protocol("budget", self.budget, self.budget,
+                                                        keep_grids=False))
                     for k in self.views:
                         per[k].append(ep.coverage[k])
         out = {f"coverage_at_{k}": float(np.mean(v)) for k, v in per.items()}

@@ -25,24 +25,29 @@ from __future__ import annotations
 import copy
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 
 from ..io import NBVError, load_npz, read_json
 from ..shards import dequantise, sidecar_path, write_shard
 
+if TYPE_CHECKING:      # (the oracle's modules load Open3D: imported where they label)
+    from ..recon.oracle import OracleParams
+
 log = logging.getLogger("nbv.train")
 
 
-def dagger_epochs(tcfg) -> list[int]:
-    """``train.dagger_at``: the epochs after which a round is labelled (sorted, each in
-    1..epochs-1, so that some epoch trains on it); [] when null."""
-    at = tcfg.get("dagger_at")
+def dagger_epochs(train: Mapping) -> list[int]:
+    """``train.dagger_at`` (of the plain data of ``train``): the epochs after which a round is
+    labelled (sorted, each in 1..epochs-1, so that some epoch trains on it); [] when null."""
+    at = train.get("dagger_at")
     if at is None:
         return []
     at = [at] if isinstance(at, int) and not isinstance(at, bool) else list(at)
-    epochs = int(tcfg.epochs)
+    epochs = int(train.get("epochs"))
     bad = [e for e in at if isinstance(e, bool) or not isinstance(e, int) or not 1 <= e < epochs]
     if bad or len(set(at)) != len(at):
         raise NBVError(f"train.dagger_at={at!r}: expected distinct epochs in 1..{epochs - 1} "
@@ -50,23 +55,73 @@ def dagger_epochs(tcfg) -> list[int]:
     return sorted(at)
 
 
-def dagger_budget(cfg) -> int:
+def dagger_budget(train: Mapping, max_iter: int) -> int:
     """``train.dagger_budget``: next-best views per rollout (2..oracle.max_iter)."""
-    b = cfg.train.get("dagger_budget", 5)
-    hi = int(cfg.oracle.max_iter)
+    b = train.get("dagger_budget", 5)
+    hi = int(max_iter)
     if isinstance(b, bool) or not isinstance(b, int) or not 2 <= b <= hi:
         raise NBVError(f"train.dagger_budget={b!r}: expected an integer in 2..{hi} "
                        "(oracle.max_iter)")
     return int(b)
 
 
-def dagger_starts(cfg) -> int | None:
+def dagger_starts(train: Mapping) -> int | None:
     """``train.dagger_starts``: initial views per training instance that roll out (null: all)."""
-    n = cfg.train.get("dagger_starts")
+    n = train.get("dagger_starts")
     if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
         raise NBVError(f"train.dagger_starts={n!r}: expected null (every initial view) or an "
                        "integer >= 1")
     return n
+
+
+def data_folder(train: Mapping, index: Path) -> Path:
+    """The preset folder holding ``renders/`` and ``objects/``: ``train.dagger_data``, else the
+    dataset's (``<index>/../..``)."""
+    given = train.get("dagger_data")
+    return Path(given) if given else Path(index).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class DaggerSpec:
+    """The DAgger rounds of a training run: after each epoch of ``epochs`` (``train.dagger_at``,
+    :func:`dagger_epochs`; empty: none), ``budget`` next-best views from ``starts`` initial views
+    of every training instance (:func:`dagger_starts`; None: all), whose render caches and
+    surfaces lie under ``folder`` (:func:`data_folder`), labelled by the oracle under ``oracle``
+    (with its ``reference``). With no round, the budget, starts and oracle are neither read nor
+    checked (``oracle`` is None)."""
+
+    epochs: tuple[int, ...] = ()
+    budget: int = 5
+    starts: int | None = None
+    folder: Path | None = None
+    oracle: OracleParams | None = None
+
+    @classmethod
+    def from_config(cls, train: Mapping, oracle: Mapping, index: Path) -> "DaggerSpec":
+        """From the plain data of ``train`` and ``oracle`` and the dataset index's path; checked
+        (the messages name the options)."""
+        epochs = tuple(dagger_epochs(train))
+        if not epochs:
+            return cls()
+        from ..recon.oracle import OracleParams
+
+        budget = dagger_budget(train, oracle["max_iter"])
+        starts = dagger_starts(train)
+        return cls(epochs, budget, starts, data_folder(train, index),
+                   OracleParams.from_config(oracle))
+
+
+@dataclass(frozen=True)
+class DaggerRound:
+    """Round ``k`` (1, 2, ...) of a training run writing to ``out``, labelled after ``epoch``."""
+
+    out: Path
+    k: int
+    epoch: int
+
+    @property
+    def folder(self) -> Path:
+        return round_dir(self.out, self.k)
 
 
 def start_rows(n_classes: int, n_views: int, n: int | None) -> list[int]:
@@ -76,13 +131,6 @@ def start_rows(n_classes: int, n_views: int, n: int | None) -> list[int]:
     if n is not None and n < len(rows):
         rows = rows[np.unique(np.linspace(0, len(rows) - 1, n).round().astype(int))]
     return rows.tolist()
-
-
-def data_folder(cfg, index: Path) -> Path:
-    """The preset folder holding ``renders/`` and ``objects/``: ``train.dagger_data``, else the
-    dataset's (``<index>/../..``)."""
-    given = cfg.train.get("dagger_data")
-    return Path(given) if given else Path(index).resolve().parent.parent
 
 
 def inputs_of(folder: Path, instance: str) -> tuple[Path, Path]:
@@ -122,23 +170,21 @@ def network_policy(model):
     return policy
 
 
-def label_instance(cfg, policy, renders_p: Path, surface_p: Path, budget: int, tag: int):
+def label_instance(spec: DaggerSpec, policy, renders_p: Path, surface_p: Path, tag: int):
     """The policy's rollouts on one training instance labelled by the oracle: (grids, fields,
-    visited, stats) as :func:`nbv.recon.label.shard_arrays` gives them."""
+    visited, stats, coverage by step) as :func:`nbv.recon.label.shard_arrays` gives them."""
     from ..recon.label import shard_arrays
-    from ..recon.oracle import OracleParams, policy_rollouts
+    from ..recon.oracle import policy_rollouts
     from ..recon.renders import load_renders
     from ..recon.truth import build_truth, view_cells
 
-    p = OracleParams.from_cfg(cfg.oracle)
+    p = spec.oracle
     r = load_renders(renders_p)
     W = load_npz(surface_p, what="surface sample")["points"]
-    cells, counts = view_cells(r.view_points, r.n_views, p.leaf)
-    gt = build_truth(cells, W, r.n_classes, p, str(cfg.oracle.reference), counts=counts)
-    initial = start_rows(r.n_classes, r.n_views, dagger_starts(cfg))
-    res = policy_rollouts(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p, policy,
-                          budget, tag=tag)
-    grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, int(cfg.oracle.max_iter))
+    gt = build_truth(view_cells(r.view_points, r.n_views, p.leaf), W, r.n_classes, p)
+    initial = start_rows(r.n_classes, r.n_views, spec.starts)
+    res = policy_rollouts(gt.inputs(r.codes, r.spec), initial, p, policy, spec.budget, tag=tag)
+    grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, p.max_iter)
     return grids, fields, visited, res.stats, res.coverage_by_iteration
 
 
@@ -164,15 +210,15 @@ def round_shards(out: Path, k: int, instances: list[str]) -> list[Path] | None:
     return paths if all(written(p) is not None for p in paths) else None
 
 
-def collect_round(cfg, model, instances: list[str], index: Path, out: Path, k: int,
-                  epoch: int, progress: bool = False) -> tuple[list[Path], dict]:
-    """Label round ``k`` (after ``epoch``) on ``instances``; the shards already written (an
-    interrupted round) are kept. Returns (shard paths, round statistics)."""
+def collect_round(spec: DaggerSpec, model, instances: list[str], rnd: DaggerRound,
+                  progress: bool = False) -> tuple[list[Path], dict]:
+    """Label round ``rnd`` on ``instances``; the shards already written (an interrupted round)
+    are kept. Returns (shard paths, round statistics)."""
     from tqdm import tqdm
 
-    folder, budget = data_folder(cfg, index), dagger_budget(cfg)
+    k, epoch = rnd.k, rnd.epoch
     policy = network_policy(model)
-    d = round_dir(out, k)
+    d = rnd.folder
     d.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     paths, n_ex, ended, cov = [], 0, 0, {}
@@ -181,12 +227,11 @@ def collect_round(cfg, model, instances: list[str], index: Path, out: Path, k: i
         paths.append(p)
         side = written(p)
         if side is None:
-            r_p, s_p = inputs_of(folder, o)
-            grids, fields, visited, stats, cov_it = label_instance(cfg, policy, r_p, s_p,
-                                                                   budget, -k)
+            r_p, s_p = inputs_of(spec.folder, o)
+            grids, fields, visited, stats, cov_it = label_instance(spec, policy, r_p, s_p, -k)
             side = write_shard(p, grids, fields, visited, {
-                "object": o, "dagger_round": k, "after_epoch": epoch, "budget": budget,
-                "reference": str(cfg.oracle.reference),
+                "object": o, "dagger_round": k, "after_epoch": epoch, "budget": spec.budget,
+                "reference": spec.oracle.reference,
                 "stats": {**stats, "coverage_by_step": {str(s): float(np.mean(v))
                                                         for s, v in sorted(cov_it.items())}}})
         n_ex += int(side["n_examples"])

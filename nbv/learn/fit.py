@@ -27,8 +27,9 @@ from ..io import NBVError, write_json
 from ..models import count_parameters
 from .checkpoints import _fingerprint, load_checkpoint, publish, save_checkpoint
 from .averaging import weight_average
-from .dagger import (collect_round, dagger_budget, dagger_epochs, dagger_starts, data_folder,
-                     inputs_of, round_dir, round_shards)
+from ..specs import plain
+from .dagger import (DaggerRound, DaggerSpec, collect_round, dagger_epochs, inputs_of, round_dir,
+                     round_shards)
 from .dataset import NBVDataset
 from .loop import (build_model, evaluate, make_optimizer, model_name, precision_ctx,
                    retain_freed_memory, select_device, train_epoch)
@@ -133,24 +134,24 @@ def _run_training(cfg: DictConfig) -> float:
     keys = HIST_KEYS + (VAL_KEYS if len(va_idx) else [])
     episodes = None
     if metric == "coverage" and (len(va_idx) or extra):
-        from .closed_loop import ValidationEpisodes, mesh_folder, select_views
+        from .closed_loop import SelectionSpec, ValidationEpisodes
 
-        views = select_views(cfg)
+        sel = SelectionSpec.from_config(plain(tcfg), plain(cfg), Path(index))
+        views = list(sel.views)
         va_objects = sorted({str(data.objects[i]) for i in va_idx}) + extra
-        episodes = ValidationEpisodes(cfg, va_objects, mesh_folder(cfg, Path(index)), views)
+        episodes = ValidationEpisodes(sel, va_objects)
         keys = keys + ["val_coverage"] + [f"val_coverage_at_{k}" for k in views]
         split_info["select_objects"] = va_objects
     # train.dagger_at: rounds of the network's own rollouts on the training instances, labelled
     # by the oracle, join the training set (nbv/learn/dagger.py)
-    rounds = dagger_epochs(tcfg)
+    rounds = dagger_epochs(plain(tcfg))
     dagger_instances: list[str] = []
+    dagger = None
     if rounds:
-        dagger_budget(cfg)
-        dagger_starts(cfg)
+        dagger = DaggerSpec.from_config(plain(tcfg), plain(cfg.oracle), Path(index))
         dagger_instances = sorted({str(o) for o in data.objects[tr_idx]})
-        folder = data_folder(cfg, Path(index))
         for o in dagger_instances:
-            inputs_of(folder, o)
+            inputs_of(dagger.folder, o)
     device = select_device(str(tcfg.device), tcfg.get("threads"))
     seed = training_seed(cfg)
     torch.manual_seed(seed)
@@ -235,14 +236,16 @@ def _run_training(cfg: DictConfig) -> float:
                                    f"(after epoch {e}) is missing or damaged under "
                                    f"{round_dir(out, k)} and the weights that labelled it are "
                                    "gone; delete last.pt to train from scratch")
-                paths, info = collect_round(cfg, scored, dagger_instances, Path(index), out, k, e)
+                paths, info = collect_round(dagger, scored, dagger_instances,
+                                            DaggerRound(out, k, e))
                 tr_idx = torch.cat([tr_idx, data.add_shards(paths)])
                 dagger_info.append(info)
         for epoch in range(start, epochs + 1):
             if epoch - 1 in rounds:
                 k = rounds.index(epoch - 1) + 1
-                paths, info = collect_round(cfg, scored, dagger_instances, Path(index), out, k,
-                                            epoch - 1, progress=bool(tcfg.progress))
+                paths, info = collect_round(dagger, scored, dagger_instances,
+                                            DaggerRound(out, k, epoch - 1),
+                                            progress=bool(tcfg.progress))
                 tr_idx = torch.cat([tr_idx, data.add_shards(paths)])
                 dagger_info.append(info)
                 log.info("%s: %d training examples from epoch %d on", name, len(tr_idx), epoch)

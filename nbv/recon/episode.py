@@ -21,22 +21,53 @@ sphere (classes, the configured spiral of initial views and the episodes' initia
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Mapping
 
 import numpy as np
 
-from ..app import Timer, object_seed
+from ..runtime import Timer, object_seed
 from ..geometry.mesh import CleanMesh
 from ..geometry.render import Camera, Perception, Renderer
-from ..geometry.viewsphere import initial_poses, poses, view_set
+from ..geometry.viewsphere import ViewSphereSpec, initial_poses, poses, view_set
 from ..io import NBVError
 from ..planning.base import Planner, State, Truth
 from ..planning.utilities import RayTable
 from ..shards import quantise
 from .coverage import popcount, snap_counts
-from .grid import GridSpec, apply_update, probabilities, update_codes
+from .grid import GridSettings, GridSpec, apply_update, probabilities, update_codes
 from .oracle import OracleParams
-from .truth import build_truth
+from .truth import ViewCells, build_truth
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """What the evaluation's world of an object needs: the sensor, the grid, the view sphere, the
+    oracle's settings (its ``reference``: the evaluation's, ``eval.reference``), ``seed`` (the
+    config's: the perception noise), ``n_episodes`` initial views drawn with ``eval_seed``, and the
+    classic utilities' rays (``ray_side`` x ``ray_side`` per candidate, ``ray_step`` voxels
+    apart)."""
+
+    camera: Camera
+    grid: GridSettings
+    views: ViewSphereSpec
+    oracle: OracleParams
+    seed: int = 0
+    n_episodes: int = 10
+    eval_seed: int = 0
+    ray_side: int = 32
+    ray_step: float = 0.33
+
+    @classmethod
+    def from_config(cls, config: Mapping) -> "WorldSpec":
+        """From the plain data of the config (its ``sensor``, ``grid``, ``viewsphere``,
+        ``oracle``, ``eval`` and ``seed``)."""
+        ev = config["eval"]
+        camera = Camera.from_config(config["sensor"])
+        oracle = replace(OracleParams.from_config(config["oracle"]), reference=str(ev["reference"]))
+        return cls(camera, GridSettings.from_config(config["grid"]),
+                   ViewSphereSpec.from_config(config["viewsphere"]), oracle, config["seed"],
+                   ev["n_episodes"], ev["seed"], ev["rays"]["side"], ev["rays"]["step"])
 
 
 class World:
@@ -44,54 +75,56 @@ class World:
     views (rows ``C .. C + n_episodes - 1``) and, for the observable reference, the spiral views;
     their grid updates and the ground truth of :func:`.truth.build_truth`."""
 
-    def __init__(self, mesh: CleanMesh, W: np.ndarray, cfg, name: str, timer: Timer | None = None):
+    def __init__(self, mesh: CleanMesh, W: np.ndarray, spec: WorldSpec, name: str,
+                 timer: Timer | None = None):
         t = timer or Timer()
-        self.name, self.cfg = name, cfg
-        self.camera = Camera.from_cfg(cfg.sensor)
-        self.spec = GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), cfg.grid)
-        self.params = OracleParams.from_cfg(cfg.oracle)
-        ev = cfg.eval
+        self.name, self.settings = name, spec
+        self.camera = spec.camera
+        self.spec = GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), spec.grid)
+        self.params = spec.oracle
         with t("scene"):
             self.renderer = Renderer(mesh, self.camera)
-        cls_pos, spiral = view_set(cfg)
-        vs = cfg.viewsphere
-        min_clear = float(vs.min_clearance)
+        cls_pos, spiral = view_set(spec.views)
+        min_clear = float(spec.views.min_clearance)
         if (self.renderer.clearance(cls_pos) < min_clear).any():
             raise NBVError(f"object {name}: a class view collides with it; raise viewsphere.radius")
         self.n_classes = len(cls_pos)
-        self.n_episodes = int(ev.n_episodes)
+        self.n_episodes = int(spec.n_episodes)
         if self.n_episodes < 1:
             raise NBVError(f"eval.n_episodes={self.n_episodes}: must be >= 1")
-        init = initial_poses(self.renderer.clearance, self.n_episodes, float(vs.radius), min_clear,
-                             object_seed(int(ev.seed), name))
-        ref_kind = str(ev.reference)
-        extra = spiral[self.renderer.clearance(spiral) >= min_clear] if ref_kind == "observable" \
-            else np.zeros((0, 3))
+        init = initial_poses(self.renderer.clearance, self.n_episodes, float(spec.views.radius),
+                             min_clear, object_seed(int(spec.eval_seed), name))
+        extra = spiral[self.renderer.clearance(spiral) >= min_clear] \
+            if self.params.reference == "observable" else np.zeros((0, 3))
         self.positions, self.rotations = poses(np.concatenate([cls_pos, init, extra]))
-        centres = self.spec.centres
-        V = len(self.positions)
-        self.codes = np.zeros((V, self.spec.resolution ** 3), np.int8)
-        cells, counts = [], []
-        for v in range(V):
-            per = self.perceive(v, t)
-            with t("grid_codes"):
-                self.codes[v] = update_codes(self.spec, self.camera, per, centres)
-            c, n = snap_counts(per.points, self.params.leaf)
-            cells.append(c)
-            counts.append(n)
-        self.truth = build_truth(cells, W, self.n_classes, self.params, ref_kind, timer=t,
-                                 counts=counts)
+        self.codes, cells = self._perceive_all(t)
+        self.truth = build_truth(cells, W, self.n_classes, self.params, timer=t)
         self.masks, self.ref = self.truth.masks, self.truth.ref
         self.n_ref = self.truth.n_ref
         if self.n_ref == 0:
             raise NBVError(f"object {name}: no reference point is observable from the view sphere")
         self.observable_fraction = self.truth.observable_fraction
 
+    def _perceive_all(self, t: Timer) -> tuple[np.ndarray, ViewCells]:
+        """Every view's grid update (int8 (V, R^3)) and lattice cells."""
+        centres = self.spec.centres
+        codes = np.zeros((len(self.positions), self.spec.resolution ** 3), np.int8)
+        cells = ViewCells([], [])
+        for v in range(len(self.positions)):
+            per = self.perceive(v, t)
+            with t("grid_codes"):
+                codes[v] = update_codes(self.spec, self.camera, per, centres)
+            c, n = snap_counts(per.points, self.params.leaf)
+            cells.cells.append(c)
+            cells.counts.append(n)
+        return codes, cells
+
     def perceive(self, row: int, timer: Timer | None = None) -> Perception:
         """Render view ``row`` (noise seeded by (seed, object, row): the same every time)."""
         with (timer or Timer())("render"):
             return self.renderer.render(self.positions[row], self.rotations[row],
-                                        rng=object_seed(int(self.cfg.seed), self.name, 1_000_000 + row))
+                                        rng=object_seed(int(self.settings.seed), self.name,
+                                                        1_000_000 + row))
 
     def initial_row(self, episode: int) -> int:
         return self.n_classes + episode
@@ -99,7 +132,7 @@ class World:
     def ray_table(self) -> RayTable:
         C = self.n_classes
         return RayTable.build(self.spec, self.camera, self.positions[:C], self.rotations[:C],
-                              int(self.cfg.eval.rays.side), float(self.cfg.eval.rays.step))
+                              int(self.settings.ray_side), float(self.settings.ray_step))
 
 
 @dataclass
@@ -159,32 +192,47 @@ class Reconstruction:
         return State(self.prob, tuple(self.visited), episode, truth, unvisited_only)
 
 
-def run_episode(world: World, planner: Planner, episode: int, protocol: str, budget: int = 10,
-                max_steps: int = 14, live: bool = False, keep_grids: bool = True,
+PROTOCOLS = ("paper", "budget")
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """How an episode runs (see the module doc): ``name`` ``paper`` (at most ``max_steps``
+    next-best views) or ``budget`` (exactly ``budget``). ``live``: render every perception now
+    (and recompute its grid update) instead of reading the world's cache; the result is the same,
+    only the timing differs. ``keep_grids``: keep the grid after every perception."""
+
+    name: str
+    budget: int = 10
+    max_steps: int = 14
+    live: bool = False
+    keep_grids: bool = True
+
+
+def run_episode(world: World, planner: Planner, episode: int, protocol: Protocol,
                 reference: Planner | None = None) -> Episode:
-    """One reconstruction from the episode's initial view (see the module doc for the protocols).
-    ``live``: render every perception now (and recompute its grid update) instead of reading the
-    world's cache; the result is the same, only the timing differs. ``reference`` (the oracle):
-    its choice at every state the planner decides in is recorded beside the planner's."""
-    if protocol not in ("paper", "budget"):
-        raise NBVError(f"protocol {protocol!r}: expected paper or budget")
+    """One reconstruction from the episode's initial view under ``protocol``. ``reference`` (the
+    oracle): its choice at every state the planner decides in is recorded beside the planner's."""
+    name = protocol.name
+    if name not in PROTOCOLS:
+        raise NBVError(f"protocol {name!r}: expected paper or budget")
     rec = Reconstruction(world)
 
     def look(row: int) -> None:
         codes = None
-        if live:
+        if protocol.live:
             codes = update_codes(world.spec, world.camera, world.perceive(row))
         rec.perceive(row, codes)
 
     look(world.initial_row(episode))
     views, cov, times, rep = [-1], [rec.coverage], [], [False]
-    grids = [quantise(rec.prob)] if keep_grids else []
-    limit = budget if protocol == "budget" else max_steps
-    stop = "budget" if protocol == "budget" else "max_steps"
+    grids = [quantise(rec.prob)] if protocol.keep_grids else []
+    limit = protocol.budget if name == "budget" else protocol.max_steps
+    stop = "budget" if name == "budget" else "max_steps"
     choices, oracle = [], []
     for _ in range(limit):
         st = rec.state(episode, planner.needs_truth or reference is not None,
-                       unvisited_only=protocol == "budget")
+                       unvisited_only=name == "budget")
         t0 = time.perf_counter()
         a = int(planner.select(st))
         times.append((time.perf_counter() - t0) * 1e3)
@@ -194,7 +242,7 @@ def run_episode(world: World, planner: Planner, episode: int, protocol: str, bud
         if not 0 <= a < world.n_classes:
             raise NBVError(f"planner {planner.name} returned class {a} (expected 0..{world.n_classes - 1})")
         repeated = a in rec.visited
-        if repeated and protocol == "paper":
+        if repeated and name == "paper":
             stop = "repeat"
             break
         before = rec.coverage
@@ -203,10 +251,10 @@ def run_episode(world: World, planner: Planner, episode: int, protocol: str, bud
         views.append(a)
         cov.append(rec.coverage)
         rep.append(repeated)
-        if keep_grids:
+        if protocol.keep_grids:
             grids.append(quantise(rec.prob))
-        if protocol == "paper" and rec.coverage <= before:
+        if name == "paper" and rec.coverage <= before:
             stop = "no_gain"
             break
-    return Episode(planner.name, protocol, episode, views, cov, times, rep, grids, stop, choices,
+    return Episode(planner.name, name, episode, views, cov, times, rep, grids, stop, choices,
                    oracle)

@@ -21,8 +21,9 @@ is the only place the update is written.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import cached_property
+from typing import Mapping
 
 import numpy as np
 
@@ -34,6 +35,26 @@ HIT, MISS, NONE = 1, -1, 0
 
 def logit(p: float) -> float:
     return float(np.log(p / (1 - p)))
+
+
+@dataclass(frozen=True)
+class GridSettings:
+    """The grid of the config (``grid.*``): ``resolution`` voxels a side over a cube ``margin`` of
+    the object's largest extent wider on every side, and the sensor model's probabilities.
+    Values as the config gives them; :meth:`GridSpec.for_extent` checks and converts them."""
+
+    resolution: int = 32
+    margin: float = 0.05
+    p_hit: float = 0.7
+    p_miss: float = 0.4
+    p_min: float = 0.12
+    p_max: float = 0.97
+
+    @classmethod
+    def from_config(cls, grid: Mapping) -> "GridSettings":
+        """From the plain data of ``grid`` (keys it has no field for are ignored)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in grid.items() if k in names})
 
 
 @dataclass(frozen=True)
@@ -49,17 +70,17 @@ class GridSpec:
     p_max: float = 0.97
 
     @classmethod
-    def for_extent(cls, lo: np.ndarray, hi: np.ndarray, cfg) -> "GridSpec":
-        """A cube centred on the box [lo, hi] with the configured margin."""
-        r = int(cfg.resolution)
+    def for_extent(cls, lo: np.ndarray, hi: np.ndarray, grid: GridSettings) -> "GridSpec":
+        """A cube centred on the box [lo, hi] with the margin of ``grid``."""
+        r = int(grid.resolution)
         if r < 2:
             raise NBVError(f"grid.resolution={r}: must be >= 2")
-        if not (0 < cfg.p_min < 0.5 < cfg.p_max < 1 and 0 < cfg.p_miss < 0.5 < cfg.p_hit < 1):
+        if not (0 < grid.p_min < 0.5 < grid.p_max < 1 and 0 < grid.p_miss < 0.5 < grid.p_hit < 1):
             raise NBVError("grid: need 0 < p_min < 0.5 < p_max < 1 and p_miss < 0.5 < p_hit")
-        side = float(np.max(np.asarray(hi) - np.asarray(lo))) * (1 + 2 * float(cfg.margin))
+        side = float(np.max(np.asarray(hi) - np.asarray(lo))) * (1 + 2 * float(grid.margin))
         centre = (np.asarray(lo) + np.asarray(hi)) / 2
-        return cls(tuple(map(float, centre - side / 2)), side / r, r, float(cfg.p_hit),
-                   float(cfg.p_miss), float(cfg.p_min), float(cfg.p_max))
+        return cls(tuple(map(float, centre - side / 2)), side / r, r, float(grid.p_hit),
+                   float(grid.p_miss), float(grid.p_min), float(grid.p_max))
 
     @property
     def centres(self) -> np.ndarray:

@@ -8,30 +8,28 @@ from dataclasses import replace
 import numpy as np
 from tqdm import tqdm
 
-from ..app import Timer
+from ..runtime import Timer
 from .coverage import popcount
 from .oracle import OracleParams, OracleResult, run_oracle
 from .renders import Renders
 from .truth import build_truth, view_cells, with_reference
 
 
-def label_object(r: Renders, W: np.ndarray, cfg, timer: Timer | None = None,
+def label_object(r: Renders, W: np.ndarray, p: OracleParams, timer: Timer | None = None,
                  progress: bool = True) -> tuple[OracleResult, dict]:
-    """Algorithm 1 over every initial view of a render cache; (result, dataset statistics)."""
+    """Algorithm 1 under ``p`` over every initial view of a render cache; (result, dataset
+    statistics, with the labels under the other overlap definition and the other reference)."""
     t = timer or Timer()
-    p = OracleParams.from_cfg(cfg.oracle)
     with t("snap"):
-        cells, counts = view_cells(r.view_points, r.n_views, p.leaf)
-    reference = str(cfg.oracle.reference)
-    gt = build_truth(cells, W, r.n_classes, p, reference, timer=t, counts=counts)
+        cells = view_cells(r.view_points, r.n_views, p.leaf)
+    reference = p.reference
+    gt = build_truth(cells, W, r.n_classes, p, timer=t)
     other = replace(p, overlap="cells" if p.overlap == "points" else "points")
-    alt = build_truth(cells, W, r.n_classes, other, reference, counts=counts, masks=gt.masks,
-                      kp=gt.candidates.kp)
+    alt = build_truth(cells, W, r.n_classes, other, reuse=gt)
     initial = list(range(r.n_classes, r.n_views))
     with t("oracle"):
         bar = tqdm(total=len(initial), desc="oracle", unit="recon", disable=not progress, mininterval=2.0)
-        res = run_oracle(gt.masks, gt.ref, r.codes, r.spec, gt.candidates, initial, p, progress=bar,
-                         alt=alt.candidates)
+        res = run_oracle(gt.inputs(r.codes, r.spec), initial, p, progress=bar, alt=alt.candidates)
         bar.close()
     with t("variants"):
         # the same object labelled under the other overlap definition and the other reference
@@ -44,9 +42,9 @@ def label_object(r: Renders, W: np.ndarray, cfg, timer: Timer | None = None,
         variants = {
             setting: res,
             f"overlap={other.overlap}, reference={reference}": run_oracle(
-                alt.masks, alt.ref, r.codes, r.spec, alt.candidates, initial, other),
+                alt.inputs(r.codes, r.spec), initial, other),
             f"overlap={p.overlap}, reference={whole}": run_oracle(
-                gt_w.masks, gt_w.ref, r.codes, r.spec, gt_w.candidates, initial, p)}
+                gt_w.inputs(r.codes, r.spec), initial, path_only)}
     extra = {"observable_fraction": gt.observable_fraction,
              "union_cells": int(len(gt.masks.union_cells)), "reference_points": gt.n_ref,
              "surface_points": int(gt.masks.n_ref),

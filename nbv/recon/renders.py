@@ -14,16 +14,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 from tqdm import tqdm
 
-from ..app import Timer, object_seed
+from ..runtime import Timer, object_seed
 from ..geometry.mesh import CleanMesh
 from ..geometry.render import Camera, Renderer
-from ..geometry.viewsphere import poses, view_set
+from ..geometry.viewsphere import ViewSphereSpec, poses, view_set
 from ..io import NBVError, load_npz
-from .grid import GridSpec, update_codes
+from .grid import GridSettings, GridSpec, update_codes
 
 
 @dataclass
@@ -48,7 +49,25 @@ class Renders:
         return len(self.positions)
 
 
-def load_renders(path: str | Path, grid_cfg=None) -> Renders:
+@dataclass(frozen=True)
+class RenderSpec:
+    """What rendering an object's view sphere needs: the sensor, the grid, the view sphere and
+    ``seed`` (the config's ``seed``: with the object's name and the view it seeds the noise)."""
+
+    camera: Camera
+    grid: GridSettings
+    views: ViewSphereSpec
+    seed: int = 0
+
+    @classmethod
+    def from_config(cls, config: Mapping) -> "RenderSpec":
+        """From the plain data of the config (its ``sensor``, ``grid``, ``viewsphere`` and
+        ``seed``)."""
+        return cls(Camera.from_config(config["sensor"]), GridSettings.from_config(config["grid"]),
+                   ViewSphereSpec.from_config(config["viewsphere"]), config["seed"])
+
+
+def load_renders(path: str | Path) -> Renders:
     z = load_npz(path, what="render cache")
     if "schema" not in z or str(z["schema"]) != "nbv-renders/1":
         raise NBVError(f"render cache {path}: not an nbv-renders/1 file")
@@ -61,38 +80,40 @@ def load_renders(path: str | Path, grid_cfg=None) -> Renders:
                    z["points"], z["offsets"], z["codes"], spec, cam)
 
 
-def render_object(mesh: CleanMesh, cfg, name: str, progress: bool = True, timer: Timer | None = None):
-    """Render every view of the configured sphere; returns the arrays of the cache file."""
+def render_object(mesh: CleanMesh, spec: RenderSpec, name: str, progress: bool = True,
+                  timer: Timer | None = None):
+    """Render every view of the sphere of ``spec``; returns (the arrays of the cache file, the
+    initial views dropped as collisions)."""
     t = timer or Timer()
-    cam = Camera.from_cfg(cfg.sensor)
-    spec = GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), cfg.grid)
-    cls_pos, init_pos = view_set(cfg)
+    cam = spec.camera
+    grid = GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), spec.grid)
+    cls_pos, init_pos = view_set(spec.views)
     with t("scene"):
         rend = Renderer(mesh, cam)
     clear_c = rend.clearance(cls_pos)
-    min_clear = float(cfg.viewsphere.min_clearance)
+    min_clear = float(spec.views.min_clearance)
     if (clear_c < min_clear).any():
         bad = np.flatnonzero(clear_c < min_clear).tolist()
         raise NBVError(f"object {name}: class views {bad} collide with the object (clearance "
                        f"{clear_c.min():.3f} m < {min_clear} m); raise viewsphere.radius")
     keep = rend.clearance(init_pos) >= min_clear
     positions, rotations = poses(np.concatenate([cls_pos, init_pos[keep]]))
-    centres = spec.centres
-    pts, codes = [], np.zeros((len(positions), spec.resolution ** 3), dtype=np.int8)
+    centres = grid.centres
+    pts, codes = [], np.zeros((len(positions), grid.resolution ** 3), dtype=np.int8)
     for v in tqdm(range(len(positions)), desc=f"render {name}", unit="view", disable=not progress,
                   mininterval=2.0):
         with t("raycast"):
-            per = rend.render(positions[v], rotations[v], rng=object_seed(cfg.seed, name, v))
+            per = rend.render(positions[v], rotations[v], rng=object_seed(spec.seed, name, v))
         with t("grid_codes"):
-            codes[v] = update_codes(spec, cam, per, centres)
+            codes[v] = update_codes(grid, cam, per, centres)
         pts.append(per.points)
     offsets = np.concatenate([[0], np.cumsum([len(p) for p in pts])]).astype(np.int64)
     arrays = dict(
         schema=np.array("nbv-renders/1"), positions=positions, rotations=rotations,
         n_classes=np.array(len(cls_pos)), initial_ids=np.flatnonzero(keep).astype(np.int32),
         points=np.concatenate(pts).astype(np.float32), offsets=offsets, codes=codes,
-        grid_origin=np.array(spec.origin), voxel_size=np.array(spec.voxel_size),
-        resolution=np.array(spec.resolution),
-        grid_params=np.array([spec.p_hit, spec.p_miss, spec.p_min, spec.p_max]),
+        grid_origin=np.array(grid.origin), voxel_size=np.array(grid.voxel_size),
+        resolution=np.array(grid.resolution),
+        grid_params=np.array([grid.p_hit, grid.p_miss, grid.p_min, grid.p_max]),
         intrinsics=np.array([cam.width, cam.height, cam.fx, cam.fy, cam.ppx, cam.ppy, cam.near, cam.far]))
     return arrays, int((~keep).sum())

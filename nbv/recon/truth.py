@@ -10,14 +10,15 @@ as lattice cells (the density filter), its coverage and "within gap" bit masks
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
-from ..app import Timer
+from ..runtime import Timer
 from ..io import NBVError
 from .coverage import ViewMasks, pack, popcount, snap_counts, view_masks
-from .oracle import Candidates, OracleParams, iss_keypoint_cells
+from .grid import GridSpec
+from .oracle import Candidates, OracleInputs, OracleParams, iss_keypoint_cells
 
 REFERENCES = ("observable", "whole")
 
@@ -50,6 +51,10 @@ class GroundTruth:
         """Fraction of W_obj that any view sees."""
         return float(popcount(np.bitwise_or.reduce(self.masks.seen, axis=0))) / self.masks.n_ref
 
+    def inputs(self, codes: np.ndarray, spec: GridSpec) -> OracleInputs:
+        """What Algorithm 1 reads (:func:`.oracle.run_oracle`), with the views' grid updates."""
+        return OracleInputs(self.masks, self.ref, codes, spec, self.candidates)
+
 
 def with_reference(gt: GroundTruth, reference: str) -> GroundTruth:
     """The same ground truth measured against another reference (only ``ref`` and the
@@ -59,31 +64,39 @@ def with_reference(gt: GroundTruth, reference: str) -> GroundTruth:
     return GroundTruth(gt.masks, ref, cand, gt.n_classes)
 
 
-def view_cells(points_of: Callable[[int], np.ndarray], n_views: int,
-               leaf: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Each view's points (``points_of(v)``) snapped to the ``leaf`` lattice: (cells, counts)."""
+class ViewCells(NamedTuple):
+    """Each view's points snapped to the ``leaf`` lattice (:func:`.coverage.snap_counts`), the
+    class views first: ``cells`` (int64 (N_v, 3) each) and ``counts`` (the points in each cell)."""
+
+    cells: list[np.ndarray]
+    counts: list[np.ndarray]
+
+
+def view_cells(points_of: Callable[[int], np.ndarray], n_views: int, leaf: float) -> ViewCells:
+    """Each view's points (``points_of(v)``) snapped to the ``leaf`` lattice."""
     out = [snap_counts(points_of(v), leaf) for v in range(n_views)]
-    return [c for c, _ in out], [n for _, n in out]
+    return ViewCells([c for c, _ in out], [n for _, n in out])
 
 
-def build_truth(cells: list[np.ndarray], W: np.ndarray, n_classes: int, p: OracleParams,
-                reference: str, timer: Timer | None = None,
-                counts: list[np.ndarray] | None = None, masks: ViewMasks | None = None,
-                kp: np.ndarray | None = None) -> GroundTruth:
-    """The ground truth from each view's lattice cells (:func:`view_cells`, class views first)
-    and, for ``p.overlap == "points"``, the class views' per-cell point counts. ``masks`` and
-    ``kp`` (the keypoint bits) of an earlier call on the same cells may be passed to reuse them."""
+def build_truth(views: ViewCells, W: np.ndarray, n_classes: int, p: OracleParams,
+                timer: Timer | None = None, reuse: GroundTruth | None = None) -> GroundTruth:
+    """The ground truth against the reference ``p.reference`` from each view's lattice cells
+    (:func:`view_cells`, class views first), whose point counts ``p.overlap == "points"`` reads.
+    ``reuse``: the ground truth of an earlier call on the same cells, whose masks and keypoint
+    bits are taken as they are."""
     t = timer or Timer()
+    cells, counts = views
     if not 0 < p.leaf < p.gap:
         raise NBVError(f"oracle.leaf={p.leaf}: must be in (0, gap={p.gap})")
-    if masks is None:
+    if reuse is not None:
+        masks, kp = reuse.masks, reuse.candidates.kp
+    else:
         with t("masks"):
             masks = view_masks(cells, W, p.leaf, p.gap)
-    if kp is None:
         with t("keypoints"):
             kp = np.stack([masks.cell_bits(iss_keypoint_cells(cells[j], p))
                            for j in range(n_classes)])
-    ref = reference_bits(masks, reference)
+    ref = reference_bits(masks, p.reference)
     planes = n_points = None
     if p.overlap == "points":
         if counts is None:

@@ -31,7 +31,8 @@ from ..figures import plot_object_coverage
 from ..geometry.mesh import list_mesh_dir, load_mesh, sample_surface
 from ..io import load_npz
 from ..planning import Planner
-from ..recon.evaluation import evaluate_object, planner_meta, set_threads
+from ..recon.evaluation import EvalSpec, evaluate_object, planner_meta, set_threads
+from ..specs import plain
 from ..report import build_report
 from ..tables import write_results
 
@@ -47,7 +48,8 @@ def run_object(cfg: DictConfig, name: str, mesh_path: Path, surface: np.ndarray 
             mesh = load_mesh(mesh_path, watertight=False)
             W = surface if surface is not None else sample_surface(
                 mesh, float(cfg.oracle.surface_spacing), seed=int(cfg.seed))
-        episodes, world, planners = evaluate_object(mesh, W, cfg, name, planners, timer=t)
+        spec = EvalSpec.from_config(plain(cfg))
+        episodes, world, planners = evaluate_object(mesh, W, spec, name, planners, timer=t)
         extra = {"reference": str(cfg.eval.reference), "reference_points": world.n_ref,
                  "surface_points": int(world.masks.n_ref),
                  "observable_fraction": world.observable_fraction,

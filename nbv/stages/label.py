@@ -19,9 +19,11 @@ from .. import tracking
 from ..app import Timer, clean_errors, hydra_app, need, to_dict
 from ..io import load_npz
 from ..recon.label import label_object, shard_arrays
+from ..recon.oracle import OracleParams
 from ..recon.renders import load_renders
 from ..shards import write_shard
 from ..checks import check_data_config
+from ..specs import plain
 
 
 @clean_errors
@@ -35,8 +37,9 @@ def run(cfg: DictConfig) -> dict:
         with t("load"):
             r = load_renders(need(cfg, "io.renders"))
             W = load_npz(need(cfg, "io.surface"), what="surface sample")["points"]
-        res, extra = label_object(r, W, cfg, timer=t)
-        grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, int(cfg.oracle.max_iter),
+        p = OracleParams.from_config(plain(cfg.oracle))
+        res, extra = label_object(r, W, p, timer=t)
+        grids, fields, visited = shard_arrays(res, r.n_classes, r.initial_ids, p.max_iter,
                                               resolution=int(r.spec.resolution))
         reason = no_example_reason(res.stats, len(r.initial_ids), cfg) if len(grids) == 0 else None
         cov_it = {str(k): float(np.mean(v)) for k, v in sorted(res.coverage_by_iteration.items())}

@@ -16,7 +16,8 @@ from ..app import Timer, clean_errors, hydra_app, need, to_dict
 from ..geometry.mesh import load_mesh
 from ..checks import check_data_config
 from ..io import save_npz
-from ..recon.renders import render_object
+from ..recon.renders import RenderSpec, render_object
+from ..specs import plain
 
 
 @clean_errors
@@ -30,7 +31,8 @@ def run(cfg: DictConfig) -> dict:
                           enabled=cfg.tracking, journal=True) as run_:
         with t("load"):
             mesh = load_mesh(mesh_path, watertight=False)
-        arrays, dropped = render_object(mesh, cfg, name, timer=t)
+        spec = RenderSpec.from_config(plain(cfg))
+        arrays, dropped = render_object(mesh, spec, name, timer=t)
         with t("write"):
             save_npz(out, **arrays)
         n_pts = np.diff(arrays["offsets"])

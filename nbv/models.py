@@ -217,7 +217,7 @@ class ViewNet(nn.Module):
                  hidden: int = 128, dropout: float = 0.1, num_classes: int = NUM_CLASSES,
                  init: str = "default", fc_init: str = "default", height: bool = True):
         """One parameter per key of ``conf/model/viewnet.yaml`` (``instantiate`` passes them by
-        name), hence nine."""
+        name), hence nine parameters."""
         super().__init__()
         if int(n_classes) != int(num_classes):
             raise NBVError(f"model.n_classes={n_classes}: the networks have {num_classes} classes")

@@ -132,7 +132,7 @@ def make_planner(name: str | None, model: str | None, cfg, spec=None, camera=Non
     ``model`` or the shipped NBV-Net), ``random``, or a classic utility (needs the grid's geometry).
     ``name`` None: the network the checkpoint ``model`` records (NBV-Net without one); a name
     the checkpoint contradicts is refused, naming both."""
-    from .plan import SHIPPED_MODEL, SHIPPED_WEIGHTS
+    from .networks import SHIPPED_MODEL, SHIPPED_WEIGHTS
 
     check_planner(name, model)
     if name is None and model is None:
@@ -186,15 +186,19 @@ def make_planner(name: str | None, model: str | None, cfg, spec=None, camera=Non
 
 def cmd_plan(a) -> dict:
     from .geometry.render import Camera
-    from .plan import Cube, grid_from_clouds, next_best_view, read_cloud, read_grid
-    from .recon.grid import GridSpec
+    from .geometry.viewsphere import ViewSphereSpec
+    from .planning.user_data import Cube, grid_from_clouds, next_best_view, read_cloud, read_grid
+    from .recon.grid import GridSettings, GridSpec
+    from .specs import plain
 
     # every option is checked before any work (and nothing is written before the result)
     check_planner(a.planner, a.model)
     cfg = compose_cfg(a.preset, a.set)
     check_settings(cfg, a.set)
     check_out(a.out, "file")
-    r = int(cfg.grid.resolution)
+    grid, camera = GridSettings.from_config(plain(cfg.grid)), Camera.from_config(plain(cfg.sensor))
+    views = ViewSphereSpec.from_config(plain(cfg.viewsphere))
+    r = int(grid.resolution)
     cube = None
     if a.cube:
         v = floats(a.cube, 4, "--cube")
@@ -218,20 +222,18 @@ def cmd_plan(a) -> dict:
     else:
         clouds = [read_cloud(c) for c in a.cloud]
         names = [f"--cloud {c} --sensor {s}" for c, s in zip(a.cloud, a.sensor)]
-        prob, cube = grid_from_clouds(clouds, sensors, cfg, cube, names)
+        prob, cube = grid_from_clouds(clouds, sensors, grid, camera, cube, names)
         source = {"clouds": [str(c) for c in a.cloud]}
-    spec = camera = None
+    spec = None
     centre = np.zeros(3)
     if cube is not None:
-        g = cfg.grid
+        g = grid
         spec = GridSpec(tuple(map(float, cube.lo)), cube.side / r, r, float(g.p_hit),
                         float(g.p_miss), float(g.p_min), float(g.p_max))
-        from .specs import plain
-
-        camera, centre = Camera.from_config(plain(cfg.sensor)), cube.centre
+        centre = cube.centre
     if planner is None:
         planner = make_planner(a.planner, a.model, cfg, spec, camera, centre)
-    out = next_best_view(prob, planner, cfg, visited, centre, unvisited_only=not a.allow_repeat)
+    out = next_best_view(prob, planner, views, visited, centre, unvisited_only=not a.allow_repeat)
     out["input"] = source
     if cube is not None:
         out["cube"] = {"lower_corner_m": np.round(cube.lo, 6).tolist(), "side_m": round(cube.side, 6)}

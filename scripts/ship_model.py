@@ -27,7 +27,7 @@ sys.path.insert(0, str(REPO))
 
 from nbv.planning.base import State  # noqa: E402
 from nbv.planning.network import load_network  # noqa: E402
-from nbv.plan import SHIPPED_MODEL, SHIPPED_WEIGHTS  # noqa: E402
+from nbv.networks import SHIPPED_MODEL, SHIPPED_WEIGHTS  # noqa: E402
 from nbv.shards import read_index  # noqa: E402
 
 

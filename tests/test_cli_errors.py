@@ -18,7 +18,7 @@ import pytest
 
 from nbv.cli import main
 from nbv.io import NBVError
-from nbv.plan import read_grid
+from nbv.planning.user_data import read_grid
 
 REPO = Path(__file__).resolve().parents[1]
 SENSOR = "0.3,0.1,0.25"

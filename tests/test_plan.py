@@ -10,7 +10,8 @@ import pytest
 
 from nbv.cli import main
 from nbv.io import NBVError
-from nbv.plan import SHIPPED_MODEL, Cube, depth_image, grid_from_clouds, read_grid
+from nbv.networks import SHIPPED_MODEL
+from nbv.planning.user_data import Cube, depth_image, grid_from_clouds, read_grid
 
 from .conftest import box_mesh, make_cfg
 
@@ -44,7 +45,7 @@ def test_read_grid_forms_and_errors(tmp_path):
 
 
 def test_clouds_give_the_simulators_grid(tmp_path):
-    """Clouds of rendered views, integrated by nbv.plan, give the grid the simulator builds from
+    """Clouds of rendered views, integrated by nbv.planning.user_data, give the grid the simulator builds from
     the same renders (depth images recovered from the points themselves)."""
     from nbv.geometry.render import Camera, Renderer
     from nbv.geometry.viewsphere import look_at
@@ -55,8 +56,8 @@ def test_clouds_give_the_simulators_grid(tmp_path):
     mesh = box_mesh((0.12, 0.08, 0.06))
     cam = Camera.from_config(plain(cfg.sensor))
     ren = Renderer(mesh, cam)
-    spec = GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0),
-                               build(GridSettings, cfg.grid))
+    gs = build(GridSettings, cfg.grid)
+    spec = GridSpec.for_extent(mesh.vertices.min(0), mesh.vertices.max(0), gs)
     cube = Cube(np.asarray(spec.origin), spec.voxel_size * spec.resolution)
     pos = [np.array([0.3, 0.1, 0.25]), np.array([-0.25, -0.2, 0.2])]
     pers = [ren.render(p, look_at(p)) for p in pos]
@@ -66,16 +67,16 @@ def test_clouds_give_the_simulators_grid(tmp_path):
     assert np.array_equal(np.isfinite(d), hit)
     assert np.allclose(d[hit], pers[0].depth[hit], atol=1e-5)
     want = probabilities(spec, integrate(spec, [update_codes(spec, cam, p) for p in pers]))
-    got, _ = grid_from_clouds([p.points.astype(np.float64) for p in pers], pos, cfg, cube)
+    got, _ = grid_from_clouds([p.points.astype(np.float64) for p in pers], pos, gs, cam, cube)
     assert (np.abs(got - want) < 1e-6).mean() > 0.999
     # the default cube is the clouds' extent with the margin; points outside a given cube fail
-    got2, cube2 = grid_from_clouds([p.points.astype(np.float64) for p in pers], pos, cfg)
+    got2, cube2 = grid_from_clouds([p.points.astype(np.float64) for p in pers], pos, gs, cam)
     assert cube2.side > 0 and got2.shape == (32, 32, 32)
     with pytest.raises(NBVError, match="points lie outside the grid cube"):
-        grid_from_clouds([pers[0].points.astype(np.float64)], pos[:1], cfg,
+        grid_from_clouds([pers[0].points.astype(np.float64)], pos[:1], gs, cam,
                          Cube(np.array([0.5, 0.5, 0.5]), 0.1))
     with pytest.raises(NBVError, match="one sensor position per cloud"):
-        grid_from_clouds([pers[0].points.astype(np.float64)], pos, cfg)
+        grid_from_clouds([pers[0].points.astype(np.float64)], pos, gs, cam)
 
 
 def test_plan_cli_for_a_grid_and_a_cloud(tmp_path, capsys):
@@ -184,7 +185,7 @@ def test_numpy_nbvnet_equals_the_torch_module_and_the_shipped_weights_agree(repo
     import torch
 
     from nbv.models import NBVNet
-    from nbv.plan import SHIPPED_WEIGHTS
+    from nbv.networks import SHIPPED_WEIGHTS
     from nbv.planning.numpy_net import NumpyNBVNet
 
     torch.manual_seed(0)
@@ -214,7 +215,7 @@ def test_quaternion_and_ply_clouds(tmp_path):
     import open3d as o3d
     from scipy.spatial.transform import Rotation
 
-    from nbv.plan import quaternion, read_cloud
+    from nbv.planning.user_data import quaternion, read_cloud
 
     for R in [*Rotation.random(200, random_state=3).as_matrix(), np.diag([1.0, -1, -1]),
               np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1]), np.eye(3)]:

@@ -24,15 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry.render import Camera, Perception
-from .geometry.viewsphere import class_positions, look_at
-from .io import NBVError
-from .recon.grid import GridSpec, apply_update, probabilities, update_codes
-from .shards import GRID_SCALE, dequantise
+from ..geometry.render import Camera, Perception
+from ..geometry.viewsphere import ViewSphereSpec, class_positions, look_at
+from ..io import NBVError
+from ..recon.grid import GridSettings, GridSpec, apply_update, probabilities, update_codes
+from ..shards import GRID_SCALE, dequantise
 
-SHIPPED_MODEL = Path(__file__).parent / "data" / "nbvnet_paper.pt"
-# the same weights as arrays: `nbv plan` runs the shipped NBV-Net in NumPy, without torch
-SHIPPED_WEIGHTS = SHIPPED_MODEL.with_suffix(".npz")
 
 
 @dataclass
@@ -151,24 +148,22 @@ def depth_image(points: np.ndarray, position: np.ndarray, rotation: np.ndarray,
     return depth
 
 
-def grid_from_clouds(clouds: list[np.ndarray], sensors: list, cfg, cube: Cube | None = None,
-                     names: list[str] | None = None) -> tuple[np.ndarray, Cube]:
-    """Integrate the clouds, in order, into a fresh grid: (probabilities (R, R, R), cube). The
-    cube defaults to the clouds' extent with ``grid.margin``; a cloud with points outside it is
-    refused (a wrong frame or sensor position shows this way)."""
+def grid_from_clouds(clouds: list[np.ndarray], sensors: list, grid: GridSettings, camera: Camera,
+                     cube: Cube | None = None, names: list[str] | None = None
+                     ) -> tuple[np.ndarray, Cube]:
+    """Integrate the clouds, in order, into a fresh grid of ``grid`` seen by ``camera``:
+    (probabilities (R, R, R), cube). The cube defaults to the clouds' extent with ``grid.margin``;
+    a cloud with points outside it is refused (a wrong frame or sensor position shows this way)."""
     if not clouds or len(clouds) != len(sensors):
         raise NBVError("clouds: give one sensor position per cloud (--cloud FILE --sensor X,Y,Z)")
     names = names or [f"cloud {i}" for i in range(len(clouds))]
     if cube is None:
         allp = np.concatenate(clouds)
-        cube = Cube.around(allp.min(0), allp.max(0), float(cfg.grid.margin))
-    r = int(cfg.grid.resolution)
-    g = cfg.grid
+        cube = Cube.around(allp.min(0), allp.max(0), float(grid.margin))
+    r = int(grid.resolution)
+    g = grid
     spec = GridSpec(tuple(map(float, cube.lo)), cube.side / r, r, float(g.p_hit), float(g.p_miss),
                     float(g.p_min), float(g.p_max))
-    from .specs import plain
-
-    camera = Camera.from_config(plain(cfg.sensor))
     positions = []
     for pts, s, name in zip(clouds, sensors, names):       # every cloud checked before any work
         outside = ((pts < cube.lo) | (pts > cube.lo + cube.side)).any(1)
@@ -228,9 +223,8 @@ def quaternion(R: np.ndarray) -> list[float]:
     return (q if q[3] >= 0 else -q).tolist()
 
 
-def view_of(c: int, cfg, centre=(0.0, 0.0, 0.0)) -> dict:
-    """Class ``c``'s pose (object frame, metres) on the configured view sphere around ``centre``."""
-    vs = cfg.viewsphere
+def view_of(c: int, vs: ViewSphereSpec, centre=(0.0, 0.0, 0.0)) -> dict:
+    """Class ``c``'s pose (object frame, metres) on the view sphere ``vs`` around ``centre``."""
     pos = class_positions(vs.classes, int(vs.n_classes), float(vs.radius))[c] + np.asarray(centre)
     R = look_at(pos, np.asarray(centre, float))
     return {"class": int(c), "position_m": np.round(pos, 6).tolist(),
@@ -238,21 +232,21 @@ def view_of(c: int, cfg, centre=(0.0, 0.0, 0.0)) -> dict:
             "quaternion_xyzw": np.round(quaternion(R), 6).tolist()}
 
 
-def next_best_view(prob: np.ndarray, planner, cfg, visited=(), centre=(0.0, 0.0, 0.0),
+def next_best_view(prob: np.ndarray, planner, vs: ViewSphereSpec, visited=(), centre=(0.0, 0.0, 0.0),
                    unvisited_only: bool = True) -> dict:
     """The planner's next-best view for grid ``prob``: its view (:func:`view_of`), and for a
     network its scores for every class. ``unvisited_only``: the best class not in ``visited``
     (the fixed-budget rule); else its own argmax, which may repeat a visited view."""
-    from .planning.base import State
+    from .base import State
 
-    n = int(cfg.viewsphere.n_classes)
+    n = int(vs.n_classes)
     bad = [v for v in visited if not 0 <= int(v) < n]
     if bad:
         raise NBVError(f"visited: classes {bad} are not in 0..{n - 1}")
     st = State(np.asarray(prob, np.float32), tuple(int(v) for v in visited), 0, None,
                unvisited_only)
     c = int(planner.select(st))
-    out = {"planner": planner.name, **view_of(c, cfg, centre), "visited": list(st.visited)}
+    out = {"planner": planner.name, **view_of(c, vs, centre), "visited": list(st.visited)}
     if getattr(planner, "kind", "") == "network":
         s = planner.scores(st)
         out["scores"] = np.round(s, 6).tolist()

@@ -40,8 +40,8 @@ from nbv.app import model_names  # noqa: E402
 from nbv.models import build, count_parameters  # noqa: E402
 from nbv.workflow import dag_models  # noqa: E402
 from nbv import kernels  # noqa: E402
-from nbv.learn.loop import (make_optimizer, precision_ctx, retain_freed_memory,  # noqa: E402
-                            train_epoch)
+from nbv.learn.loop import (Stepper, make_optimizer, precision_ctx,  # noqa: E402
+                            retain_freed_memory, train_epoch)
 
 import record  # noqa: E402
 
@@ -70,11 +70,10 @@ def synthetic(n: int, seed: int = 0) -> NBVDataset:
 
 def optimizer(model, precision: str, fused: bool = True, fast=None):
     """The training code's optimizer (Adam, lr 1e-3; ShadowAdam for FC under bf16)."""
-    from types import SimpleNamespace
+    from nbv.learn.job import TrainSpec
 
-    t = SimpleNamespace(optimizer="adam", lr=1e-3, weight_decay=0.0, fused_adam=fused,
-                        precision=precision)
-    t.get = lambda k, d=None: getattr(t, k, d)
+    t = TrainSpec(optimizer="adam", lr=1e-3, weight_decay=0.0, fused_adam=fused,
+                  precision=precision)
     return make_optimizer(model, t, fast)
 
 
@@ -97,13 +96,12 @@ def epoch_seconds(name: str, data: NBVDataset, batch: int, precision: str, fast:
     n = len(data)
     idx = torch.arange(n)
     # warm-up: oneDNN primitive creation, first-touch of the optimiser state
-    train_epoch(acc or model, opt, data, idx[:batch * 2], batch, 0, 0, dev, precision, False, "",
-                after_step=after)
+    stepper = Stepper(acc or model, opt, batch, 0, dev, precision, after_step=after)
+    train_epoch(stepper, data, idx[:batch * 2], 0)
     scale = 1.0 if steps is None else n / (batch * steps)
     sub = idx if steps is None else idx[:batch * steps]
     t0, c0 = time.perf_counter(), time.process_time()
-    train_epoch(acc or model, opt, data, sub, batch, 0, 1, dev, precision, False, "",
-                after_step=after)
+    train_epoch(stepper, data, sub, 1)
     return (time.perf_counter() - t0) * scale, (time.process_time() - c0) * scale
 
 

@@ -259,12 +259,13 @@ def test_viewnet_heights_and_config_follow_the_view_sphere():
 
     from nbv.app import CONF_DIR
     from nbv.learn.loop import build_model
+    from nbv.stages.train import model_spec
 
     m = ViewNet()
     np.testing.assert_allclose(m.height.numpy(), class_positions("even", 14, 1.0)[:, 2], atol=1e-6)
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose("config", overrides=["model=viewnet", "viewsphere.classes=authors"])
-    built = build_model(cfg)
+    built = build_model(model_spec(cfg))
     assert isinstance(built, ViewNet)
     np.testing.assert_allclose(built.rot.numpy(), ViewNet(classes="authors").rot.numpy())
     with pytest.raises(NBVError, match="model.n_classes=12"):

@@ -79,9 +79,17 @@ def train_cfg(index: Path, out: Path, model: str = "voxnet", epochs: int = 3, *e
 
 
 def run(cfg) -> float:
-    from nbv.learn.fit import run_training
+    from nbv.stages.train import run_training
 
     return run_training(cfg)
+
+
+def fingerprint_of(cfg) -> str:
+    """The resume fingerprint of the training ``cfg`` asks for."""
+    from nbv.learn.checkpoints import fingerprint
+    from nbv.stages.train import model_spec, train_spec
+
+    return fingerprint(train_spec(cfg), model_spec(cfg), cfg.seed)
 
 
 # ------------------------------------------------------------------------------ configs
@@ -90,10 +98,11 @@ def run(cfg) -> float:
                                           ("voxnet", "VoxNet"), ("fc", "FCNet")])
 def test_compose_builds_every_model(model, target):
     from nbv.learn.loop import build_model
+    from nbv.stages.train import model_spec
 
     cfg = make_cfg([f"model={model}"])
     assert cfg.model.name == model and cfg.model._target_ == f"nbv.models.{target}"
-    m = build_model(cfg)
+    m = build_model(model_spec(cfg))
     assert type(m).__name__ == target
     if model == "nbvnet_stride2":
         assert m.stride == 2
@@ -129,6 +138,69 @@ def test_compose_train_presets_and_search():
     assert s.hydra.sweeper._target_.endswith("OptunaSweeper")
     assert s.hydra.sweeper.direction == "maximize"
     assert set(s.hydra.sweeper.params) == {"train.lr", "model.dropout", "train.batch_size"}
+
+
+def _old_fingerprint(cfg) -> str:
+    """The resume fingerprint as it was computed from the config itself (before the specs)."""
+    t = OmegaConf.to_container(cfg.train, resolve=True)
+    drop = ["progress", "stop_after", "checkpoint_every", "log_model", "resume",
+            "early_stopping", "threads", "device", "dag_models", "dag_splits", "dag_seeds"]
+    if str(t.get("lr_schedule", "constant")) != "cosine":
+        drop.append("epochs")
+    if str(t.get("select_metric", "gain")) != "coverage":
+        drop += ["select_views", "val_meshes", "select_objects"]
+    elif not t.get("select_objects"):
+        drop.append("select_objects")
+    if t.get("seed") is None:
+        drop.append("seed")
+    if not t.get("dagger_at"):
+        drop += ["dagger_at", "dagger_budget", "dagger_starts", "dagger_data"]
+    else:
+        drop.append("dagger_data")
+    for k in drop:
+        t.pop(k, None)
+    return json.dumps({"model": OmegaConf.to_container(cfg.model, resolve=True), "train": t,
+                       "seed": cfg.seed}, sort_keys=True, default=str)
+
+
+@pytest.mark.parametrize("overrides", [
+    [], ["experiment=quick"], ["model=voxnet", "train.val_fraction=0", "train.lr=1"],
+    ["model=viewnet", "viewsphere.classes=authors", "seed=3", "train.seed=2"],
+    ["experiment=quick", "train.select_metric=coverage", "train.select_views=[2,3]",
+     "train.select_objects=[a,b]", "train.val_meshes=/x"],
+    ["train.dagger_at=[1,4]", "train.dagger_starts=3", "train.dagger_data=/d",
+     "train.test_objects=[obj1]", "train.split=object", "train.dag_seeds=[0,1]"],
+    ["model=fc", "train.lr_schedule=cosine", "train.ema=0.9", "model.dropout=[0.1,0.2,0.3,0.4]"]])
+def test_specs_read_as_the_config_did(overrides):
+    """TrainSpec and ModelSpec give back the config's mappings (keys, order, values and their
+    types): the MLflow parameters, the checkpoints' config and the resume fingerprint read as
+    they did when the training took the config itself."""
+    from nbv.learn.job import TrainSpec
+    from nbv.stages.train import model_spec, train_spec
+
+    cfg = make_cfg(overrides)
+    t, m = train_spec(cfg), model_spec(cfg)
+    want_t = OmegaConf.to_container(cfg.train, resolve=True)
+    want_m = OmegaConf.to_container(cfg.model, resolve=True)
+    assert list(t.as_config().items()) == list(want_t.items())
+    assert json.dumps(t.as_config()) == json.dumps(want_t)
+    assert json.dumps(m.as_config()) == json.dumps(want_m)          # _target_, name first
+    assert fingerprint_of(cfg) == _old_fingerprint(cfg)
+    assert isinstance(t.dag_models, tuple) and t.extra == {}
+    with pytest.raises(Exception):
+        t.lr = 2.0                                                  # frozen
+    if not overrides:                                               # the defaults are paper.yaml
+        assert TrainSpec().as_config() == want_t
+
+
+def test_the_training_code_imports_no_config_library():
+    """nbv.learn's training modules take specs: importing them loads neither OmegaConf nor Hydra
+    (nor the config checks and apps that read them)."""
+    code = ("import sys, nbv.learn.fit, nbv.learn.loop, nbv.learn.runs, nbv.learn.splits, "
+            "nbv.learn.checkpoints, nbv.learn.dataset, nbv.learn.averaging, nbv.learn.job; "
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('omegaconf', 'hydra') "
+            "or m in ('nbv.app', 'nbv.checks')); assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_unknown_model_is_named():
@@ -266,9 +338,9 @@ def test_resume_equals_uninterrupted_and_seed_determinism(dataset, results, tmp_
 def test_training_seed_apart_from_the_data_seed(dataset, results, tmp_path):
     # train.seed=1 under seed=0 trains exactly what seed=1 trains; null keeps the fingerprint
     from nbv.io import NBVError
-    from nbv.learn.checkpoints import _fingerprint
     from nbv.learn.fit import training_seed
     from nbv.learn.runs import train_run_name
+    from nbv.stages.train import train_spec
 
     common = ["tracking=false", "train.log_model=false"]
     a, b = tmp_path / "seed1", tmp_path / "train_seed1"
@@ -283,21 +355,24 @@ def test_training_seed_apart_from_the_data_seed(dataset, results, tmp_path):
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
 
     plain = train_cfg(dataset, a, "nbvnet", 2, "seed=0")
-    assert training_seed(plain) == 0
-    assert training_seed(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.seed=7")) == 7
-    fp = json.loads(_fingerprint(plain))
+    assert training_seed(train_spec(plain), plain.seed) == 0
+    seven = train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.seed=7")
+    assert training_seed(train_spec(seven), seven.seed) == 7
+    fp = json.loads(fingerprint_of(plain))
     assert "seed" not in fp["train"] and fp["seed"] == 0      # as before train.seed existed
     # train.dag_* (which trainings the DAG runs) is not part of what a checkpoint resumes
     for dag in ("train.dag_seeds=[0,1]", "train.dag_models=[fc]", "train.dag_splits=[object]"):
-        assert _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=0", dag)) == _fingerprint(plain)
+        assert fingerprint_of(train_cfg(dataset, a, "nbvnet", 2, "seed=0", dag)) == fingerprint_of(plain)
     assert not {"dag_models", "dag_splits", "dag_seeds"} & set(fp["train"])
     assert train_run_name("nbvnet", "example") == "train/nbvnet/example"
     assert train_run_name("nbvnet", "example", None, 3) == "train/nbvnet/example/seed3"
-    assert _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.seed=1")) \
-        != _fingerprint(train_cfg(dataset, a, "nbvnet", 2, "seed=1"))
-    for bad in ("-1", "'x'", "1.5"):
-        with pytest.raises(NBVError, match=r"train\.seed="):
-            run(train_cfg(dataset, tmp_path / "bad", "nbvnet", 1, f"train.seed={bad}", *common))
+    assert fingerprint_of(train_cfg(dataset, a, "nbvnet", 2, "seed=0", "train.seed=1")) \
+        != fingerprint_of(train_cfg(dataset, a, "nbvnet", 2, "seed=1"))
+    with pytest.raises(NBVError, match=r"train\.seed="):
+        run(train_cfg(dataset, tmp_path / "bad", "nbvnet", 1, "train.seed=-1", *common))
+    for bad in ("'x'", "1.5"):          # not an integer: the schema refuses it as it composes
+        with pytest.raises(Exception, match=r"train\.seed="):
+            train_cfg(dataset, tmp_path / "bad", "nbvnet", 1, f"train.seed={bad}", *common)
     assert not (tmp_path / "bad").exists()
 
 
@@ -404,20 +479,18 @@ def test_bf16_shadow_adam_matches_autocast_adam():
     bf16 gradient, Adam in float32) without casting the 49 M weights; the kept bf16 copy is the
     updated weight rounded to nearest even; the state dict is Adam's; nothing is pickled."""
     import pickle
-    from types import SimpleNamespace
 
     import torch.nn.functional as F
 
     from nbv import kernels
     from nbv.kernels import optim as nopt
+    from nbv.learn.job import TrainSpec
     from nbv.learn.loop import make_optimizer, precision_ctx
     from nbv.models import FCNet
 
     if not kernels.enabled() or not nopt.adam_shadow_available():
         pytest.skip("no C++ compiler: bf16 uses plain autocast")
-    t = SimpleNamespace(optimizer="adam", lr=1e-3, weight_decay=0.0, fused_adam=True,
-                        precision="bf16")
-    t.get = lambda k, d=None: getattr(t, k, d)
+    t = TrainSpec(optimizer="adam", lr=1e-3, weight_decay=0.0, fused_adam=True, precision="bf16")
     x = torch.randint(0, 255, (8, 1, 32, 32, 32)).float() / 254
     y = torch.randint(0, 14, (8,))
     cpu = torch.device("cpu")
@@ -528,19 +601,19 @@ def test_soft_target_training_runs_and_is_recorded(dataset, results, tmp_path):
 def test_checkpoint_chosen_on_validation_objects(dataset, results, tmp_path):
     """train.val_objects keeps whole objects out of training and testing; the checkpoint is chosen
     on them, and the best-on-test epoch is reported beside it."""
-    from nbv.learn.splits import make_split
+    from nbv.learn.splits import SplitSpec, make_split
 
     objs = np.array(["a"] * 5 + ["b"] * 5 + ["c"] * 5 + ["d"] * 5)
-    tr, te, va, info = make_split("example", objs, 0.2, 0, val_objects=["c"])
+    tr, te, va, info = make_split(objs, SplitSpec("example", 0.2, 0, val_objects=("c",)))
     assert set(objs[va.numpy()]) == {"c"} and "c" not in set(objs[tr.numpy()]) | set(objs[te.numpy()])
     assert len(tr) + len(te) + len(va) == 20 and info["val_objects"] == ["c"]
-    tr, te, va, info = make_split("object", objs, 0.25, 0, val_fraction=0.3)
+    tr, te, va, info = make_split(objs, SplitSpec("object", 0.25, 0, val_fraction=0.3))
     assert len(info["test_objects"]) == 1 and len(info["val_objects"]) == 1
     assert not set(info["val_objects"]) & set(info["test_objects"])
-    tr0, te0, va0, _ = make_split("example", objs, 0.2, 0)          # off: the paper's split
+    tr0, te0, va0, _ = make_split(objs, SplitSpec("example", 0.2, 0))   # off: the paper's split
     assert len(va0) == 0 and len(tr0) + len(te0) == 20
     with pytest.raises(NBVError, match="val_objects"):
-        make_split("example", objs, 0.2, 0, val_objects=["zzz"])
+        make_split(objs, SplitSpec("example", 0.2, 0, val_objects=("zzz",)))
     out = tmp_path / "val"
     run(train_cfg(dataset, out, "voxnet", 3, "train.val_objects=[obj2]", "tracking=false"))
     m = json.loads((out / "metrics.json").read_text())
@@ -589,13 +662,14 @@ def test_gain_share_by_hand():
 
 def test_cosine_schedule_by_epoch_and_recorded(dataset, results, tmp_path, caplog):
     from nbv.learn.fit import epoch_lr
+    from nbv.learn.job import TrainSpec
 
-    t = OmegaConf.create({"lr": 1e-3, "lr_schedule": "cosine"})
+    t = TrainSpec(lr=1e-3, lr_schedule="cosine")
     lrs = [epoch_lr(t, e, 5) for e in range(1, 6)]
     assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-5)
     assert lrs[2] == pytest.approx(1e-3 * (0.01 + 0.99 * 0.5))      # half way: cos(pi/2) = 0
     assert all(a > b for a, b in zip(lrs, lrs[1:]))
-    assert epoch_lr(OmegaConf.create({"lr": 1e-3, "lr_schedule": "constant"}), 4, 5) == 1e-3
+    assert epoch_lr(TrainSpec(lr=1e-3, lr_schedule="constant"), 4, 5) == 1e-3
     out = tmp_path / "cos"
     run(train_cfg(dataset, out, "voxnet", 3, "train.lr_schedule=cosine", "tracking=false"))
     h = json.loads((out / "metrics.json").read_text())["history"]
@@ -639,10 +713,11 @@ def test_quick_preset_sets_the_fc_init_and_dropout_of_whichever_network(model):
     """experiment=quick changes two model keys for every network (short training); the paper's
     settings keep PyTorch's FC init and the paper's dropout."""
     from nbv.learn.loop import build_model
+    from nbv.stages.train import model_spec
 
     q = make_cfg(["experiment=quick", f"model={model}"])
     assert q.model.fc_init == "glorot" and q.model.dropout == 0.1
-    m = build_model(q)
+    m = build_model(model_spec(q))
     drops = {x.p for x in m.modules() if isinstance(x, torch.nn.Dropout)} - {0.0}
     assert drops == {0.1}
     assert all((x.bias == 0).all() for x in m.modules() if isinstance(x, torch.nn.Linear))

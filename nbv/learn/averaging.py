@@ -15,8 +15,6 @@ import torch
 from torch import nn
 from torch.optim.swa_utils import AveragedModel
 
-from ..checks import check_ema
-
 
 def ema_decay_at(decay: float, n: int) -> float:
     """The decay of an update after ``n`` earlier ones: ``min(decay, (1 + n) / (10 + n))``."""
@@ -34,6 +32,8 @@ def _ema_fn(decay: float):
 def weight_average(model: nn.Module, decay: float | None) -> AveragedModel | None:
     """The moving average of ``model``'s parameters (``train.ema``), or None when ``decay`` is
     null. ``.module`` is a plain copy of the network holding the averaged weights."""
+    from ..checks import check_ema      # here: nbv.checks reads configs, the training none
+
     check_ema(decay)
     if decay is None:
         return None

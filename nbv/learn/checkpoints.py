@@ -9,9 +9,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
 
 from ..io import NBVError, atomic_path
+from .job import ModelSpec, TrainSpec
 
 CKPT_FORMAT = "nbv-train-ckpt/1"
 
@@ -48,15 +48,16 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     return ck
 
 
-def _fingerprint(cfg: DictConfig) -> str:
+def fingerprint(train: TrainSpec, model: ModelSpec, seed: Any) -> str:
     """What must match to resume: the model and training settings except the epoch budget and
-    the ``dag_*`` lists (which trainings the DAG runs, not what one of them trains).
+    the ``dag_*`` lists (which trainings the DAG runs, not what one of them trains), and the
+    top-level ``seed`` (JSON of the config's mappings, as they read: :meth:`TrainSpec.as_config`).
 
     Under ``lr_schedule: cosine`` every epoch's rate depends on the budget, so there the budget is
     part of it too: another ``train.epochs`` trains from scratch (resuming would splice two
     schedules and give curves that no uninterrupted run gives). The options of
     ``select_metric: coverage`` count only under it."""
-    t = OmegaConf.to_container(cfg.train, resolve=True)
+    t = train.as_config()
     drop = ["progress", "stop_after", "checkpoint_every", "log_model", "resume",
             "early_stopping", "threads", "device", "dag_models", "dag_splits", "dag_seeds"]
     if str(t.get("lr_schedule", "constant")) != "cosine":
@@ -73,5 +74,5 @@ def _fingerprint(cfg: DictConfig) -> str:
         drop.append("dagger_data")  # where the render caches are, not what is trained
     for k in drop:
         t.pop(k, None)
-    return json.dumps({"model": OmegaConf.to_container(cfg.model, resolve=True), "train": t,
-                       "seed": cfg.seed}, sort_keys=True, default=str)
+    return json.dumps({"model": model.as_config(), "train": t, "seed": seed}, sort_keys=True,
+                      default=str)

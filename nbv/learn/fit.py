@@ -1,5 +1,7 @@
-"""One training run from its config: checks, data, split, model, resume, the epochs, the best
-checkpoint, metrics and the confusion matrix, tracked in MLflow (what ``nbv.stages.train`` runs).
+"""One training run (:class:`Training`) from its :class:`~nbv.learn.job.TrainJob`: data, split,
+model, resume, the epochs, the best checkpoint, metrics and the confusion matrix, tracked in
+MLflow through the job's tracker (what ``nbv.stages.train`` runs, after building the job from
+its config).
 
 Rerunning with ``last.pt`` present resumes the same MLflow run from the next epoch and gives the
 curves an uninterrupted run gives: the shuffling and dropout of epoch e depend only on
@@ -9,32 +11,29 @@ curves an uninterrupted run gives: the shuffling and dropout of epoch e depend o
 from __future__ import annotations
 
 import json
-import math
 import logging
+import math
 import os
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
 
-from .. import NUM_CLASSES, tracking
-from ..app import use_kernels
-from ..checks import check_model_config, check_train_config
-from ..figures import save_confusion
+from .. import NUM_CLASSES
 from ..io import NBVError, write_json
 from ..models import count_parameters
-from .checkpoints import _fingerprint, load_checkpoint, publish, save_checkpoint
 from .averaging import weight_average
-from ..specs import plain
-from .dagger import (DaggerRound, DaggerSpec, collect_round, dagger_epochs, inputs_of, round_dir,
-                     round_shards)
+from .checkpoints import fingerprint, load_checkpoint, publish, save_checkpoint
+from .dagger import DaggerRound, collect_round, inputs_of, round_dir, round_shards
 from .dataset import NBVDataset
-from .loop import (build_model, evaluate, make_optimizer, model_name, precision_ctx,
+from .job import TrainJob, TrainSpec
+from .loop import (Stepper, build_model, evaluate, make_optimizer, precision_ctx,
                    retain_freed_memory, select_device, train_epoch)
-from .runs import _ensure_parent_for_multirun, _log_model, _multirun_output_dir, io_paths, open_run
-from .splits import make_split, selection_objects
+from .runs import _log_model
+from .splits import SplitSpec, make_split, selection_objects
 
 log = logging.getLogger("nbv.train")
 
@@ -45,22 +44,21 @@ HIST_KEYS = ["train_loss", "train_acc", "train_top3", "test_loss", "test_acc", "
              "epoch_seconds"]
 
 
-def epoch_lr(tcfg, epoch: int, epochs: int) -> float:
+def epoch_lr(t: TrainSpec, epoch: int, epochs: int) -> float:
     """The learning rate of epoch ``epoch`` (1-based) of ``epochs``: ``train.lr`` throughout
     (``lr_schedule: constant``, the paper) or a half cosine from it down to ``lr / 100`` at the
     last epoch (``cosine``)."""
-    lr = float(tcfg.lr)
-    if str(tcfg.get("lr_schedule", "constant")) != "cosine" or epochs <= 1:
+    lr = float(t.lr)
+    if str(t.lr_schedule) != "cosine" or epochs <= 1:
         return lr
     f = (epoch - 1) / (epochs - 1)
     return lr * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * f)))
 
 
-def training_seed(cfg: DictConfig) -> int:
+def training_seed(t: TrainSpec, seed: int) -> int:
     """The seed of the initial weights, batch order and dropout: ``train.seed``, or the top-level
     ``seed`` (which the data stages read too) when that is null."""
-    s = cfg.train.get("seed")
-    return int(cfg.seed if s is None else s)
+    return int(seed if t.seed is None else t.seed)
 
 
 _HELD: list = []
@@ -87,278 +85,469 @@ def hold_folder(out) -> None:
     _HELD.append(f)
 
 
-def run_training(cfg: DictConfig) -> float:
-    """Train per ``cfg`` (see :func:`_run_training`), holding the output folder meanwhile."""
-    try:
-        return _run_training(cfg)
-    finally:
-        while _HELD:
-            _HELD.pop().close()
+def release_folders() -> None:
+    """Let go of the folders :func:`hold_folder` took."""
+    while _HELD:
+        _HELD.pop().close()
 
 
-def _run_training(cfg: DictConfig) -> float:
-    """Train per ``cfg``; return the selection accuracy of the chosen checkpoint (validation
-    objects when ``train.val_fraction``/``val_objects`` hold some out, else test): what the
-    Optuna sweeper maximises."""
-    from .. import kernels
+# ------------------------------------------------------------------------------ the run's parts
 
-    tcfg = cfg.train
-    check_train_config(tcfg)
-    check_model_config(cfg.model)
-    use_kernels(cfg)
-    name = model_name(cfg)
-    retain_freed_memory()
-    index, out = io_paths(cfg)
-    # --- everything that can be wrong is checked before training starts
-    data = NBVDataset(index if str(index).endswith(".json") else [index], resolution=32,
-                      target=str(tcfg.get("target", "hard")),
-                      temperature=float(tcfg.get("soft_temperature", 0.25)),
-                      candidates=str(tcfg.get("soft_candidates", "valid")))
-    bad = (data.labels < 0) | (data.labels >= NUM_CLASSES)
-    if bool(bad.any()):
-        raise NBVError(f"dataset {index}: labels outside 0..{NUM_CLASSES - 1}")
-    tr_idx, te_idx, va_idx, split_info = make_split(
-        str(tcfg.split), data.objects, float(tcfg.test_fraction), int(tcfg.split_seed),
-        tcfg.get("test_objects"), float(tcfg.get("val_fraction") or 0.0), tcfg.get("val_objects"))
-    # checkpoints (and a sweep's objective) are chosen on the validation objects when there are
-    # any, else on the test set (the paper's practice)
-    # (on the validation objects by train.select_metric: gain share by default, since top-1 on a
-    # few unseen shapes is near chance and noisy; a degenerate object like the bowl, whose views
-    # are nearly all as good, has a low top-1 but a high gain share)
-    # (coverage: the network's own fixed-budget episodes on the validation objects,
-    # nbv/learn/closed_loop.py)
-    metric = str(tcfg.get("select_metric") or "gain")     # checked by check_train_config
-    # train.select_objects: whole objects outside the dataset that also choose (coverage only)
-    extra = selection_objects(cfg, data.objects)
-    select = f"val_{metric}" if len(va_idx) or extra else "test_acc"
-    keys = HIST_KEYS + (VAL_KEYS if len(va_idx) else [])
-    episodes = None
-    if metric == "coverage" and (len(va_idx) or extra):
-        from .closed_loop import SelectionSpec, ValidationEpisodes
+@dataclass
+class Examples:
+    """The dataset and its split: index tensors of the training (grown by the DAgger rounds),
+    test and validation examples, and the split's description for metrics.json."""
 
-        sel = SelectionSpec.from_config(plain(tcfg), plain(cfg), Path(index))
-        views = list(sel.views)
-        va_objects = sorted({str(data.objects[i]) for i in va_idx}) + extra
-        episodes = ValidationEpisodes(sel, va_objects)
-        keys = keys + ["val_coverage"] + [f"val_coverage_at_{k}" for k in views]
-        split_info["select_objects"] = va_objects
-    # train.dagger_at: rounds of the network's own rollouts on the training instances, labelled
-    # by the oracle, join the training set (nbv/learn/dagger.py)
-    rounds = dagger_epochs(plain(tcfg))
-    dagger_instances: list[str] = []
-    dagger = None
-    if rounds:
-        dagger = DaggerSpec.from_config(plain(tcfg), plain(cfg.oracle), Path(index))
-        dagger_instances = sorted({str(o) for o in data.objects[tr_idx]})
-        for o in dagger_instances:
-            inputs_of(dagger.folder, o)
-    device = select_device(str(tcfg.device), tcfg.get("threads"))
-    seed = training_seed(cfg)
-    torch.manual_seed(seed)
-    model = build_model(cfg).to(device)
-    precision = str(tcfg.precision)
-    with precision_ctx(precision, device):
-        pass
-    fast = kernels.accelerate(model)      # None with the kernels off: the plain module
-    forward = fast or model
-    opt = make_optimizer(model, tcfg, fast)
-    # train.ema: the moving average of the weights is what is evaluated, chosen and saved as
-    # best.pt; last.pt keeps the trained weights (to resume) and the average beside them
-    ema = weight_average(model, tcfg.get("ema"))
-    scored = ema.module if ema is not None else model
-    fast_scored = kernels.accelerate(scored) if ema is not None else fast
-    score_forward = fast_scored or scored
-    n_params = count_parameters(model)
-    bs, epochs = int(tcfg.batch_size), int(tcfg.epochs)
-    if bs < 1 or epochs < 1:
-        raise NBVError(f"train.batch_size={bs}, train.epochs={epochs}: both must be >= 1")
+    data: NBVDataset
+    train: torch.Tensor
+    test: torch.Tensor
+    val: torch.Tensor
+    info: dict
+
+
+@dataclass
+class Choice:
+    """How the checkpoint is chosen and what every epoch records: ``select``, the metric chosen
+    on (``val_<select_metric>`` or ``test_acc``); ``keys``, the history's; ``episodes``, the
+    validation episodes of ``select_metric: coverage`` (None otherwise)."""
+
+    select: str
+    keys: list[str]
+    episodes: Any = None
+
+
+@dataclass
+class Nets:
+    """The network being trained and what is scored: ``model`` and its forward (the model or
+    its accelerated forward), the optimizer, the weight average of ``train.ema`` (None without
+    it); ``scored``, the average's network or the model (evaluated, chosen and saved as best.pt)
+    and its forward."""
+
+    model: torch.nn.Module
+    forward: Any
+    opt: torch.optim.Optimizer
+    ema: Any
+    scored: torch.nn.Module
+    score_forward: Any
+    device: torch.device
+    precision: str
+    kernels: bool
+    n_params: int
+
+
+@dataclass
+class Progress:
+    """What the epochs accumulate, and ``last.pt`` keeps to resume them."""
+
+    hist: dict[str, list]
+    best: dict
+    start: int = 1
+    best_test: dict = field(default_factory=lambda: {"test_acc": -1.0, "epoch": 0})
+    best_conf: torch.Tensor | None = None
+    run_id: str | None = None
+    conf: torch.Tensor | None = None          # the last epoch's test confusion matrix
+    dagger_info: list = field(default_factory=list)
+    stopped_early: bool = False
+
+
+@dataclass(frozen=True)
+class Files:
+    """The training folder's checkpoints. ``best.pt`` is a hard link to ``.best-state.pt``: a
+    workflow that deletes its declared outputs before rerunning a job (Snakemake does) leaves
+    the resume state intact."""
+
+    out: Path
+
+    @property
+    def last(self) -> Path:
+        return self.out / "last.pt"
+
+    @property
+    def best(self) -> Path:
+        return self.out / "best.pt"
+
+    @property
+    def best_state(self) -> Path:
+        return self.out / ".best-state.pt"
+
+
+# ------------------------------------------------------------------------------ the run
+
+class Training:
+    """One training run of ``job``: :meth:`setup` (everything that can be wrong is checked
+    before anything is written), :meth:`resume` (from ``last.pt`` when it fits), then, inside
+    the MLflow run, the epochs (:meth:`epoch`) and :meth:`finish` (metrics.json, the confusion
+    matrix, the logged model). :meth:`run` does it all and returns the selection score of the
+    chosen checkpoint (validation objects when ``train.val_fraction``/``val_objects`` hold some
+    out, else test top-1): what the Optuna sweeper maximises. ``interrupted``: whether
+    ``train.stop_after`` stopped it before its last epoch (no metrics.json then)."""
+
+    def __init__(self, job: TrainJob):
+        self.job, self.t = job, job.train
+        self.name = job.model.name
+        self.files = Files(Path(job.out))
+        self.interrupted = False
+
+    def run(self) -> float:
+        """Train (holding the output folder meanwhile); see the class."""
+        try:
+            self.setup()
+            self.resume()
+            params = self.params()
+            with self.job.tracker.open(self.name, self.progress.run_id, params) as run:
+                self.start(run)
+                for epoch in range(self.progress.start, self.epochs + 1):
+                    if self.epoch(epoch, run):
+                        break
+                if self.interrupted:
+                    return float(self.progress.best[self.choice.select])
+                self.finish(run)
+            return float(self.progress.best[self.choice.select])
+        finally:
+            release_folders()
+
+    # --- set-up: everything that can be wrong is checked before training starts
+
+    def setup(self) -> None:
+        """Data, split, the checkpoint's choice, the DAgger inputs, the networks."""
+        retain_freed_memory()
+        self.examples = self._examples()
+        self.choice = self._choice()
+        self._check_dagger()
+        self.nets = self._nets()
+        bs, epochs = int(self.t.batch_size), int(self.t.epochs)
+        if bs < 1 or epochs < 1:
+            raise NBVError(f"train.batch_size={bs}, train.epochs={epochs}: both must be >= 1")
+        self.epochs = epochs
+
+    def _examples(self) -> Examples:
+        t, index = self.t, self.job.index
+        data = NBVDataset(index if str(index).endswith(".json") else [index], resolution=32,
+                          target=str(t.target), temperature=float(t.soft_temperature),
+                          candidates=str(t.soft_candidates))
+        bad = (data.labels < 0) | (data.labels >= NUM_CLASSES)
+        if bool(bad.any()):
+            raise NBVError(f"dataset {index}: labels outside 0..{NUM_CLASSES - 1}")
+        split = SplitSpec(str(t.split), float(t.test_fraction), int(t.split_seed), t.test_objects,
+                          float(t.val_fraction or 0.0), t.val_objects)
+        tr, te, va, info = make_split(data.objects, split)
+        return Examples(data, tr, te, va, info)
+
+    def _choice(self) -> Choice:
+        """Checkpoints (and a sweep's objective) are chosen on the validation objects when there
+        are any, else on the test set (the paper's practice): by ``train.select_metric``, the
+        gain share by default, since top-1 on a few unseen shapes is near chance and noisy (a
+        degenerate object like the bowl, whose views are nearly all as good, has a low top-1 but
+        a high gain share); ``coverage``: the network's own fixed-budget episodes on the
+        validation objects (nbv/learn/closed_loop.py), and on ``train.select_objects``, whole
+        objects outside the dataset."""
+        t, ex = self.t, self.examples
+        metric = str(t.select_metric or "gain")     # checked by check_train_config
+        extra = selection_objects(t.select_objects, t.select_metric, ex.data.objects,
+                                  self.job.held_out)
+        select = f"val_{metric}" if len(ex.val) or extra else "test_acc"
+        keys = HIST_KEYS + (VAL_KEYS if len(ex.val) else [])
+        episodes = None
+        if metric == "coverage" and (len(ex.val) or extra):
+            from .closed_loop import ValidationEpisodes
+
+            data, va_idx = ex.data, ex.val
+            sel = self.job.selection()
+            views = list(sel.views)
+            va_objects = sorted({str(data.objects[i]) for i in va_idx}) + extra
+            episodes = ValidationEpisodes(sel, va_objects)
+            keys = keys + ["val_coverage"] + [f"val_coverage_at_{k}" for k in views]
+            ex.info["select_objects"] = va_objects
+        return Choice(select, keys, episodes)
+
+    def _check_dagger(self) -> None:
+        """``train.dagger_at``: rounds of the network's own rollouts on the training instances,
+        labelled by the oracle, join the training set (nbv/learn/dagger.py, the job's
+        :class:`~nbv.learn.dagger.DaggerSpec`); every training instance's inputs are checked
+        here."""
+        self.dagger = self.job.dagger
+        self.rounds = list(self.dagger.epochs)
+        self.dagger_instances: list[str] = []
+        if self.rounds:
+            data, tr_idx = self.examples.data, self.examples.train
+            self.dagger_instances = sorted({str(o) for o in data.objects[tr_idx]})
+            for o in self.dagger_instances:
+                inputs_of(self.dagger.folder, o)
+
+    def _nets(self) -> Nets:
+        from .. import kernels
+
+        t = self.t
+        device = select_device(str(t.device), t.threads)
+        self.seed = training_seed(t, self.job.seed)
+        torch.manual_seed(self.seed)
+        model = build_model(self.job.model).to(device)
+        precision = str(t.precision)
+        with precision_ctx(precision, device):
+            pass
+        fast = kernels.accelerate(model)      # None with the kernels off: the plain module
+        opt = make_optimizer(model, t, fast)
+        # train.ema: the moving average of the weights is what is evaluated, chosen and saved as
+        # best.pt; last.pt keeps the trained weights (to resume) and the average beside them
+        ema = weight_average(model, t.ema)
+        scored = ema.module if ema is not None else model
+        fast_scored = kernels.accelerate(scored) if ema is not None else fast
+        return Nets(model, fast or model, opt, ema, scored, fast_scored or scored, device,
+                    precision, fast is not None, count_parameters(model))
 
     # --- resume
-    out.mkdir(parents=True, exist_ok=True)
-    hold_folder(out)
-    # best.pt is a hard link to .best-state.pt: a workflow that deletes its declared outputs
-    # before rerunning a job (Snakemake does) leaves the resume state intact.
-    last_p, best_p, best_state = out / "last.pt", out / "best.pt", out / ".best-state.pt"
-    hist = {k: [] for k in keys}
-    start, best, run_id, best_conf = 1, {select: -1.0, "epoch": 0}, None, None
-    best_test = {"test_acc": -1.0, "epoch": 0}
-    fp = _fingerprint(cfg)
-    ck = load_checkpoint(last_p) if tcfg.get("resume", True) and last_p.exists() else None
-    if ck is not None and ck.get("fingerprint") != fp:
-        log.warning("%s was written with another model/training config: not resuming it, "
-                    "training from scratch", last_p)
-        ck = None
-    if ck is not None and int(ck["best"]["epoch"]) > 0 and not best_state.exists():
-        log.warning("%s lacks its best-model state %s: training from scratch", last_p, best_state)
-        ck = None
-    if ck is not None and int(ck["best"]["epoch"]) > 0 and not best_p.exists():
-        publish(best_state, best_p)
-    if ck is not None:
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        if ema is not None:
-            if "ema" not in ck:
-                raise NBVError(f"{last_p}: has no weight average to resume train.ema from; "
-                               "delete it to train from scratch")
-            ema.load_state_dict(ck["ema"])
-        torch.set_rng_state(ck["rng"]["torch"])
-        hist = {k: list(ck["history"].get(k, [])) for k in keys}
-        start, best, run_id = int(ck["epoch"]) + 1, dict(ck["best"]), ck.get("mlflow_run_id")
-        best_test = dict(ck.get("best_on_test") or best_test)
-        best_conf = ck.get("best_confusion")
-        log.info("resuming %s from epoch %d (%s)", name, start, last_p)
-    elif last_p.exists():
-        last_p.unlink()
 
-    params = {"model": OmegaConf.to_container(cfg.model, resolve=True),
-              "train": OmegaConf.to_container(tcfg, resolve=True), "seed": cfg.seed,
-              "preset": cfg.preset, "index": str(index), "out": str(out),
-              "n_params": n_params, "device": str(device), "threads": torch.get_num_threads(),
-              "split_info": split_info, "kernels": fast is not None}
-    _ensure_parent_for_multirun(cfg)
-    patience = tcfg.get("early_stopping")
-    stop_after = tcfg.get("stop_after")
-    stopped_early = False
-    with open_run(cfg, name, run_id, params) as run:
+    def resume(self) -> None:
+        """Take the folder and continue from ``last.pt`` when it fits (same fingerprint, its
+        best-model state present), else start from epoch 1."""
+        f, nets = self.files, self.nets
+        f.out.mkdir(parents=True, exist_ok=True)
+        hold_folder(f.out)
+        self.fp = fingerprint(self.t, self.job.model, self.job.seed)
+        keys, select = self.choice.keys, self.choice.select
+        self.progress = Progress({k: [] for k in keys}, {select: -1.0, "epoch": 0})
+        ck = self._resumable()
+        if ck is not None:
+            nets.model.load_state_dict(ck["model"])
+            nets.opt.load_state_dict(ck["optimizer"])
+            if nets.ema is not None:
+                if "ema" not in ck:
+                    raise NBVError(f"{f.last}: has no weight average to resume train.ema from; "
+                                   "delete it to train from scratch")
+                nets.ema.load_state_dict(ck["ema"])
+            torch.set_rng_state(ck["rng"]["torch"])
+            p = self.progress
+            p.hist = {k: list(ck["history"].get(k, [])) for k in keys}
+            p.start, p.best, p.run_id = int(ck["epoch"]) + 1, dict(ck["best"]), ck.get("mlflow_run_id")
+            p.best_test = dict(ck.get("best_on_test") or p.best_test)
+            p.best_conf = ck.get("best_confusion")
+            log.info("resuming %s from epoch %d (%s)", self.name, p.start, f.last)
+        elif f.last.exists():
+            f.last.unlink()
+
+    def _resumable(self) -> dict | None:
+        """``last.pt`` when it may be resumed (republishing ``best.pt`` when it was deleted)."""
+        f = self.files
+        ck = load_checkpoint(f.last) if self.t.resume and f.last.exists() else None
+        if ck is not None and ck.get("fingerprint") != self.fp:
+            log.warning("%s was written with another model/training config: not resuming it, "
+                        "training from scratch", f.last)
+            ck = None
+        if ck is not None and int(ck["best"]["epoch"]) > 0 and not f.best_state.exists():
+            log.warning("%s lacks its best-model state %s: training from scratch", f.last,
+                        f.best_state)
+            ck = None
+        if ck is not None and int(ck["best"]["epoch"]) > 0 and not f.best.exists():
+            publish(f.best_state, f.best)
+        return ck
+
+    def params(self) -> dict:
+        """The run's MLflow parameters (and the checkpoints' ``config``)."""
+        job, nets = self.job, self.nets
+        self.params_ = {
+            "model": job.model.as_config(), "train": self.t.as_config(), "seed": job.seed,
+            "preset": job.preset, "index": str(job.index), "out": str(job.out),
+            "n_params": nets.n_params, "device": str(nets.device),
+            "threads": torch.get_num_threads(), "split_info": self.examples.info,
+            "kernels": nets.kernels}
+        self.config = json.dumps(self.params_, default=str)
+        return self.params_
+
+    # --- the epochs
+
+    def start(self, run) -> None:
+        """The run opened: its id and tags; the DAgger rounds labelled before an interruption,
+        read back (never relabelled)."""
+        p, ex = self.progress, self.examples
         if run is not None:
-            run_id = run.run_id
-            if start == 1:
-                run.tags({"nbv.model": name, "nbv.split": split_info["kind"]})
+            p.run_id = run.run_id
+            if p.start == 1:
+                run.tags({"nbv.model": self.name, "nbv.split": ex.info["kind"]})
         log.info("%s: %d params, %d train / %d test examples (%s split), %s, %d threads",
-                 name, n_params, len(tr_idx), len(te_idx), split_info["kind"], device,
-                 torch.get_num_threads())
-        dagger_info = []
-        for k, e in enumerate(rounds, 1):
-            if e < start - 1:       # labelled before the interruption: read back, never relabelled
+                 self.name, self.nets.n_params, len(ex.train), len(ex.test), ex.info["kind"],
+                 self.nets.device, torch.get_num_threads())
+        scored, dagger_instances = self.nets.scored, self.dagger_instances
+        out, start = self.files.out, p.start
+        for k, e in enumerate(self.rounds, 1):
+            if e < start - 1:
                 paths = round_shards(out, k, dagger_instances)
                 if paths is None:
-                    raise NBVError(f"{last_p} resumes at epoch {start}, but DAgger round {k} "
-                                   f"(after epoch {e}) is missing or damaged under "
+                    raise NBVError(f"{self.files.last} resumes at epoch {start}, but DAgger round "
+                                   f"{k} (after epoch {e}) is missing or damaged under "
                                    f"{round_dir(out, k)} and the weights that labelled it are "
                                    "gone; delete last.pt to train from scratch")
-                paths, info = collect_round(dagger, scored, dagger_instances,
+                paths, info = collect_round(self.dagger, scored, dagger_instances,
                                             DaggerRound(out, k, e))
-                tr_idx = torch.cat([tr_idx, data.add_shards(paths)])
-                dagger_info.append(info)
-        for epoch in range(start, epochs + 1):
-            if epoch - 1 in rounds:
-                k = rounds.index(epoch - 1) + 1
-                paths, info = collect_round(dagger, scored, dagger_instances,
-                                            DaggerRound(out, k, epoch - 1),
-                                            progress=bool(tcfg.progress))
-                tr_idx = torch.cat([tr_idx, data.add_shards(paths)])
-                dagger_info.append(info)
-                log.info("%s: %d training examples from epoch %d on", name, len(tr_idx), epoch)
-                if run is not None:
-                    run.metrics({"dagger_examples": info["examples"],
-                                 "train_examples": len(tr_idx)}, step=epoch)
-            t0 = time.perf_counter()
-            lr = epoch_lr(tcfg, epoch, epochs)
-            for g in opt.param_groups:        # a function of the epoch alone: resumes exactly
-                g["lr"] = lr
-            m = train_epoch(forward, opt, data, tr_idx, bs, seed, epoch, device, precision,
-                            bool(tcfg.progress), f"{name} epoch {epoch}/{epochs}",
-                            after_step=ema.update_parameters if ema is not None else None)
-            secs = time.perf_counter() - t0
-            te, conf = evaluate(score_forward, data, te_idx, int(tcfg.eval_batch_size), device,
-                                precision)
-            m.update(te)
-            m["lr"] = lr
-            if len(va_idx):
-                va, _ = evaluate(score_forward, data, va_idx, int(tcfg.eval_batch_size), device,
-                                 precision)
-                m.update({k.replace("test_", "val_"): v for k, v in va.items()})
-            if episodes is not None:
-                m.update({f"val_{k}": v for k, v in episodes.coverage(scored).items()})
-            m["epoch_seconds"] = secs
-            for k in keys:
-                hist[k].append(m[k])
-            log.info("%s epoch %d: train loss %.4f acc %.3f | test loss %.4f acc %.3f top3 %.3f "
-                     "| %.1f s%s", name, epoch, m["train_loss"], m["train_acc"], m["test_loss"],
-                     m["test_acc"], m["test_top3"], secs,
-                     f" | validation gain share {m['val_gain']:.3f}" if len(va_idx) else "")
-            if episodes is not None:
-                log.info("%s epoch %d: validation objects' fixed-budget coverage %s", name, epoch,
-                         ", ".join(f"{100 * m[f'val_coverage_at_{k}']:.2f} % after {k}"
-                                   for k in episodes.views))
-            if run is not None:
-                run.metrics(m, step=epoch)
-            if m["test_acc"] > best_test["test_acc"]:
-                best_test = {"epoch": epoch, **{k: m[k] for k in keys if k != "epoch_seconds"}}
-            if m[select] > best[select]:
-                best = {"epoch": epoch, **{k: m[k] for k in keys if k != "epoch_seconds"}}
-                best_conf = conf
-                save_checkpoint(best_state, model=scored.state_dict(), epoch=epoch, best=best,
-                                model_name=name, fingerprint=fp,
-                                config=json.dumps(params, default=str))
-                publish(best_state, best_p)
-            no_gain = epoch - int(best["epoch"])
-            stop = patience is not None and no_gain >= int(patience)
-            interrupted = stop_after is not None and epoch >= int(stop_after)
-            if epoch % int(tcfg.get("checkpoint_every", 1)) == 0 or stop or interrupted \
-                    or epoch == epochs:
-                save_checkpoint(last_p, model=model.state_dict(), optimizer=opt.state_dict(),
-                                epoch=epoch, history=hist, best=best, best_confusion=best_conf,
-                                best_on_test=best_test,
-                                rng={"torch": torch.get_rng_state()}, mlflow_run_id=run_id,
-                                model_name=name, fingerprint=fp,
-                                config=json.dumps(params, default=str),
-                                **({"ema": ema.state_dict()} if ema is not None else {}))
-            if stop:
-                log.info("early stopping at epoch %d: no %s gain for %d epochs", epoch,
-                         select.replace("_", " "), no_gain)
-                stopped_early = True
-                break
-            if interrupted and epoch < epochs:
-                log.warning("train.stop_after=%s: stopping as if interrupted", stop_after)
-                return float(best[select])
+                ex.train = torch.cat([ex.train, ex.data.add_shards(paths)])
+                p.dagger_info.append(info)
 
-        done = len(hist["test_acc"])
-        final = {k: hist[k][-1] for k in keys if k != "epoch_seconds"}
+    def dagger_round(self, epoch: int, run) -> None:
+        """The DAgger round labelled after epoch ``epoch - 1`` joins the training set."""
+        ex = self.examples
+        k = self.rounds.index(epoch - 1) + 1
+        scored, dagger_instances, out = self.nets.scored, self.dagger_instances, self.files.out
+        paths, info = collect_round(self.dagger, scored, dagger_instances,
+                                    DaggerRound(out, k, epoch - 1), progress=bool(self.t.progress))
+        ex.train = torch.cat([ex.train, ex.data.add_shards(paths)])
+        self.progress.dagger_info.append(info)
+        log.info("%s: %d training examples from epoch %d on", self.name, len(ex.train), epoch)
+        if run is not None:
+            run.metrics({"dagger_examples": info["examples"],
+                         "train_examples": len(ex.train)}, step=epoch)
+
+    def epoch(self, epoch: int, run) -> bool:
+        """Epoch ``epoch``: its DAgger round, the steps, the scores, the history, the best
+        checkpoint and ``last.pt``; returns whether the run stops here (early stopping, or
+        ``train.stop_after``: then :attr:`interrupted`)."""
+        if epoch - 1 in self.rounds:
+            self.dagger_round(epoch, run)
+        m = self._scores(epoch)
+        p, keys = self.progress, self.choice.keys
+        for k in keys:
+            p.hist[k].append(m[k])
+        self._log_epoch(epoch, m)
+        if run is not None:
+            run.metrics(m, step=epoch)
+        self._keep_best(epoch, m)
+        return self._checkpoint(epoch)
+
+    def _scores(self, epoch: int) -> dict:
+        """Train one epoch; its training, test (and validation) scores, rate and seconds."""
+        t, nets, ex = self.t, self.nets, self.examples
+        t0 = time.perf_counter()
+        lr = epoch_lr(t, epoch, self.epochs)
+        for g in nets.opt.param_groups:        # a function of the epoch alone: resumes exactly
+            g["lr"] = lr
+        steps = Stepper(nets.forward, nets.opt, int(t.batch_size), self.seed, nets.device,
+                        nets.precision, bool(t.progress),
+                        nets.ema.update_parameters if nets.ema is not None else None)
+        m = train_epoch(steps, ex.data, ex.train, epoch, f"{self.name} epoch {epoch}/{self.epochs}")
+        secs = time.perf_counter() - t0
+        te, self.progress.conf = evaluate(nets.score_forward, ex.data, ex.test,
+                                          int(t.eval_batch_size), nets.device, nets.precision)
+        m.update(te)
+        m["lr"] = lr
+        if len(ex.val):
+            va, _ = evaluate(nets.score_forward, ex.data, ex.val, int(t.eval_batch_size),
+                             nets.device, nets.precision)
+            m.update({k.replace("test_", "val_"): v for k, v in va.items()})
+        if self.choice.episodes is not None:
+            m.update({f"val_{k}": v for k, v in self.choice.episodes.coverage(nets.scored).items()})
+        m["epoch_seconds"] = secs
+        return m
+
+    def _log_epoch(self, epoch: int, m: dict) -> None:
+        log.info("%s epoch %d: train loss %.4f acc %.3f | test loss %.4f acc %.3f top3 %.3f "
+                 "| %.1f s%s", self.name, epoch, m["train_loss"], m["train_acc"], m["test_loss"],
+                 m["test_acc"], m["test_top3"], m["epoch_seconds"],
+                 f" | validation gain share {m['val_gain']:.3f}" if len(self.examples.val)
+                 else "")
+        episodes = self.choice.episodes
+        if episodes is not None:
+            log.info("%s epoch %d: validation objects' fixed-budget coverage %s", self.name,
+                     epoch, ", ".join(f"{100 * m[f'val_coverage_at_{k}']:.2f} % after {k}"
+                                      for k in episodes.views))
+
+    def _keep_best(self, epoch: int, m: dict) -> None:
+        """The best epochs so far (on test, and on the selection metric: saved as best.pt)."""
+        p, keys, select = self.progress, self.choice.keys, self.choice.select
+        if m["test_acc"] > p.best_test["test_acc"]:
+            p.best_test = {"epoch": epoch, **{k: m[k] for k in keys if k != "epoch_seconds"}}
+        if m[select] > p.best[select]:
+            p.best = {"epoch": epoch, **{k: m[k] for k in keys if k != "epoch_seconds"}}
+            p.best_conf = p.conf
+            save_checkpoint(self.files.best_state, model=self.nets.scored.state_dict(),
+                            epoch=epoch, best=p.best, model_name=self.name, fingerprint=self.fp,
+                            config=self.config)
+            publish(self.files.best_state, self.files.best)
+
+    def _checkpoint(self, epoch: int) -> bool:
+        """``last.pt`` every ``train.checkpoint_every`` epochs and when the run stops; whether it
+        stops (``train.early_stopping`` without gain, ``train.stop_after``)."""
+        t, p, nets, epochs = self.t, self.progress, self.nets, self.epochs
+        no_gain = epoch - int(p.best["epoch"])
+        stop = t.early_stopping is not None and no_gain >= int(t.early_stopping)
+        interrupted = t.stop_after is not None and epoch >= int(t.stop_after)
+        if epoch % int(t.checkpoint_every) == 0 or stop or interrupted or epoch == epochs:
+            save_checkpoint(self.files.last, model=nets.model.state_dict(),
+                            optimizer=nets.opt.state_dict(), epoch=epoch, history=p.hist,
+                            best=p.best, best_confusion=p.best_conf, best_on_test=p.best_test,
+                            rng={"torch": torch.get_rng_state()}, mlflow_run_id=p.run_id,
+                            model_name=self.name, fingerprint=self.fp, config=self.config,
+                            **({"ema": nets.ema.state_dict()} if nets.ema is not None else {}))
+        if stop:
+            log.info("early stopping at epoch %d: no %s gain for %d epochs", epoch,
+                     self.choice.select.replace("_", " "), no_gain)
+            p.stopped_early = True
+            return True
+        if interrupted and epoch < epochs:
+            log.warning("train.stop_after=%s: stopping as if interrupted", t.stop_after)
+            self.interrupted = True
+            return True
+        return False
+
+    # --- the end
+
+    def finish(self, run) -> None:
+        """metrics.json, the confusion matrix, and in MLflow the best scores, the logged (and
+        registered) best model, the files."""
+        from ..figures import save_confusion      # matplotlib, and the report's tables
+
+        p, name, out, select = self.progress, self.name, self.files.out, self.choice.select
+        metrics = self.metrics()
+        conf_np = (p.best_conf if p.best_conf is not None else p.conf).numpy()
+        save_confusion(out, conf_np, f"{name} ({self.job.preset} preset): "
+                       f"{self.examples.info['kind']}-split test set, epoch "
+                       f"{p.best['epoch']} (acc {p.best['test_acc']:.3f})")
+        if run is None:
+            write_json(out / "metrics.json", metrics)
+            return
+        run.metrics({"best_test_acc": p.best["test_acc"], "best_epoch": p.best["epoch"],
+                     **({"best_val_acc": p.best["val_acc"], "best_val_gain": p.best["val_gain"]}
+                        if select.startswith("val") else {}),
+                     **({"best_val_coverage": p.best["val_coverage"]}
+                        if self.choice.episodes is not None else {}),
+                     "final_test_acc": metrics["final"]["test_acc"],
+                     "seconds_per_epoch": metrics["seconds_per_epoch"]})
+        model_uri = None
+        if self.t.log_model:
+            bestm = build_model(self.job.model)
+            bestm.load_state_dict(load_checkpoint(self.files.best)["model"])
+            model_uri = _log_model(run, bestm, self.job.preset, name,
+                                   register=self.job.tracker.register,
+                                   split=self.examples.info["kind"])
+        metrics["mlflow_model_uri"] = model_uri
+        write_json(out / "metrics.json", metrics)
+        for f in ("metrics.json", "confusion.csv", "confusion.png"):
+            run.artifact(out / f)
+        run.file_ref("checkpoint_best", self.files.best)
+        run.file_ref("checkpoint_last", self.files.last)
+
+    def metrics(self) -> dict:
+        """metrics.json (``nbv-train-metrics/1``), less the logged model's URI."""
+        p, keys, select, nets = self.progress, self.choice.keys, self.choice.select, self.nets
+        done = len(p.hist["test_acc"])
+        final = {k: p.hist[k][-1] for k in keys if k != "epoch_seconds"}
         final["epoch"] = done
-        secs = hist["epoch_seconds"]
-        metrics = {
-            "schema": "nbv-train-metrics/1", "model": name, "preset": cfg.preset,
-            "n_params": n_params, "split": split_info, "seed": seed, "epochs_run": done,
-            "epochs_planned": epochs, "stopped_early": stopped_early,
+        secs = p.hist["epoch_seconds"]
+        return {
+            "schema": "nbv-train-metrics/1", "model": self.name, "preset": self.job.preset,
+            "n_params": nets.n_params, "split": self.examples.info, "seed": self.seed,
+            "epochs_run": done, "epochs_planned": self.epochs, "stopped_early": p.stopped_early,
             "seconds_per_epoch": float(np.median(secs)) if secs else None,
-            "device": str(device), "threads": torch.get_num_threads(), "precision": precision,
-            "kernels": fast is not None, "ema": tcfg.get("ema"),
-            "history": {"epoch": list(range(1, done + 1)), **hist}, "final": final,
+            "device": str(nets.device), "threads": torch.get_num_threads(),
+            "precision": nets.precision, "kernels": nets.kernels, "ema": self.t.ema,
+            "history": {"epoch": list(range(1, done + 1)), **p.hist}, "final": final,
             "selected_on": "validation objects" if select.startswith("val") else "test set",
             "selected_by": select,
-            "best": best, "best_on_test": best_test,
-            **({"dagger": dagger_info, "n_train_final": int(len(tr_idx))} if rounds else {}),
-            "mlflow_run_id": run_id, "checkpoints": {"best": str(best_p), "last": str(last_p)},
+            "best": p.best, "best_on_test": p.best_test,
+            **({"dagger": p.dagger_info, "n_train_final": int(len(self.examples.train))}
+               if self.rounds else {}),
+            "mlflow_run_id": p.run_id,
+            "checkpoints": {"best": str(self.files.best), "last": str(self.files.last)},
         }
-        conf_np = (best_conf if best_conf is not None else conf).numpy()
-        save_confusion(out, conf_np, f"{name} ({cfg.preset} preset): {split_info['kind']}-split "
-                       f"test set, epoch "
-                       f"{best['epoch']} (acc {best['test_acc']:.3f})")
-        if run is not None:
-            run.metrics({"best_test_acc": best["test_acc"], "best_epoch": best["epoch"],
-                         **({"best_val_acc": best["val_acc"], "best_val_gain": best["val_gain"]}
-                            if select.startswith("val") else {}),
-                         **({"best_val_coverage": best["val_coverage"]}
-                            if episodes is not None else {}),
-                         "final_test_acc": final["test_acc"],
-                         "seconds_per_epoch": metrics["seconds_per_epoch"]})
-            model_uri = None
-            if tcfg.get("log_model", True):
-                bestm = build_model(cfg)
-                bestm.load_state_dict(load_checkpoint(best_p)["model"])
-                model_uri = _log_model(run, bestm, cfg.preset, name,
-                                       register=_multirun_output_dir() is None,
-                                       split=split_info["kind"])
-            metrics["mlflow_model_uri"] = model_uri
-            write_json(out / "metrics.json", metrics)
-            for f in ("metrics.json", "confusion.csv", "confusion.png"):
-                run.artifact(out / f)
-            run.file_ref("checkpoint_best", best_p)
-            run.file_ref("checkpoint_last", last_p)
-        else:
-            write_json(out / "metrics.json", metrics)
-    owned = os.environ.get("NBV_SWEEP_PARENT_OWNED")
-    if owned:
-        tracking.end_parent(owned, ok=True)
-    return float(best[select])
+
+
+def train(job: TrainJob) -> float:
+    """Run the training ``job`` (:class:`Training`); the selection score of its checkpoint."""
+    return Training(job).run()

@@ -1,5 +1,5 @@
 """The training loop's pieces: device and memory set-up, precision, the optimizer, one epoch,
-the test pass, and the model built from its config (``_target_`` of ``conf/model/``).
+the test pass, and the model built from its spec (``_target_`` of ``conf/model/``).
 
 The epoch and the test pass take one ``forward``: the plain model or its accelerated forward
 (:func:`nbv.kernels.accelerate`, which reads the same parameters and names the batch memory format
@@ -13,17 +13,16 @@ import ctypes
 import ctypes.util
 import math
 import os
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable
 
-import hydra
 import torch
 import torch.nn.functional as F
-from omegaconf import DictConfig, OmegaConf
 
 from .. import NUM_CLASSES
-from ..app import model_names
 from ..io import NBVError
 from .dataset import NBVDataset
+from .job import ModelSpec, TrainSpec
 
 if TYPE_CHECKING:
     from ..kernels import Accelerated
@@ -62,28 +61,9 @@ def select_device(name: str = "auto", threads: int | None = None) -> torch.devic
     return dev
 
 
-def model_name(cfg: DictConfig) -> str:
-    m = cfg.get("model")
-    if m is None or "_target_" not in m:
-        raise NBVError(f"no model configured: pass model={'|'.join(model_names())}")
-    name = m.get("name")
-    if name not in model_names():
-        raise NBVError(f"model.name={name!r} is unknown: choose one of {', '.join(model_names())}")
-    return str(name)
-
-
-def build_model(cfg: DictConfig) -> torch.nn.Module:
-    """Instantiate ``cfg.model`` (its ``_target_``) without the bookkeeping key ``name``."""
-    model_name(cfg)
-    mcfg = OmegaConf.to_container(cfg.model, resolve=True)
-    mcfg.pop("name", None)
-    try:
-        return hydra.utils.instantiate(mcfg, _convert_="all")
-    except Exception as e:  # InstantiationException wraps a TypeError for a bad key
-        cause = e.__cause__ or e
-        if isinstance(cause, NBVError):
-            raise cause from None
-        raise NBVError(f"model {cfg.model.get('name')}: cannot be built from its config ({cause})") from e
+def build_model(spec: ModelSpec) -> torch.nn.Module:
+    """The network of ``spec`` (:meth:`ModelSpec.build`)."""
+    return spec.build()
 
 
 @contextlib.contextmanager
@@ -107,16 +87,16 @@ def precision_ctx(precision: str, device: torch.device):
         raise NBVError(f"train.precision={precision!r}: expected fp32, bf16 or bf16_onednn")
 
 
-def make_optimizer(model: torch.nn.Module, tcfg, fast: Accelerated | None) -> torch.optim.Optimizer:
-    """Adam (the paper's), from the plain model's parameters; the accelerated path's factory gives
-    the same update (under bf16 with a bfloat16 weight shadow, :mod:`nbv.kernels.optim`)."""
-    if tcfg.optimizer != "adam":
-        raise NBVError(f"train.optimizer={tcfg.optimizer!r}: only 'adam' (the paper's) is provided")
-    fused = tcfg.get("fused_adam", True)
-    kw = dict(lr=float(tcfg.lr), weight_decay=float(tcfg.get("weight_decay", 0.0)),
-              fused=bool(fused) or None)
+def make_optimizer(model: torch.nn.Module, t: TrainSpec,
+                   fast: Accelerated | None) -> torch.optim.Optimizer:
+    """Adam (the paper's), from the plain model's parameters, per ``t`` (its ``optimizer``,
+    ``lr``, ``weight_decay``, ``fused_adam`` and ``precision``); the accelerated path's factory
+    gives the same update (under bf16 with a bfloat16 weight shadow, :mod:`nbv.kernels.optim`)."""
+    if t.optimizer != "adam":
+        raise NBVError(f"train.optimizer={t.optimizer!r}: only 'adam' (the paper's) is provided")
+    kw = dict(lr=float(t.lr), weight_decay=float(t.weight_decay), fused=bool(t.fused_adam) or None)
     if fast is not None:
-        return fast.optimizer(str(tcfg.get("precision", "fp32")), **kw)
+        return fast.optimizer(str(t.precision), **kw)
     return torch.optim.Adam(model.parameters(), **kw)
 
 
@@ -138,11 +118,29 @@ def module_of(forward) -> tuple[torch.nn.Module, torch.memory_format]:
     return forward, torch.contiguous_format
 
 
-def train_epoch(forward, opt, data: NBVDataset, idx: torch.Tensor, batch_size: int, seed: int,
-                epoch: int, device, precision: str, progress: bool, desc: str, after_step=None):
-    """One epoch of ``forward`` (the model, or its accelerated forward: :func:`module_of`);
-    shuffling and dropout depend only on (seed, epoch). ``after_step(model)`` runs after every
-    optimizer step (the weight average of ``train.ema``)."""
+@dataclass
+class Stepper:
+    """What takes the optimizer steps of an epoch: ``forward`` (the model, or its accelerated
+    forward: :func:`module_of`) and its optimizer ``opt``, batches of ``batch_size`` on
+    ``device`` under ``precision`` (:func:`precision_ctx`), shuffled and dropped out by ``seed``
+    and the epoch; a tqdm bar with ``progress``; ``after_step(model)`` after every optimizer step
+    (the weight average of ``train.ema``)."""
+
+    forward: Any
+    opt: torch.optim.Optimizer
+    batch_size: int
+    seed: int
+    device: torch.device
+    precision: str = "fp32"
+    progress: bool = False
+    after_step: Callable[[torch.nn.Module], Any] | None = None
+
+
+def train_epoch(steps: Stepper, data: NBVDataset, idx: torch.Tensor, epoch: int, desc: str = ""):
+    """One epoch of ``steps.forward`` on the examples ``idx`` of ``data``; shuffling and dropout
+    depend only on (seed, epoch). ``desc``: the progress bar's label."""
+    forward, opt, batch_size, device = steps.forward, steps.opt, steps.batch_size, steps.device
+    seed, precision, after_step = steps.seed, steps.precision, steps.after_step
     model, memory_format = module_of(forward)
     model.train()
     g = torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch)
@@ -152,7 +150,7 @@ def train_epoch(forward, opt, data: NBVDataset, idx: torch.Tensor, batch_size: i
     order = idx[torch.randperm(len(idx), generator=g)]
     n_batches = math.ceil(len(order) / batch_size)
     tot_loss, c1, c3 = torch.zeros((), dtype=torch.float64), 0, 0
-    bar = _bar(n_batches, desc, progress)
+    bar = _bar(n_batches, desc, steps.progress)
     for b in range(n_batches):
         bi = order[b * batch_size:(b + 1) * batch_size]
         x, y = data.batch(bi, device, memory_format)

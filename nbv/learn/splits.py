@@ -8,6 +8,7 @@ independently of the training seed.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -76,13 +77,28 @@ def pick_objects(names: list[str], fraction: float, seed: int, explicit=None,
     return held
 
 
-def make_split(kind: str, objects, test_fraction: float = 0.2, seed: int = 0,
-               test_objects=None, val_fraction: float = 0.0, val_objects=None
+@dataclass(frozen=True)
+class SplitSpec:
+    """How the examples are split (``train.split``, ``test_fraction``, ``split_seed``,
+    ``test_objects``, ``val_fraction``, ``val_objects``): ``kind`` = ``example`` | ``object``."""
+
+    kind: str = "example"
+    test_fraction: float = 0.2
+    seed: int = 0
+    test_objects: Sequence[str] | None = None
+    val_fraction: float = 0.0
+    val_objects: Sequence[str] | None = None
+
+
+def make_split(objects, spec: SplitSpec = SplitSpec()
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
-    """``kind`` = ``example`` | ``object``: (train idx, test idx, validation idx, description for
-    metrics.json). The validation set holds whole objects out of training and testing
-    (``val_objects``, else ``round(val_fraction * K)`` of the objects the test split leaves), for
-    choosing checkpoints and hyperparameters on shapes the network never trained on."""
+    """The examples of ``objects`` (each example's object) split per ``spec``: (train idx, test
+    idx, validation idx, description for metrics.json). The validation set holds whole objects
+    out of training and testing (``val_objects``, else ``round(val_fraction * K)`` of the objects
+    the test split leaves), for choosing checkpoints and hyperparameters on shapes the network
+    never trained on."""
+    kind, test_fraction, seed = spec.kind, spec.test_fraction, spec.seed
+    test_objects, val_fraction, val_objects = spec.test_objects, spec.val_fraction, spec.val_objects
     # every pose of an object (``<object>.pose<k>``) stays on its object's side
     objects = np.array([base_name(o) for o in np.asarray(objects).astype(str)], dtype=str)
     idx = torch.arange(len(objects))
@@ -108,26 +124,32 @@ def make_split(kind: str, objects, test_fraction: float = 0.2, seed: int = 0,
     return tr, te, va, info
 
 
-def selection_objects(cfg, dataset_objects) -> list[str]:
-    """``train.select_objects``: whole objects outside the dataset whose fixed-budget episodes
-    join the validation objects' in choosing the checkpoint (``select_metric: coverage`` only).
-    Refused by name when one is in the dataset (trained on or tested: every pose counts as its
-    object) or is one of the preset's held-out evaluation objects (``objects.test``)."""
-    given = cfg.train.get("select_objects")
+def selection_objects(given: Sequence[str] | None, metric: str | None, dataset_objects,
+                      held_out: Sequence[str] = ()) -> list[str]:
+    """``train.select_objects`` (``given``): whole objects outside the dataset whose fixed-budget
+    episodes join the validation objects' in choosing the checkpoint (``select_metric``,
+    ``metric``: ``coverage`` only). Refused by name when one is in the dataset (trained on or
+    tested: every pose counts as its object) or is one of the preset's held-out evaluation
+    objects (``objects.test``, ``held_out``)."""
     if not given:
         return []
     if isinstance(given, str) or not all(isinstance(o, str) and o for o in given):
-        raise NBVError(f"train.select_objects={given!r}: expected a list of object names")
+        raise NBVError(f"train.select_objects={_listed(given)!r}: expected a list of object names")
     names = list(dict.fromkeys(str(o) for o in given))
-    if str(cfg.train.get("select_metric") or "gain") != "coverage":
+    if str(metric or "gain") != "coverage":
         raise NBVError(f"train.select_objects={names}: only train.select_metric=coverage plans "
                        "on whole objects (set it, or leave select_objects null)")
     inside = sorted({base_name(o) for o in np.asarray(dataset_objects).astype(str)} & set(names))
     if inside:
         raise NBVError(f"train.select_objects: {inside} in the dataset; an object that chooses "
                        "the checkpoint must be neither trained on nor tested")
-    held = sorted(set(names) & {str(o) for o in (cfg.get("objects", {}).get("test") or [])})
+    held = sorted(set(names) & {str(o) for o in (held_out or [])})
     if held:
         raise NBVError(f"train.select_objects: {held} are held out for the evaluation "
                        "(objects.test): never choose on them")
     return names
+
+
+def _listed(value):
+    """A spec's tuple as the config's list read (for messages)."""
+    return list(value) if isinstance(value, tuple) else value

@@ -120,6 +120,10 @@ def check_data_config(cfg: DictConfig) -> None:
         raise NBVError(f"sensor.far={far}: must be greater than sensor.near={near}")
     for k in ("base", "quad"):
         _num(cfg, f"sensor.noise.{k}", 0.0)
+    if cfg.oracle.get("teacher") is not None:
+        from .planning.lookahead import check_teacher
+
+        check_teacher(str(cfg.oracle.teacher))
     vs = cfg.viewsphere
     _num(cfg, "viewsphere.radius", 0.0, strict_lo=True)
     n = _num(cfg, "viewsphere.n_classes", 1, integer=True)
@@ -174,7 +178,7 @@ _TRAIN_OPT_INT_KEYS = {"early_stopping": 1, "threads": 1, "stop_after": 1, "seed
 _TRAIN_CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"),
                   "split": ("example", "object"), "target": ("hard", "soft"),
                   "lr_schedule": ("constant", "cosine"), "optimizer": ("adam",),
-                  "soft_candidates": ("valid", "all"),
+                  "soft_candidates": ("valid", "all", "teacher"),
                   "select_metric": ("gain", "acc", "coverage")}
 
 

@@ -116,6 +116,7 @@ class OracleSchema:
     explore_seed: Optional[int] = MISSING
     surface_spacing: Number = MISSING
     iss: IssSchema = field(default_factory=IssSchema)
+    teacher: Optional[str] = MISSING
 
 
 @dataclass

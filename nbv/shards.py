@@ -21,7 +21,10 @@ Schema ``nbv-shard/2`` (NumPy/pandas alone read it; no pickle anywhere):
   coverage each class view would add, a fraction of the reference), ``class_overlap`` float32
   (overlap(z', P_acu)), ``class_keypoints`` int32 (ISS keypoints in the overlap), ``class_valid``
   bool (the candidate passed the overlap and keypoint constraints and gains something); the label
-  is the valid class of largest gain (ties: lowest index).
+  is the valid class of largest gain (ties: lowest index). With ``oracle.teacher`` (a lookahead
+  teacher, :mod:`nbv.planning.lookahead`), also ``class_value`` float32: the teacher's value of
+  each class as the first step (a fraction of the reference; summed over the steps for ``_sum``),
+  -1 for a visited class.
 
 Schema ``nbv-shard/1`` (no per-class arrays) is refused with the command that rebuilds it.
 
@@ -66,6 +69,9 @@ PER_CLASS = {
     "class_valid": np.bool_,
 }
 """Per-example, per-candidate arrays (N, C) of schema /2."""
+PER_CLASS_OPTIONAL = {"class_value": np.float32}
+"""Per-candidate arrays written only where the oracle computes them (``class_value``: a lookahead
+teacher's value of each first step, ``oracle.teacher``); absent from other shards."""
 
 
 def quantise(prob: np.ndarray) -> np.ndarray:
@@ -108,6 +114,15 @@ def write_shard(path: str | os.PathLike, grids: np.ndarray, fields: dict[str, np
             raise NBVError(f"shard {path}: field {k!r} has shape {a.shape}, expected ({n},)")
         arrays[k] = a
     for k, dt in PER_CLASS.items():
+        a = np.asarray(fields[k], dtype=dt).reshape(n, -1) if n else \
+            np.zeros((0, NUM_CLASSES), dtype=dt)
+        if a.shape != (n, NUM_CLASSES):
+            raise NBVError(f"shard {path}: field {k!r} has shape {a.shape}, expected ({n}, "
+                           f"{NUM_CLASSES})")
+        arrays[k] = a
+    for k, dt in PER_CLASS_OPTIONAL.items():
+        if k not in fields:
+            continue
         a = np.asarray(fields[k], dtype=dt).reshape(n, -1) if n else \
             np.zeros((0, NUM_CLASSES), dtype=dt)
         if a.shape != (n, NUM_CLASSES):
@@ -184,6 +199,11 @@ def read_shard(path: str | os.PathLike, resolution: int | None = None,
         fields[k] = z[k] if k in z else np.zeros(n, dtype=dt)
         if fields[k].shape != (n,):
             raise NBVError(f"shard {path}: {k} is {fields[k].shape}, expected ({n},)")
+    for k in PER_CLASS_OPTIONAL:
+        if k in z:
+            if z[k].shape != (n, side.get("num_classes", NUM_CLASSES)):
+                raise NBVError(f"shard {path}: {k} is {z[k].shape}, expected ({n}, C)")
+            fields[k] = z[k]
     return Shard(path, side, grids, labels, fields, z["visited"])
 
 

@@ -53,13 +53,15 @@ def states(w):
     return out
 
 
-def brute(st, depth, first_ok=None, beam=None, near=None):
+def brute(st, depth, first_ok=None, beam=None, near=None, cumulative=False):
     """Independent: unpacked boolean masks, every ordered sequence of distinct unvisited views
     (length min(depth, unvisited)); (value per first step (points covered; -1 if not a first
     step), chosen first step: the lowest index of largest value, coverage now). ``first_ok``:
     the first steps allowed; ``near`` (the world's near rows): every step must pass the
     candidate test (Candidates.valid with P_acu's near cells after the steps before it, gain > 0),
-    a sequence counting up to its first step that does not."""
+    a sequence counting up to its first step that does not. ``cumulative``: the value is the sum
+    of the points covered after each of the ``depth`` steps (steps past a sequence's end keep
+    its coverage)."""
     t = st.truth
     seen = np.unpackbits(t.candidates.seen, axis=1).astype(bool)
     acc = np.unpackbits(t.acc_seen).astype(bool)
@@ -75,20 +77,23 @@ def brute(st, depth, first_ok=None, beam=None, near=None):
         if seq[0] not in firsts:
             continue
         m, an = acc.copy(), t.acc_near.copy()
+        total, taken = 0, 0
         for k, c in enumerate(seq):
             if near is not None and k > 0 and not (
                     t.candidates.valid(an, t.params)[c] and (m | seen[c]).sum() > m.sum()):
                 break
             m |= seen[c]
+            total, taken = total + int(m.sum()), taken + 1
             if near is not None:
                 an = an | near[c]
-        value[seq[0]] = max(value[seq[0]], int(m.sum()))
+        v = total + (depth - taken) * int(m.sum()) if cumulative else int(m.sum())
+        value[seq[0]] = max(value[seq[0]], v)
     best = max(value)
     return value, min(c for c in range(C) if value[c] == best), int(acc.sum())
 
 
-def gains_of(value, cov):
-    return np.where(value >= 0, value - cov, -1)
+def gains_of(value, cov, depth=1):
+    return np.where(value >= 0, value - depth * cov, -1)
 
 
 def test_depth_2_equals_brute_force_over_all_ordered_pairs(world):
@@ -112,6 +117,31 @@ def test_depth_2_equals_brute_force_over_all_ordered_pairs(world):
         differs += cons.select(st) != OraclePlanner(True).select(st)
     assert cons.fallbacks == first.fallbacks == 0
     assert differs > 0          # the states are not ones where greedy already looks ahead
+
+
+def test_the_sum_objective_equals_brute_force(world):
+    """``_sum``: the first step of the continuation with the largest sum of coverages after each
+    step (depth 2 and 3; free, first-step and every-step tests), as the brute force finds it."""
+    near = world.masks.near[:world.n_classes]
+    differs = 0
+    for e, views in states(world)[::2]:
+        st = rec_after(world, e, views).state(e, True)
+        ok = st.truth.valid() & (st.truth.gains() > 0)
+        for depth in (2, 3):
+            cases = [(LookaheadPlanner(None, depth=depth, objective="sum"), {})]
+            if ok.any():
+                cases += [(LookaheadPlanner("first", depth=depth, objective="sum"),
+                           dict(first_ok=ok)),
+                          (LookaheadPlanner("all", depth=depth, objective="sum"),
+                           dict(first_ok=ok, near=near))]
+            for p, kw in cases:
+                value, choice, cov = brute(st, depth, cumulative=True, **kw)
+                np.testing.assert_array_equal(gains_of(value, cov, depth), p.scores(st))
+                assert p.select(st) == choice
+            differs += LookaheadPlanner(None, depth=depth, objective="sum").select(st) != \
+                LookaheadPlanner(None, depth=depth).select(st)
+    assert LookaheadPlanner(None, objective="sum").name == "lookahead_free_sum"
+    assert differs > 0          # the objective changes some choices
 
 
 def test_depth_3_and_a_beam_equal_brute_force(world):
@@ -214,3 +244,73 @@ def test_make_planners_names_and_an_episode(world):
         ep = run_episode(world, p, 0, Protocol("budget", budget=4))
         assert len(ep.views) == 5 and len(set(ep.views[1:])) == 4
         assert ep.coverage == sorted(ep.coverage)
+
+
+def test_teacher_values_are_the_free_sum_teachers_scores(world):
+    """oracle.teacher's class_value (teacher_values over the oracle's own masks) equals the
+    lookahead_free_sum planner's scores at the same states, and only free teachers are taken."""
+    from nbv.planning.lookahead import teacher_values
+    from nbv.io import NBVError
+
+    for name, p in (("lookahead_free_sum", LookaheadPlanner(None, objective="sum")),
+                    ("lookahead_free_d3_sum", LookaheadPlanner(None, depth=3, objective="sum")),
+                    ("lookahead_free", LookaheadPlanner(None))):
+        for e, views in states(world)[::3]:
+            st = rec_after(world, e, views).state(e, True)
+            got = teacher_values(name, st.truth.candidates.seen, st.truth.acc_seen, st.visited)
+            np.testing.assert_array_equal(got, p.scores(st))
+    for bad in ("lookahead", "lookahead_free_b4", "oracle_free"):
+        with pytest.raises(NBVError, match=f"oracle.teacher='{bad}'"):
+            teacher_values(bad, st.truth.candidates.seen, st.truth.acc_seen, st.visited)
+
+
+def test_the_oracle_saves_the_teachers_values_and_training_reads_them(world, tmp_path):
+    """With oracle.teacher, every saved state keeps the teacher's value of each class (a fraction
+    of the reference, -1 for a visited class), recomputed here from the view masks of the
+    state's visited rows; the shard round-trips it; soft targets with
+    train.soft_candidates=teacher are the tempered distribution over those values; a shard
+    without them is refused by name."""
+    import dataclasses
+
+    from nbv.io import NBVError
+    from nbv.learn.dataset import NBVDataset, soft_targets
+    from nbv.planning.lookahead import teacher_values
+    from nbv.recon.oracle import run_oracle
+    from nbv.shards import PER_CLASS, PER_EXAMPLE, read_shard, write_shard
+
+    p = dataclasses.replace(world.params, teacher="lookahead_free_sum", explore=0)
+    inputs = world.truth.inputs(world.codes, world.spec)
+    C = world.n_classes
+    res = run_oracle(inputs, list(range(C, C + 4)), p)
+    plain = run_oracle(inputs, list(range(C, C + 4)), dataclasses.replace(p, teacher=None))
+    assert [e.label for e in res.examples] == [e.label for e in plain.examples]
+    assert all(e.class_value is None for e in plain.examples) and res.examples
+    seen, ref = inputs.masks.seen, inputs.ref
+    for e in res.examples:
+        acc = np.zeros_like(ref)
+        for row in e.visited:
+            acc |= seen[row] & ref
+        classes = [v for v in e.visited if v < C]
+        want = teacher_values("lookahead_free_sum", inputs.cand.seen, acc, classes)
+        want = np.where(want >= 0, want / inputs.n_ref, -1.0).astype(np.float32)
+        np.testing.assert_array_equal(e.class_value, want)
+        assert (e.class_value[classes] == -1).all() and (np.delete(e.class_value, classes) >= 0).all()
+        free = np.delete(np.arange(C), classes)
+        assert (e.class_value[free] >= e.class_gain[free] - 1e-6).all()   # the first step counts
+    # the shard keeps them; the dataset's teacher targets are soft_targets over them
+    n = len(res.examples)
+    fields = {k: np.zeros(n, dt) for k, dt in PER_EXAMPLE.items()}
+    fields["labels"] = np.array([e.label for e in res.examples])
+    fields.update({k: np.stack([getattr(e, k) for e in res.examples]) for k in PER_CLASS})
+    grids = np.stack([e.grid for e in res.examples])
+    write_shard(tmp_path / "a.npz", grids, fields, -np.ones((n, 3)), {"object": "a"})
+    fields["class_value"] = np.stack([e.class_value for e in res.examples])
+    write_shard(tmp_path / "b.npz", grids, fields, -np.ones((n, 3)), {"object": "b"})
+    assert "class_value" not in read_shard(tmp_path / "a.npz").fields
+    np.testing.assert_array_equal(read_shard(tmp_path / "b.npz").fields["class_value"],
+                                  fields["class_value"])
+    d = NBVDataset([tmp_path / "b.npz"], target="soft", temperature=0.25, candidates="teacher")
+    v = fields["class_value"]
+    np.testing.assert_allclose(d.soft.numpy(), soft_targets(v, v >= 0, 0.25), rtol=0, atol=0)
+    with pytest.raises(NBVError, match="a.npz has no teacher values"):
+        NBVDataset([tmp_path / "a.npz"], target="soft", candidates="teacher")

@@ -24,3 +24,6 @@ iss:                    # Open3D ISS keypoints (replace NARF); radii in metres
   gamma_21: 0.975
   gamma_32: 0.975
   min_neighbors: 5
+teacher: null           # a free lookahead teacher whose value of every candidate each example keeps as
+                        # class_value (e.g. lookahead_free_sum: nbv/planning/lookahead.py), for
+                        # train.soft_candidates=teacher; null: none (the paper)

@@ -15,6 +15,7 @@ ema: null               # null: evaluate and keep the trained weights (the paper
 soft_temperature: 0.25  # soft: temperature relative to the best gain (q ~ exp(g / (T g*)))
 soft_candidates: valid  # soft: over the oracle's valid candidates (overlap and keypoint constraints
                         # met) | all: over every candidate by its gain alone (as oracle_free chooses)
+                        # | teacher: over the unvisited ones by the values of oracle.teacher
 dag_models: [nbvnet, voxnet, fc]  # the networks the Snakemake DAG trains and evaluates
 dag_splits: [example, object]  # the splits the Snakemake DAG trains every network on
 dag_seeds: null         # null: the DAG trains each network once (the top-level seed) | a list of

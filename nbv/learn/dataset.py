@@ -15,7 +15,7 @@ from ..shards import GRID_SCALE, index_shard_paths, read_shard
 
 
 TARGETS = ("hard", "soft")
-SOFT_CANDIDATES = ("valid", "all")
+SOFT_CANDIDATES = ("valid", "all", "teacher")
 
 
 def soft_targets(gain: np.ndarray, valid: np.ndarray, temperature: float) -> np.ndarray:
@@ -40,7 +40,8 @@ class NBVDataset(Dataset):
     ``target="soft"``, also each example's distribution over the candidates (:func:`soft_targets`):
     over the oracle's valid ones (``candidates="valid"``: those meeting the overlap and keypoint
     constraints) or over all of them (``"all"``: the gains alone, as the unconstrained oracle
-    ``oracle_free`` chooses).
+    ``oracle_free`` chooses), or from a lookahead teacher's values of the unvisited candidates
+    (``"teacher"``: the shards' ``class_value``, labelled with ``oracle.teacher``).
 
     ``self.grids`` is a uint8 tensor (N, R, R, R), ``self.labels`` int64 (N,), ``self.objects``
     the object name of each example. ``dataset[i]`` gives (float32 (1, R, R, R) probabilities,
@@ -84,7 +85,15 @@ class NBVDataset(Dataset):
             if shards else np.array([], dtype=str)
         gain = np.concatenate([s.fields["class_gain"] for s in shards])
         soft = None
-        if self.target == "soft" and len(labels):
+        if self.target == "soft" and len(labels) and self.candidates == "teacher":
+            missing = [str(s.path) for s in shards if "class_value" not in s.fields]
+            if missing:
+                raise NBVError(f"train.soft_candidates=teacher: shard {missing[0]} has no teacher "
+                               "values (class_value); label the data with oracle.teacher=NAME "
+                               "(e.g. lookahead_free_sum)")
+            value = np.concatenate([s.fields["class_value"] for s in shards])
+            soft = torch.from_numpy(soft_targets(value, value >= 0, self.temperature))
+        elif self.target == "soft" and len(labels):
             valid = np.concatenate([s.fields["class_valid"] for s in shards])
             if self.candidates == "all":
                 valid = np.ones_like(valid, dtype=bool)

@@ -89,4 +89,6 @@ def shard_arrays(res: OracleResult, n_classes: int, initial_ids: np.ndarray, max
         **{k: np.stack([getattr(e, k) for e in ex]) if ex else np.zeros((0, n_classes))
            for k in ("class_gain", "class_overlap", "class_keypoints", "class_valid")},
     }
+    if ex and ex[0].class_value is not None:      # oracle.teacher: the teacher's values
+        fields["class_value"] = np.stack([e.class_value for e in ex])
     return grids, fields, visited

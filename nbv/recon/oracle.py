@@ -46,7 +46,9 @@ ISS = Frozen(dict(salient_radius=0.012, non_max_radius=0.012, gamma_21=0.975, ga
 @dataclass(frozen=True)
 class OracleParams:
     """The oracle's settings (``oracle.*``). ``reference``: what coverage is measured against
-    (``observable`` | ``whole``, :func:`nbv.recon.truth.reference_bits`)."""
+    (``observable`` | ``whole``, :func:`nbv.recon.truth.reference_bits`). ``teacher``: a free
+    lookahead teacher (:func:`nbv.planning.lookahead.teacher_values`) whose value of every
+    candidate is saved with each example as ``class_value`` (None: none, the paper)."""
 
     gap: float = 0.005
     s_cov: float = 0.8
@@ -61,6 +63,7 @@ class OracleParams:
     explore_seed: int = 0
     explore_s_cov: float = 1.0   # stop coverage of the exploration rollouts (1.0: max_iter or no candidate)
     reference: str = "observable"
+    teacher: str | None = None
 
     @classmethod
     def from_config(cls, c: Mapping) -> "OracleParams":
@@ -69,9 +72,14 @@ class OracleParams:
                 int(c["min_keypoints"]), float(c["leaf"]), str(c.get("overlap", "points")),
                 Frozen(c["iss"]), int(c.get("explore", 0)),
                 float(c.get("explore_follow", 0.5)), int(c.get("explore_seed", 0)),
-                float(c.get("explore_s_cov", 1.0)), str(c.get("reference", "observable")))
+                float(c.get("explore_s_cov", 1.0)), str(c.get("reference", "observable")),
+                None if c.get("teacher") is None else str(c["teacher"]))
         if p.overlap not in OVERLAPS:
             raise NBVError(f"oracle.overlap={p.overlap!r}: expected {' or '.join(OVERLAPS)}")
+        if p.teacher is not None:
+            from ..planning.lookahead import check_teacher
+
+            check_teacher(p.teacher)
         return p
 
 
@@ -165,6 +173,7 @@ class Example:
     class_keypoints: np.ndarray  # (C,)
     class_valid: np.ndarray     # (C,) bool: passes the constraints and gains something
     rollout: int = 0            # 0: Algorithm 1's own path; k >= 1: exploration rollout k
+    class_value: np.ndarray | None = None   # (C,) the teacher's values (oracle.teacher), fractions
 
 
 @dataclass
@@ -216,6 +225,7 @@ class Step:
     choice: int | None
     covered: int
     n_ref: int
+    value: np.ndarray | None = None     # (C,) the teacher's values (points), oracle.teacher
 
     def rejections(self, p: OracleParams) -> dict[str, int]:
         """The candidates this state evaluated and why the invalid ones failed."""
@@ -234,7 +244,9 @@ class Step:
         return Example(grid, j, initial_view, iteration, cov / n, (cov + g) / n, g / n,
                        float(self.overlap[j]), int(self.keypoints[j]), visited,
                        (self.gain / n).astype(np.float32), self.overlap.astype(np.float32),
-                       self.keypoints.astype(np.int32), self.valid, rollout)
+                       self.keypoints.astype(np.int32), self.valid, rollout,
+                       None if self.value is None else
+                       np.where(self.value >= 0, self.value / n, -1.0).astype(np.float32))
 
 
 class OracleState:
@@ -274,7 +286,13 @@ class OracleState:
         ov, kp = c.overlap(self.acc_near), c.keypoints(self.acc_near)
         gain = c.gains(self.acc_seen, self.covered)
         ok, j = choose(ov, kp, gain, p)
-        return Step(ov, kp, gain, ok, j, self.covered, n_ref)
+        value = None
+        if p.teacher is not None:
+            from ..planning.lookahead import teacher_values
+
+            value = teacher_values(p.teacher, c.seen, self.acc_seen & self.inputs.ref,
+                                   self.classes)
+        return Step(ov, kp, gain, ok, j, self.covered, n_ref, value)
 
 
 @dataclass

@@ -1,13 +1,19 @@
 """One-grid NBV-Net inference in one C call: the whole stride-1 network (3 x conv + pool + ReLU,
 5 FC layers) on a single 32^3 grid, for the planner's decision and the benchmark's prediction.
 
-Why: at batch 1 the eager network is dominated by per-operator overhead (PyTorch sends batch-1
-3-D convolutions to a slow im2col path, every op allocates, the FC layers are matrix-vector
-products). Here every convolution is computed straight from a zero-padded planar buffer with
-AVX-512 vectors along x (16 x positions per register, weights broadcast), the 2^3 max-pool, bias
-and ReLU are applied to the 8 conv rows of a pooling window while they are in registers, and the
-FC layers are matrix-vector products over rows padded to 16 floats. The work of each layer is
-split over the threads (one extra ``std::thread`` per call, spin barriers between layers).
+Why: at batch 1 the eager network is dominated by per-operator overhead and by PyTorch sending
+batch-1 3-D convolutions to its slow im2col kernel (``aten::slow_conv3d_forward``: about 70 % of
+the plain forward). Here every convolution is computed straight from a zero-padded planar buffer
+in register tiles of output channels x vectors of x positions (weights broadcast), sized by the
+vector width the machine has: 16 floats with AVX-512, 8 with AVX2 (``nbvnet_lanes``; the tiles
+are chosen so that the accumulators fit the 32 or 16 vector registers). The 4 conv rows of a
+pooling window are max-pooled, biased and ReLU'd into the next layer's padded buffer. The FC
+layers read their input as the list of its nonzero entries (after a ReLU most are exactly 0,
+whose products add exactly nothing) against weights packed input by input in chunks of 8
+vectors of outputs, so a decision reads only the weight columns it needs. The work of each layer
+is split over the threads (one extra ``std::thread`` per call, spin barriers between layers);
+every output is computed by one thread in one order, so 1 and 2 threads give the same bytes, and
+so do the 8- and 16-lane builds.
 
 Exactly the module's maths in eval mode (dropout off): conv value = 27·C products + bias,
 ``max_pool3d(2)``, ReLU, ``Linear`` = W x + b; only the order of floating-point additions differs
@@ -32,6 +38,7 @@ from .build import LazyLibrary
 def _declare(lib: ctypes.CDLL) -> None:
     lib.nbvnet_forward.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
     lib.nbvnet_forward_prob.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
+    lib.nbvnet_lanes.restype = ctypes.c_int
 
 
 _LIB = LazyLibrary("nbvnet_infer", _declare, "NBV-Net inference kernel")
@@ -50,8 +57,8 @@ class _Net(ctypes.Structure):
                 + [("h", ctypes.c_void_p * 4)])
 
 
-def _pad16(n: int) -> int:
-    return (n + 15) // 16 * 16
+def _chunks(n: int, ch: int) -> int:
+    return (n + ch - 1) // ch
 
 
 class PackedNBVNet:
@@ -84,19 +91,27 @@ class PackedNBVNet:
             w = c.weight.detach().cpu().numpy()                       # (O, C, 3, 3, 3)
             setattr(net, f"w{k}", arr(w.reshape(w.shape[0], w.shape[1], 27).transpose(1, 2, 0)))
             setattr(net, f"b{k}", arr(c.bias.detach().cpu().numpy()))
+        ch = 8 * _LIB.get().nbvnet_lanes()            # outputs per chunk of the FC weights
+        if fcs[4].out_features > ch or max(f.in_features for f in fcs) > 2048:
+            raise ValueError(f"the kernel runs at most {ch} classes and 2048 FC inputs")
         for i, f in enumerate(fcs):
             w = f.weight.detach().cpu().numpy()
-            kin = _pad16(w.shape[1])
-            wp = np.zeros((w.shape[0], kin), np.float32)
-            wp[:, :w.shape[1]] = w
-            net.fw[i], net.fb[i] = arr(wp), arr(f.bias.detach().cpu().numpy())
-            net.fin[i], net.fout[i] = kin, w.shape[0]
+            n_out, n_in = w.shape
+            nc = _chunks(n_out, ch)
+            wp = np.zeros((nc * ch, n_in), np.float32)
+            wp[:n_out] = w
+            bp = np.zeros(nc * ch, np.float32)
+            bp[:n_out] = f.bias.detach().cpu().numpy()
+            # [chunk][in][ch]: the weights of one input for one chunk of outputs are contiguous
+            net.fw[i] = arr(wp.reshape(nc, ch, n_in).transpose(0, 2, 1))
+            net.fb[i] = arr(bp)
+            net.fin[i], net.fout[i] = n_in, n_out
         net.p1 = arr(np.zeros(34 ** 3, np.float32))
         net.p2 = arr(np.zeros(10 * 18 ** 3, np.float32))
         net.p3 = arr(np.zeros(12 * 10 ** 3, np.float32))
         net.feat = arr(np.zeros(512, np.float32))
         for i, f in enumerate(fcs[:4]):
-            net.h[i] = arr(np.zeros(_pad16(f.out_features), np.float32))
+            net.h[i] = arr(np.zeros(_chunks(f.out_features, ch) * ch, np.float32))
         self.n_classes = fcs[4].out_features
         self.net, self._keep, self.lock = net, keep, threading.Lock()
 

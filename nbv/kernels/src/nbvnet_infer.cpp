@@ -1,24 +1,66 @@
+/* One-grid NBV-Net inference (stride 1, eval mode) in one call; see nbv/kernels/infer.py.
+
+   Vector width: NBV_LN float lanes, 16 where the compiler targets AVX-512 (-march=native on such
+   a machine), else 8 (AVX2, and what GCC's generic vectors lower to elsewhere); -DNBV_LN=16 or 8
+   forces it (the tests build both on one machine and compare the bytes).
+
+   Convolutions: every output row is a register tile of OCB output channels x NX vectors of
+   output positions (along x, or two neighbouring rows), accumulated over input channels and the
+   27 taps with the weight broadcast and the input loaded straight from a zero-padded planar
+   buffer; the tile sizes are chosen so that accumulators + inputs + one weight fit the 16 (AVX2)
+   or 32 (AVX-512) vector registers. The 4 conv rows of a pooling window go to a small buffer,
+   are max-pooled (z, y, then x pairs), get their bias and ReLU, and are written into the next
+   layer's padded buffer. Fully connected layers read their input as a list of its nonzero
+   entries (after ReLU most are exactly 0, whose products add exactly nothing) and weights packed
+   column by column in chunks of CH = 8 vectors of outputs.
+
+   Every output is computed by one thread in one fixed order: 1 or 2 threads give the same bytes. */
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
 #include <atomic>
 #include <thread>
+#if defined(__AVX2__)
+#include <immintrin.h>
+#endif
+
+#ifndef NBV_LN
+#if defined(__AVX512F__)
+#define NBV_LN 16
+#else
+#define NBV_LN 8
+#endif
+#endif
 
 typedef float v16 __attribute__((vector_size(64)));
 typedef float v16u __attribute__((vector_size(64), aligned(4)));
 typedef float v8 __attribute__((vector_size(32)));
 typedef float v8u __attribute__((vector_size(32), aligned(4)));
+typedef int v8i __attribute__((vector_size(32)));
 
-static inline v16 ld(const float* p, v16*) { return *(const v16u*)p; }
-static inline v8 ld(const float* p, v8*) { return *(const v8u*)p; }
-static inline v16 vmax(v16 a, v16 b) { return a > b ? a : b; }
-static inline v8 vmax(v8 a, v8 b) { return a > b ? a : b; }
+template <typename V> struct Lanes;
+template <> struct Lanes<v8> { typedef v8u U; enum { n = 8 }; };
+template <> struct Lanes<v16> { typedef v16u U; enum { n = 16 }; };
+
+template <typename V> static inline V ld(const float* p) {
+    return *(const typename Lanes<V>::U*)p;
+}
+template <typename V> static inline void st(float* p, V v) { *(typename Lanes<V>::U*)p = v; }
+template <typename V> static inline V vmax(V a, V b) { return a > b ? a : b; }
+
+#if NBV_LN == 16
+typedef v16 VW;   /* the wide vector of the FC layers */
+#else
+typedef v8 VW;
+#endif
+enum { LN = NBV_LN, CH = 8 * NBV_LN };
 
 struct Barrier {
     std::atomic<int> count{0}, gen{0};
     int n;
     explicit Barrier(int n_) : n(n_) {}
     void wait() {
+        if (n == 1) return;
         const int g = gen.load(std::memory_order_acquire);
         if (count.fetch_add(1, std::memory_order_acq_rel) + 1 == n) {
             count.store(0, std::memory_order_relaxed);
@@ -38,101 +80,155 @@ struct Barrier {
     }
 };
 
+/* The value in a vector register from here: GCC otherwise folds the input loads into every
+   FMA that uses them (memory operands), which makes an AVX2 tile load-bound (measured on a
+   Zen 3: NBV-Net's second layer 290 us with, 560 us without). */
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#define PIN(v) __asm__("" : "+x"(v))
+#else
+#define PIN(v) (void)0
+#endif
+
+/* out[o * ostride + j * jout + lane] = sum over ic, taps of w * in, for the OCB channels of w
+   (w: [ic][27][OC], already offset to the block) and the NX vectors of output positions whose
+   first input is in + j * jstride (P: padded side, plane = P^3). */
+template <typename V, int OCB, int NX>
+static inline void conv_tile(const float* in, long jstride, long plane, int IC, int P,
+                             const float* w, int OC, float* out, long ostride, long jout) {
+    V acc[OCB][NX];
+#pragma GCC unroll 32
+    for (int o = 0; o < OCB; o++)
+#pragma GCC unroll 4
+        for (int j = 0; j < NX; j++) acc[o][j] = (V){0};
+    for (int ic = 0; ic < IC; ic++) {
+        const float* base = in + ic * plane;
+        const float* wi = w + ic * 27 * OC;
+        for (int kz = 0; kz < 3; kz++)
+            for (int ky = 0; ky < 3; ky++) {
+                const float* row = base + (kz * P + ky) * P;
+                const float* wk = wi + (kz * 9 + ky * 3) * OC;
+#pragma GCC unroll 3
+                for (int kx = 0; kx < 3; kx++) {
+                    V v[NX];
+#pragma GCC unroll 4
+                    for (int j = 0; j < NX; j++) {
+                        v[j] = ld<V>(row + kx + j * jstride);
+                        PIN(v[j]);
+                    }
+#pragma GCC unroll 32
+                    for (int o = 0; o < OCB; o++) {
+                        const float wv = wk[kx * OC + o];
+#pragma GCC unroll 4
+                        for (int j = 0; j < NX; j++) acc[o][j] += wv * v[j];
+                    }
+                }
+            }
+    }
+#pragma GCC unroll 32
+    for (int o = 0; o < OCB; o++)
+#pragma GCC unroll 4
+        for (int j = 0; j < NX; j++) st<V>(out + o * ostride + j * jout, acc[o][j]);
+}
+
+static inline v8 max4(const float* r, int D, int x) {
+    return vmax(vmax(ld<v8>(r + x), ld<v8>(r + D + x)), vmax(ld<v8>(r + 2 * D + x), ld<v8>(r + 3 * D + x)));
+}
+
+static inline v8 pairmax(v8 a, v8 c) {
+#if defined(__clang__)
+    v8 e = __builtin_shufflevector(a, c, 0, 2, 4, 6, 8, 10, 12, 14);
+    v8 o = __builtin_shufflevector(a, c, 1, 3, 5, 7, 9, 11, 13, 15);
+#else
+    v8 e = __builtin_shuffle(a, c, (v8i){0, 2, 4, 6, 8, 10, 12, 14});
+    v8 o = __builtin_shuffle(a, c, (v8i){1, 3, 5, 7, 9, 11, 13, 15});
+#endif
+    return vmax(e, o);
+}
+
+/* r: the 4 conv rows (D floats each) of one pooled row of one channel -> D/2 outputs
+   relu(max + bias) at dst. max and bias commute exactly (rounding is monotone). */
+static inline void pool_row(const float* r, int D, float bias, float* dst) {
+    const v8 zero = {0};
+    if (D >= 16) {
+        for (int x = 0; x < D; x += 16) {
+            v8 m = pairmax(max4(r, D, x), max4(r, D, x + 8)) + bias;
+            st<v8>(dst + x / 2, m > zero ? m : zero);
+        }
+    } else {                                  /* D == 8 */
+        v8 m = pairmax(max4(r, D, 0), max4(r, D, 0)) + bias;
+        m = m > zero ? m : zero;
+        for (int l = 0; l < 4; l++) dst[l] = m[l];
+    }
+}
+
 /* relu(maxpool2(conv3d(in, k3, s1, p1) + b)) for pooled rows r0 <= r < r1 (r = pz * D/2 + py).
-   in: IC planes of (D+2)^3, zero border; w: [ic][27][OC]; out: OC planes of (D/2 + 2*op)^3 with
-   op = 1 (padded for the next layer, interior written) or 0 (flat). D = NV * lanes of V. */
-template <typename V, int NV, int OC>
+   in: IC planes of P^3 (D = P - 2), zero border; w: [ic][27][OC]; out: OC planes of
+   (D/2 + 2*op)^3 with op = 1 (padded for the next layer, interior written) or 0 (flat).
+   XROWS: the NX vectors of a tile lie along x (D = k * NX * lanes); else they are the rows y and
+   y + 1 (D = k * lanes, NX = 2). */
+template <typename V, int OC, int OCB, int NX, bool XROWS, int D>
 static void conv_pool_relu(const float* in, int IC, const float* w, const float* b, float* out,
                            int op, int r0, int r1) {
-    constexpr int LN = sizeof(V) / sizeof(float), D = NV * LN, P = D + 2, H = D / 2;
+    constexpr int L = Lanes<V>::n, P = D + 2, H = D / 2;
+    static_assert(OC % OCB == 0, "channel blocks");
+    static_assert(XROWS ? D % (NX * L) == 0 : (D % L == 0 && NX == 2), "tile shape");
     const int Q = H + 2 * op;
     const long plane = (long)P * P * P, oplane = (long)Q * Q * Q;
+    alignas(64) float buf[OC * 4 * D];
     for (int r = r0; r < r1; r++) {
         const int pz = r / H, py = r % H;
-        V m[OC][NV];
-        for (int s = 0; s < 4; s++) {
+        for (int s = 0; s < 4; s += XROWS ? 1 : 2) {
             const int z = 2 * pz + (s >> 1), y = 2 * py + (s & 1);
-            V acc[OC][NV];
-            for (int o = 0; o < OC; o++)
-                for (int j = 0; j < NV; j++) acc[o][j] = (V){0};
-            for (int ic = 0; ic < IC; ic++) {
-                const float* base = in + ic * plane + ((long)z * P + y) * P;
-                const float* wi = w + ic * 27 * OC;
-                for (int kz = 0; kz < 3; kz++)
-                    for (int ky = 0; ky < 3; ky++) {
-                        const float* row = base + (kz * P + ky) * P;
-                        const float* wk = wi + (kz * 9 + ky * 3) * OC;
-#pragma GCC unroll 3
-                        for (int kx = 0; kx < 3; kx++) {
-                            V v[NV];
-                            for (int j = 0; j < NV; j++) v[j] = ld(row + kx + j * LN, (V*)0);
-                            for (int o = 0; o < OC; o++) {
-                                const float wv = wk[kx * OC + o];
-                                for (int j = 0; j < NV; j++) acc[o][j] += wv * v[j];
-                            }
-                        }
-                    }
-            }
-            for (int o = 0; o < OC; o++)
-                for (int j = 0; j < NV; j++) m[o][j] = s ? vmax(m[o][j], acc[o][j]) : acc[o][j];
+            const float* rowp = in + ((long)z * P + y) * P;
+            for (int xv = 0; xv < D; xv += XROWS ? NX * L : L)
+                for (int ob = 0; ob < OC; ob += OCB)
+                    conv_tile<V, OCB, NX>(rowp + xv, XROWS ? L : P, plane, IC, P, w + ob, OC,
+                                          buf + ob * 4 * D + s * D + xv, 4 * D, XROWS ? L : D);
         }
-        for (int o = 0; o < OC; o++) {
-            float* dst = out + o * oplane + ((long)(pz + op) * Q + (py + op)) * Q + op;
-            float t[D];
-            for (int j = 0; j < NV; j++)
-                for (int l = 0; l < LN; l++) t[j * LN + l] = m[o][j][l];
-            for (int px = 0; px < H; px++) {
-                const float a = t[2 * px], c = t[2 * px + 1];
-                const float v = (a > c ? a : c) + b[o];
-                dst[px] = v > 0.0f ? v : 0.0f;
-            }
+        for (int o = 0; o < OC; o++)
+            pool_row(buf + o * 4 * D, D, b[o],
+                     out + o * oplane + ((long)(pz + op) * Q + (py + op)) * Q + op);
+    }
+}
+
+/* y[c*CH ..] = act(b + sum_t val[t] * W[:, idx[t]]) for chunks c0 <= c < c1 of CH outputs;
+   Wp: [chunk][K][CH] (outputs padded with zero rows), b padded likewise. */
+static void fc_sparse(const float* Wp, const float* b, int K, const int* idx, const float* val,
+                      int nnz, float* y, int c0, int c1, int relu) {
+    constexpr int NW = CH / Lanes<VW>::n;
+    const VW zero = {0};
+    for (int c = c0; c < c1; c++) {
+        VW acc[NW];
+#pragma GCC unroll 8
+        for (int i = 0; i < NW; i++) acc[i] = ld<VW>(b + c * CH + i * Lanes<VW>::n);
+        const float* Wc = Wp + (long)c * K * CH;
+        for (int t = 0; t < nnz; t++) {
+            const float* wr = Wc + (long)idx[t] * CH;
+            const float xv = val[t];
+#pragma GCC unroll 8
+            for (int i = 0; i < NW; i++) acc[i] += xv * ld<VW>(wr + i * Lanes<VW>::n);
+        }
+#pragma GCC unroll 8
+        for (int i = 0; i < NW; i++) {
+            if (relu) acc[i] = acc[i] > zero ? acc[i] : zero;
+            st<VW>(y + c * CH + i * Lanes<VW>::n, acc[i]);
         }
     }
 }
 
-/* y[o] = act(b[o] + W[o, :] . x) for o0 <= o < o1; W rows padded to K (a multiple of 16). */
-static void gemv(const float* W, const float* b, const float* x, int K, float* y, int o0, int o1,
-                 int relu) {
-    int o = o0;
-    for (; o + 4 <= o1; o += 4) {
-        v16 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0}, c0 = {0}, c1 = {0}, c2 = {0}, c3 = {0};
-        const float *w0 = W + (long)o * K, *w1 = w0 + K, *w2 = w1 + K, *w3 = w2 + K;
-        int k = 0;
-        for (; k + 32 <= K; k += 32) {
-            const v16 xa = ld(x + k, (v16*)0), xb = ld(x + k + 16, (v16*)0);
-            a0 += ld(w0 + k, (v16*)0) * xa; c0 += ld(w0 + k + 16, (v16*)0) * xb;
-            a1 += ld(w1 + k, (v16*)0) * xa; c1 += ld(w1 + k + 16, (v16*)0) * xb;
-            a2 += ld(w2 + k, (v16*)0) * xa; c2 += ld(w2 + k + 16, (v16*)0) * xb;
-            a3 += ld(w3 + k, (v16*)0) * xa; c3 += ld(w3 + k + 16, (v16*)0) * xb;
-        }
-        for (; k < K; k += 16) {
-            const v16 xa = ld(x + k, (v16*)0);
-            a0 += ld(w0 + k, (v16*)0) * xa; a1 += ld(w1 + k, (v16*)0) * xa;
-            a2 += ld(w2 + k, (v16*)0) * xa; a3 += ld(w3 + k, (v16*)0) * xa;
-        }
-        v16 s[4] = {a0 + c0, a1 + c1, a2 + c2, a3 + c3};
-        for (int i = 0; i < 4; i++) {
-            float t = b[o + i];
-            for (int l = 0; l < 16; l++) t += s[i][l];
-            y[o + i] = (relu && t < 0.0f) ? 0.0f : t;
-        }
-    }
-    for (; o < o1; o++) {
-        v16 a = {0};
-        const float* wr = W + (long)o * K;
-        for (int k = 0; k < K; k += 16) a += ld(wr + k, (v16*)0) * ld(x + k, (v16*)0);
-        float t = b[o];
-        for (int l = 0; l < 16; l++) t += a[l];
-        y[o] = (relu && t < 0.0f) ? 0.0f : t;
-    }
+static inline int nonzeros(const float* x, int n, int* idx, float* val) {
+    int k = 0;
+    for (int j = 0; j < n; j++)
+        if (x[j] != 0.0f) { idx[k] = j; val[k] = x[j]; k++; }
+    return k;
 }
 
 struct Net {
     const float *w1, *b1, *w2, *b2, *w3, *b3;
-    const float* fw[5];
-    const float* fb[5];
-    int fin[5], fout[5];      /* fin padded to a multiple of 16 */
-    float *p1, *p2, *p3, *feat, *h[4];   /* workspaces; borders and tails stay zero */
+    const float* fw[5];       /* [chunk][in][CH] */
+    const float* fb[5];       /* padded to whole chunks */
+    int fin[5], fout[5];      /* in features, out features (unpadded) */
+    float *p1, *p2, *p3, *feat, *h[4];   /* workspaces; borders and padded tails stay zero */
 };
 
 static void split(int n, int t, int T, int* a, int* b) {
@@ -143,28 +239,42 @@ static void split(int n, int t, int T, int* a, int* b) {
 static void run(const Net* net, int t, int T, Barrier* bar, float* logits) {
     int a, b;
     split(16 * 16, t, T, &a, &b);
-    conv_pool_relu<v16, 2, 10>(net->p1, 1, net->w1, net->b1, net->p2, 1, a, b);
+#if NBV_LN == 16
+    conv_pool_relu<v16, 10, 10, 2, true, 32>(net->p1, 1, net->w1, net->b1, net->p2, 1, a, b);
     bar->wait();
     split(8 * 8, t, T, &a, &b);
-    conv_pool_relu<v16, 1, 12>(net->p2, 10, net->w2, net->b2, net->p3, 1, a, b);
+    conv_pool_relu<v16, 12, 12, 2, false, 16>(net->p2, 10, net->w2, net->b2, net->p3, 1, a, b);
     bar->wait();
     split(4 * 4, t, T, &a, &b);
-    conv_pool_relu<v8, 1, 8>(net->p3, 12, net->w3, net->b3, net->feat, 0, a, b);
+    conv_pool_relu<v8, 8, 8, 2, false, 8>(net->p3, 12, net->w3, net->b3, net->feat, 0, a, b);
+#else
+    conv_pool_relu<v8, 10, 5, 2, true, 32>(net->p1, 1, net->w1, net->b1, net->p2, 1, a, b);
     bar->wait();
+    split(8 * 8, t, T, &a, &b);
+    conv_pool_relu<v8, 12, 4, 2, true, 16>(net->p2, 10, net->w2, net->b2, net->p3, 1, a, b);
+    bar->wait();
+    split(4 * 4, t, T, &a, &b);
+    conv_pool_relu<v8, 8, 4, 2, false, 8>(net->p3, 12, net->w3, net->b3, net->feat, 0, a, b);
+#endif
+    bar->wait();
+    int idx[2048];
+    float val[2048];
+    float last[CH];
     const float* x = net->feat;
     for (int l = 0; l < 5; l++) {
-        float* y = l < 4 ? net->h[l] : logits;
-        const int n = net->fout[l];
-        if (n >= 64) {
-            split(n / 4, t, T, &a, &b);
-            gemv(net->fw[l], net->fb[l], x, net->fin[l], y, 4 * a, b == n / 4 ? n : 4 * b, l < 4);
-            bar->wait();
+        float* y = l < 4 ? net->h[l] : last;
+        const int K = net->fin[l], chunks = (net->fout[l] + CH - 1) / CH;
+        const int nnz = nonzeros(x, K, idx, val);
+        if (l == 4) {
+            if (t == 0) fc_sparse(net->fw[l], net->fb[l], K, idx, val, nnz, y, 0, chunks, 0);
         } else {
-            if (t == 0) gemv(net->fw[l], net->fb[l], x, net->fin[l], y, 0, n, l < 4);
+            split(chunks, t, T, &a, &b);
+            fc_sparse(net->fw[l], net->fb[l], K, idx, val, nnz, y, a, b, 1);
             bar->wait();
         }
         x = y;
     }
+    if (t == 0) memcpy(logits, last, net->fout[4] * sizeof(float));
 }
 
 /* Runs the net on 1 or 2 threads (this one and one std::thread) once p1 holds the input. */
@@ -176,6 +286,28 @@ static void launch(const Net* net, float* logits, int threads) {
     run(net, 0, T, &bar, logits);
     th.join();
 }
+
+/* 32 probabilities -> their quantised values: code = rint(clip(p, 0, 1) * 254) (a NaN, which
+   clip keeps and uint8 cannot hold, gives 0), value = (float)code / 254. */
+#if defined(__AVX2__)
+static inline void quantise_row(const double* src, float* dst) {
+    const __m256d zero = _mm256_setzero_pd(), one = _mm256_set1_pd(1.0), k = _mm256_set1_pd(254.0);
+    const __m128 kf = _mm_set1_ps(254.0f);
+    for (int x = 0; x < 32; x += 4) {
+        __m256d v = _mm256_max_pd(_mm256_loadu_pd(src + x), zero);   /* NaN -> 0 */
+        v = _mm256_round_pd(_mm256_mul_pd(_mm256_min_pd(v, one), k),
+                            _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+        _mm_storeu_ps(dst + x, _mm_div_ps(_mm_cvtepi32_ps(_mm256_cvtpd_epi32(v)), kf));
+    }
+}
+#else
+static inline void quantise_row(const double* src, float* dst) {
+    for (int x = 0; x < 32; x++) {
+        const double v = src[x] > 0.0 ? (src[x] < 1.0 ? src[x] : 1.0) : 0.0;
+        dst[x] = (float)(int)__builtin_rint(v * 254.0) / 254.0f;
+    }
+}
+#endif
 
 extern "C" {
 
@@ -190,20 +322,18 @@ void nbvnet_forward(const Net* net, const float* grid, float* logits, int thread
 
 /* The same from occupancy probabilities (float64), quantised on the way in exactly as the
    training data are (nbv.shards.quantise then dequantise): code = rint(clip(p, 0, 1) * 254),
-   value = (float)code / 254. */
+   value = (float)code / 254 (a NaN, which clip keeps and uint8 cannot hold, gives 0). */
 void nbvnet_forward_prob(const Net* net, const double* prob, float* logits, int threads) {
     for (int z = 0; z < 32; z++)
-        for (int y = 0; y < 32; y++) {
-            float* dst = net->p1 + ((long)(z + 1) * 34 + (y + 1)) * 34 + 1;
-            const double* src = prob + (z * 32 + y) * 32;
-            for (int x = 0; x < 32; x++) {
-                const double v = src[x] < 0.0 ? 0.0 : (src[x] > 1.0 ? 1.0 : src[x]);
-                dst[x] = (float)(uint8_t)nearbyint(v * 254.0) / 254.0f;
-            }
-        }
+        for (int y = 0; y < 32; y++)
+            quantise_row(prob + (z * 32 + y) * 32, net->p1 + ((long)(z + 1) * 34 + (y + 1)) * 34 + 1);
     launch(net, logits, threads);
 }
 
 int nbvnet_net_size() { return (int)sizeof(Net); }
+
+/* float lanes of the vectors this build uses (16: AVX-512, 8: AVX2 / generic); the FC weights
+   are packed in chunks of 8 * lanes outputs. */
+int nbvnet_lanes() { return NBV_LN; }
 
 }

@@ -364,3 +364,63 @@ def test_planner_one_grid_kernel_is_the_accelerated_forward_bit_for_bit():
         with torch.no_grad():
             want = fast(torch.from_numpy(dequantise(quantise(p)))[None, None])[0].double().numpy()
         assert pl.scores(State(p)).tobytes() == want.tobytes()
+
+
+@needs_kernels
+def test_fast_decision_equals_the_plain_forward_on_the_recorded_grids():
+    """The decision by the path the rule picks (``NetworkPlanner`` with the kernels on) against
+    the plain PyTorch forward of the same module, on the recorded grids of
+    tests/data/shipped_choices.npz: the shipped NBV-Net and a random one, scores equal to float32
+    rounding and the same argmax (for the shipped one, the recorded choice)."""
+    from pathlib import Path
+
+    from nbv.planning import State
+    from nbv.planning.network import NetworkPlanner, load_network
+
+    repo = Path(__file__).resolve().parents[1]
+    rec = np.load(repo / "tests" / "data" / "shipped_choices.npz")
+    shipped = load_network(repo / "nbv" / "data" / "nbvnet_paper.pt", "nbvnet").model
+    torch.manual_seed(11)
+    for m, choices in ((shipped, rec["choices"].tolist()), (NBVNet().eval(), None)):
+        fast = NetworkPlanner(m, "n")
+        assert fast.path == "kernel"
+        got = []
+        for g in rec["grids"]:
+            prob = g / 254.0
+            x = torch.from_numpy(dequantise(quantise(prob)))[None, None]
+            with torch.no_grad():
+                want = m(x)[0].double().numpy()
+            s = fast.scores(State(prob))
+            scale = max(1.0, float(np.abs(want).max()))
+            np.testing.assert_allclose(s, want, rtol=1e-5, atol=2e-6 * scale)
+            assert int(np.argmax(s)) == int(np.argmax(want))
+            got.append(fast.select(State(prob)))
+        if choices is not None:
+            assert got == choices
+
+
+@needs_kernels
+def test_inference_kernel_builds_agree_bit_for_bit():
+    """The 16-lane build (AVX-512's tiles and FC chunks; GCC lowers them to narrower vectors
+    where the machine has none) and the 8-lane build (AVX2's) give the bytes of the build this
+    machine uses: every output is summed in the same order whatever the vector width."""
+    from nbv.kernels import build
+
+    if not infer.available():
+        pytest.skip("no C++ compiler")
+    torch.manual_seed(12)
+    m = NBVNet().eval()
+    native = infer.PackedNBVNet(m)
+    rng = np.random.default_rng(12)
+    grids = [rng.random((32, 32, 32)), np.full((32, 32, 32), 0.5)]
+    grids[1][8:20, 4:30, 10:12] = 0.97
+    for lanes in (8, 16):
+        try:
+            lib = build.compile_library("nbvnet_infer", infer._LIB.source, (f"-DNBV_LN={lanes}",))
+        except Exception as e:                 # a compiler without GCC's vector extensions
+            pytest.skip(f"{lanes}-lane build: {e}")
+        infer._declare(lib)
+        assert lib.nbvnet_lanes() == lanes
+        other = infer.PackedNBVNet(m, lib)
+        for p in grids:
+            assert other.from_prob(p, threads=2).tobytes() == native.from_prob(p, threads=1).tobytes()

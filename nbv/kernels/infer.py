@@ -68,7 +68,10 @@ class PackedNBVNet:
     :func:`nbvnet_forward` repacks when the module's weights have changed since.
     """
 
-    def __init__(self, model):
+    def __init__(self, model, lib: ctypes.CDLL | None = None):
+        """``lib``: another build of the kernel (the tests run the 16-lane build on any x86
+        machine); by default the one :func:`available` built for this machine."""
+        self.lib = lib or _LIB.get()
         convs = (model.conv1, model.conv2, model.conv3)
         want = ((1, 10), (10, 12), (12, 8))
         for c, (i, o) in zip(convs, want):
@@ -82,7 +85,7 @@ class PackedNBVNet:
         keep = []
 
         def arr(a: np.ndarray) -> int:
-            a = np.ascontiguousarray(a, np.float32)
+            a = aligned(a)
             keep.append(a)
             return a.ctypes.data
 
@@ -91,7 +94,7 @@ class PackedNBVNet:
             w = c.weight.detach().cpu().numpy()                       # (O, C, 3, 3, 3)
             setattr(net, f"w{k}", arr(w.reshape(w.shape[0], w.shape[1], 27).transpose(1, 2, 0)))
             setattr(net, f"b{k}", arr(c.bias.detach().cpu().numpy()))
-        ch = 8 * _LIB.get().nbvnet_lanes()            # outputs per chunk of the FC weights
+        ch = 8 * self.lib.nbvnet_lanes()            # outputs per chunk of the FC weights
         if fcs[4].out_features > ch or max(f.in_features for f in fcs) > 2048:
             raise ValueError(f"the kernel runs at most {ch} classes and 2048 FC inputs")
         for i, f in enumerate(fcs):
@@ -117,12 +120,12 @@ class PackedNBVNet:
 
     def __call__(self, grid: np.ndarray, threads: int | None = None) -> np.ndarray:
         """Logits (n_classes,) float32 of one (32, 32, 32) grid (z, y, x) of probabilities."""
-        return self._forward(_LIB.get().nbvnet_forward, grid, np.float32, threads)
+        return self._forward(self.lib.nbvnet_forward, grid, np.float32, threads)
 
     def from_prob(self, prob: np.ndarray, threads: int | None = None) -> np.ndarray:
         """Logits of an occupancy-probability grid (float64), quantised as the training grids are
         (``dequantise(quantise(prob))``, bit for bit) while it is copied in."""
-        return self._forward(_LIB.get().nbvnet_forward_prob, prob, np.float64, threads)
+        return self._forward(self.lib.nbvnet_forward_prob, prob, np.float64, threads)
 
     def _forward(self, fn, grid: np.ndarray, dtype, threads: int | None) -> np.ndarray:
         g = np.ascontiguousarray(grid, dtype)
@@ -133,6 +136,17 @@ class PackedNBVNet:
         with self.lock:
             fn(ctypes.byref(self.net), g.ctypes.data, out.ctypes.data, int(t))
         return out
+
+
+def aligned(a: np.ndarray, align: int = 64) -> np.ndarray:
+    """A float32 C-contiguous copy of ``a`` whose data start on an ``align``-byte boundary (a
+    cache line; NumPy aligns to 16)."""
+    a = np.asarray(a, np.float32)
+    raw = np.empty(a.size * 4 + align, np.uint8)
+    off = -raw.ctypes.data % align
+    out = raw[off:off + a.size * 4].view(np.float32).reshape(a.shape)
+    out[...] = a
+    return out
 
 
 def weights_key(model) -> tuple:

@@ -80,21 +80,26 @@ struct Barrier {
     }
 };
 
-/* The value in a vector register from here: GCC otherwise folds the input loads into every
-   FMA that uses them (memory operands), which makes an AVX2 tile load-bound (measured on a
-   Zen 3: NBV-Net's second layer 290 us with, 560 us without). */
-#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
-#define PIN(v) __asm__("" : "+x"(v))
-#else
-#define PIN(v) (void)0
+/* The value in a vector register from here: GCC otherwise folds the input loads of an AVX2
+   tile into every FMA that uses them (memory operands), which makes it load-bound (measured on
+   a Zen 3: NBV-Net's second layer 290 us with, 560 us without). Not for 512-bit vectors, where
+   the pinned copies cost register moves on the FMA ports (llvm-mca, Skylake-X: 1.8 -> 1.4 FMA
+   per cycle for the second layer's tile) and embedded broadcasts keep the weights out of the
+   registers. */
+template <typename V> static inline void PIN(V& v) {
+#if defined(__GNUC__) && defined(__AVX__)
+    if constexpr (sizeof(V) == 32) __asm__("" : "+x"(v));
 #endif
+    (void)v;
+}
 
 /* out[o * ostride + j * jout + lane] = sum over ic, taps of w * in, for the OCB channels of w
    (w: [ic][27][OC], already offset to the block) and the NX vectors of output positions whose
    first input is in + j * jstride (P: padded side, plane = P^3). */
-template <typename V, int OCB, int NX>
-static inline void conv_tile(const float* in, long jstride, long plane, int IC, int P,
-                             const float* w, int OC, float* out, long ostride, long jout) {
+template <typename V, int OCB, int NX, int IC, int P, int OC>
+static inline void conv_tile(const float* in, long jstride, const float* w, float* out,
+                             long ostride, long jout) {
+    constexpr long plane = (long)P * P * P;
     V acc[OCB][NX];
 #pragma GCC unroll 32
     for (int o = 0; o < OCB; o++)
@@ -166,14 +171,14 @@ static inline void pool_row(const float* r, int D, float bias, float* dst) {
    (D/2 + 2*op)^3 with op = 1 (padded for the next layer, interior written) or 0 (flat).
    XROWS: the NX vectors of a tile lie along x (D = k * NX * lanes); else they are the rows y and
    y + 1 (D = k * lanes, NX = 2). */
-template <typename V, int OC, int OCB, int NX, bool XROWS, int D>
-static void conv_pool_relu(const float* in, int IC, const float* w, const float* b, float* out,
-                           int op, int r0, int r1) {
+template <typename V, int IC, int OC, int OCB, int NX, bool XROWS, int D, int op>
+__attribute__((noinline)) static void conv_pool_relu(const float* in, const float* w,
+                                                     const float* b, float* out, int r0, int r1) {
     constexpr int L = Lanes<V>::n, P = D + 2, H = D / 2;
     static_assert(OC % OCB == 0, "channel blocks");
     static_assert(XROWS ? D % (NX * L) == 0 : (D % L == 0 && NX == 2), "tile shape");
-    const int Q = H + 2 * op;
-    const long plane = (long)P * P * P, oplane = (long)Q * Q * Q;
+    constexpr int Q = H + 2 * op;
+    constexpr long oplane = (long)Q * Q * Q;
     alignas(64) float buf[OC * 4 * D];
     for (int r = r0; r < r1; r++) {
         const int pz = r / H, py = r % H;
@@ -182,8 +187,9 @@ static void conv_pool_relu(const float* in, int IC, const float* w, const float*
             const float* rowp = in + ((long)z * P + y) * P;
             for (int xv = 0; xv < D; xv += XROWS ? NX * L : L)
                 for (int ob = 0; ob < OC; ob += OCB)
-                    conv_tile<V, OCB, NX>(rowp + xv, XROWS ? L : P, plane, IC, P, w + ob, OC,
-                                          buf + ob * 4 * D + s * D + xv, 4 * D, XROWS ? L : D);
+                    conv_tile<V, OCB, NX, IC, P, OC>(rowp + xv, XROWS ? L : P, w + ob,
+                                                     buf + ob * 4 * D + s * D + xv, 4 * D,
+                                                     XROWS ? L : D);
         }
         for (int o = 0; o < OC; o++)
             pool_row(buf + o * 4 * D, D, b[o],
@@ -240,21 +246,21 @@ static void run(const Net* net, int t, int T, Barrier* bar, float* logits) {
     int a, b;
     split(16 * 16, t, T, &a, &b);
 #if NBV_LN == 16
-    conv_pool_relu<v16, 10, 10, 2, true, 32>(net->p1, 1, net->w1, net->b1, net->p2, 1, a, b);
+    conv_pool_relu<v16, 1, 10, 10, 2, true, 32, 1>(net->p1, net->w1, net->b1, net->p2, a, b);
     bar->wait();
     split(8 * 8, t, T, &a, &b);
-    conv_pool_relu<v16, 12, 12, 2, false, 16>(net->p2, 10, net->w2, net->b2, net->p3, 1, a, b);
+    conv_pool_relu<v16, 10, 12, 12, 2, false, 16, 1>(net->p2, net->w2, net->b2, net->p3, a, b);
     bar->wait();
     split(4 * 4, t, T, &a, &b);
-    conv_pool_relu<v8, 8, 8, 2, false, 8>(net->p3, 12, net->w3, net->b3, net->feat, 0, a, b);
+    conv_pool_relu<v8, 12, 8, 8, 2, false, 8, 0>(net->p3, net->w3, net->b3, net->feat, a, b);
 #else
-    conv_pool_relu<v8, 10, 5, 2, true, 32>(net->p1, 1, net->w1, net->b1, net->p2, 1, a, b);
+    conv_pool_relu<v8, 1, 10, 5, 2, true, 32, 1>(net->p1, net->w1, net->b1, net->p2, a, b);
     bar->wait();
     split(8 * 8, t, T, &a, &b);
-    conv_pool_relu<v8, 12, 4, 2, true, 16>(net->p2, 10, net->w2, net->b2, net->p3, 1, a, b);
+    conv_pool_relu<v8, 10, 12, 4, 2, true, 16, 1>(net->p2, net->w2, net->b2, net->p3, a, b);
     bar->wait();
     split(4 * 4, t, T, &a, &b);
-    conv_pool_relu<v8, 8, 4, 2, false, 8>(net->p3, 12, net->w3, net->b3, net->feat, 0, a, b);
+    conv_pool_relu<v8, 12, 8, 4, 2, false, 8, 0>(net->p3, net->w3, net->b3, net->feat, a, b);
 #endif
     bar->wait();
     int idx[2048];

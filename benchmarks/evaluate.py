@@ -9,7 +9,12 @@
   states) x ``--repeats`` calls of one ``select`` (grid in, class out), every planner measured in
   this one run, interleaved state by state so that load on the machine hits them alike.
 * Speed-up: each network's median against each classic utility's (which ray-cast all 14
-  candidates through the grid).
+  candidates through the grid), and NBV-Net's decision as a share of unknown_voxels' (issue 32's
+  target: at most 0.1).
+* Compute floor: each network's forward FLOPs (2 x the multiply-adds of its convolutions and
+  linear layers, counted with hooks) over this machine's float32 GEMM rate at ``--threads``
+  (the best of 1024^3 products timed between the states, so that load hits them alike); the
+  decision's median over that floor says how far from the arithmetic the rest of a decision is.
 * Episode: a whole fixed-budget reconstruction of 10 next-best views with NBV-Net, rendering
   every perception live (ray casting the mesh), updating the grid and P_acu, and planning:
   median and max wall time over the object's initial poses (11 renders each: the initial view
@@ -46,6 +51,48 @@ def shown(path: Path) -> str:
         return str(Path(path).resolve().relative_to(REPO))
     except ValueError:
         return str(path)
+
+
+def forward_flops(model) -> float:
+    """FLOPs of one forward pass on one grid: 2 x the multiply-adds of the convolutions and linear
+    layers (output elements x weights per output), counted with forward hooks."""
+    import torch
+
+    macs: list[float] = []
+
+    def hook(mod, inp, out):
+        macs.append(float(out[0].numel() * mod.weight[0].numel()))
+
+    hs = [m.register_forward_hook(hook) for m in model.modules()
+          if isinstance(m, (torch.nn.Conv3d, torch.nn.Linear))]
+    try:
+        with torch.no_grad():
+            model(torch.zeros(1, 1, 32, 32, 32))
+    finally:
+        for h in hs:
+            h.remove()
+    return 2.0 * sum(macs)
+
+
+def gemm_seconds(n: int = 1024) -> float:
+    """Seconds of one n x n x n float32 matrix product at the current thread count."""
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    t0 = time.perf_counter()
+    torch.mm(a, b)
+    return time.perf_counter() - t0
+
+
+def path_of(planner) -> str:
+    """The forward path the rule gave a network planner, with the kernel build's vector width."""
+    if planner.path != "kernel" or type(planner.model).__name__ != "NBVNet":
+        return planner.path
+    from nbv.kernels import infer
+
+    n = infer.lanes()
+    return f"kernel (one-grid C++, {n}-lane {'AVX-512' if n == 16 else 'AVX2/generic'} build)"
 
 
 def main() -> None:
@@ -123,7 +170,9 @@ def main() -> None:
                 rec.perceive(c)
     states = states[:a.states]
     times = {p.name: [] for p in planners}
+    gemm = []
     for st in states:
+        gemm.append(gemm_seconds())
         for p in planners:
             p.select(st)                      # warm (caches, first-call allocations)
             for _ in range(a.repeats):
@@ -132,6 +181,12 @@ def main() -> None:
                 times[p.name].append((time.perf_counter() - t) * 1e3)
     med = {k: float(np.median(v)) for k, v in times.items()}
     p90 = {k: float(np.percentile(v, 90)) for k, v in times.items()}
+    gflops = 2 * 1024 ** 3 / min(gemm) / 1e9
+    gflops_med = 2 * 1024 ** 3 / float(np.median(gemm)) / 1e9
+    flops = {n.name: forward_flops(n.model) for n in nets}
+    floor_ms = {k: f / (gflops * 1e9) * 1e3 for k, f in flops.items()}
+    over_floor = {k: med[k] / floor_ms[k] for k in flops}
+    share = {n.name: med[n.name] / med["unknown_voxels"] for n in nets}
 
     # whole episodes, every one of the 10 perceptions rendered live (a repeated pose too: the
     # sensor takes a new image; it is integrated like any other) + grid update + P_acu + decision
@@ -181,9 +236,19 @@ def main() -> None:
     for n in nets:
         say(f"  {n.name} is {med['unknown_voxels'] / med[n.name]:.1f}x faster than unknown_voxels and "
               f"{med['entropy_ig'] / med[n.name]:.1f}x faster than entropy_ig")
+    say(f"compute floor: float32 GEMM {gflops:.1f} GFLOP/s at {a.threads} thread(s) (best of "
+        f"{len(gemm)} 1024^3 products between the states; median {gflops_med:.1f})")
+    for n in nets:
+        say(f"  {n.name:>6}: forward {flops[n.name] / 1e6:.1f} MFLOP, floor {floor_ms[n.name]:.3f} ms; "
+            f"decision {med[n.name]:.3f} ms = {over_floor[n.name]:.2f} x the floor  "
+            f"[{path_of(n)}]")
     if "nbvnet" in med:
+        nb = next(n for n in nets if n.name == "nbvnet")
         say(f"NBV-Net under 1 ms: {'yes' if med['nbvnet'] < 1.0 else 'NO'} ({med['nbvnet']:.3f} ms; "
-            f"forward by the {nets[0].path} path, fixed by the kernels switch)")
+            f"forward by the {nb.path} path, fixed by the kernels switch)")
+        say(f"NBV-Net decision / unknown_voxels decision = {share['nbvnet']:.3f} (target <= 0.1: "
+            f"{'met' if share['nbvnet'] <= 0.1 else 'NOT met'}); {over_floor['nbvnet']:.2f} x its "
+            f"compute floor")
     say(f"episode of {a.budget} next-best views with {nbv.name}, rendering included: median "
           f"{np.median(ep_s):.3f} s, max {np.max(ep_s):.3f} s over {len(ep_s)} initial poses "
           f"({a.budget + 1} renders each; per episode: render {parts['render']:.3f} s, grid + P_acu "
@@ -194,7 +259,12 @@ def main() -> None:
                       "median_decision_ms": med, "p90_decision_ms": p90, "speedup": speed,
                       "episode_s_median": float(np.median(ep_s)), "episode_s_max": float(np.max(ep_s)),
                       "episode_views": a.budget, "episode_parts_s": parts, "network_sources": sources,
-                      "nbvnet_forward": nets[0].path}
+                      "nbvnet_forward": nets[0].path,
+                      "forward_paths": {n.name: path_of(n) for n in nets},
+                      "gemm_gflops": gflops, "gemm_gflops_median": gflops_med,
+                      "forward_mflop": {k: f / 1e6 for k, f in flops.items()},
+                      "floor_ms": floor_ms, "decision_over_floor": over_floor,
+                      "share_of_unknown_voxels": share}
     say(f"written to {log.write('evaluate', figures, a.out)}")
     print(json.dumps(figures, sort_keys=True))
 

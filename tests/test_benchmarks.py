@@ -112,6 +112,19 @@ def test_evaluate(work, mug):
     assert all(v > 0 for v in res["median_decision_ms"].values())
     assert 0 < res["episode_s_median"] <= res["episode_s_max"]
     assert "episode of 2 next-best views with nbvnet" in p.stdout
+    # the compute floor and the share of unknown_voxels' decision, measured in this run
+    assert res["forward_mflop"]["nbvnet"] == pytest.approx(50.03, abs=0.01)
+    assert res["gemm_gflops"] >= res["gemm_gflops_median"] > 0
+    assert res["floor_ms"]["nbvnet"] == pytest.approx(
+        res["forward_mflop"]["nbvnet"] / res["gemm_gflops"], rel=1e-9)
+    assert res["decision_over_floor"]["nbvnet"] == pytest.approx(
+        res["median_decision_ms"]["nbvnet"] / res["floor_ms"]["nbvnet"], rel=1e-9)
+    assert res["share_of_unknown_voxels"]["nbvnet"] == pytest.approx(
+        res["median_decision_ms"]["nbvnet"] / res["median_decision_ms"]["unknown_voxels"], rel=1e-9)
+    assert re.search(r"NBV-Net decision / unknown_voxels decision = [0-9.]+ \(target <= 0.1: "
+                     r"(met|NOT met)\); [0-9.]+ x its compute floor", p.stdout)
+    assert re.search(r"nbvnet: forward 50.0 MFLOP, floor [0-9.]+ ms; decision [0-9.]+ ms = "
+                     r"[0-9.]+ x the floor", p.stdout)
 
 
 def test_oracle(work):

@@ -49,6 +49,13 @@ def available() -> bool:
     return _LIB.get() is not None
 
 
+def lanes() -> int | None:
+    """Float lanes of the vectors the built kernel uses (16: AVX-512, 8: AVX2 or generic), the
+    machine's part of the rule; None where it is not built."""
+    lib = _LIB.get()
+    return None if lib is None else int(lib.nbvnet_lanes())
+
+
 class _Net(ctypes.Structure):
     _fields_ = ([(n, ctypes.c_void_p) for n in ("w1", "b1", "w2", "b2", "w3", "b3")]
                 + [("fw", ctypes.c_void_p * 5), ("fb", ctypes.c_void_p * 5),
@@ -117,6 +124,7 @@ class PackedNBVNet:
             net.h[i] = arr(np.zeros(_chunks(f.out_features, ch) * ch, np.float32))
         self.n_classes = fcs[4].out_features
         self.net, self._keep, self.lock = net, keep, threading.Lock()
+        self._ref = ctypes.byref(net)
 
     def __call__(self, grid: np.ndarray, threads: int | None = None) -> np.ndarray:
         """Logits (n_classes,) float32 of one (32, 32, 32) grid (z, y, x) of probabilities."""
@@ -134,7 +142,8 @@ class PackedNBVNet:
         out = np.empty(self.n_classes, np.float32)
         t = torch.get_num_threads() if threads is None else threads
         with self.lock:
-            fn(ctypes.byref(self.net), g.ctypes.data, out.ctypes.data, int(t))
+            fn(self._ref, g.__array_interface__["data"][0], out.__array_interface__["data"][0],
+               int(t))
         return out
 
 

@@ -41,14 +41,16 @@ class NetworkPlanner(Planner):
         """argmax of the logits; among the unvisited classes when ``state.unvisited_only``.
         ``first_choice`` keeps the unconstrained argmax of this call (the network's own pick)."""
         s = self.scores(state)
-        self.first_choice = int(np.argmax(s))
-        return best_unvisited(s, state.visited) if state.unvisited_only else int(np.argmax(s))
+        self.first_choice = int(s.argmax())
+        if state.unvisited_only and state.visited:
+            return best_unvisited(s, state.visited)
+        return self.first_choice
 
     def scores(self, state: State) -> np.ndarray:
         if self._one_grid is not None:
             return self._one_grid(state.prob).astype(np.float64)
         x = dequantise(quantise(state.prob))
-        with self._torch.no_grad():
+        with self._torch.inference_mode():
             t = self._torch.from_numpy(np.ascontiguousarray(x, np.float32))[None, None]
             return self._forward(t)[0].double().numpy()
 

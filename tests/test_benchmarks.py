@@ -127,6 +127,22 @@ def test_evaluate(work, mug):
                      r"[0-9.]+ x the floor", p.stdout)
 
 
+def test_decision(work):
+    """Every path of one NBV-Net decision on the recorded grids: the same argmax as the plain
+    forward, scores equal to float32 rounding, the rule's path among them."""
+    p = bench("decision", "--repeats", 1, "--no-cold-build", work=work)
+    res = last_json(p)
+    assert result(work, "decision")[1] == res
+    assert res["grids"] == 12 and res["cold_build_s"] is None
+    assert {"torch", "torch_inference", "torch_mkldnn", "jit_frozen", "numpy"} <= set(
+        res["median_decision_ms"])
+    assert all(res["same_argmax"].values())
+    assert res["max_abs_diff"]["torch"] == 0 and max(res["max_abs_diff"].values()) < 1e-4
+    assert res["floor_ms"] == pytest.approx(res["forward_mflop"] / res["gemm_gflops"], rel=1e-9)
+    assert res["rule_path"].startswith("kernel") == ("kernel" in res["median_decision_ms"])
+    assert "the rule picks: " in p.stdout and "compute floor" in p.stdout
+
+
 def test_oracle(work):
     """The core data work of one object and the Snakemake data DAG of the same object (in a
     temporary folder) label the same examples."""

@@ -210,6 +210,10 @@ static void fc_sparse(const float* Wp, const float* b, int K, const int* idx, co
         const float* Wc = Wp + (long)c * K * CH;
         for (int t = 0; t < nnz; t++) {
             const float* wr = Wc + (long)idx[t] * CH;
+            if (t + 8 < nnz) {        /* the column 8 inputs on: the gaps defeat the prefetcher */
+                const char* q = (const char*)(Wc + (long)idx[t + 8] * CH);
+                for (int i = 0; i < CH * 4; i += 64) __builtin_prefetch(q + i);
+            }
             const float xv = val[t];
 #pragma GCC unroll 8
             for (int i = 0; i < NW; i++) acc[i] += xv * ld<VW>(wr + i * Lanes<VW>::n);

@@ -1,13 +1,19 @@
 """One-grid NBV-Net inference in one C call: the whole stride-1 network (3 x conv + pool + ReLU,
 5 FC layers) on a single 32^3 grid, for the planner's decision and the benchmark's prediction.
 
-Why: at batch 1 the eager network is dominated by per-operator overhead (PyTorch sends batch-1
-3-D convolutions to a slow im2col path, every op allocates, the FC layers are matrix-vector
-products). Here every convolution is computed straight from a zero-padded planar buffer with
-AVX-512 vectors along x (16 x positions per register, weights broadcast), the 2^3 max-pool, bias
-and ReLU are applied to the 8 conv rows of a pooling window while they are in registers, and the
-FC layers are matrix-vector products over rows padded to 16 floats. The work of each layer is
-split over the threads (one extra ``std::thread`` per call, spin barriers between layers).
+Why: at batch 1 the eager network is dominated by per-operator overhead and by PyTorch sending
+batch-1 3-D convolutions to its slow im2col kernel (``aten::slow_conv3d_forward``: about 70 % of
+the plain forward). Here every convolution is computed straight from a zero-padded planar buffer
+in register tiles of output channels x vectors of x positions (weights broadcast), sized by the
+vector width the machine has: 16 floats with AVX-512, 8 with AVX2 (``nbvnet_lanes``; the tiles
+are chosen so that the accumulators fit the 32 or 16 vector registers). The 4 conv rows of a
+pooling window are max-pooled, biased and ReLU'd into the next layer's padded buffer. The FC
+layers read their input as the list of its nonzero entries (after a ReLU most are exactly 0,
+whose products add exactly nothing) against weights packed input by input in chunks of 8
+vectors of outputs, so a decision reads only the weight columns it needs. The work of each layer
+is split over the threads (one extra ``std::thread`` per call, spin barriers between layers);
+every output is computed by one thread in one order, so 1 and 2 threads give the same bytes, and
+so do the 8- and 16-lane builds.
 
 Exactly the module's maths in eval mode (dropout off): conv value = 27·C products + bias,
 ``max_pool3d(2)``, ReLU, ``Linear`` = W x + b; only the order of floating-point additions differs
@@ -32,6 +38,7 @@ from .build import LazyLibrary
 def _declare(lib: ctypes.CDLL) -> None:
     lib.nbvnet_forward.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
     lib.nbvnet_forward_prob.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int]
+    lib.nbvnet_lanes.restype = ctypes.c_int
 
 
 _LIB = LazyLibrary("nbvnet_infer", _declare, "NBV-Net inference kernel")
@@ -42,6 +49,13 @@ def available() -> bool:
     return _LIB.get() is not None
 
 
+def lanes() -> int | None:
+    """Float lanes of the vectors the built kernel uses (16: AVX-512, 8: AVX2 or generic), the
+    machine's part of the rule; None where it is not built."""
+    lib = _LIB.get()
+    return None if lib is None else int(lib.nbvnet_lanes())
+
+
 class _Net(ctypes.Structure):
     _fields_ = ([(n, ctypes.c_void_p) for n in ("w1", "b1", "w2", "b2", "w3", "b3")]
                 + [("fw", ctypes.c_void_p * 5), ("fb", ctypes.c_void_p * 5),
@@ -50,8 +64,8 @@ class _Net(ctypes.Structure):
                 + [("h", ctypes.c_void_p * 4)])
 
 
-def _pad16(n: int) -> int:
-    return (n + 15) // 16 * 16
+def _chunks(n: int, ch: int) -> int:
+    return (n + ch - 1) // ch
 
 
 class PackedNBVNet:
@@ -61,7 +75,10 @@ class PackedNBVNet:
     :func:`nbvnet_forward` repacks when the module's weights have changed since.
     """
 
-    def __init__(self, model):
+    def __init__(self, model, lib: ctypes.CDLL | None = None):
+        """``lib``: another build of the kernel (the tests run the 16-lane build on any x86
+        machine); by default the one :func:`available` built for this machine."""
+        self.lib = lib or _LIB.get()
         convs = (model.conv1, model.conv2, model.conv3)
         want = ((1, 10), (10, 12), (12, 8))
         for c, (i, o) in zip(convs, want):
@@ -75,7 +92,7 @@ class PackedNBVNet:
         keep = []
 
         def arr(a: np.ndarray) -> int:
-            a = np.ascontiguousarray(a, np.float32)
+            a = aligned(a)
             keep.append(a)
             return a.ctypes.data
 
@@ -84,30 +101,39 @@ class PackedNBVNet:
             w = c.weight.detach().cpu().numpy()                       # (O, C, 3, 3, 3)
             setattr(net, f"w{k}", arr(w.reshape(w.shape[0], w.shape[1], 27).transpose(1, 2, 0)))
             setattr(net, f"b{k}", arr(c.bias.detach().cpu().numpy()))
+        ch = 8 * self.lib.nbvnet_lanes()            # outputs per chunk of the FC weights
+        if fcs[4].out_features > ch or max(f.in_features for f in fcs) > 2048:
+            raise ValueError(f"the kernel runs at most {ch} classes and 2048 FC inputs")
         for i, f in enumerate(fcs):
             w = f.weight.detach().cpu().numpy()
-            kin = _pad16(w.shape[1])
-            wp = np.zeros((w.shape[0], kin), np.float32)
-            wp[:, :w.shape[1]] = w
-            net.fw[i], net.fb[i] = arr(wp), arr(f.bias.detach().cpu().numpy())
-            net.fin[i], net.fout[i] = kin, w.shape[0]
+            n_out, n_in = w.shape
+            nc = _chunks(n_out, ch)
+            wp = np.zeros((nc * ch, n_in), np.float32)
+            wp[:n_out] = w
+            bp = np.zeros(nc * ch, np.float32)
+            bp[:n_out] = f.bias.detach().cpu().numpy()
+            # [chunk][in][ch]: the weights of one input for one chunk of outputs are contiguous
+            net.fw[i] = arr(wp.reshape(nc, ch, n_in).transpose(0, 2, 1))
+            net.fb[i] = arr(bp)
+            net.fin[i], net.fout[i] = n_in, n_out
         net.p1 = arr(np.zeros(34 ** 3, np.float32))
         net.p2 = arr(np.zeros(10 * 18 ** 3, np.float32))
         net.p3 = arr(np.zeros(12 * 10 ** 3, np.float32))
         net.feat = arr(np.zeros(512, np.float32))
         for i, f in enumerate(fcs[:4]):
-            net.h[i] = arr(np.zeros(_pad16(f.out_features), np.float32))
+            net.h[i] = arr(np.zeros(_chunks(f.out_features, ch) * ch, np.float32))
         self.n_classes = fcs[4].out_features
         self.net, self._keep, self.lock = net, keep, threading.Lock()
+        self._ref = ctypes.byref(net)
 
     def __call__(self, grid: np.ndarray, threads: int | None = None) -> np.ndarray:
         """Logits (n_classes,) float32 of one (32, 32, 32) grid (z, y, x) of probabilities."""
-        return self._forward(_LIB.get().nbvnet_forward, grid, np.float32, threads)
+        return self._forward(self.lib.nbvnet_forward, grid, np.float32, threads)
 
     def from_prob(self, prob: np.ndarray, threads: int | None = None) -> np.ndarray:
         """Logits of an occupancy-probability grid (float64), quantised as the training grids are
         (``dequantise(quantise(prob))``, bit for bit) while it is copied in."""
-        return self._forward(_LIB.get().nbvnet_forward_prob, prob, np.float64, threads)
+        return self._forward(self.lib.nbvnet_forward_prob, prob, np.float64, threads)
 
     def _forward(self, fn, grid: np.ndarray, dtype, threads: int | None) -> np.ndarray:
         g = np.ascontiguousarray(grid, dtype)
@@ -116,8 +142,20 @@ class PackedNBVNet:
         out = np.empty(self.n_classes, np.float32)
         t = torch.get_num_threads() if threads is None else threads
         with self.lock:
-            fn(ctypes.byref(self.net), g.ctypes.data, out.ctypes.data, int(t))
+            fn(self._ref, g.__array_interface__["data"][0], out.__array_interface__["data"][0],
+               int(t))
         return out
+
+
+def aligned(a: np.ndarray, align: int = 64) -> np.ndarray:
+    """A float32 C-contiguous copy of ``a`` whose data start on an ``align``-byte boundary (a
+    cache line; NumPy aligns to 16)."""
+    a = np.asarray(a, np.float32)
+    raw = np.empty(a.size * 4 + align, np.uint8)
+    off = -raw.ctypes.data % align
+    out = raw[off:off + a.size * 4].view(np.float32).reshape(a.shape)
+    out[...] = a
+    return out
 
 
 def weights_key(model) -> tuple:

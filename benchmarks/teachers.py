@@ -4,6 +4,8 @@ the ground truth is the strongest teacher, as a fixed-budget planner, against `u
     .venv/bin/python benchmarks/teachers.py                       # the 20 development objects
     .venv/bin/python benchmarks/teachers.py --objects 4 --episodes 3 \
         --planners oracle_free,lookahead_free_sum,unknown_voxels
+    .venv/bin/python benchmarks/teachers.py --planners oracle_free,unknown_voxels \
+        --models nbvnet=results/quick/train/example/nbvnet/best.pt      # networks beside them
 
 The objects are the ``dev`` role of :mod:`nbv.geometry.sources` (pybullet_data meshes, never YCB,
 never the benchmark's test objects): a teacher is chosen here, and the test objects are looked
@@ -56,8 +58,9 @@ def prepare(name: str, preset: str, folder: Path) -> None:
 
 
 def evaluate(name: str, preset: str, mesh_dir: Path, out: Path, planners: list[str],
-             episodes: int, budget: int) -> None:
-    """``nbv.stages.evaluate`` on one prepared object, fixed budget, in ``out``."""
+             settings: list[str]) -> None:
+    """``nbv.stages.evaluate`` on one prepared object, fixed budget, in ``out`` (``settings``:
+    more overrides: the budget, the episodes, the networks' checkpoints)."""
     from nbv.stages import evaluate as stage
 
     if (out / "summary.json").is_file():
@@ -65,8 +68,7 @@ def evaluate(name: str, preset: str, mesh_dir: Path, out: Path, planners: list[s
     stage.run(compose(preset, [f"object={name}", f"io.mesh={mesh_dir / 'mesh.ply'}",
                                f"io.surface={mesh_dir / 'surface.npz'}", f"io.out={out}",
                                f"eval.planners=[{','.join(planners)}]", "eval.protocols=[budget]",
-                               f"eval.budget={budget}", f"eval.n_episodes={episodes}",
-                               "eval.save_grids=false", "eval.progress=false"]))
+                               "eval.save_grids=false", "eval.progress=false", *settings]))
 
 
 def main() -> None:
@@ -77,6 +79,8 @@ def main() -> None:
     ap.add_argument("--budget", type=int, default=5, help="next-best views per episode")
     ap.add_argument("--planners", default=",".join(DEFAULT_PLANNERS),
                     help="comma-separated planner names (unknown_voxels is the baseline)")
+    ap.add_argument("--models", default="",
+                    help="networks beside the teachers: NAME=best.pt[,NAME=best.pt...]")
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--work", type=Path, default=None, help="keep the objects and evaluations here")
     record.add_out(ap)
@@ -86,8 +90,13 @@ def main() -> None:
     from nbv.geometry import sources
 
     planners = [p.strip() for p in a.planners.split(",") if p.strip()]
+    models = dict(m.split("=", 1) for m in a.models.split(",") if m.strip())
+    planners = list(models) + [p for p in planners if p not in models]
     if nbench.BASELINE not in planners:
         planners.append(nbench.BASELINE)
+    settings = [f"eval.budget={a.budget}", f"eval.n_episodes={a.episodes}",
+                *(f"++eval.models.{n}={Path(s).resolve()}"
+                                    for n, s in models.items())]
     names = sources.roles()["dev"][:a.objects]
     work = a.work or Path(tempfile.mkdtemp(prefix="nbv-teachers-"))
     log = record.Log()
@@ -99,8 +108,7 @@ def main() -> None:
         for i, n in enumerate(names):
             t1 = time.perf_counter()
             prepare(n, a.preset, work / "objects" / n)
-            evaluate(n, a.preset, work / "objects" / n, work / "eval" / n, planners, a.episodes,
-                     a.budget)
+            evaluate(n, a.preset, work / "objects" / n, work / "eval" / n, planners, settings)
             dirs.append(work / "eval" / n)
             log.say(f"  [{i + 1}/{len(names)}] {n}: {time.perf_counter() - t1:.1f} s")
         summaries = [json.loads((d / "summary.json").read_text()) for d in dirs]
@@ -125,6 +133,7 @@ def main() -> None:
         log.say(f"{p:>22} " + " ".join(f"{c:>24}" for c in cells) + wtl)
     log.say(f"\n{time.perf_counter() - t0:.0f} s in all")
     figures = {"objects": names, "episodes": a.episodes, "budget": a.budget, "preset": a.preset,
+               "models": models,
                "coverage": res["coverage"], "per_object": res["per_object"], "role": "dev"}
     log.write("teachers", figures, a.out)
     k = min(3, a.budget)

@@ -16,7 +16,9 @@ preset's sensor and view sphere unless ``--preset``); the tables are :func:`nbv.
 mean coverage after 1..budget views with a 95 % interval over objects, the paired difference to
 ``unknown_voxels`` with a paired bootstrap interval, wins / ties / losses. Writes
 benchmarks/results/teachers.md (``--out``: another folder); ``--work DIR`` keeps the prepared
-meshes and evaluation folders (a rerun reuses them).
+meshes and evaluation folders (a rerun reuses them). ``--role test`` runs the benchmark's TEST
+objects instead, for a teacher already chosen here (once per configuration), into
+benchmarks/results/teachers_test.md.
 """
 
 from __future__ import annotations
@@ -74,7 +76,9 @@ def evaluate(name: str, preset: str, mesh_dir: Path, out: Path, planners: list[s
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--objects", type=int, default=None, help="the first N development objects")
+    ap.add_argument("--objects", type=int, default=None, help="the first N objects of the role")
+    ap.add_argument("--role", choices=("dev", "test"), default="dev",
+                    help="the development objects (choose here) or the test objects (once)")
     ap.add_argument("--episodes", type=int, default=10, help="random initial views per object")
     ap.add_argument("--budget", type=int, default=5, help="next-best views per episode")
     ap.add_argument("--planners", default=",".join(DEFAULT_PLANNERS),
@@ -97,10 +101,11 @@ def main() -> None:
     settings = [f"eval.budget={a.budget}", f"eval.n_episodes={a.episodes}",
                 *(f"++eval.models.{n}={Path(s).resolve()}"
                                     for n, s in models.items())]
-    names = sources.roles()["dev"][:a.objects]
+    names = sources.roles()[a.role][:a.objects]
+    what = {"dev": "development", "test": "test"}[a.role]
     work = a.work or Path(tempfile.mkdtemp(prefix="nbv-teachers-"))
     log = record.Log()
-    log.say(f"teachers on {len(names)} development objects ({a.preset} preset), "
+    log.say(f"teachers on {len(names)} {what} objects ({a.preset} preset), "
             f"{a.episodes} episodes each, fixed budget {a.budget}: {', '.join(planners)}")
     t0 = time.perf_counter()
     dirs = []
@@ -134,8 +139,8 @@ def main() -> None:
     log.say(f"\n{time.perf_counter() - t0:.0f} s in all")
     figures = {"objects": names, "episodes": a.episodes, "budget": a.budget, "preset": a.preset,
                "models": models,
-               "coverage": res["coverage"], "per_object": res["per_object"], "role": "dev"}
-    log.write("teachers", figures, a.out)
+               "coverage": res["coverage"], "per_object": res["per_object"], "role": a.role}
+    log.write("teachers" if a.role == "dev" else "teachers_test", figures, a.out)
     k = min(3, a.budget)
     print(json.dumps({"objects": len(names), "planners": res["planners"], "views": k,
                       "coverage": {p: res["coverage"][p][k - 1]["mean"] for p in res["planners"]}}))

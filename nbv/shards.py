@@ -113,16 +113,8 @@ def write_shard(path: str | os.PathLike, grids: np.ndarray, fields: dict[str, np
         if a.shape != (n,):
             raise NBVError(f"shard {path}: field {k!r} has shape {a.shape}, expected ({n},)")
         arrays[k] = a
-    for k, dt in PER_CLASS.items():
-        a = np.asarray(fields[k], dtype=dt).reshape(n, -1) if n else \
-            np.zeros((0, NUM_CLASSES), dtype=dt)
-        if a.shape != (n, NUM_CLASSES):
-            raise NBVError(f"shard {path}: field {k!r} has shape {a.shape}, expected ({n}, "
-                           f"{NUM_CLASSES})")
-        arrays[k] = a
-    for k, dt in PER_CLASS_OPTIONAL.items():
-        if k not in fields:
-            continue
+    per_class = {**PER_CLASS, **{k: dt for k, dt in PER_CLASS_OPTIONAL.items() if k in fields}}
+    for k, dt in per_class.items():
         a = np.asarray(fields[k], dtype=dt).reshape(n, -1) if n else \
             np.zeros((0, NUM_CLASSES), dtype=dt)
         if a.shape != (n, NUM_CLASSES):

@@ -40,6 +40,13 @@ class Frozen(Mapping):
         return f"Frozen({self._data!r})"
 
 
+def known(cls: type, data: Mapping) -> dict:
+    """The items of the plain mapping ``data`` that name a field of the dataclass ``cls`` (what a
+    spec's ``from_config`` takes of its config group; the other keys are another's)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return {k: v for k, v in data.items() if k in names}
+
+
 def plain(node: Any) -> Any:
     """A config node (or plain value) as plain Python data: mappings as dicts, lists as lists,
     interpolations resolved."""

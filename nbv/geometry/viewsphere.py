@@ -6,12 +6,13 @@ camera's x (right), y (down) and z (optical axis) in world coordinates (camera -
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
 
 from ..io import NBVError
+from ..specs import known
 
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))  # radians, ~137.5 deg
 
@@ -100,8 +101,7 @@ class ViewSphereSpec:
     @classmethod
     def from_config(cls, viewsphere: Mapping) -> "ViewSphereSpec":
         """From the plain data of ``viewsphere`` (keys it has no field for are ignored)."""
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in viewsphere.items() if k in names})
+        return cls(**known(cls, viewsphere))
 
 
 def view_set(vs: ViewSphereSpec) -> tuple[np.ndarray, np.ndarray]:

@@ -21,7 +21,7 @@ is the only place the update is written.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Mapping
 
@@ -29,6 +29,7 @@ import numpy as np
 
 from ..geometry.render import Camera, Perception
 from ..io import NBVError
+from ..specs import known
 
 HIT, MISS, NONE = 1, -1, 0
 
@@ -53,8 +54,7 @@ class GridSettings:
     @classmethod
     def from_config(cls, grid: Mapping) -> "GridSettings":
         """From the plain data of ``grid`` (keys it has no field for are ignored)."""
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in grid.items() if k in names})
+        return cls(**known(cls, grid))
 
 
 @dataclass(frozen=True)

@@ -101,8 +101,11 @@ _OPEN_KEYS = re.compile(r"^eval\.models\.")
 
 
 def check_added_keys(base: list[str], extra: list[str]) -> None:
-    """Refuse a ``+KEY=``/``++KEY=`` override of ``hydra=`` that adds an option no stage reads (a
-    typo would otherwise pass silently and only rename the results folder)."""
+    """Refuse a ``+KEY=``/``++KEY=`` override of ``hydra=`` that adds an option no stage reads to
+    a node of the config, or a new top-level option (a typo would otherwise pass silently and
+    only rename the results folder). Keys under a top-level name of the user's own
+    (``+db.password=...``, ``+run.note=...``) pass: no stage reads them, and the tracking logs
+    them (credential-looking ones redacted, :mod:`nbv.mlflow_store`)."""
     from omegaconf import OmegaConf
 
     adds = [(e, m.group(1)) for e in extra
@@ -112,6 +115,8 @@ def check_added_keys(base: list[str], extra: list[str]) -> None:
         return
     cfg = _compose(base)
     for e, key in adds:
+        if "." in key and key.split(".")[0] not in cfg:
+            continue        # a namespace of the user's own (``+db.password=``): logged, redacted
         if OmegaConf.select(cfg, key, default="__missing__") == "__missing__":
             parent = key.rpartition(".")[0]
             node = OmegaConf.select(cfg, parent) if parent else cfg

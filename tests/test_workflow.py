@@ -478,3 +478,17 @@ def test_config_digest_follows_what_each_stage_reads():
     assert not dagger_on("quick", base)
     on = {**base, "hydra": ["train.dagger_at=[2]"]}
     assert dagger_on(folder_of("quick", on), on)
+
+
+def test_added_keys_of_a_users_own_namespace_pass_and_typos_in_the_config_do_not():
+    """``+db.password=...`` (a top-level name of the user's own: logged, redacted) passes; a key
+    added under a node of the config, or a new top-level key, is refused by name."""
+    from nbv.io import NBVError
+    from nbv.workflow import check_added_keys
+
+    base = ["experiment=quick"]
+    check_added_keys(base, ["+db.password=x", "++run.note=y", "++eval.models.extra=a.pt"])
+    for bad, msg in (("+train.foo=1", "train.foo is no option"), ("+seeds=3", "seeds is no option"),
+                     ("++grid.resolutoin=16", "grid.resolutoin is no option")):
+        with pytest.raises(NBVError, match=msg):
+            check_added_keys(base, [bad])

@@ -375,9 +375,13 @@ def test_models_come_from_conf_model(tmp_path):
                 f"train.seed={s} >") in p.stdout
     assert f"'++eval.models.nbvnet=[{t}/seed3/best.pt,{t}/seed0/best.pt]'" in p.stdout
     assert not [ln for ln in p.stdout.splitlines() if "python -m nbv" in ln and "dag_" in ln]
-    for bad in ("[]", "[1,1]", "[-2]", "[a]"):
+    for bad in ("[]", "[1,1]", "[-2]"):
         p = dry(tmp_path, "--config", f'hydra=["train.dag_seeds={bad}"]', ok=False)
         assert "train.dag_seeds=" in p.stdout + p.stderr and "distinct" in p.stdout + p.stderr
+    # a seed that is no integer: the schema refuses it when the config is composed
+    p = dry(tmp_path, "--config", 'hydra=["train.dag_seeds=[a]"]', ok=False)
+    assert ("hydra: Error merging override train.dag_seeds=[a]: Value 'a' of type 'str' could not "
+            "be converted to Integer") in p.stdout + p.stderr
     p = dry(tmp_path, "--config", "models=[nbvnet,resnet50]", ok=False)
     err = p.stdout + p.stderr
     assert "'resnet50' is not a network of conf/model/" in err and "nbvnet_stride2" in err

@@ -71,23 +71,12 @@ def _popcount(bits: np.ndarray) -> np.ndarray:
     return np.bitwise_count(bits).sum(axis=-1, dtype=np.int64)
 
 
-def best_continuation(seen: np.ndarray, acc: np.ndarray, allowed: np.ndarray, depth: int,
-                      test=None, acc_near: np.ndarray | None = None,
-                      near: np.ndarray | None = None) -> int:
-    """The most reference points covered after adding up to ``depth`` distinct views of the
-    ``allowed`` (C,) bool rows of ``seen`` (C, nb) to the packed mask ``acc`` (nb,). Coverage
-    never falls by adding a view, so the best uses min(depth, allowed) of them. ``test``:
-    ``test(acc_near) -> (C,) bool`` (the candidate test), applied with gain > 0 at every step,
-    ``acc_near`` growing by the ``near`` row of each step (a step nothing passes ends it).
-    Seven parameters: the recursion's state (mask, allowed rows, depth) with the optional
-    candidate test's own three, which are None together."""
-    return Search(seen, test, near).best(acc, allowed, depth, acc_near)
-
-
 class Search:
     """Exhaustive search over the continuations of distinct views (rows of ``seen`` (C, nb),
-    packed reference masks), with the optional candidate ``test`` (see
-    :func:`best_continuation`) and the class views' ``near`` rows it needs. ``cumulative``: the
+    packed reference masks; coverage never falls by adding a view, so the best uses
+    min(depth, allowed) of them), with the optional candidate ``test``: ``test(acc_near) -> (C,)
+    bool``, applied with gain > 0 at every step, ``acc_near`` growing by the class views' ``near``
+    row of each step (a step nothing passes ends the continuation). ``cumulative``: the
     value of a continuation is the sum of the points covered after each of its steps (a step
     with no view left, or none passing the test, keeps the coverage), else the points covered
     after its last step."""

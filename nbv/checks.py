@@ -60,10 +60,18 @@ def check_objects(cfg: DictConfig) -> None:
         raise NBVError(f"objects: {', '.join(leak)} is both a training object and a held-out test "
                        "object (objects.test): the evaluation would measure objects the networks "
                        "saw; remove it from the training objects")
-    if o.get("source") == "pybullet":     # the benchmark's test objects never train
-        from .geometry.sources import check_not_test
+    if o.get("source") in ("pybullet", "mixed"):     # the benchmark's test objects never train
+        from .geometry.sources import check_not_test, training_random
 
         check_not_test(train, "objects.train")
+        if o.get("source") == "mixed":
+            n = o.get("random_train", 0)
+            if isinstance(n, bool) or not isinstance(n, int):
+                raise NBVError(f"objects.random_train={n!r}: expected an integer")
+            extra = sorted(set(map(str, train)) & set(training_random(n)))
+            if extra:
+                raise NBVError(f"objects.train: {', '.join(extra)} is also drawn by "
+                               f"objects.random_train={n}; list it once")
     _num(cfg, "objects.poses", 1, integer=True)
     s = o.get("scale")            # no type of a schema: null, a number or a word
     if s is not None and s != "auto":

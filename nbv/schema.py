@@ -215,6 +215,21 @@ class ObjectsSchema:
 
 
 @dataclass
+class MixedObjectsSchema:
+    """``conf/objects/ycb_pybullet.yaml``: YCB objects and the random objects of pybullet_data
+    (source ``mixed``; ``random_train``: how many of the ``train`` role join the training list)."""
+    source: str = MISSING
+    dir: Optional[str] = MISSING
+    poses: Optional[int] = MISSING
+    pose_faces: bool = MISSING
+    scale: Any = MISSING                  # null | a factor | auto (the YCB meshes'; pybullet: auto)
+    auto_extent: Optional[Number] = MISSING
+    random_train: int = MISSING
+    train: List[str] = MISSING
+    test: List[str] = MISSING
+
+
+@dataclass
 class DirObjectsSchema:
     """``conf/objects/dir.yaml``: a user's folder of meshes (no poses; its own key order)."""
     source: str = MISSING
@@ -234,6 +249,7 @@ SCHEMAS: dict[str, type] = {
     "eval": EvalSchema,
     "objects": ObjectsSchema,
     "objects_dir": DirObjectsSchema,
+    "objects_mixed": MixedObjectsSchema,
 }
 """name -> dataclass, stored as ``schema/<name>``: a group of its own, so that no schema is an
 option of the group it types (``grid=...`` lists and takes only ``conf/grid/*.yaml``). A YAML file

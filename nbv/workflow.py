@@ -186,6 +186,10 @@ def object_sets(preset: str, config: dict) -> tuple[list[str], list[str]]:
         raise NBVError("objects=[]: empty; name at least one training object (or leave it out "
                        "for the preset's own)")
     train = list(given) if given is not None else list(cfg.objects.train)
+    if given is None and cfg.objects.get("source") == "mixed":    # objects.random_train
+        from .geometry.sources import training_random
+
+        train += training_random(int(cfg.objects.get("random_train") or 0))
     test = list(cfg.objects.test)
     dup = sorted({str(n) for n in train if train.count(n) > 1})
     if dup:
@@ -253,7 +257,8 @@ def mesh_source(preset: str, name: str, config: dict) -> list[str]:
     try:
         if is_custom(preset, config):
             return [str(resolve_object(base_name(name), "dir", config["meshes"]))]
-        return [str(resolve_object(base_name(name), "ycb", None))]
+        source = str(compose_preset(preset, config).objects.get("source") or "ycb")
+        return [str(resolve_object(base_name(name), source, None))]
     except NBVError:
         return []
 

@@ -21,7 +21,8 @@ from .conftest import make_cfg
 
 REPO = Path(__file__).resolve().parent.parent
 GROUP_OF = {"sensor": "sensor", "viewsphere": "viewsphere", "grid": "grid", "oracle": "oracle",
-            "train": "train", "eval": "eval", "objects": "objects", "objects_dir": "objects"}
+            "train": "train", "eval": "eval", "objects": "objects", "objects_dir": "objects",
+            "objects_mixed": "objects"}
 
 
 def _options(group: str) -> list[str]:
@@ -36,7 +37,8 @@ def test_every_option_of_a_group_is_typed_by_its_schema(group):
     for option in _options(group):
         extra = ["objects.dir=/m"] if option == "dir" else []
         cfg = make_cfg(f"{group}={option}", *extra)
-        cls = schema.DirObjectsSchema if option == "dir" else schema.SCHEMAS[group]
+        cls = {"dir": schema.DirObjectsSchema, "ycb_pybullet": schema.MixedObjectsSchema}.get(
+            option, schema.SCHEMAS[group])
         assert OmegaConf.get_type(cfg, group) is cls, (group, option)
         assert list(cfg[group].keys()) == [f.name for f in dataclasses.fields(cls)], option
         assert not OmegaConf.missing_keys(cfg[group]), (group, option)

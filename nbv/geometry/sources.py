@@ -74,6 +74,28 @@ def random_name(i: int) -> str:
     return f"{RANDOM_PREFIX}{int(i):03d}"
 
 
+def is_source_object(name: str) -> bool:
+    """Whether ``name`` (a pose instance by its base name) names an object of this source: an
+    everyday mesh or ``rnd_000`` .. ``rnd_999``."""
+    from .poses import base_name
+
+    n = base_name(str(name))
+    return n in EVERYDAY or (n.startswith(RANDOM_PREFIX) and len(n) == len(RANDOM_PREFIX) + 3
+                             and n[len(RANDOM_PREFIX):].isdigit())
+
+
+def training_random(n: int, seed: int = SEED) -> list[str]:
+    """``n`` random objects of the ``train`` role (``objects.random_train``), drawn by ``seed``
+    like the roles and sorted by name; a larger ``n`` keeps the objects of a smaller one."""
+    train = roles()["train"]
+    n = int(n)
+    if not 0 <= n <= len(train):
+        raise NBVError(f"objects.random_train={n}: expected 0 .. {len(train)} (the random objects "
+                       "of the train role, nbv.geometry.sources)")
+    key = lambda x: hashlib.sha256(f"{seed}:train:{x}".encode()).hexdigest()   # noqa: E731
+    return sorted(sorted(train, key=key)[:n])
+
+
 def random_objects() -> list[str]:
     """The random objects the mesh loader accepts (999 of 1,000), by number."""
     return [n for n in (random_name(i) for i in range(N_RANDOM)) if n not in REFUSED]

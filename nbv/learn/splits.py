@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ..geometry.poses import base_name
+from ..geometry.sources import check_not_test
 from ..io import NBVError
 
 
@@ -120,6 +121,12 @@ def make_split(objects, spec: SplitSpec = SplitSpec()
         tr, te = rest[a], rest[b]
     else:
         tr = tr[~is_val[tr]]
+    # the benchmark's roles (nbv.geometry.sources): a development object may only choose (the
+    # validation objects), a test object never enters at all
+    fitted = sorted(set(objects[tr.numpy()].tolist()) | set(objects[te.numpy()].tolist()))
+    check_not_test(fitted, "the training and test split's objects (not train.val_objects)",
+                   also_dev=True)
+    check_not_test(val, "train.val_objects")
     info.update(n_train=int(len(tr)), n_test=int(len(te)), val_objects=val, n_val=int(len(va)))
     return tr, te, va, info
 

@@ -16,7 +16,8 @@ from .. import tracking
 from ..app import Timer, clean_errors, hydra_app, need, to_dict
 from ..io import NBVError, atomic_path, save_npz, sha256_file, short_write, write_json
 from ..checks import check_data_config, check_objects
-from ..geometry.mesh import check_fits_viewsphere, load_mesh, o3d, resolve_object, sample_surface
+from ..geometry.mesh import (check_fits_viewsphere, load_mesh, o3d, object_scale, resolve_object,
+                             sample_surface)
 from ..geometry.poses import pose_rotation, posed, split_pose
 
 
@@ -31,7 +32,7 @@ def prepare(cfg: DictConfig) -> dict:
     with tracking.job_run("prepare", cfg.preset, to_dict(cfg), {"object": name},
                           enabled=cfg.tracking, journal=True) as run:
         with t("load"):
-            scale = cfg.objects.get("scale")
+            scale = object_scale(base, cfg.objects.source, cfg.objects.get("scale"))
             mesh = load_mesh(src, scale=scale,
                              auto_extent=float(cfg.objects.get("auto_extent") or 0.166))
             factor = mesh.scale

@@ -20,7 +20,8 @@ from .tables import curves, read_csv  # noqa: E402
 
 OCCUPIED = (0.12, 0.35, 0.85, 0.9)   # blue, as in the paper's figures
 UNKNOWN = (0.93, 0.62, 0.0, 0.35)    # orange, translucent
-COLORS = {"oracle": "#111111", "oracle_free": "#6b3fa0", "random": "#c9b400",
+COLORS = {"oracle": "#111111", "oracle_free": "#6b3fa0", "lookahead_free_sum": "#8c564b",
+          "random": "#c9b400",
           "unknown_voxels": "#2a9d3a", "entropy_ig": "#d62728",
           **{n.name: n.color for n in NETWORKS.values()}}
 # the networks are drawn last, thicker and with markers, so that one equal to a baseline (or to

@@ -4,4 +4,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+# reproduce_paper: its expected training time on this machine first (nbv/estimate.py)
+.venv/bin/python -m nbv.estimate --cores "$(nproc)" "$@" || true
 exec .venv/bin/snakemake --cores all "$@"

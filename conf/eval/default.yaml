@@ -8,6 +8,8 @@ planners:            # in this order in every table; networks come from `models`
   - fc
   - oracle            # ground-truth coverage gain under the paper's constraints (upper bound)
   - oracle_free       # the same without the overlap / keypoint constraints
+  - lookahead_free_sum  # the teacher of objects=ycb_pybullet: the best 2-view continuation's summed
+                      # coverage, without the constraints (docs/evaluation.md, "Planners")
   - random            # uniform among the unvisited classes, seeded by (seed, episode, visited)
   - unknown_voxels    # classic: unknown voxels seen (rays stop at occupied voxels)
   - entropy_ig        # classic: occlusion-aware entropy information gain (Isler et al. 2016)

@@ -49,7 +49,8 @@ dagger_budget: 5        # DAgger: next-best views per rollout (the states after 
 dagger_starts: null     # DAgger: initial views per training instance that roll out, spread along the
                         # spiral (null: all of them)
 dagger_data: null       # DAgger: folder with renders/ and objects/ (null: <io.index>/../..)
-early_stopping: null    # patience in epochs on test accuracy (null: off)
+early_stopping: 25      # patience: stop after this many epochs without a better selection metric
+                        # (select_metric on the validation objects; null: off), epochs the cap
 precision: fp32         # fp32 | bf16 (autocast + oneDNN bf16 matmul/conv; check it stays equivalent)
 fused_adam: true        # fused Adam kernel (same update, one pass over the parameters)
 device: auto            # auto: CUDA when present, else CPU

@@ -87,6 +87,8 @@ def main() -> None:
                     help="networks beside the teachers: NAME=best.pt[,NAME=best.pt...]")
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--work", type=Path, default=None, help="keep the objects and evaluations here")
+    ap.add_argument("--name", default=None, help="the result file's name (default: teachers, "
+                    "or teachers_test with --role test)")
     record.add_out(ap)
     a = ap.parse_args()
 
@@ -133,14 +135,14 @@ def main() -> None:
                 else ""
             cells.append(f"{r['mean']:6.2f}{d}")
         r3 = res["coverage"][p][min(3, a.budget) - 1]
-        wtl = f"  W/T/L@{r3['views']} {r3['wins']}/{r3['ties']}/{r3['losses']}" if "wins" in r3 \
-            else ""
+        wtl = (f"  W/T/L@{r3['views']} {r3['wins']}/{r3['ties']}/{r3['losses']}, within 1 "
+               f"point {r3['within']}/{res['n_objects']}") if "wins" in r3 else ""
         log.say(f"{p:>22} " + " ".join(f"{c:>24}" for c in cells) + wtl)
     log.say(f"\n{time.perf_counter() - t0:.0f} s in all")
     figures = {"objects": names, "episodes": a.episodes, "budget": a.budget, "preset": a.preset,
                "models": models,
                "coverage": res["coverage"], "per_object": res["per_object"], "role": a.role}
-    log.write("teachers" if a.role == "dev" else "teachers_test", figures, a.out)
+    log.write(a.name or ("teachers" if a.role == "dev" else "teachers_test"), figures, a.out)
     k = min(3, a.budget)
     print(json.dumps({"objects": len(names), "planners": res["planners"], "views": k,
                       "coverage": {p: res["coverage"][p][k - 1]["mean"] for p in res["planners"]}}))

@@ -103,8 +103,10 @@ def compute(summaries: list[dict], baseline: str = BASELINE, resamples: int = st
             if i != b:
                 d, dlo, dhi = stats.paired_bootstrap(C[i, :, v], C[b, :, v], resamples, seed, level)
                 w, t, l_ = stats.win_tie_loss(C[i, :, v], C[b, :, v], tie)
+                within = int(np.sum(np.asarray(C[i, :, v]) - np.asarray(C[b, :, v])
+                                    >= -stats.WITHIN_POINTS))
                 row.update({"diff": d, "diff_low": dlo, "diff_high": dhi,
-                            "wins": w, "ties": t, "losses": l_})
+                            "wins": w, "ties": t, "losses": l_, "within": within})
             rows.append(row)
         per[p] = rows
     return {"schema": "nbv-benchmark/1", "objects": objects, "n_objects": len(objects),
@@ -134,18 +136,20 @@ def headline_rows(res: dict, views=HEADLINE_VIEWS) -> tuple[list[str], list[list
     base = res["baseline"]
     hdr = (["planner"] + [f"after {v} (%)" for v in views]
            + [f"Δ {base} after {v} (points)" for v in views]
-           + [f"W / T / L after {v}" for v in views])
+           + [f"W / T / L after {v}" for v in views]
+           + [f"within {stats.WITHIN_POINTS:g} point after {v}" for v in views])
     rows = []
     for p in res["planners"]:
         r = [p] + [_ci(_row(res, p, v)["mean"], _row(res, p, v)["ci_low"],
                        _row(res, p, v)["ci_high"]) for v in views]
         if p == base:
-            r += ["–"] * (2 * len(views))
+            r += ["–"] * (3 * len(views))
         else:
             r += [_diff(_row(res, p, v)["diff"], _row(res, p, v)["diff_low"],
                         _row(res, p, v)["diff_high"]) for v in views]
             r += [f"{_row(res, p, v)['wins']} / {_row(res, p, v)['ties']} / "
                   f"{_row(res, p, v)['losses']}" for v in views]
+            r += [f"{_row(res, p, v).get('within', '?')} / {res['n_objects']}" for v in views]
         rows.append(r)
     return hdr, rows
 

@@ -19,6 +19,7 @@ LEVEL = 0.95          # interval coverage
 RESAMPLES = 10_000    # paired bootstrap resamples of the objects
 SEED = 0              # the bootstrap's random generator (numpy default_rng)
 TIE_POINTS = 0.1      # |a - b| <= this many percentage points of coverage: a tie
+WITHIN_POINTS = 1.0   # a - b >= -this: within a point of the baseline (issue 32's target)
 
 
 def _values(x, name: str = "values") -> np.ndarray:

@@ -196,7 +196,7 @@ def test_dry_run_plans_one_evaluation_per_test_object_and_the_summary(tmp_path):
     assert "++eval.models.nbvnet=results/quick/train/example/nbvnet/best.pt" in c
     shipped = REPO / "nbv" / "data" / "nbvnet_paper.pt"          # what `nbv plan` ships
     assert f"++eval.models.nbvnet_shipped={shipped}" in c
-    assert "'eval.planners=[nbvnet,nbvnet_shipped,oracle,oracle_free,random,unknown_voxels," \
+    assert "'eval.planners=[nbvnet,nbvnet_shipped,oracle,oracle_free,lookahead_free_sum,random,unknown_voxels," \
            "entropy_ig]'" in c
     assert "'eval.protocols=[budget]'" in c
     prep = [c for c in p.stdout.splitlines() if "nbv.stages.prepare" in c and "benchmark/" in c]
@@ -266,6 +266,8 @@ def test_summary_stage_writes_the_tables_with_the_right_values(tmp_path):
     assert rows["net"]["Δ unknown_voxels after 3 (points)"] == f"{d:+.2f} [{dlo:+.2f}, {dhi:+.2f}]"
     assert rows["net"]["W / T / L after 3"] == "2 / 1 / 0"
     assert rows["random"]["W / T / L after 3"] == "0 / 0 / 3"
+    assert rows["net"]["within 1 point after 3"] == "3 / 3"          # 96-95, 93-92, 97.95-98
+    assert rows["random"]["within 1 point after 3"] == "0 / 3"       # 5, 7 and 3 points below
     assert rows["unknown_voxels"]["Δ unknown_voxels after 3 (points)"] == "–"
     cov = list(csv.DictReader(open(out / "coverage.csv")))
     assert len(cov) == 3 * 3                                        # planners x views 1..3

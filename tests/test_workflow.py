@@ -354,7 +354,7 @@ def test_models_come_from_conf_model(tmp_path):
     assert "results/quick/train/example/nbvnet/best.pt" in p.stdout
     assert "results/quick/train/example/voxnet/" not in p.stdout
     assert "results/quick/train/example/fc/" not in p.stdout
-    assert "'eval.planners=[nbvnet,oracle,oracle_free,random,unknown_voxels,entropy_ig]'" \
+    assert "'eval.planners=[nbvnet,oracle,oracle_free,lookahead_free_sum,random,unknown_voxels,entropy_ig]'" \
         in p.stdout
     p = dry(tmp_path, "--config", "models=[nbvnet,fc]")
     q = f"quick-{digest(['--config models=[nbvnet,fc]'])}"

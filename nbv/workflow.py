@@ -158,7 +158,7 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
     skip = set(_NOT_RESULTS) | set(STAGE_SKIPS[stage])
     keep = {k: OmegaConf.to_container(cfg[k], resolve=True) if OmegaConf.is_config(cfg[k])
             else cfg[k] for k in cfg if k not in skip}
-    for k in ("train", "test"):      # each job's objects are its wildcards and inputs
+    for k in ("train", "test", "random_train"):   # each job's objects: its wildcards and inputs
         keep.get("objects", {}).pop(k, None)
     for k in ("dag_models", "dag_splits", "dag_seeds"):   # which jobs exist, not what one computes
         keep.get("train", {}).pop(k, None)

@@ -5,7 +5,7 @@ with its start-up, against the plain PyTorch forward and the compute floor.
                                             [--torch-compile] [--no-cold-build]
 
 The grids are the recorded ones of ``tests/data/shipped_choices.npz``, the network the shipped
-NBV-Net (``nbv/data/nbvnet_paper.pt``; ``--model``: another checkpoint). Every path is timed on
+NBV-Net (``nbv/data/nbvnet.pt``; ``--model``: another checkpoint). Every path is timed on
 the same grids, interleaved grid by grid, each call a whole decision: quantise the grid as the
 training data are, the forward, the argmax. The paths:
 
@@ -152,7 +152,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=20, help="calls per grid and path")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--model", type=Path, default=REPO / "nbv" / "data" / "nbvnet_paper.pt")
+    ap.add_argument("--model", type=Path, default=REPO / "nbv" / "data" / "nbvnet.pt")
     ap.add_argument("--torch-compile", action="store_true", help="also time torch.compile")
     ap.add_argument("--no-cold-build", action="store_true",
                     help="do not time the kernel's compilation into an empty cache")

@@ -4,7 +4,7 @@ decision) for a stored grid and for point clouds, with the shipped model.
     python benchmarks/plan.py [--runs 5] [--grid results/quick/shards/025_mug.npz]
 
 The clouds are rendered here from a box at the paper preset's sensor (two views). The shipped
-NBV-Net runs in NumPy (`nbv.planning.numpy_net`); `--model nbv/data/nbvnet_paper.pt` forces the
+NBV-Net runs in NumPy (`nbv.planning.numpy_net`); `--model nbv/data/nbvnet.pt` forces the
 PyTorch path, timed too. As this machine's floor it times a bare `python -c "import numpy"`
 (interpreter and NumPy start-up, which every run pays) and, for the PyTorch path, a bare
 `python -c "import torch"`. Writes benchmarks/results/plan.md (``--out``: another folder).
@@ -66,7 +66,7 @@ def main() -> None:
     cases = {}
     if (REPO / a.grid).exists():
         cases["grid"] = nbv + [a.grid, "--index", "5"]
-        cases["grid_torch"] = cases["grid"] + ["--model", "nbv/data/nbvnet_paper.pt"]
+        cases["grid_torch"] = cases["grid"] + ["--model", "nbv/data/nbvnet.pt"]
     else:
         log.say(f"(no {a.grid}: run the quick preset first for the grid case)")
     with tempfile.TemporaryDirectory() as d:

@@ -33,7 +33,7 @@ from .tables import write_table
 BASELINE = "unknown_voxels"      # the classic utility every planner is compared with
 HEADLINE_VIEWS = (3, 5)          # next-best views of the headline table
 TIE_VIEWS = 3                    # the per-object table's views
-SHIPPED = "nbvnet_shipped"       # the shipped network's planner name (nbv/data/nbvnet_paper.pt)
+SHIPPED = "nbvnet_shipped"       # the shipped network's planner name (nbv/data/nbvnet.pt)
 
 
 def load_summaries(eval_dirs) -> list[dict]:

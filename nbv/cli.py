@@ -6,7 +6,7 @@
 
 Settings come from ``conf/`` (the paper preset by default, as the shipped model was trained), with
 Hydra overrides after ``--set``. Without ``--model`` the network is the shipped NBV-Net
-(``nbv/data/nbvnet_paper.pt``, see its model card ``nbv/data/MODEL_CARD.md``); with it, the
+(``nbv/data/nbvnet.pt``, see its model card ``nbv/data/MODEL_CARD.md``); with it, the
 network its checkpoint records (``--planner``, if given, must name that network). Output: JSON
 on stdout (and in ``--out``). Units: metres, object frame.
 

@@ -17,7 +17,7 @@ from typing import Mapping
 from .io import NBVError
 
 CONF_MODEL = Path(__file__).resolve().parent.parent / "conf" / "model"
-SHIPPED_MODEL = Path(__file__).parent / "data" / "nbvnet_paper.pt"
+SHIPPED_MODEL = Path(__file__).parent / "data" / "nbvnet.pt"
 """The NBV-Net that `nbv plan` and `nbv reconstruct` use without ``--model`` (its model card:
 ``nbv/data/MODEL_CARD.md``)."""
 SHIPPED_WEIGHTS = SHIPPED_MODEL.with_suffix(".npz")

@@ -194,7 +194,7 @@ def test_dry_run_plans_one_evaluation_per_test_object_and_the_summary(tmp_path):
     assert objs == sorted(test)
     c = evals[0]
     assert "++eval.models.nbvnet=results/quick/train/example/nbvnet/best.pt" in c
-    shipped = REPO / "nbv" / "data" / "nbvnet_paper.pt"          # what `nbv plan` ships
+    shipped = REPO / "nbv" / "data" / "nbvnet.pt"          # what `nbv plan` ships
     assert f"++eval.models.nbvnet_shipped={shipped}" in c
     assert "'eval.planners=[nbvnet,nbvnet_shipped,oracle,oracle_free,lookahead_free_sum,random,unknown_voxels," \
            "entropy_ig]'" in c

@@ -379,7 +379,7 @@ def test_fast_decision_equals_the_plain_forward_on_the_recorded_grids():
 
     repo = Path(__file__).resolve().parents[1]
     rec = np.load(repo / "tests" / "data" / "shipped_choices.npz")
-    shipped = load_network(repo / "nbv" / "data" / "nbvnet_paper.pt", "nbvnet").model
+    shipped = load_network(repo / "nbv" / "data" / "nbvnet.pt", "nbvnet").model
     torch.manual_seed(11)
     for m, choices in ((shipped, rec["choices"].tolist()), (NBVNet().eval(), None)):
         fast = NetworkPlanner(m, "n")

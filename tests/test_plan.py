@@ -164,8 +164,9 @@ def test_shipped_model_loads_and_keeps_its_recorded_choices(repo):
             s = net.scores(State(rec["grids"][0] / 254.0, (), 0, None, False))
             assert np.allclose(s, rec["scores0"], atol=1e-3)
     card = (SHIPPED_MODEL.parent / "MODEL_CARD.md").read_text()
-    for word in ("commit", "epochs", "accuracy", "snakemake reproduce_paper"):
-        assert word in card
+    for word in ("commit", "epochs", "**Teacher**", "**Development objects**",
+                 "**Benchmark test objects**", ".venv/bin/snakemake", "scripts/ship_model.py"):
+        assert word in card, word
 
 
 def test_console_script_is_declared(repo):

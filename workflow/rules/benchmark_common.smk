@@ -10,7 +10,7 @@ from nbv.io import NBVError as BenchError
 
 # the network that `nbv plan` ships, evaluated under its own planner name
 # (relative to the working directory when inside it, as in a run from the repository)
-BENCH_SHIPPED = os.path.join(os.path.dirname(os.path.abspath(nbv.__file__)), "data", "nbvnet_paper.pt")
+BENCH_SHIPPED = os.path.join(os.path.dirname(os.path.abspath(nbv.__file__)), "data", "nbvnet.pt")
 if not os.path.relpath(BENCH_SHIPPED).startswith(".."):
     BENCH_SHIPPED = os.path.relpath(BENCH_SHIPPED)
 # the test objects' meshes: normalised to a YCB-like largest extent (metres)

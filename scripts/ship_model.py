@@ -123,11 +123,15 @@ that it needs no PyTorch; `tests/test_plan.py` checks both against {n_grids} rec
 - **Benchmark test objects** (33, `snakemake benchmark`, looked at once): {test}.
 - **Made by** commit `{git("rev-parse", "--short", "HEAD")}` on {datetime.now(timezone.utc):%Y-%m-%d}
   ({platform.processor() or platform.machine()}), from `{a.folder}` (`--weights {a.weights}`).
-- **Reproduce**: `{command}`, then
-  `.venv/bin/python scripts/ship_model.py {a.folder} --weights {a.weights}`; the same seed gives
-  the same weights on the same machine and build (kernels on).
-- **Limits**: trained in simulation at that sensor and the 0.4 m view sphere on objects scaled to
-  about 0.17 m; a grid of another scale, resolution or view sphere is outside what it learned.
+- **Reproduce**: `{command}` (`--rerun-triggers mtime` reuses the data of a folder copied in),
+  then `.venv/bin/python scripts/ship_model.py {a.folder} --weights {a.weights} --hydra '{a.hydra}'`
+  with `--dev`/`--test` for the figures above; the same seed gives the same weights on the same
+  machine and build (kernels on).
+- **Where it falls short**: on the benchmark's test objects it is below `unknown_voxels`; see the
+  figures above and `docs/evaluation.md` ("Out-of-distribution benchmark").
+- **Limits**: trained in simulation at that sensor and view sphere, on YCB objects at their own
+  size and random objects scaled to 0.166 m; a grid of another scale, resolution or view sphere
+  is outside what it learned.
 """
 
 

@@ -12,10 +12,13 @@ from typing import Any, Callable
 
 from omegaconf import DictConfig, OmegaConf
 
+from .configs import conf_dir
 from .io import NBVError, no_room
 from .runtime import Timer, object_seed  # noqa: F401 (re-exported: the stages' timers and seeds)
 
-CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+CONF_DIR = str(conf_dir())
+"""The Hydra config folder (absolute): a checkout's ``conf/``, or the ``nbv/conf`` an installed
+wheel ships (:mod:`nbv.configs`)."""
 
 # the config groups' types (nbv/schema.py), which conf/<group>/*.yaml extend: in Hydra's config
 # store before anything composes (every entry that composes imports this module for CONF_DIR)
@@ -106,12 +109,12 @@ def _compose_once():
 
 
 def hydra_app(task: Callable[[DictConfig], Any]) -> Callable[..., Any]:
-    """``hydra.main`` of an nbv app (``conf/config.yaml``, ``version_base="1.3"``; the task must
-    live in a module of ``nbv/stages/``), composing the config once per run (:func:`_compose_once`),
+    """``hydra.main`` of an nbv app (``config.yaml`` of :data:`CONF_DIR`, ``version_base="1.3"``),
+    composing the config once per run (:func:`_compose_once`),
     with non-ASCII paths quoted (:func:`quote_non_ascii`)."""
     import hydra
 
-    main = hydra.main(version_base="1.3", config_path="../../conf", config_name="config")(task)
+    main = hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")(task)
 
     @functools.wraps(task)
     def run(*args, **kwargs):

@@ -14,9 +14,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
+from .configs import conf_dir
 from .io import NBVError
 
-CONF_MODEL = Path(__file__).resolve().parent.parent / "conf" / "model"
+CONF_MODEL = conf_dir() / "model"
 SHIPPED_MODEL = Path(__file__).parent / "data" / "nbvnet.pt"
 """The NBV-Net that `nbv plan` and `nbv reconstruct` use without ``--model`` (its model card:
 ``nbv/data/MODEL_CARD.md``)."""

@@ -15,6 +15,7 @@ from pathlib import Path
 from hydra import compose, initialize_config_dir
 
 from .app import CONF_DIR, model_names
+from .configs import CHECKOUT
 from .folders import STAGE_SKIPS, check_folder_source, extra_overrides, hydra_overrides, is_custom
 from .io import NBVError
 from .geometry.mesh import NAME_RE, list_mesh_dir, resolve_object
@@ -288,8 +289,8 @@ def planners_override(preset: str, config: dict, models: list[str]) -> str:
 def dag_models() -> list[str]:
     """The networks the paper preset's DAG trains and evaluates (``models:`` of
     ``workflow/config.yaml``, else ``train.dag_models``), for the benchmarks and anything else that
-    measures what the workflow runs."""
+    measures what the workflow runs (in a checkout: the workflow is not part of the package)."""
     import yaml
 
-    cfg = yaml.safe_load((Path(CONF_DIR).parent / "workflow" / "config.yaml").read_text())
+    cfg = yaml.safe_load((CHECKOUT / "workflow" / "config.yaml").read_text())
     return preset_models("paper", {**cfg, "preset": "paper", "meshes": None, "hydra": []})

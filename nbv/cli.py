@@ -3,12 +3,17 @@
     nbv plan GRID.npz [--index I] [--visited 3,7]                 # a grid (ours, or a .npy)
     nbv plan --cloud v0.ply --sensor 0.3,0,0.2 [--cloud ... --sensor ...] [--cube x,y,z,side]
     nbv reconstruct MESH --planner nbvnet|unknown_voxels|random|... [--budget 10] [--out DIR]
+    nbv --version                                                 # also: python -m nbv ...
 
-Settings come from ``conf/`` (the paper preset by default, as the shipped model was trained), with
-Hydra overrides after ``--set``. Without ``--model`` the network is the shipped NBV-Net
-(``nbv/data/nbvnet.pt``, see its model card ``nbv/data/MODEL_CARD.md``); with it, the
-network its checkpoint records (``--planner``, if given, must name that network). Output: JSON
-on stdout (and in ``--out``). Units: metres, object frame.
+Settings come from ``conf/`` (the paper preset by default, as the shipped model was trained; an
+installed wheel's copy, ``nbv/conf``, outside a checkout), one Hydra override per ``--set
+KEY=VALUE`` (repeat it). Without ``--model`` the network is the shipped NBV-Net (its arrays
+``nbv/data/nbvnet.npz`` run in NumPy; ``nbv/data/nbvnet.pt``, see its model card
+``nbv/data/MODEL_CARD.md``); with it, the network its checkpoint records (``--planner``, if
+given, must name that network). Output: JSON on stdout (and in ``--out``): a network's raw
+outputs as ``logits`` (an ensemble's ``mean_log_softmax``) with their softmax
+``probabilities``, and the weights file that ran as ``source``. Units: metres, object frame.
+A closed stdout (``nbv plan ... | head -c 10``) ends the command quietly (exit 141, as SIGPIPE).
 
 Every option and input is checked before any work and before anything is written: a bad one ends
 the command with one ``nbv error:`` line naming it and what is wrong (exit 1).
@@ -112,6 +117,48 @@ def parse_visited(text: str | None, n: int) -> list[int]:
     return v
 
 
+def check_not_all_visited(visited: list[int], n: int, allow_repeat: bool, where: str) -> None:
+    """Without ``--allow-repeat`` a plan takes an unvisited class: with every class visited
+    there is none, which is refused rather than answered with a visited one."""
+    if not allow_repeat and len(set(visited)) >= n:
+        raise NBVError(f"{where}: every class 0..{n - 1} is already visited, so there is no "
+                       "unvisited view to plan; give --allow-repeat to take the planner's best "
+                       "view even though it was visited (or a shorter --visited)")
+
+
+def check_not_an_override(path: str | None, what: str) -> None:
+    """A positional that is a ``KEY=VALUE`` and no file: a second setting after one ``--set``."""
+    if path and "=" in path and not Path(path).exists():
+        raise NBVError(f"{what} {path!r}: no such file; it looks like a setting: give each one "
+                       f"its own --set (--set {path})")
+
+
+def version() -> str:
+    """The installed package's version (its metadata), else ``nbv.__version__``."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("nbv")
+    except PackageNotFoundError:
+        from . import __version__
+
+        return __version__
+
+
+class VersionAction(argparse.Action):
+    """``--version``: ``nbv <version>`` on stdout, looked up only when asked (a plan's start
+    does not pay for the metadata scan)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="print the installed version and exit"):
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"nbv {version()}", flush=True)
+        parser.exit()
+
+
 def check_planner(name: str | None, model: str | None, extra: tuple[str, ...] = ()) -> None:
     """``--planner`` / ``--model`` before any work: a known planner, and a model only for a
     network (whether the checkpoint holds that network is checked when it loads)."""
@@ -162,7 +209,9 @@ def make_planner(name: str | None, model: str | None, cfg, spec=None, camera=Non
         # torch, which alone takes longer than the whole plan
         from .planning.numpy_net import NumpyNBVNet, NumpyNetworkPlanner
 
-        return NumpyNetworkPlanner(NumpyNBVNet.load(SHIPPED_WEIGHTS), "nbvnet", str(SHIPPED_MODEL))
+        # (the file that runs is the .npz: the answer's "source" names it)
+        return NumpyNetworkPlanner(NumpyNBVNet.load(SHIPPED_WEIGHTS), "nbvnet",
+                                   str(SHIPPED_WEIGHTS))
     from .planning.network import load_network, recorded_names
 
     src = model or (SHIPPED_MODEL if name == "nbvnet" else None)
@@ -193,6 +242,7 @@ def cmd_plan(a) -> dict:
 
     # every option is checked before any work (and nothing is written before the result)
     check_planner(a.planner, a.model)
+    check_not_an_override(a.grid, "grid")
     cfg = compose_cfg(a.preset, a.set)
     check_settings(cfg, a.set)
     check_out(a.out, "file")
@@ -205,7 +255,9 @@ def cmd_plan(a) -> dict:
         if not v[3] > 0:
             raise NBVError(f"--cube {a.cube!r}: the side must be > 0")
         cube = Cube(v[:3], float(v[3]))
-    visited = parse_visited(a.visited, int(cfg.viewsphere.n_classes))
+    n = int(cfg.viewsphere.n_classes)
+    visited = parse_visited(a.visited, n)
+    check_not_all_visited(visited, n, a.allow_repeat, f"--visited {a.visited}")
     if bool(a.grid) == bool(a.cloud):
         raise NBVError("nbv plan: give either a grid file or --cloud FILE --sensor X,Y,Z")
     if a.cloud and len(a.sensor or []) != len(a.cloud):
@@ -217,7 +269,10 @@ def cmd_plan(a) -> dict:
     if a.grid:
         prob, rec_visited = read_grid(a.grid, a.index, r)
         # a shard's record starts with the initial view (ids >= C: not a class)
-        visited = visited or [v for v in rec_visited if v < int(cfg.viewsphere.n_classes)]
+        if not visited:
+            visited = [v for v in rec_visited if v < n]
+            check_not_all_visited(visited, n, a.allow_repeat,
+                                  f"{a.grid} (grid {a.index}: the views its record took)")
         source = {"grid": str(a.grid), "index": a.index}
     else:
         clouds = [read_cloud(c) for c in a.cloud]
@@ -244,6 +299,7 @@ def cmd_reconstruct(a) -> dict:
     # every option is checked before any work (and nothing is written before the result)
     oracles = ("oracle", "oracle_free")
     check_planner(a.planner, a.model, oracles)
+    check_not_an_override(a.mesh, "mesh")
     if a.budget < 1 or a.episodes < 1:
         raise NBVError(f"--budget {a.budget} / --episodes {a.episodes}: must be >= 1")
     cfg = compose_cfg(a.preset, [f"eval.n_episodes={a.episodes}", *a.set])
@@ -313,6 +369,7 @@ def cmd_reconstruct(a) -> dict:
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="nbv", description="Plan a next-best view from your own "
                                  "data (a grid or point clouds), or reconstruct a mesh in simulation.")
+    ap.add_argument("--version", action=VersionAction)
     sub = ap.add_subparsers(dest="cmd", required=True)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--planner", help="a network (conf/model/ name), random, unknown_voxels or "
@@ -320,8 +377,9 @@ def parser() -> argparse.ArgumentParser:
     common.add_argument("--model", help="checkpoint (best.pt) or MLflow model URI of the network "
                         "(its recorded network must be --planner's)")
     common.add_argument("--preset", default="paper", help="conf/experiment/ preset (paper)")
-    common.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="Hydra overrides of the settings, e.g. viewsphere.radius=0.5")
+    common.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a Hydra override of the settings, e.g. viewsphere.radius=0.5 "
+                             "(one per --set; repeat it)")
     common.add_argument("--out", help="also write the result here (plan: a JSON file; "
                                       "reconstruct: a folder)")
     p = sub.add_parser("plan", parents=[common], help="the next-best view for a grid or clouds")
@@ -333,7 +391,8 @@ def parser() -> argparse.ArgumentParser:
                                   "default: the clouds' extent with grid.margin")
     p.add_argument("--visited", help="comma-separated classes already taken (default: a shard's)")
     p.add_argument("--allow-repeat", action="store_true",
-                   help="return the planner's own argmax even when it is a visited class")
+                   help="return the planner's own argmax even when it is a visited class (without "
+                        "it, a plan with every class visited is refused)")
     r = sub.add_parser("reconstruct", parents=[common],
                        help="a simulated reconstruction of one mesh with one planner")
     r.add_argument("mesh", help="OBJ/PLY/STL/OFF mesh in metres")
@@ -356,7 +415,22 @@ def main(argv: list[str] | None = None) -> int:
     except NBVError as e:
         print(f"nbv error: {e}", file=sys.stderr, flush=True)
         return 1
-    print(json.dumps(res, indent=1 if a.cmd == "plan" else None))
+    return emit(json.dumps(res, indent=1 if a.cmd == "plan" else None))
+
+
+def emit(text: str) -> int:
+    """``text`` on stdout; a reader that closed the pipe (``| head``) ends the command quietly
+    with 141 (128 + SIGPIPE, what a shell reports for a command the signal ended), no traceback
+    and no "Exception ignored" at exit."""
+    try:
+        print(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # the interpreter flushes stdout again at exit: point it at /dev/null first
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 141
     return 0
 
 

@@ -196,7 +196,9 @@ def test_accepted_forms_still_plan(inputs, tmp_path, capsys):
         assert main(["plan", str(inputs / "g.npy"), "--model", str(inputs / "nbvnet.pt"),
                      "--out", str(out), *extra]) == 0
         res = json.loads(capsys.readouterr().out)
-        assert res["planner"] == "nbvnet" and len(res["scores"]) == 14
+        assert res["planner"] == "nbvnet" and len(res["logits"]) == 14 and "scores" not in res
+        assert res["source"] == str(inputs / "nbvnet.pt")          # the checkpoint that ran
+        assert res["backend"] in ("torch", "kernel")
         assert json.loads(out.read_text()) == res
     assert main(["plan", "--cloud", str(inputs / "v0.ply"), "--sensor", SENSOR,
                  "--planner", "random"]) == 0

@@ -94,7 +94,18 @@ def test_plan_cli_for_a_grid_and_a_cloud(tmp_path, capsys):
                  str(tmp_path / "plan.json")]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out == json.loads((tmp_path / "plan.json").read_text())
-    assert 0 <= out["class"] < 14 and out["class"] != 3 and len(out["scores"]) == 14
+    assert 0 <= out["class"] < 14 and out["class"] != 3 and "scores" not in out
+    # the raw outputs are the NumPy forward's logits of the .npz that ran, and their softmax
+    from nbv.networks import SHIPPED_WEIGHTS
+    from nbv.planning.numpy_net import NumpyNBVNet
+    from nbv.shards import dequantise, quantise
+
+    want = NumpyNBVNet.load(SHIPPED_WEIGHTS).logits(dequantise(quantise(g))).astype(np.float64)
+    assert np.allclose(out["logits"], want, atol=2e-6)
+    e = np.exp(want - want.max())
+    assert np.allclose(out["probabilities"], e / e.sum(), atol=2e-6)
+    assert out["class"] == int(np.argmax(np.where(np.arange(14) == 3, -np.inf, want)))
+    assert out["source"] == str(SHIPPED_WEIGHTS) and out["backend"] == "numpy"
     R, p = np.array(out["rotation_camera_to_world"]), np.array(out["position_m"])
     assert np.allclose(R.T @ R, np.eye(3), atol=1e-5)
     assert np.allclose(R[:, 2], -p / np.linalg.norm(p), atol=1e-5)    # looks at the centre
@@ -125,6 +136,126 @@ def test_plan_cli_for_a_grid_and_a_cloud(tmp_path, capsys):
         assert err.startswith("nbv error:") and msg in err, (args, err)
 
 
+def test_set_repeats_one_override_each_and_leaves_the_grid_alone(tmp_path, capsys):
+    """`--set` takes one KEY=VALUE per use (repeatable, applied in order, the last wins): the
+    positional grid after it stays the grid. A second value after one --set is refused with the
+    fix (not read as the grid)."""
+    from nbv.geometry.viewsphere import ViewSphereSpec
+    from nbv.planning.user_data import view_of
+    from nbv.specs import plain
+
+    g = np.full((32, 32, 32), 0.5, np.float32)
+    g[10:22, 10:22, 10:14] = 0.9
+    np.save(tmp_path / "g.npy", g)
+    assert main(["plan", "--set", "viewsphere.radius=0.3", str(tmp_path / "g.npy"),
+                 "--set", "viewsphere.classes=authors", "--set", "viewsphere.radius=0.5"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    vs = ViewSphereSpec.from_config(plain(make_cfg(
+        "experiment=paper", "viewsphere.radius=0.5", "viewsphere.classes=authors").viewsphere))
+    want = view_of(out["class"], vs)
+    assert out["position_m"] == want["position_m"]
+    assert np.isclose(np.linalg.norm(want["position_m"]), 0.5)
+    assert out["input"]["grid"] == str(tmp_path / "g.npy")
+    # the default view sphere puts that class elsewhere: the override was applied
+    even = view_of(out["class"],
+                   ViewSphereSpec.from_config(plain(make_cfg("experiment=paper").viewsphere)))
+    assert not np.allclose(even["position_m"], want["position_m"])
+    assert main(["plan", "--set", "viewsphere.radius=0.5", "viewsphere.classes=authors"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("nbv error: grid 'viewsphere.classes=authors': no such file") and \
+        "give each one its own --set (--set viewsphere.classes=authors)" in err
+
+
+def test_all_visited_is_refused_unless_repeats_are_allowed(tmp_path, capsys):
+    """With every class visited (by --visited, or by a shard's record) and no --allow-repeat
+    there is no unvisited view: refused, naming --allow-repeat; with it, the network's argmax."""
+    g = np.full((32, 32, 32), 0.5, np.float32)
+    g[10:22, 10:22, 4:8] = 0.9
+    np.save(tmp_path / "g.npy", g)
+    every = ",".join(map(str, range(14)))
+    assert main(["plan", str(tmp_path / "g.npy"), "--visited", every, "--out",
+                 str(tmp_path / "plan.json")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"nbv error: --visited {every}: every class 0..13 is already visited")
+    assert "give --allow-repeat" in err and not (tmp_path / "plan.json").exists()
+    assert main(["plan", str(tmp_path / "g.npy"), "--visited", every, "--allow-repeat"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["visited"] == list(range(14)) and out["class"] == int(np.argmax(out["logits"]))
+    # a shard whose record took every class (the initial view 14 first), and one that did not
+    q = np.rint(g * 254).astype(np.uint8)
+    visited = np.array([[14, *range(14)], [14, 2, *[-1] * 13]], np.int16)
+    np.savez(tmp_path / "s.npz", grids=np.stack([q, q]), visited=visited)
+    assert main(["plan", str(tmp_path / "s.npz"), "--index", "0"]) == 1
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 's.npz'} (grid 0: the views its record took): every class 0..13" in err
+    assert "--allow-repeat" in err
+    assert main(["plan", str(tmp_path / "s.npz"), "--index", "0", "--visited", "5"]) == 0
+    assert json.loads(capsys.readouterr().out)["visited"] == [5]
+    assert main(["plan", str(tmp_path / "s.npz"), "--index", "1"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["visited"] == [2] and out["class"] != 2
+
+
+def test_plan_names_the_outputs_and_the_checkpoint_that_ran(tmp_path, capsys):
+    """With --model the answer's logits are the PyTorch module's outputs and its source the
+    checkpoint; an ensemble's outputs are its mean log-softmax (not called logits), with the
+    members' normalised geometric mean as probabilities."""
+    import torch
+
+    from nbv import kernels
+    from nbv.models import build
+    from nbv.shards import dequantise, quantise
+
+    g = np.full((32, 32, 32), 0.5, np.float32)
+    g[8:20, 12:24, 4:9] = 0.95
+    np.save(tmp_path / "g.npy", g)
+    x = torch.from_numpy(np.ascontiguousarray(dequantise(quantise(g)), np.float32))[None, None]
+    paths, logits = [], []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        m = build("nbvnet").eval()
+        paths.append(str(tmp_path / f"m{seed}.pt"))
+        torch.save({"model": m.state_dict(), "model_name": "nbvnet"}, paths[-1])
+        with torch.no_grad():
+            logits.append(m(x)[0].double().numpy())
+    with kernels.switched(False):
+        assert main(["plan", str(tmp_path / "g.npy"), "--model", paths[0]]) == 0
+        one = json.loads(capsys.readouterr().out)
+        assert main(["plan", str(tmp_path / "g.npy"), "--model", "+".join(paths)]) == 0
+        ens = json.loads(capsys.readouterr().out)
+    assert np.allclose(one["logits"], logits[0], atol=1e-5)
+    assert one["source"] == paths[0] and one["backend"] == "torch"
+    assert np.isclose(sum(one["probabilities"]), 1, atol=1e-5)
+    lsm = [lg - np.log(np.exp(lg).sum()) for lg in logits]
+    mean = np.mean(lsm, axis=0)
+    assert "logits" not in ens and np.allclose(ens["mean_log_softmax"], mean, atol=1e-5)
+    geo = np.exp(mean) / np.exp(mean).sum()
+    assert np.allclose(ens["probabilities"], geo, atol=1e-5)
+    assert ens["source"] == " + ".join(paths) and ens["class"] == int(np.argmax(mean))
+
+
+def test_a_closed_stdout_ends_the_plan_quietly(tmp_path, repo):
+    """`nbv plan ... | head -c 10`: a reader that is gone ends the command with 141 (as SIGPIPE
+    would), no traceback, no "Exception ignored" at exit; through a shell pipe the reader gets
+    the answer's first bytes."""
+    import os
+
+    np.save(tmp_path / "g.npy", np.full((32, 32, 32), 0.5, np.float32))
+    r, w = os.pipe()
+    os.close(r)                                   # the reader is gone before the answer
+    try:
+        p = subprocess.run([sys.executable, "-m", "nbv", "plan", str(tmp_path / "g.npy")],
+                           cwd=repo, stdout=w, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(w)
+    assert p.returncode == 141 and p.stderr == "", p.stderr
+    sh = subprocess.run(["bash", "-c", f"set -o pipefail; {sys.executable} -m nbv plan "
+                         f"{tmp_path / 'g.npy'} | head -c 10"], cwd=repo, capture_output=True,
+                        text=True, timeout=120)
+    assert sh.stdout == '{\n "planner'[:10] and "Traceback" not in sh.stderr, sh.stderr
+    assert sh.returncode in (0, 141), sh
+
+
 def test_reconstruct_cli_on_a_user_mesh(tmp_path, capsys):
     import trimesh
 
@@ -132,7 +263,7 @@ def test_reconstruct_cli_on_a_user_mesh(tmp_path, capsys):
     out = tmp_path / "rec"
     assert main(["reconstruct", str(tmp_path / "crate.stl"), "--planner", "unknown_voxels",
                  "--budget", "3", "--preset", "quick", "--out", str(out), "--quiet",
-                 "--set", *SMALL, "viewsphere.n_initial=12"]) == 0
+                 *(a for kv in (*SMALL, "viewsphere.n_initial=12") for a in ("--set", kv))]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["episodes"] == 1 and len(s["views"][0]) == 4
     cov = np.loadtxt(out / "coverage.csv", delimiter=",", skiprows=1)[:, 3]

@@ -235,8 +235,9 @@ def view_of(c: int, vs: ViewSphereSpec, centre=(0.0, 0.0, 0.0)) -> dict:
 def next_best_view(prob: np.ndarray, planner, vs: ViewSphereSpec, visited=(), centre=(0.0, 0.0, 0.0),
                    unvisited_only: bool = True) -> dict:
     """The planner's next-best view for grid ``prob``: its view (:func:`view_of`), and for a
-    network its scores for every class. ``unvisited_only``: the best class not in ``visited``
-    (the fixed-budget rule); else its own argmax, which may repeat a visited view."""
+    network its outputs for every class (:func:`network_outputs`). ``unvisited_only``: the best
+    class not in ``visited`` (the fixed-budget rule); else its own argmax, which may repeat a
+    visited view."""
     from .base import State
 
     n = int(vs.n_classes)
@@ -248,7 +249,24 @@ def next_best_view(prob: np.ndarray, planner, vs: ViewSphereSpec, visited=(), ce
     c = int(planner.select(st))
     out = {"planner": planner.name, **view_of(c, vs, centre), "visited": list(st.visited)}
     if getattr(planner, "kind", "") == "network":
-        s = planner.scores(st)
-        out["scores"] = np.round(s, 6).tolist()
-        out["source"] = str(getattr(planner, "source", ""))
+        out.update(network_outputs(planner, planner.scores(st)))
+    return out
+
+
+def network_outputs(planner, scores: np.ndarray) -> dict:
+    """A network planner's outputs by their names: ``logits`` (one network's raw outputs), or an
+    ensemble's ``mean_log_softmax`` (``vote_scores`` for a vote); ``probabilities``, the softmax
+    of the logits (of the mean log-softmax: the members' normalised geometric mean) where the
+    scores are of that kind; ``source``, the weights file that ran (the shipped ``.npz`` on the
+    NumPy path, else the checkpoints given); ``backend``, the forward that ran (``numpy``,
+    ``torch``, ``kernel``)."""
+    s = np.asarray(scores, np.float64)
+    rule = getattr(planner, "rule", None) if getattr(planner, "members", None) else None
+    key = {None: "logits", "mean": "mean_log_softmax"}.get(rule, f"{rule}_scores")
+    out = {key: np.round(s, 6).tolist()}
+    if key in ("logits", "mean_log_softmax"):
+        e = np.exp(s - s.max())
+        out["probabilities"] = np.round(e / e.sum(), 6).tolist()
+    out["source"] = str(getattr(planner, "source", ""))
+    out["backend"] = str(getattr(planner, "path", ""))
     return out

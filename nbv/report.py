@@ -60,7 +60,8 @@ def _run_info(p: Path) -> dict | None:
             "best_epoch": (j.get("best") or {}).get("epoch"), "seed": j.get("seed"),
             "selected_on": j.get("selected_on"), "split": (j.get("split") or {}).get("kind"),
             "seconds_per_epoch": j.get("seconds_per_epoch"),
-            "dagger": j.get("dagger") or [], "n_train_final": j.get("n_train_final")}
+            "dagger": j.get("dagger") or [], "n_train_final": j.get("n_train_final"),
+            "stopped_early": bool(j.get("stopped_early"))}
 
 
 def _train_info(train_dir: Path) -> dict:
@@ -267,7 +268,15 @@ def _settings_lines(cfg, preset: str, evals: list[dict], tinfo: dict) -> list[st
         lines.append(_train_line(m, i, str(cfg.eval.get("ensemble", "mean"))
                                  if cfg is not None else "mean"))
     if cfg is not None and tinfo:
-        short = {m: i["epochs"] for m, i in tinfo.items() if i["epochs"] != int(cfg.train.epochs)}
+        early = {m: i["epochs"] for m, i in tinfo.items() if i.get("stopped_early")}
+        if early:
+            lines.append(f"- **Early stopping** (`train.early_stopping={cfg.train.early_stopping}`, "
+                         f"at most {int(cfg.train.epochs)} epochs): "
+                         + ", ".join(f"{m} stopped after epoch {e}" for m, e in early.items())
+                         + f", {cfg.train.early_stopping} epochs without a better selection metric "
+                         "on the validation objects.")
+        short = {m: i["epochs"] for m, i in tinfo.items()
+                 if i["epochs"] != int(cfg.train.epochs) and not i.get("stopped_early")}
         if short:
             lines.append(f"- **Shortened training**: the preset `{preset}` trains for "
                          f"{int(cfg.train.epochs)} epochs; these networks were trained for "

@@ -346,6 +346,21 @@ def test_networks_against_unknown_voxels_and_the_oracle_by_hand(tmp_path):
             in text)
     assert ("DAgger: round 1 (after epoch 3) 21,000 examples in 310 s, round 2 (after epoch 6) "
             "20,500 examples in 300 s, 90,000 training examples at the end" in text)
+    # early stopping (the paper preset's 25 epochs, 500 the cap) is named as such, not as an
+    # `epochs=N` shortening; a run of fewer epochs that did not stop early still is
+    (m / "metrics.json").write_text(json.dumps({
+        "epochs_run": 42, "best": {"test_acc": 0.5, "epoch": 17}, "selected_on": "validation objects",
+        "split": {"kind": "example"}, "seconds_per_epoch": 10.0, "stopped_early": True}))
+    text = build_report(cfg_small("train.epochs=500", "train.early_stopping=25"), [d],
+                        tmp_path / "REPORT.md")
+    assert ("- **Early stopping** (`train.early_stopping=25`, at most 500 epochs): nbvnet stopped "
+            "after epoch 42, 25 epochs without a better selection metric" in text)
+    assert "Shortened training" not in text
+    (m / "metrics.json").write_text(json.dumps({
+        "epochs_run": 42, "best": {"test_acc": 0.5, "epoch": 17}, "selected_on": "validation objects",
+        "split": {"kind": "example"}, "seconds_per_epoch": 10.0, "stopped_early": False}))
+    text = build_report(cfg_small("train.epochs=500"), [d], tmp_path / "REPORT.md")
+    assert "Shortened training" in text and "Early stopping" not in text
 
 
 

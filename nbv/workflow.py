@@ -294,3 +294,30 @@ def dag_models() -> list[str]:
 
     cfg = yaml.safe_load((CHECKOUT / "workflow" / "config.yaml").read_text())
     return preset_models("paper", {**cfg, "preset": "paper", "meshes": None, "hydra": []})
+
+
+def finished_message(preset: str, config: dict, results: Path = Path("results")) -> str:
+    """What a successful run tells at its end (Snakemake ``onsuccess``): the default folder's
+    REPORT.md when it exists, and how to browse the runs (the MLflow UI on the embedded store, or
+    the tracking server the run logged to)."""
+    import os
+
+    from .mlflow_store import redact_uri, tracking_uri
+    from .folders import folder_of
+
+    lines = []
+    try:
+        report = results / folder_of(preset, config) / "REPORT.md"
+    except NBVError:
+        report = None
+    if report is not None and report.is_file():
+        lines.append(f"nbv: the report is {report} (figures in {report.parent / 'report'}/)")
+    if os.environ.get("NBV_TRACKING", "on").lower() not in ("off", "0", "false"):
+        uri = tracking_uri()
+        if uri.startswith("sqlite:///"):
+            lines.append(f"nbv: browse the runs: .venv/bin/mlflow ui --backend-store-uri {uri} "
+                         "--host 127.0.0.1 --port 5000 --workers 1 (docs/tracking.md)")
+        else:
+            lines.append(f"nbv: the runs are on the tracking server {redact_uri(uri)}")
+    return "\n".join(lines)
+

@@ -496,3 +496,29 @@ def test_added_keys_of_a_users_own_namespace_pass_and_typos_in_the_config_do_not
                      ("++grid.resolutoin=16", "grid.resolutoin is no option")):
         with pytest.raises(NBVError, match=msg):
             check_added_keys(base, [bad])
+
+
+def test_a_finished_run_names_its_report_and_how_to_browse_the_runs(tmp_path, monkeypatch):
+    """onsuccess (nbv.workflow.finished_message): the default folder's REPORT.md when it exists,
+    the MLflow UI command on the embedded store, a server's URI without its password."""
+    from nbv.workflow import finished_message
+
+    cfg = {"preset": "quick", "meshes": None, "hydra": []}
+    monkeypatch.setenv("NBV_RESULTS", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.setenv("NBV_TRACKING", "on")
+    msg = finished_message("quick", cfg, results=tmp_path)
+    assert "REPORT.md" not in msg                                   # none written yet
+    assert f"mlflow ui --backend-store-uri sqlite:///{tmp_path.resolve() / 'mlflow.db'}" in msg
+    (tmp_path / "quick").mkdir()
+    (tmp_path / "quick" / "REPORT.md").write_text("# report\n")
+    msg = finished_message("quick", cfg, results=tmp_path)
+    assert msg.splitlines()[0] == (f"nbv: the report is {tmp_path / 'quick' / 'REPORT.md'} "
+                                   f"(figures in {tmp_path / 'quick' / 'report'}/)")
+    other = {**cfg, "hydra": ["train.epochs=2"]}                    # another folder: its own
+    assert "REPORT.md" not in finished_message("quick", other, results=tmp_path)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://me:secret@host:5000")
+    msg = finished_message("quick", cfg, results=tmp_path)
+    assert "http://host:5000" in msg and "secret" not in msg
+    monkeypatch.setenv("NBV_TRACKING", "off")
+    assert finished_message("quick", cfg, results=tmp_path).count("\n") == 0

@@ -3,6 +3,7 @@
 # nbv.workflow, processes and stale locks in nbv.processes.
 import os
 import time
+import sys
 
 from nbv import app, folders, journal, networks, processes, tracking
 from nbv import workflow as nw
@@ -323,6 +324,8 @@ onstart:
 
 onsuccess:
     tracking.workflow_end(True)
+    # where the report landed and how to open the runs (nbv.workflow.finished_message)
+    print(nw.finished_message(DEFAULT, config), file=sys.stderr)
 
 
 onerror:

@@ -65,9 +65,7 @@ def check_objects(cfg: DictConfig) -> None:
 
         check_not_test(train, "objects.train")
         if o.get("source") == "mixed":
-            n = o.get("random_train", 0)
-            if isinstance(n, bool) or not isinstance(n, int):
-                raise NBVError(f"objects.random_train={n!r}: expected an integer")
+            n = o.get("random_train", 0)         # an int (the schema); its range: training_random
             extra = sorted(set(map(str, train)) & set(training_random(n)))
             if extra:
                 raise NBVError(f"objects.train: {', '.join(extra)} is also drawn by "

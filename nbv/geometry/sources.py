@@ -80,8 +80,13 @@ def is_source_object(name: str) -> bool:
     from .poses import base_name
 
     n = base_name(str(name))
-    return n in EVERYDAY or (n.startswith(RANDOM_PREFIX) and len(n) == len(RANDOM_PREFIX) + 3
-                             and n[len(RANDOM_PREFIX):].isdigit())
+    return n in EVERYDAY or _is_random(n)
+
+
+def _is_random(name: str) -> bool:
+    """Whether ``name`` is ``rnd_000`` .. ``rnd_999``."""
+    return (name.startswith(RANDOM_PREFIX) and name[len(RANDOM_PREFIX):].isdigit()
+            and len(name) == len(RANDOM_PREFIX) + 3)
 
 
 def training_random(n: int, seed: int = SEED) -> list[str]:
@@ -159,8 +164,7 @@ def relative_path(name: str) -> str:
     name = str(name)
     if name in EVERYDAY:
         return EVERYDAY[name]
-    if name.startswith(RANDOM_PREFIX) and name[len(RANDOM_PREFIX):].isdigit() \
-            and len(name) == len(RANDOM_PREFIX) + 3:
+    if _is_random(name):
         i = name[len(RANDOM_PREFIX):]
         return f"random_urdfs/{i}/{i}.obj"
     raise NBVError(f"object={name!r}: not an object of objects.source={SOURCE} (the everyday "

@@ -13,7 +13,6 @@ for every seed, trains and evaluates nothing, and writes
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import record  # noqa: E402
 from record import Log, add_out  # noqa: E402
 
 from nbv.tables import target_cells  # noqa: E402
@@ -33,8 +33,7 @@ def figures_of(path: Path) -> dict:
     """The JSON figures block of a ``record.write`` result file."""
     if not path.is_file():
         raise SystemExit(f"{path}: missing; run benchmarks/paper_targets.py for that tag first")
-    t = path.read_text()
-    return json.loads(t[t.index("```json") + len("```json"):t.rindex("```")])
+    return record.read(path)
 
 
 def planners_of(fig: dict, obj: str) -> dict:

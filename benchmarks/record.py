@@ -80,6 +80,12 @@ class Log:
         return write(name, self.lines, figures, folder)
 
 
+def read(path: Path) -> dict:
+    """The JSON figures block of a result file that :func:`write` wrote."""
+    t = Path(path).read_text()
+    return json.loads(t[t.index("```json") + len("```json"):t.rindex("```")])
+
+
 def wall(cmd: list[str], runs: int, env: dict | None = None) -> list[float]:
     """Wall seconds of ``runs`` runs of ``cmd`` in the repository (with ``env`` added to the
     environment); a failing run ends the benchmark with its stderr."""

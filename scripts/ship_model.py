@@ -2,7 +2,7 @@
 
     .venv/bin/python scripts/ship_model.py results/ood500/train/example/nbvnet \
         [--weights best|last-ema] [--dev benchmarks/results/networks_dev.md --dev-name NAME] \
-        [--test results/ood500/benchmark/summary.json --test-name nbvnet] [--command "..."]
+        [--test results/ood500/benchmark/summary.json --test-name nbvnet] [--hydra JSON]
 
 Copies the training folder's ``best.pt`` (``--weights last-ema``: the weight average of its
 ``last.pt`` instead, a checkpoint chosen on the development objects) as a state dict with its
@@ -35,6 +35,9 @@ from nbv.planning.network import load_network  # noqa: E402
 from nbv.networks import SHIPPED_MODEL, SHIPPED_WEIGHTS  # noqa: E402
 from nbv.shards import read_index  # noqa: E402
 
+sys.path.insert(0, str(REPO / "benchmarks"))
+import record  # noqa: E402  (benchmarks/record.py: the result files' format)
+
 
 def git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
@@ -62,11 +65,6 @@ def _figures(res: dict, name: str, views=(3, 5)) -> str:
                                f"{base[4]['mean']:.2f} %")
 
 
-def _teachers_json(path: Path) -> dict:
-    t = path.read_text()
-    return json.loads(t[t.index("```json") + 7:t.rindex("```")])
-
-
 def model_card(a, m: dict, ck: dict, index: dict, chosen: str, n_grids: int) -> str:
     """The model card's text: network, data, teacher, training, figures, origin, command."""
     from nbv.geometry.sources import is_source_object
@@ -91,7 +89,7 @@ def model_card(a, m: dict, ck: dict, index: dict, chosen: str, n_grids: int) -> 
                f"'hydra={json.dumps(hydra, separators=(',', ':'))}' -- {a.folder}/best.pt")
     dev = test = "not measured"
     if a.dev:
-        dev = _figures(_teachers_json(REPO / a.dev), a.dev_name) + f" (`{a.dev}`)"
+        dev = _figures(record.read(REPO / a.dev), a.dev_name) + f" (`{a.dev}`)"
     if a.test:
         test = _figures(json.loads((REPO / a.test).read_text()), a.test_name) + f" (`{a.test}`)"
     return f"""# Model card: the shipped NBV-Net (`nbv/data/nbvnet.pt`)

@@ -379,7 +379,8 @@ def stop_jobs_on_interrupt(grace: float = 3.0) -> bool:
         _INTERRUPTS += 1
         if _INTERRUPTS == 1:
             send(descendants(me), signal.SIGINT)
-            threading.Thread(target=deadline, name="nbv-stop-jobs", daemon=True).start()
+            # not a daemon: a driver that dies of this KeyboardInterrupt still sends the SIGKILL
+            threading.Thread(target=deadline, name="nbv-stop-jobs").start()
             # (os.write: print could land inside the main thread's own write to stderr)
             os.write(2, f"nbv: interrupted: the jobs got SIGINT too (SIGKILL in {grace:g} s)\n"
                      .encode())

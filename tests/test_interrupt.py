@@ -73,8 +73,8 @@ stubborn = subprocess.Popen([sys.executable, "-c", "import signal, time; "
     "signal.signal(signal.SIGINT, signal.SIG_IGN); print(1, flush=True); time.sleep(600)"],
     stdout=subprocess.PIPE)
 good.stdout.readline(), stubborn.stdout.readline()
-print("ready", flush=True)
-try:
+try:                        # (a SIGINT can arrive as soon as "ready" is out)
+    print("ready", flush=True)
     time.sleep(600)
 except KeyboardInterrupt:
     t0 = time.monotonic()
@@ -105,6 +105,26 @@ def test_sigint_of_a_driver_reaches_its_jobs_and_sigkill_follows(tmp_path, to):
         assert good in (-signal.SIGINT, 128 + signal.SIGINT) and good_s < 2, out
         assert stubborn == -signal.SIGKILL and 2.5 < stubborn_s < 5, out
         assert err.read_text().strip() == "nbv: interrupted (SIGINT): stopping"
+    finally:
+        kill_group(proc)
+
+
+def test_a_driver_that_dies_of_the_interrupt_still_kills_its_stubborn_job():
+    """A driver that does not catch the KeyboardInterrupt (it dies of it at once) still sends
+    SIGKILL to a job that ignores SIGINT: the deadline is not a daemon thread."""
+    script = DRIVER.replace("try:", "if True:").replace("except KeyboardInterrupt:", "if False:")
+    proc = subprocess.Popen([sys.executable, "-c", script, os.devnull], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True,
+                            env={k: v for k, v in os.environ.items() if k != "SLURM_JOB_ID"})
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        assert len(job_processes(proc.pid)) == 3
+        os.kill(proc.pid, signal.SIGINT)
+        took, left = wait_gone(proc.pid, 10)
+        assert not left and took < 5, (took, left)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode != 0 and "KeyboardInterrupt" in err, err
     finally:
         kill_group(proc)
 

@@ -236,7 +236,8 @@ def make_planner(name: str | None, model: str | None, cfg, spec=None, camera=Non
 def cmd_plan(a) -> dict:
     from .geometry.render import Camera
     from .geometry.viewsphere import ViewSphereSpec
-    from .planning.user_data import Cube, grid_from_clouds, next_best_view, read_cloud, read_grid
+    from .planning.user_data import (Cube, classes_at, grid_from_clouds, next_best_view,
+                                     read_cloud, read_grid)
     from .recon.grid import GridSettings, GridSpec
     from .specs import plain
 
@@ -255,6 +256,8 @@ def cmd_plan(a) -> dict:
         if not v[3] > 0:
             raise NBVError(f"--cube {a.cube!r}: the side must be > 0")
         cube = Cube(v[:3], float(v[3]))
+    if a.at_class is not None and not a.at_class > 0:
+        raise NBVError(f"--at-class {a.at_class:g}: expected a distance > 0 (metres)")
     n = int(cfg.viewsphere.n_classes)
     visited = parse_visited(a.visited, n)
     check_not_all_visited(visited, n, a.allow_repeat, f"--visited {a.visited}")
@@ -286,6 +289,13 @@ def cmd_plan(a) -> dict:
         spec = GridSpec(tuple(map(float, cube.lo)), cube.side / r, r, float(g.p_hit),
                         float(g.p_miss), float(g.p_min), float(g.p_max))
         centre = cube.centre
+    if a.cloud:
+        # a sensor at a class of the view sphere (around the cube's centre) took that view
+        at = classes_at(sensors, views, centre, a.at_class)
+        source["sensor_classes"] = at
+        visited = list(dict.fromkeys(visited + [c for c in at if c is not None]))
+        check_not_all_visited(visited, n, a.allow_repeat,
+                              "--sensor (the classes the clouds' sensors stood at)")
     if planner is None:
         planner = make_planner(a.planner, a.model, cfg, spec, camera, centre)
     out = next_best_view(prob, planner, views, visited, centre, unvisited_only=not a.allow_repeat)
@@ -389,7 +399,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor", action="append", help="X,Y,Z: that view's sensor position (m)")
     p.add_argument("--cube", help="x,y,z,side: the grid cube's lower corner and side (metres); "
                                   "default: the clouds' extent with grid.margin")
-    p.add_argument("--visited", help="comma-separated classes already taken (default: a shard's)")
+    p.add_argument("--visited", help="comma-separated classes already taken (default: a shard's; "
+                                     "with clouds, also the classes their sensors stood at)")
+    p.add_argument("--at-class", type=float, metavar="M",
+                   help="a cloud's sensor within M metres of a class's position on the view "
+                        "sphere took that class: it counts as visited (default: a twentieth of "
+                        "viewsphere.radius, 2 cm at 0.4 m)")
     p.add_argument("--allow-repeat", action="store_true",
                    help="return the planner's own argmax even when it is a visited class (without "
                         "it, a plan with every class visited is refused)")

@@ -57,9 +57,28 @@ def check_config_args(args: list[str]) -> None:
     the default (``meshes=`` would run the quick preset; ``objects=`` its own objects)."""
     for a in args:
         key, _, val = str(a).partition("=")
-        if key in ("meshes", "objects", "name", "models", "settings") and not val.strip():
+        if key in ("meshes", "objects", "name", "models", "settings", "evaluate") \
+                and not val.strip():
             raise NBVError(f"--config {key}=: empty value; give one (e.g. meshes=/path/to/folder) "
                            "or leave the key out for the default")
+
+
+# --config evaluate= of a user's folder of meshes (workflow/config.yaml says what each does)
+EVALUATE = ("shipped", "trained")
+
+
+def check_evaluate(config: dict) -> str | None:
+    """``--config evaluate=shipped|trained``: what the DAG does with a user's folder of meshes
+    beyond its dataset; refused without ``meshes=`` (a preset always trains and evaluates)."""
+    ev = config.get("evaluate")
+    if ev is None:
+        return None
+    if ev not in EVALUATE:
+        raise NBVError(f"--config evaluate={ev}: expected one of {', '.join(EVALUATE)}")
+    if not config.get("meshes"):
+        raise NBVError(f"--config evaluate={ev} is for a folder of your own meshes: add "
+                       "meshes=/path/to/folder (a preset's run always trains and evaluates)")
+    return ev
 
 
 def check_name(name) -> str:

@@ -13,7 +13,7 @@ import json
 import statistics
 from pathlib import Path
 
-from .benchmark import report_section
+from .benchmark import SHIPPED, report_section
 from .figures import plot_fig6, plot_fig7
 from .io import NBVError, write_text
 from .tables import (NETWORKS, _fmt, choice_rows, load_eval, table1_rows, target_rows,
@@ -140,6 +140,8 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
     lines += ["## Classification (training)", ""]
     if comp.is_file():
         lines += [comp.read_text().strip(), ""]
+    elif _shipped_only(evals, _train_info(train_dir)):
+        lines += ["(No training: the shipped network's is in `nbv/data/MODEL_CARD.md`.)", ""]
     else:
         lines += ["(`train/comparison.md` not present.)", ""]
     lines += ["## Figures", "",
@@ -229,6 +231,11 @@ def _fig7(cfg, evals: list[dict], planners: list[str], rdir: Path, preset: str):
     return plot_fig7(evals[0], snap_pl, proto7, int(ep7), rdir / "fig7_grids.png", preset=preset)
 
 
+def _shipped_only(evals: list[dict], tinfo: dict) -> bool:
+    """Whether the report's network is the shipped one alone (no training in its folder)."""
+    return not tinfo and any(SHIPPED in ev["summary"]["planners"] for ev in evals)
+
+
 def _settings_lines(cfg, preset: str, evals: list[dict], tinfo: dict) -> list[str]:
     """The report's Settings section: the protocol, sensor, data and training settings, each
     network's training, and each object's reference."""
@@ -264,6 +271,10 @@ def _settings_lines(cfg, preset: str, evals: list[dict], tinfo: dict) -> list[st
                      f"{cfg.train.get('dagger_starts') or 'every'} initial views per instance, "
                      f"budget {cfg.train.get('dagger_budget', 5)}, labelled by the oracle)"
                      if cfg.train.get("dagger_at") else "") + "."]
+        if _shipped_only(evals, tinfo):    # evaluate=shipped: no dataset, no training here
+            lines[-1] = (f"- network: the shipped NBV-Net as `{SHIPPED}` (`nbv/data/nbvnet.pt`; "
+                         "its data, teacher, training and benchmark figures: "
+                         "`nbv/data/MODEL_CARD.md`); no network was trained for this report.")
     for m, i in tinfo.items():
         lines.append(_train_line(m, i, str(cfg.eval.get("ensemble", "mean"))
                                  if cfg is not None else "mean"))

@@ -343,7 +343,8 @@ def test_numpy_nbvnet_equals_the_torch_module_and_the_shipped_weights_agree(repo
 
 def test_quaternion_and_ply_clouds(tmp_path):
     """The closed-form quaternion equals SciPy's (w >= 0); PLY clouds (binary and ASCII) read
-    through plyfile give Open3D's points; a PLY without vertices is refused, named."""
+    through plyfile and PCD clouds through Open3D give the points written; a PLY without
+    vertices is refused, named."""
     import open3d as o3d
     from scipy.spatial.transform import Rotation
 
@@ -357,7 +358,7 @@ def test_quaternion_and_ply_clouds(tmp_path):
         assert np.allclose(got, q, atol=1e-9) or (abs(q[3]) < 1e-9 and np.allclose(got, -q))
     pts = np.random.default_rng(1).random((50, 3))
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    for name, ascii_ in (("b.ply", False), ("a.ply", True)):
+    for name, ascii_ in (("b.ply", False), ("a.ply", True), ("b.pcd", False), ("a.pcd", True)):
         o3d.io.write_point_cloud(str(tmp_path / name), pc, write_ascii=ascii_)
         assert np.allclose(read_cloud(tmp_path / name), pts, atol=1e-6)
     (tmp_path / "junk.ply").write_text("not a ply\n")
@@ -459,3 +460,43 @@ def test_vote_ensemble_never_repeats_a_view_in_the_fixed_budget(repo, tmp_path):
     with pytest.raises(NBVError, match="eval.ensemble='median'"):
         make_planners(PlannerSpec(("nbvnet",), 14, {"nbvnet": "+".join(paths)},
                                   ensemble="median"), None)
+
+
+def test_the_readmes_example_clouds_mark_their_sensors_classes_visited(tmp_path, capsys):
+    """examples/ (scripts/make_examples.py, which writes the same bytes again): the README's
+    `nbv plan` of two clouds whose sensors stood at classes 2 and 9 counts both as visited and
+    plans another; a sensor a few cm off every class marks nothing; with every class visited by
+    --visited and the sensors together the plan is refused; --at-class must be > 0."""
+    import shlex
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parent.parent
+    subprocess.run([sys.executable, str(repo / "scripts" / "make_examples.py"), "--out",
+                    str(tmp_path / "ex")], check=True, capture_output=True, timeout=300)
+    for f in sorted((repo / "examples").iterdir()):
+        if f.name == "README.md":
+            continue
+        assert (tmp_path / "ex" / f.name).read_bytes() == f.read_bytes(), f.name
+    line = next(x for x in (repo / "examples" / "commands.txt").read_text().splitlines()
+                if x.startswith("nbv plan "))
+    args = [a.replace("examples/", str(repo / "examples") + "/") for a in shlex.split(line)[1:]]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["input"]["sensor_classes"] == [2, 9] and out["visited"] == [2, 9]
+    assert out["class"] not in (2, 9)
+    # the first sensor moved 5 cm: off class 2 (the default tolerance is 2 cm at 0.4 m)
+    moved = list(args)
+    i = next(k for k, a in enumerate(moved) if a.startswith("--sensor="))
+    xyz = np.array([float(v) for v in moved[i].split("=", 1)[1].split(",")]) * 1.125
+    moved[i] = "--sensor=" + ",".join(f"{v:.6f}" for v in xyz)
+    assert main(moved + ["--planner", "random"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["input"]["sensor_classes"] == [None, 9] and out["visited"] == [9]
+    # with a looser tolerance the moved sensor counts again
+    assert main(moved + ["--planner", "random", "--at-class", "0.06"]) == 0
+    assert json.loads(capsys.readouterr().out)["input"]["sensor_classes"] == [2, 9]
+    others = ",".join(str(c) for c in range(14) if c not in (2, 9))
+    assert main(args + ["--visited", others]) == 1
+    assert "every class 0..13 is already visited" in capsys.readouterr().err
+    assert main(args + ["--at-class", "0"]) == 1
+    assert "--at-class 0: expected a distance > 0" in capsys.readouterr().err

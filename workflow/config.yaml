@@ -3,6 +3,11 @@
 preset: quick      # preset of the default target `all`: quick | paper (reproduce_paper is always paper)
 meshes: null       # a folder of your own meshes (OBJ/PLY/STL/OFF, metres) -> results/custom-<folder>/
 settings: quick    # the preset whose settings a folder of meshes runs with
+evaluate: null     # a folder of meshes: null builds its dataset (renders, oracle labels) only;
+                   # shipped: the shipped NBV-Net and every planner on its meshes, REPORT.md in
+                   # results/custom-<folder>/shipped/ (no dataset, no training); trained: trains
+                   # the networks on its meshes and evaluates them on the settings preset's
+                   # held-out YCB objects, REPORT.md in results/custom-<folder>/
 objects: null      # optional list of object names replacing the preset's training objects
 hydra: []          # extra Hydra overrides for every step, e.g. ["sensor.noise.base=0.0012"]; with
                    # any, results go to results/<preset>-<8 hex of sha256 of the sorted overrides>/

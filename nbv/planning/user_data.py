@@ -124,7 +124,7 @@ def read_cloud(path: str | Path) -> np.ndarray:
             raise NBVError(f"cloud {p}: no points (or not a point cloud): "
                            f"{type(e).__name__}: {e}") from None
     else:
-        from .geometry.mesh import o3d
+        from ..geometry.mesh import o3d
 
         pts = np.asarray(o3d().io.read_point_cloud(str(p)).points, np.float64)
     if len(pts) == 0:
@@ -230,6 +230,27 @@ def view_of(c: int, vs: ViewSphereSpec, centre=(0.0, 0.0, 0.0)) -> dict:
     return {"class": int(c), "position_m": np.round(pos, 6).tolist(),
             "rotation_camera_to_world": np.round(R, 6).tolist(),
             "quaternion_xyzw": np.round(quaternion(R), 6).tolist()}
+
+
+# a cloud's sensor within this fraction of the view sphere's radius of a class's position took
+# that view: the class counts as visited (2 cm at the paper's 0.4 m, about a fifteenth of the
+# distance between neighbouring classes at 14 classes)
+AT_CLASS = 0.05
+
+
+def classes_at(sensors, vs: ViewSphereSpec, centre=(0.0, 0.0, 0.0),
+               tol: float | None = None) -> list[int | None]:
+    """For each sensor position (metres, object frame), the view-sphere class whose position
+    around ``centre`` lies within ``tol`` metres of it (default ``AT_CLASS`` × the radius), else
+    None (a sensor off the sphere's classes)."""
+    tol = AT_CLASS * float(vs.radius) if tol is None else float(tol)
+    pos = class_positions(vs.classes, int(vs.n_classes), float(vs.radius)) + np.asarray(centre)
+    out: list[int | None] = []
+    for s in sensors:
+        d = np.linalg.norm(pos - np.asarray(s, np.float64), axis=1)
+        c = int(np.argmin(d))
+        out.append(c if d[c] <= tol else None)
+    return out
 
 
 def next_best_view(prob: np.ndarray, planner, vs: ViewSphereSpec, visited=(), centre=(0.0, 0.0, 0.0),

@@ -34,6 +34,9 @@ os.environ.setdefault(journal.JOURNAL_ENV, "1")
 # (`--config meshes=` arrives as None, like no meshes at all: the raw arguments tell them apart)
 folders.check_config_args(workflow.config_settings.config_args or [])
 DEFAULT = folders.default_preset(config)
+folders.check_evaluate(config)              # evaluate= only with meshes=
+if nw.user_form_message(config):          # a user's folder: what this form of the run does
+    print(nw.user_form_message(config), file=sys.stderr)
 if config.get("name"):
     folders.check_name(config["name"])
 folders.say_folders(DEFAULT, config)   # where the overrides of this --config write (stderr only)
@@ -60,6 +63,13 @@ def hydra_args_of(stage):
     folder's, less --config hydra= overrides of groups the stage does not read
     (folders.hydra_overrides)."""
     return lambda wildcards: folders.quote(folders.hydra_overrides(wildcards.preset, config, stage))
+
+
+def prepare_args(wildcards):
+    """The data stage's overrides of a prepare job, and for a YCB test object of a user's folder
+    (evaluate=trained) its source (nw.user_test_source)."""
+    return folders.quote(folders.hydra_overrides(wildcards.preset, config, "data")
+                         + nw.user_test_source(wildcards.preset, wildcards.object, config))
 
 
 def config_of(stage):
@@ -173,10 +183,17 @@ def data_targets(preset):
 def targets(preset):
     """Every output of ``preset`` (quick, paper or custom-<dir>), in its folder of this config."""
     folder = folders.folder_of(preset, config)
-    out = data_targets(folder)
-    if not folders.is_custom(folder, config):
-        out += [t.format(preset=folder) for t in train_targets() + eval_targets()]
-    return out
+    if folders.is_custom(folder, config):
+        # a user's folder: its dataset; evaluate=shipped: the shipped network on its meshes
+        # alone (user.smk); evaluate=trained: also the training and Table 1 (nbv.workflow)
+        evaluate = folders.check_evaluate(config)
+        if evaluate == "shipped":
+            return [f"results/{folder}/shipped/REPORT.md"]
+        out = data_targets(folder)
+        if evaluate == "trained":
+            out += [t.format(preset=folder) for t in train_targets() + eval_targets()]
+        return out
+    return data_targets(folder) + [t.format(preset=folder) for t in train_targets() + eval_targets()]
 
 
 def paper_targets(wildcards):

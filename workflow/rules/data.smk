@@ -45,7 +45,7 @@ rule prepare_object:
         "results/{preset}/benchmarks/prepare/{object}.tsv"
     params:
         obj=object_arg,
-        hydra=hydra_args_of("data"),
+        hydra=prepare_args,
         config=config_of("data"),
         out=subpath(output.info, parent=True),
     threads: 1

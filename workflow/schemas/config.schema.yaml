@@ -10,6 +10,8 @@ properties:
   settings:
     type: string
     enum: [quick, paper]
+  evaluate:
+    enum: [shipped, trained, null]   # with meshes= only (nbv.folders.check_evaluate)
   objects:
     type: [array, "null"]
     items:

@@ -245,7 +245,8 @@ def plot_benchmark(res: dict, path: Path) -> None:
     a1.set(title=f"coverage on {n} test objects (mean, {int(100 * res['level'])} % interval)",
            xlabel="next-best views after the initial view", ylabel="coverage (%)")
     a2.set(title=f"paired difference to {base} (mean, bootstrap {int(100 * res['level'])} %)",
-           xlabel="next-best views after the initial view", ylabel="coverage points")
+           xlabel="next-best views after the initial view",
+           ylabel="difference (percentage points)")
     for a in (a1, a2):
         a.grid(alpha=0.3)
         a.set_xticks(x)

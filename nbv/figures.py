@@ -1,8 +1,14 @@
 """Matplotlib figures (headless Agg backend): voxel grids, coverage curves (Fig. 6), grid
-snapshots (Fig. 7)."""
+snapshots (Fig. 7), the dataset's histograms, training curves (Fig. 5), the confusion matrix.
+
+Every figure is written by :func:`save`, which records in the PNG what the figure drew, read
+from its own artists (:func:`drawn`: titles, axis labels, legend entries, stacked bars, each
+panel's row and column), and any text that is clipped or overlaps a title; :func:`figure_labels`
+reads it back, so that a caption can be checked against the figure it describes."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import matplotlib
@@ -29,11 +35,177 @@ COLORS = {"oracle": "#111111", "oracle_free": "#6b3fa0", "lookahead_free_sum": "
 MARKERS = {n.name: n.marker for n in NETWORKS.values()}
 
 
-def save(fig, path) -> None:
-    """Save a figure atomically (PNG, fixed metadata so the bytes do not carry a timestamp)."""
+# 30 colours for the objects of a figure, pairwise at least 20 apart in CIELAB (CIE76 ΔE):
+# tab10, then the colours of matplotlib's qualitative maps chosen one at a time farthest from
+# those already taken (none lighter than L* 88, so that none vanishes on white)
+PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+           "#7f7f7f", "#bcbd22", "#17becf", "#fdc086", "#a1d99b", "#fccde5", "#f0027f",
+           "#637939", "#a6761d", "#fb8072", "#1b9e77", "#393b79", "#e6ab02", "#9e9ac8",
+           "#a6cee3", "#bf5b17", "#b3de69", "#7b4173", "#e7969c", "#dbdb8d", "#8dd3c7",
+           "#ad494a", "#de9ed6")
+HATCHES = ("", "//", "\\\\", "xx")     # from the 31st object on, the colours repeat hatched
+
+
+def object_style(k: int) -> tuple[str, str]:
+    """(colour, hatch) of the ``k``-th object of a figure: distinct for the first
+    ``len(PALETTE) * len(HATCHES)`` objects (a hatch only after the 30 colours)."""
+    return PALETTE[k % len(PALETTE)], HATCHES[(k // len(PALETTE)) % len(HATCHES)]
+
+
+def _hex(c) -> str | None:
+    from matplotlib.colors import to_hex
+
+    try:
+        return to_hex(c, keep_alpha=False)
+    except (ValueError, TypeError):
+        return None
+
+
+def _entry(handle, text) -> dict:
+    """A legend entry: its label and what its handle shows (colour, line style, hatch)."""
+    from matplotlib.lines import Line2D
+
+    if isinstance(handle, Line2D):
+        return {"label": text.get_text(), "color": _hex(handle.get_color()),
+                "linestyle": handle.get_linestyle(), "marker": str(handle.get_marker())}
+    face = handle.get_facecolor() if hasattr(handle, "get_facecolor") else None
+    return {"label": text.get_text(), "color": _hex(face),
+            "hatch": handle.get_hatch() if hasattr(handle, "get_hatch") else None}
+
+
+def _legend(leg) -> dict | None:
+    if leg is None:
+        return None
+    return {"title": leg.get_title().get_text(),
+            "entries": [_entry(h, t) for h, t in zip(leg.legend_handles, leg.get_texts())]}
+
+
+def _bars(ax) -> dict | None:
+    """The axes' bar series: their labels, colours and hatches, and whether each stands on the
+    ones before it (a stacked bar chart: every series but the first starts at their sum)."""
+    from matplotlib.container import BarContainer
+
+    series = [c for c in ax.containers if isinstance(c, BarContainer)]
+    if not series:
+        return None
+    base = np.zeros(len(series[0].patches))
+    stacked = True
+    for c in series:
+        ys = np.array([r.get_y() for r in c.patches])
+        hs = np.array([r.get_height() for r in c.patches])
+        if len(ys) != len(base) or not np.allclose(ys, base):
+            stacked = False
+            break
+        base = base + hs
+    return {"series": [{"label": c.get_label(), "color": _hex(c.patches[0].get_facecolor()),
+                        "hatch": c.patches[0].get_hatch() or ""} for c in series if c.patches],
+            "stacked": stacked and len(series) > 1}
+
+
+def _panel(ax) -> dict:
+    ss = ax.get_subplotspec()
+    kind = "3d" if ax.name == "3d" else ("colorbar" if hasattr(ax, "_colorbar") else "2d")
+    out = {"kind": kind, "row": ss.rowspan.start if ss is not None else None,
+           "col": ss.colspan.start if ss is not None else None, "title": ax.get_title(),
+           "xlabel": ax.get_xlabel(), "ylabel": ax.get_ylabel(), "legend": _legend(ax.get_legend())}
+    if kind == "2d":
+        out["xticks"] = [t.get_text() for t in ax.get_xticklabels()]
+        out["lines"] = [{"label": ln.get_label(), "color": _hex(ln.get_color()),
+                         "linestyle": ln.get_linestyle(),
+                         "y": sorted({round(float(v), 6) for v in np.ravel(ln.get_ydata())})[:3]}
+                        for ln in ax.get_lines() if not ln.get_label().startswith("_")]
+        out["bars"] = _bars(ax)
+    return out
+
+
+def _texts(fig) -> list[tuple[str, object, object]]:
+    """(role, text artist, its axes or None): every title, axis label, legend text and figure
+    text that the figure shows."""
+    out = []
+    if fig._suptitle is not None and fig._suptitle.get_text():
+        out.append(("suptitle", fig._suptitle, None))
+    out += [("figure text", t, None) for t in fig.texts if t is not fig._suptitle]
+    for leg in fig.legends:
+        out += [("legend", t, None) for t in [leg.get_title(), *leg.get_texts()]]
+    for ax in fig.axes:
+        for loc in ("left", "center", "right"):
+            t = ax._left_title if loc == "left" else (ax.title if loc == "center" else ax._right_title)
+            out.append(("title", t, ax))
+        if ax.name != "3d":
+            out += [("xlabel", ax.xaxis.label, ax), ("ylabel", ax.yaxis.label, ax)]
+        if ax.get_legend() is not None:
+            leg = ax.get_legend()
+            out += [("legend", t, ax) for t in [leg.get_title(), *leg.get_texts()]]
+    return [(r, t, a) for r, t, a in out if t.get_visible() and t.get_text().strip()]
+
+
+def _problems(fig, renderer, area) -> list[str]:
+    """Texts outside ``area`` (the saved region, display units: clipped in the PNG), two texts
+    that overlap, and a title or axis label over another panel's plotting area."""
+    texts = [(r, t, a, t.get_window_extent(renderer)) for r, t, a in _texts(fig)]
+    out = []
+    for r, t, a, bb in texts:
+        if (bb.x0 < area.x0 - 1 or bb.y0 < area.y0 - 1 or bb.x1 > area.x1 + 1
+                or bb.y1 > area.y1 + 1):
+            out.append(f"clipped {r}: {t.get_text()!r}")
+    for i, (r1, t1, _, b1) in enumerate(texts):
+        for r2, t2, _, b2 in texts[i + 1:]:
+            if b1.overlaps(b2) and not (r1 == r2 == "legend"):
+                out.append(f"{r1} {t1.get_text()!r} overlaps {r2} {t2.get_text()!r}")
+    for r, t, a, bb in texts:
+        if r not in ("title", "suptitle", "xlabel", "ylabel"):
+            continue
+        for ax in fig.axes:
+            if ax is a or ax.name == "3d" or not ax.get_visible():
+                continue
+            if bb.overlaps(ax.get_window_extent(renderer)):
+                out.append(f"{r} {t.get_text()!r} overlaps a panel")
+    return out
+
+
+def drawn(fig, tight: bool = True) -> dict:
+    """What ``fig`` shows, from its own artists: its title, each panel (kind, row and column,
+    title, axis labels, x tick labels, labelled lines, bar series and whether they are stacked,
+    legend) and the figure legends (title, entries with colour, line style or hatch); and
+    ``problems``, every text clipped in the saved image (``tight``: saved with
+    ``bbox_inches="tight"``) or overlapping another text or another panel."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    if tight:
+        pad = 0.1 * fig.dpi          # savefig's pad_inches
+        area = fig.get_tightbbox(renderer).transformed(fig.dpi_scale_trans).padded(pad)
+    else:
+        area = fig.bbox
+    sup = fig._suptitle.get_text() if fig._suptitle is not None else ""
+    return {"suptitle": sup, "panels": [_panel(ax) for ax in fig.axes],
+            "legends": [_legend(leg) for leg in fig.legends],
+            "problems": _problems(fig, renderer, area)}
+
+
+LABELS_KEY = "nbv:labels"     # the PNG text chunk that holds :func:`drawn`
+
+
+def save(fig, path, dpi: int = 110) -> dict:
+    """Save a figure atomically as PNG (``bbox_inches="tight"``, fixed metadata so the bytes do
+    not carry a timestamp), with what it drew (:func:`drawn`) in its ``nbv:labels`` text chunk;
+    returns that."""
+    labels = drawn(fig)
+    meta = {"Software": None, LABELS_KEY: json.dumps(labels, sort_keys=True, ensure_ascii=True)}
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png", metadata={"Software": None})
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png", metadata=meta)
     plt.close(fig)
+    return labels
+
+
+def figure_labels(path) -> dict:
+    """What the PNG at ``path`` drew, as :func:`save` recorded it (:func:`drawn`)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        text = im.text.get(LABELS_KEY)
+    if text is None:
+        raise ValueError(f"{path}: no {LABELS_KEY} record (not written by nbv.figures.save)")
+    return json.loads(text)
 
 
 def voxel_faces(mask: np.ndarray) -> np.ndarray:
@@ -56,7 +228,8 @@ def voxel_faces(mask: np.ndarray) -> np.ndarray:
 
 
 def draw_grid(ax, prob: np.ndarray, title: str = "", unknown_tol: float = 0.01) -> None:
-    """Voxels of a probability grid [x, y, z]: occupied (p > 0.5) blue, unknown (p = 0.5) yellow."""
+    """Voxels of a probability grid [x, y, z]: occupied (p > 0.5) blue, unknown (p = 0.5)
+    orange, free not drawn."""
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     occ = prob > 0.5 + unknown_tol
@@ -210,24 +383,27 @@ def plot_fig7(ev: dict, planner: str, protocol: str, episode: int, out: Path,
 
 
 def save_confusion(out: Path, conf: np.ndarray, title: str) -> None:
+    """``out/confusion.csv`` and ``out/confusion.png``: the counts (true class by row) and the
+    row-normalised matrix with its counts, ``title`` above it (wrapped to the figure's width)."""
+    import textwrap
+
     lines = ["true\\pred," + ",".join(str(c) for c in range(conf.shape[1]))]
     lines += [f"{i}," + ",".join(str(int(v)) for v in row) for i, row in enumerate(conf)]
     write_text(out / "confusion.csv", "\n".join(lines) + "\n")
     rown = conf / np.maximum(conf.sum(1, keepdims=True), 1)
-    fig, ax = plt.subplots(figsize=(6.4, 5.6))
+    fig, ax = plt.subplots(figsize=(6.4, 5.6), layout="constrained")
     im = ax.imshow(rown, cmap="Blues", vmin=0, vmax=1)
     for i in range(conf.shape[0]):
         for j in range(conf.shape[1]):
             if conf[i, j]:
                 ax.text(j, i, int(conf[i, j]), ha="center", va="center", fontsize=6,
                         color="white" if rown[i, j] > 0.5 else "black")
-    ax.set(xlabel="predicted class", ylabel="true class (oracle NBV)", title=title,
+    ax.set(xlabel="predicted class", ylabel="true class (oracle NBV)",
            xticks=range(conf.shape[1]), yticks=range(conf.shape[0]))
+    # above the matrix and its colour bar both (an axes title runs over the colour bar)
+    fig.suptitle(textwrap.fill(title, 72), fontsize=10)
     fig.colorbar(im, ax=ax, label="fraction of the true class")
-    fig.tight_layout()
-    with atomic_path(out / "confusion.png") as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
+    save(fig, out / "confusion.png", dpi=120)
 
 
 def dataset_figures(shards, tabs, out: Path, n_grids: int = 4, preset: str = "") -> list[Path]:
@@ -237,16 +413,19 @@ def dataset_figures(shards, tabs, out: Path, n_grids: int = 4, preset: str = "")
     hist = tabs["class_histogram"].set_index("object").drop(index="TOTAL")
     fig, ax = plt.subplots(figsize=(8, 3.5))
     bottom = np.zeros(NUM_CLASSES)
-    cmap = plt.get_cmap("tab20" if len(hist) > 10 else "tab10")
     for k, (obj, row) in enumerate(hist.iterrows()):
-        ax.bar(range(NUM_CLASSES), row.values, bottom=bottom, label=obj, color=cmap(k % cmap.N))
+        color, hatch = object_style(k)
+        ax.bar(range(NUM_CLASSES), row.values, bottom=bottom, label=obj, color=color,
+               hatch=hatch or None, edgecolor="white" if hatch else None, linewidth=0)
         bottom += row.values
     ax.set_xlabel("NBV class (oracle label)")
     ax.set_ylabel("examples")
     ax.set_xticks(range(NUM_CLASSES))
     ax.set_title(f"Oracle labels per class, stacked by object ({preset} preset)")
-    ax.legend(fontsize=6, ncol=2, title="object", title_fontsize=7, loc="upper left",
-              bbox_to_anchor=(1.01, 1.0))
+    # the legend lists the objects from the top of the stacks down
+    handles, names = ax.get_legend_handles_labels()
+    ax.legend(handles[::-1], names[::-1], fontsize=6, ncol=1 + (len(hist) > 15), title="object",
+              title_fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     save(fig, out / "class_histogram.png")
     paths.append(out / "class_histogram.png")
     it = tabs["iterations_histogram"]
@@ -278,13 +457,13 @@ def dataset_figures(shards, tabs, out: Path, n_grids: int = 4, preset: str = "")
 
 def plot_training_curves(metrics: list[dict], out: Path, preset: str | None = None) -> None:
     """The paper's Fig. 5: test accuracy (solid) and training accuracy (dashed) per epoch, one
-    colour per training, as ``out/curves.png``."""
+    colour per training (:data:`PALETTE`), as ``out/curves.png``."""
     from .tables import seeded
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     with_seed = seeded(metrics)
     for i, m in enumerate(metrics):
-        h, c = m["history"], f"C{i % 10}"
+        h, c = m["history"], object_style(i)[0]
         label = network_label(m["model"]) + (f" seed {m.get('seed')}" if with_seed else "")
         ax.plot(h["epoch"], h["test_acc"], color=c, lw=1.6, label=f"{label} test")
         ax.plot(h["epoch"], h["train_acc"], color=c, lw=1.0, ls="--", label=f"{label} train")
@@ -295,6 +474,4 @@ def plot_training_curves(metrics: list[dict], out: Path, preset: str | None = No
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
-    with atomic_path(out / "curves.png") as tmp:
-        fig.savefig(tmp, dpi=130, format="png")
-    plt.close(fig)
+    save(fig, out / "curves.png", dpi=130)

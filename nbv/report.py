@@ -25,6 +25,20 @@ PAPER_TABLE1 = {
     "iron": {"nbvnet": (80.77, 1.41, 4.5), "voxnet": (77.64, 1.80, 2.6)},
     "telephone": {"nbvnet": (84.07, 3.12, 3.5), "voxnet": (79.52, 5.65, 1.8)},
 }
+# What REPORT.md (and the HTML page of Table 1) says under each table and over each figure;
+# tests/test_captions.py checks each against the figure's own labels.
+TABLE1_NOTE = ("S_cov, σ_s and I under the paper's protocol (stop when the coverage does not "
+               "increase or the planner returns a visited pose; I = next-best views moved to). "
+               "budget@n: mean coverage after n next-best views under the fixed-budget protocol "
+               "(repeats gain nothing).")
+FIG6_NOTE = ("Coverage against the next-best views taken, one column per held-out object, mean ± "
+             "one standard deviation over the episodes; top row the fixed budget, bottom row the "
+             "paper's protocol (the paper's Fig. 6):")
+FIG7_NOTE = ("Grid snapshots along one reconstruction ({what}; blue occupied, orange unknown, "
+             "free not drawn; the paper's Fig. 7):")
+FIG5_NOTE = ("Training curves (the paper's Fig. 5): top-1 accuracy per epoch on the test set "
+             "(solid) and the training set (dashed), one colour per training:")
+
 # Our held-out YCB objects standing in for the paper's (which are not in YCB).
 PAPER_ANALOGUE = {"006_mustard_bottle": "bottle", "035_power_drill": "iron",
                   "038_padlock": "telephone"}
@@ -126,7 +140,7 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
     seen = list(dict.fromkeys(p for ev in evals for p in ev["summary"]["planners"]))
     planners = [p for p in listed if p in seen] + [p for p in seen if p not in listed]
     preset = cfg.preset if cfg is not None else evals[0]["summary"].get("preset", "?")
-    tabs = _report_tables(evals, planners, rdir)
+    tabs = _report_tables(evals, planners, rdir, preset)
     plot_fig6(evals, planners, rdir / "fig6_coverage.png", preset=preset)
     f7 = _fig7(cfg, evals, planners, rdir, preset)
     train_dir = root / "train"
@@ -142,22 +156,20 @@ def build_report(cfg, eval_dirs: list[Path], out: Path) -> str:
         lines += [comp.read_text().strip(), ""]
     else:
         lines += ["(`train/comparison.md` not present.)", ""]
-    lines += ["## Figures", "",
-              "Coverage against iteration per object, mean ± one standard deviation over the "
-              "episodes (the paper's Fig. 6):", "", "![coverage](report/fig6_coverage.png)", ""]
+    lines += ["## Figures", "", FIG6_NOTE, "", "![coverage](report/fig6_coverage.png)", ""]
     if f7:
-        lines += [f"Grid snapshots along one reconstruction ({f7}; blue occupied, yellow unknown; "
-                  "the paper's Fig. 7):", "", "![grids](report/fig7_grids.png)", ""]
+        lines += [FIG7_NOTE.format(what=f7), "", "![grids](report/fig7_grids.png)", ""]
     if (train_dir / "curves.png").is_file():
-        lines += ["Training curves (the paper's Fig. 5):", "", "![training](train/curves.png)", ""]
+        lines += [FIG5_NOTE, "", "![training](train/curves.png)", ""]
     text = "\n".join(lines) + "\n"
     write_text(out, text)
     return text
 
 
-def _report_tables(evals: list[dict], planners: list[str], rdir: Path) -> dict:
-    """The report's tables, written as CSV + Markdown into ``rdir``: Table 1, the paper's
-    numbers beside ours, the networks' choices, the targets and the decision times."""
+def _report_tables(evals: list[dict], planners: list[str], rdir: Path, preset: str = "?") -> dict:
+    """The report's tables, written as CSV + Markdown into ``rdir``: Table 1 (also as HTML, the
+    Snakemake report's view of it), the paper's numbers beside ours, the networks' choices, the
+    targets and the decision times."""
     # Table 1
     t1 = table1_rows(evals, planners)
     hdr = ["object", "planner", "S_cov (%)", "σ_s", "I", "initial (%)", "budget@3 (%)",
@@ -166,7 +178,10 @@ def _report_tables(evals: list[dict], planners: list[str], rdir: Path) -> dict:
              _fmt(r["initial"]), _fmt(r["budget_3"]), _fmt(r["budget_5"]), _fmt(r["budget_10"]),
              f"{r['stops_repeat']} / {r['stops_no_gain']}" if r["stops_repeat"] is not None else "–"]
             for r in t1]
-    md1 = write_table(rdir / "table1", hdr, rows)
+    md1 = write_table(rdir / "table1", hdr, rows,
+                      html_caption=f"Table 1 ({preset} preset): reconstruction of the held-out "
+                      f"objects, coverage in percent of the observable surface. {TABLE1_NOTE}",
+                      html_title=f"Table 1 ({preset} preset)")
 
     # the paper's numbers beside ours
     prow = []
@@ -296,10 +311,7 @@ def _settings_lines(cfg, preset: str, evals: list[dict], tinfo: dict) -> list[st
 def _result_lines(tabs: dict) -> list[str]:
     """The report's result sections around the tables of :func:`_report_tables`."""
     return ["", "## Table 1: reconstruction of the held-out objects", "",
-              "S_cov, σ_s and I under the paper's protocol (stop when the coverage does not "
-              "increase or the planner returns a visited pose; I = next-best views moved to). "
-              "budget@n: mean coverage after n next-best views under the fixed-budget protocol "
-              "(repeats gain nothing). Tables: `report/table1.csv|md`.", "", tabs["md1"],
+              f"{TABLE1_NOTE} Tables: `report/table1.csv|md|html`.", "", tabs["md1"],
               "## How the networks choose", "",
               "Per decision, whether the network's first choice (its argmax, before the fixed "
               "budget's unvisited rule) is what the oracle (under the paper's constraints) "

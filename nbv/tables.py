@@ -1,5 +1,5 @@
 """Result tables: the evaluation's per-step and per-episode CSV files and summary, and the
-report's tables (CSV + Markdown)."""
+report's tables (CSV + Markdown, and HTML where the Snakemake report shows one)."""
 
 from __future__ import annotations
 
@@ -167,7 +167,31 @@ def md_table(header: list[str], rows: list[list]) -> str:
     return "\n".join(out) + "\n"
 
 
-def write_table(base: Path, header: list[str], rows: list[list]) -> str:
+HTML_STYLE = ("body{font-family:sans-serif;font-size:13px;margin:12px}"
+              "table{border-collapse:collapse}caption{caption-side:top;text-align:left;"
+              "max-width:60em;padding-bottom:8px}th,td{border:1px solid #bbb;padding:3px 8px}"
+              "th{background:#eee}td{text-align:right}td:first-child,td:nth-child(2){text-align:left}")
+
+
+def html_table(header: list[str], rows: list[list], caption: str, title: str) -> str:
+    """A table as one HTML page (``pandas.DataFrame.to_html``, every cell escaped, ``caption``
+    above it): what ``snakemake --report`` shows inline, where a CSV file is only a download."""
+    import html
+
+    import pandas as pd
+
+    df = pd.DataFrame([[str(c) for c in r] for r in rows], columns=[str(h) for h in header])
+    table = df.to_html(index=False, border=0, escape=True)
+    first, rest = table.split("\n", 1)
+    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+            f"<title>{html.escape(title)}</title>\n<style>{HTML_STYLE}</style>\n</head>\n<body>\n"
+            f"{first}\n  <caption>{html.escape(caption)}</caption>\n{rest}\n</body>\n</html>\n")
+
+
+def write_table(base: Path, header: list[str], rows: list[list],
+                html_caption: str | None = None, html_title: str = "") -> str:
+    """``base``.csv and ``base``.md (and with ``html_caption`` ``base``.html, :func:`html_table`);
+    returns the Markdown."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
@@ -175,6 +199,9 @@ def write_table(base: Path, header: list[str], rows: list[list]) -> str:
     write_text(base.with_suffix(".csv"), buf.getvalue())
     md = md_table(header, rows)
     write_text(base.with_suffix(".md"), md)
+    if html_caption is not None:
+        write_text(base.with_suffix(".html"),
+                   html_table(header, rows, html_caption, html_title or base.stem))
     return md
 
 

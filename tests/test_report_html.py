@@ -1,13 +1,16 @@
 """Snakemake's own report (``snakemake --report``) after a reduced quick DAG, meshes to REPORT.md
 (2 training objects, 1 held-out object, 6 initial views at 160x120, a 1-epoch VoxNet, 1 episode):
-the results page holds Table 1, the comparison table, Figs. 5 to 7, the dataset's figures and the
-object's curves, each in its stage's category with its caption."""
+the results page holds Table 1 (shown in the page: an HTML file), the comparison table, Figs. 5 to
+7, the dataset's figures and the object's curves, each in its stage's category with its caption;
+each figure records its own labels (tests/test_captions.py checks the captions against them)."""
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import zipfile
+from pathlib import Path
 
 import pytest
 
@@ -37,7 +40,7 @@ def test_snakemake_report_holds_the_results(tmp_path):
         names = zf.namelist()
         html = next(zf.read(n).decode() for n in names if n.endswith("report.html"))
     files = {n.rsplit("/", 1)[-1] for n in names}
-    for f in ("table1.csv", "choices.csv", "fig6_coverage.png", "fig7_grids.png", "curves.png",
+    for f in ("table1.csv", "table1.html", "choices.csv", "fig6_coverage.png", "fig7_grids.png", "curves.png",
               "comparison.csv", "class_histogram.png", "iterations_histogram.png", "grids.png",
               "examples_per_object.csv", "coverage.png"):
         assert f in files, (f, sorted(files))
@@ -46,3 +49,15 @@ def test_snakemake_report_holds_the_results(tmp_path):
     # captions, rendered with the job's wildcards
     assert "Table 1 (" in html and "mini" in html
     assert re.search(r"Coverage curves of .{0,40}038_padlock", html)
+    # Table 1 as HTML: the page shows it inline (a CSV file is only a download)
+    results = json.loads(re.search(r"var results = (\{.*?\});\s*\n", html, re.S)[1])
+    t1 = {Path(k).name: v for k, v in results.items() if Path(k).name.startswith("table1.")}
+    assert t1["table1.html"]["mime_type"] == "text/html"
+    assert t1["table1.html"]["labels"]["figure"] == "Table 1"
+    assert "top row the fixed budget" in next(v["caption"] for k, v in results.items()
+                                              if k.endswith("fig6_coverage.png"))
+    # every PNG of the run carries its labels
+    from nbv.figures import figure_labels
+
+    fig6 = figure_labels(work / "results" / "mini" / "report" / "fig6_coverage.png")
+    assert fig6["problems"] == [] and [p["row"] for p in fig6["panels"]] == [0, 1]

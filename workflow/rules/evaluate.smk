@@ -54,9 +54,17 @@ rule build_report:
             caption="../report/table1.rst",
             category="3. Evaluation",
             subcategory="Summary",
-            labels={"object": "all", "figure": "Table 1"},
+            labels={"object": "all", "figure": "Table 1 (CSV)"},
         ),
         table1_md="results/{preset}/report/table1.md",
+        # the report shows an HTML file in its page (a CSV file is only a download)
+        table1_html=report(
+            "results/{preset}/report/table1.html",
+            caption="../report/table1.rst",
+            category="3. Evaluation",
+            subcategory="Summary",
+            labels={"object": "all", "figure": "Table 1"},
+        ),
         choices=report(
             "results/{preset}/report/choices.csv",
             caption="../report/choices.rst",

@@ -128,9 +128,7 @@ def _texts(fig) -> list[tuple[str, object, object]]:
     for leg in fig.legends:
         out += [("legend", t, None) for t in [leg.get_title(), *leg.get_texts()]]
     for ax in fig.axes:
-        for loc in ("left", "center", "right"):
-            t = ax._left_title if loc == "left" else (ax.title if loc == "center" else ax._right_title)
-            out.append(("title", t, ax))
+        out += [("title", t, ax) for t in (ax._left_title, ax.title, ax._right_title)]
         if ax.name != "3d":
             out += [("xlabel", ax.xaxis.label, ax), ("ylabel", ax.yaxis.label, ax)]
         if ax.get_legend() is not None:

@@ -170,7 +170,8 @@ def md_table(header: list[str], rows: list[list]) -> str:
 HTML_STYLE = ("body{font-family:sans-serif;font-size:13px;margin:12px}"
               "table{border-collapse:collapse}caption{caption-side:top;text-align:left;"
               "max-width:60em;padding-bottom:8px}th,td{border:1px solid #bbb;padding:3px 8px}"
-              "th{background:#eee}td{text-align:right}td:first-child,td:nth-child(2){text-align:left}")
+              "th{background:#eee}td{text-align:right}"
+              "td:first-child,td:nth-child(2){text-align:left}")
 
 
 def html_table(header: list[str], rows: list[list], caption: str, title: str) -> str:

@@ -121,9 +121,10 @@ def labels(built):
 
 
 # each report figure and the test of its caption
-CHECKED = {"class_histogram.png": "class_histogram", "iterations_histogram.png": "iterations_histogram",
-           "grids.png": "grids", "coverage.png": "coverage", "curves.png": "fig5",
-           "fig6_coverage.png": "fig6", "fig7_grids.png": "fig7", "benchmark.png": "benchmark_figure"}
+CHECKED = {"class_histogram.png": "class_histogram",
+           "iterations_histogram.png": "iterations_histogram", "grids.png": "grids",
+           "coverage.png": "coverage", "curves.png": "fig5", "fig6_coverage.png": "fig6",
+           "fig7_grids.png": "fig7", "benchmark.png": "benchmark_figure"}
 
 
 def test_every_report_figure_is_built_here_and_its_caption_checked(labels):
@@ -205,7 +206,7 @@ def test_30_object_colours_are_pairwise_distinct_and_far_apart():
     cols = [object_style(k)[0] for k in range(30)]
     L = lab(cols)
     de = np.linalg.norm(L[:, None] - L[None], axis=2)[np.triu_indices(30, 1)]
-    assert de.min() >= 20.0                                   # CIE76 ΔE: far apart, not only unequal
+    assert de.min() >= 20.0                         # CIE76 ΔE: far apart, not only unequal
     rgb = np.array([[int(c[i:i + 2], 16) / 255 for i in (1, 3, 5)] for c in cols])
     assert np.linalg.norm(rgb[:, None] - rgb[None], axis=2)[np.triu_indices(30, 1)].min() >= 0.12
     assert L[:, 0].max() <= 88                                # none vanishes on white
@@ -365,7 +366,8 @@ def test_table1_html_page_holds_the_csv_and_the_captions_columns(built):
     assert "after a fixed budget of views" in text
     assert [h for h in head if h.startswith("budget@")] == ["budget@3 (%)", "budget@5 (%)",
                                                            "budget@10 (%)"]
-    assert "`report/table1.csv|md|html`" in (built["table1.csv"].parent.parent / "REPORT.md").read_text()
+    report_md = (built["table1.csv"].parent.parent / "REPORT.md").read_text()
+    assert "`report/table1.csv|md|html`" in report_md
 
 
 def test_the_same_inputs_give_the_same_bytes(built, tmp_path):

@@ -40,9 +40,9 @@ def test_snakemake_report_holds_the_results(tmp_path):
         names = zf.namelist()
         html = next(zf.read(n).decode() for n in names if n.endswith("report.html"))
     files = {n.rsplit("/", 1)[-1] for n in names}
-    for f in ("table1.csv", "table1.html", "choices.csv", "fig6_coverage.png", "fig7_grids.png", "curves.png",
-              "comparison.csv", "class_histogram.png", "iterations_histogram.png", "grids.png",
-              "examples_per_object.csv", "coverage.png"):
+    for f in ("table1.csv", "table1.html", "choices.csv", "fig6_coverage.png", "fig7_grids.png",
+              "curves.png", "comparison.csv", "class_histogram.png", "iterations_histogram.png",
+              "grids.png", "examples_per_object.csv", "coverage.png"):
         assert f in files, (f, sorted(files))
     for cat in ("1. Dataset", "2. Training", "3. Evaluation"):
         assert cat in html

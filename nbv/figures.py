@@ -102,6 +102,12 @@ def _bars(ax) -> dict | None:
             "stacked": stacked and len(series) > 1}
 
 
+def _range(y) -> list[float] | None:
+    y = np.asarray(y, dtype=np.float64).ravel()
+    y = y[np.isfinite(y)]
+    return [round(float(y.min()), 6), round(float(y.max()), 6)] if y.size else None
+
+
 def _panel(ax) -> dict:
     ss = ax.get_subplotspec()
     kind = "3d" if ax.name == "3d" else ("colorbar" if hasattr(ax, "_colorbar") else "2d")
@@ -111,8 +117,7 @@ def _panel(ax) -> dict:
     if kind == "2d":
         out["xticks"] = [t.get_text() for t in ax.get_xticklabels()]
         out["lines"] = [{"label": ln.get_label(), "color": _hex(ln.get_color()),
-                         "linestyle": ln.get_linestyle(),
-                         "y": sorted({round(float(v), 6) for v in np.ravel(ln.get_ydata())})[:3]}
+                         "linestyle": ln.get_linestyle(), "y_range": _range(ln.get_ydata())}
                         for ln in ax.get_lines() if not ln.get_label().startswith("_")]
         out["bars"] = _bars(ax)
     return out

@@ -292,8 +292,9 @@ def test_benchmark_figure_panels_are_those_the_caption_names(labels):
     assert "bootstrap 95 %" in right["title"]
     # "the horizontal line at 0 is unknown_voxels itself"
     m = re.search(r"the horizontal line at 0 is ``(\w+)`` itself", text)
-    assert m and {"label": f"{m[1]} (0)", "y": [0.0]}.items() <= \
-        next(ln for ln in right["lines"] if ln["label"] == f"{m[1]} (0)").items()
+    assert m
+    (zero,) = [ln for ln in right["lines"] if ln["label"] == f"{m[1]} (0)"]
+    assert zero["y_range"] == [0.0, 0.0]
     for p in (left, right):
         assert p["xlabel"] == "next-best views after the initial view" and "next-best views" in text
 

@@ -40,9 +40,11 @@ io:
 hydra:
   run:
     dir: .
-  output_subdir: null
+  # a single run writes into the folders the workflow names (no .hydra/); each job of a sweep
+  # gets its config snapshot (.hydra/config.yaml, hydra.yaml, overrides.yaml) in its own folder
+  output_subdir: ${nbv.multirun_only:${hydra.mode},'.hydra'}
   sweep:
-    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: ${paths.out}/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}   # results/<preset>/multirun/...
     subdir: ${hydra.job.num}
   job:
     chdir: false
@@ -50,3 +52,6 @@ hydra:
     # one NBV_INVOCATION per multirun: jobs in processes of their own share one MLflow parent
     nbv_invocation:
       _target_: nbv.tracking.SweepInvocation
+    # the sweep's folder, named on stderr at its start and end
+    nbv_sweep_folder:
+      _target_: nbv.app.SweepFolder

@@ -27,6 +27,16 @@ from . import schema as _schema  # noqa: E402
 _schema.register()
 
 
+def _multirun_only(mode, value):
+    """``${nbv.multirun_only:${hydra.mode},VALUE}``: VALUE in a job of a multirun (a sweep), else
+    null. ``hydra.output_subdir`` (conf/config.yaml) is ``.hydra`` so in a sweep's jobs (each has
+    its config snapshot) and null in a single run, which writes into the workflow's folders."""
+    return value if getattr(mode, "name", mode) == "MULTIRUN" else None
+
+
+OmegaConf.register_new_resolver("nbv.multirun_only", _multirun_only, replace=True)
+
+
 def clean_errors(fn: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
     """Turn :class:`NBVError` into a one-line message on stderr and exit status 1; so too a write
     that a full disk or a file size limit refused (:func:`nbv.io.no_room`; the atomic writers of
@@ -123,6 +133,28 @@ def hydra_app(task: Callable[[DictConfig], Any]) -> Callable[..., Any]:
             return main(*args, **kwargs)
 
     return run
+
+
+try:  # a Hydra callback (conf/config.yaml: hydra.callbacks)
+    from hydra.experimental.callback import Callback as _HydraCallback
+except Exception:  # pragma: no cover - hydra is a dependency
+    _HydraCallback = object  # type: ignore[assignment,misc]
+
+
+class SweepFolder(_HydraCallback):  # type: ignore[misc,valid-type]
+    """Names a multirun's folder (``hydra.sweep.dir``: ``results/<preset>/multirun/DATE/TIME``)
+    on stderr at the start of the sweep and again at its end, with how many of its jobs' folders
+    (``<job number>/``, each with its ``.hydra/`` snapshot) are there."""
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        print(f"nbv: sweep folder {config.hydra.sweep.dir}/: one folder per job "
+              f"(<job number>/, its config in <job number>/.hydra/)", file=sys.stderr, flush=True)
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        d = Path(str(config.hydra.sweep.dir))
+        jobs = [p for p in d.iterdir() if (p / ".hydra").is_dir()] if d.is_dir() else []
+        print(f"nbv: sweep done: {len(jobs)} job folder{'s' if len(jobs) != 1 else ''} in {d}/",
+              file=sys.stderr, flush=True)
 
 
 # ------------------------------------------------------------- user strings in Hydra overrides

@@ -154,3 +154,95 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+# ------------------------------------------------------------------------------ lock files
+
+class FileLock:
+    """An exclusive ``flock`` on the file ``path`` that is removed when it is released, so that no
+    lock file stays behind a job (a ``kill -9`` leaves one; the kernel has let go of its lock, and
+    the next holder removes it).
+
+    Only the holder removes the file, while it still holds the lock; a process that was waiting
+    on the file meanwhile (or had it open) finds, once it has the lock, that the path now names
+    another file or none and takes the lock again on what the path names: a lock that a live
+    process holds is never removed by another, and two processes never both hold one. ``block``:
+    wait for the lock; else :class:`BlockingIOError` when another process holds it (``self.file``
+    then reads what the holder wrote into it)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.file = None
+
+    def acquire(self, block: bool = True) -> "FileLock":
+        import fcntl
+
+        while True:
+            f = open(self.path, "a+")
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | (0 if block else fcntl.LOCK_NB))
+            except OSError:
+                self.file = f        # for the holder's note; closed by the caller (release)
+                raise
+            try:
+                st, now = os.fstat(f.fileno()), os.stat(self.path)
+                same = (st.st_ino, st.st_dev) == (now.st_ino, now.st_dev)
+            except FileNotFoundError:
+                same = False
+            if same:
+                self.file = f
+                return self
+            f.close()                # its holder removed it as this process waited: again
+
+    def note(self, text: str) -> None:
+        """Write ``text`` (who holds it) into the lock file, replacing what was there."""
+        f = self.file
+        f.seek(0)
+        f.truncate()
+        f.write(text)
+        f.flush()
+
+    def read_note(self) -> str:
+        f = self.file
+        f.seek(0)
+        return f.read().strip()
+
+    def release(self) -> None:
+        """Remove the file (when this process holds its lock) and let go of it."""
+        f, self.file = self.file, None
+        if f is None:
+            return
+        try:
+            import fcntl
+
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)     # ours already: a no-op
+            st, now = os.fstat(f.fileno()), os.stat(self.path)
+            if (st.st_ino, st.st_dev) == (now.st_ino, now.st_dev):
+                self.path.unlink()
+        except OSError:
+            pass                     # not ours (a failed non-blocking acquire), or gone already
+        finally:
+            f.close()
+
+    def __enter__(self) -> "FileLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+@contextlib.contextmanager
+def file_lock(path: str | os.PathLike, block: bool = True) -> Iterator[FileLock | None]:
+    """``with file_lock(p):`` holds :class:`FileLock` ``p`` inside (removed at the end, also on
+    error); with ``block=False`` it yields None at once when another process holds it."""
+    lock = FileLock(path)
+    try:
+        lock.acquire(block)
+    except BlockingIOError:
+        lock.release()
+        yield None
+        return
+    try:
+        yield lock
+    finally:
+        lock.release()

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
+from .io import file_lock
 from .mlflow_store import (ensure_experiment, experiment_name, file_ref_tags, invocation_driver,
                            invocation_parent, open_store, results_root, retry, safe_params,
                            tracking_uri)
@@ -112,15 +113,11 @@ def flush_journal(block: bool = True) -> int:
     returns 0 at once when another process is flushing). A flush killed midway resumes: the
     record keeps the id of the run it created.
     """
-    import fcntl
-
     d = journal_dir()
     if not d.is_dir() or not any(d.glob("*.json")):
         return 0
-    with open(d / ".flush.lock", "w") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | (0 if block else fcntl.LOCK_NB))
-        except BlockingIOError:
+    with file_lock(d / ".flush.lock", block=block) as lock:     # removed when done
+        if lock is None:
             return 0
         uri = tracking_uri()
         open_store()

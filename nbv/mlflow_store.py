@@ -25,7 +25,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any, Callable, TypeVar
 
-from .io import NBVError, sha256_file
+from .io import NBVError, file_lock, sha256_file
 
 T = TypeVar("T")
 REPO = Path(__file__).resolve().parent.parent
@@ -107,16 +107,13 @@ def _init_sqlite_store(uri: str) -> None:
     a fresh ``mlflow.db`` at once (a Hydra sweep's first jobs, parallel jobs without ``onstart``)
     both migrate and one fails (``duplicate column name: step``). The lock makes them take turns.
     """
-    import fcntl
-
     from mlflow.tracking import MlflowClient
 
     db = Path(uri[len("sqlite:///"):]) if uri.startswith("sqlite:///") else None
     if db is None or str(db) in ("", ":memory:"):
         return
     db.parent.mkdir(parents=True, exist_ok=True)
-    with open(db.with_name(db.name + ".init.lock"), "w") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+    with file_lock(db.with_name(db.name + ".init.lock")):     # removed when done
         if not db.exists() or db.stat().st_size == 0:
             # a new store is built under a temporary name and renamed when its schema is complete:
             # MLflow's migrations are not one transaction, and a kill -9 in the middle of them
@@ -262,7 +259,6 @@ def invocation_parent(exp_id: str, invocation: str, preset: str, targets: str | 
     and is ended KILLED at once when that driver is known to be gone (or unknown): otherwise it
     would stay RUNNING, tagged with a process that is still alive. An invocation that does still
     run ends its parent itself (:func:`nbv.tracking.workflow_end`)."""
-    import fcntl
     import socket
 
     from mlflow.tracking import MlflowClient
@@ -273,8 +269,7 @@ def invocation_parent(exp_id: str, invocation: str, preset: str, targets: str | 
     locks = results_root() / ".locks"
     locks.mkdir(parents=True, exist_ok=True)
     flt = f"tags.`nbv.invocation` = '{invocation}' and tags.`nbv.rule` = 'workflow'"
-    with open(locks / f"parent-{invocation}-{exp_id}.lock", "w") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+    with file_lock(locks / f"parent-{invocation}-{exp_id}.lock"):   # removed when done
         found = retry(lambda: client.search_runs([exp_id], filter_string=flt, max_results=1))
         if found:
             return found[0].info.run_id

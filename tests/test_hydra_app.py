@@ -67,3 +67,44 @@ def test_multirun_still_sweeps(tmp_path, flag):
     for s in (0, 1):
         assert (tmp_path / f"s{s}" / "info.json").is_file(), out
     assert n == 1       # the sweep's (each job's comes from the config loader); Hydra's extra one skipped
+
+
+def _stage(args: list[str], cwd: Path, results: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "NBV_TRACKING": "off", "NBV_RESULTS": str(results),
+           "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    p = subprocess.run([sys.executable, "-m", "nbv.stages.prepare", *args], cwd=cwd, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, (p.stdout + p.stderr)[-2000:]
+    return p
+
+
+def test_a_sweep_lands_in_its_presets_folder_with_a_snapshot_per_job(tmp_path):
+    """A multirun's folder is results/<preset>/multirun/DATE/TIME/, named on stderr at its start
+    and end; each job's folder holds Hydra's snapshot (.hydra/config.yaml, hydra.yaml,
+    overrides.yaml: the job's own overrides) and no lock file; a single run writes no .hydra/."""
+    import yaml
+
+    results = tmp_path / "results"
+    p = _stage(["-m", "experiment=quick", "object='025_mug'", "io.out=" + str(tmp_path / "s${seed}"),
+                "tracking=false", "seed=0,1"], tmp_path, results)
+    sweeps = sorted((results / "quick" / "multirun").glob("*/*"))
+    assert len(sweeps) == 1, sorted(results.rglob("*"))
+    sweep = sweeps[0]
+    lines = [x for x in p.stderr.splitlines() if x.startswith("nbv: sweep")]
+    assert len(lines) == 2 and all(f"{sweep}/" in x for x in lines), p.stderr[-2000:]
+    assert "2 job folders" in lines[1]
+    for job, seed in ((0, 0), (1, 1)):
+        snap = sweep / str(job) / ".hydra"
+        assert sorted(f.name for f in snap.iterdir()) == ["config.yaml", "hydra.yaml",
+                                                          "overrides.yaml"]
+        overrides = yaml.safe_load((snap / "overrides.yaml").read_text())
+        assert f"seed={seed}" in overrides and "experiment=quick" in overrides
+        assert yaml.safe_load((snap / "config.yaml").read_text())["seed"] == seed
+        assert (tmp_path / f"s{seed}" / "info.json").is_file()
+    assert not [f for f in tmp_path.rglob("*.lock")]
+    # a single run: its outputs only, no .hydra/ where it runs
+    _stage(["experiment=quick", "object='025_mug'", f"io.out={tmp_path / 'one'}", "tracking=false"],
+           tmp_path, results)
+    assert sorted(f.name for f in (tmp_path / "one").iterdir()) == ["info.json", "mesh.ply",
+                                                                   "surface.npz"]
+    assert not (tmp_path / ".hydra").exists() and not list(tmp_path.rglob("one/.hydra"))

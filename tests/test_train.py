@@ -297,6 +297,93 @@ def test_train_metrics_checkpoints_mlflow(dataset, results, tmp_path):
     assert m["mlflow_model_uri"]
 
 
+# what last.pt holds: what resume reads, every key named (nbv/learn/fit.py: Training.resume)
+LAST_KEYS = {"format", "model", "optimizer", "epoch", "history", "best", "best_confusion",
+             "best_on_test", "rng", "mlflow_run_id", "model_name", "fingerprint", "config"}
+
+
+@pytest.mark.parametrize("model,ema", [
+    ("nbvnet", "0.99"), ("nbvnet", "null"),
+    pytest.param("fc", "0.99", marks=pytest.mark.slow)])    # 806 MB: 4 copies of 50.4 M weights
+def test_last_pt_holds_what_resume_needs_and_no_more(dataset, results, tmp_path, model, ema):
+    """last.pt: the weights, Adam's two moments per weight (exp_avg, exp_avg_sq) and, with
+    train.ema, the moving average: 3 or 4 float32 copies of the parameters, plus kilobytes of
+    history, scores, the RNG state and the fingerprint (what resume compares)."""
+    out = tmp_path / model
+    run(train_cfg(dataset, out, model, 1, f"train.ema={ema}", "tracking=false"))
+    ck = torch.load(out / "last.pt", weights_only=True)
+    on = ema != "null"
+    assert set(ck) == LAST_KEYS | ({"ema"} if on else set())
+    n = sum(v.numel() for v in ck["model"].values())
+    assert all(v.dtype == torch.float32 for v in ck["model"].values())
+    moments = [k for st in ck["optimizer"]["state"].values() for k, v in st.items()
+               if torch.is_tensor(v) and v.numel() > 1]
+    assert sorted(set(moments)) == ["exp_avg", "exp_avg_sq"]
+    copies = 1 + 2 + (1 if on else 0)
+    size = (out / "last.pt").stat().st_size
+    assert n * 4 * copies <= size <= n * 4 * copies * 1.01 + 64_000, (size, n, copies)
+    assert not (out / ".train.lock").exists()      # the training's lock goes with it
+
+
+def test_the_training_lock_is_removed_at_the_end_and_on_error(dataset, results, tmp_path,
+                                                               monkeypatch):
+    """.train.lock is removed when the training ends, also when it fails; a lock another trainer
+    holds is neither taken nor removed."""
+    from nbv.io import FileLock
+    from nbv.learn import fit
+
+    out = tmp_path / "x"
+    out.mkdir()
+    held = FileLock(out / ".train.lock").acquire()
+    held.note("pid 12345")
+    with pytest.raises(NBVError, match="pid 12345 is training into this folder"):
+        run(train_cfg(dataset, out, "nbvnet", 1, "tracking=false"))
+    assert (out / ".train.lock").read_text() == "pid 12345"     # still the holder's
+    held.release()
+    assert not (out / ".train.lock").exists()
+
+    def fail(self, epoch):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(fit.Training, "_scores", fail)
+    with pytest.raises(RuntimeError, match="boom"):
+        run(train_cfg(dataset, out, "nbvnet", 1, "tracking=false"))
+    assert not (out / ".train.lock").exists()
+    (out / ".train.lock").write_text("pid 1")      # left by a killed trainer: taken over
+    monkeypatch.undo()
+    run(train_cfg(dataset, out, "nbvnet", 1, "tracking=false"))
+    assert (out / "metrics.json").is_file() and not (out / ".train.lock").exists()
+
+
+def test_a_lock_released_while_another_waits_is_taken_again(tmp_path):
+    """FileLock: the holder removes the file; a process that waited on it takes the lock on the
+    file the path names after (never on the removed one beside a new holder)."""
+    import threading
+
+    from nbv.io import FileLock, file_lock
+
+    p = tmp_path / "a.lock"
+    first = FileLock(p).acquire()
+    got = []
+
+    def wait():
+        with file_lock(p) as lk:
+            got.append(os.fstat(lk.file.fileno()).st_ino == os.stat(p).st_ino)
+
+    t = threading.Thread(target=wait)
+    t.start()
+    t.join(0.3)
+    assert t.is_alive()                     # waiting on the holder
+    first.release()
+    t.join(10)
+    assert got == [True] and not p.exists()
+    with file_lock(p, block=False) as lk:
+        assert lk is not None
+        with file_lock(p, block=False) as other:
+            assert other is None and p.exists()   # held: not taken, not removed
+    assert not p.exists()
+
+
 def test_learns_a_simple_function_quickly(results, tmp_path):
     index = make_dataset(tmp_path / "learn", n_obj=4, n=100, seed=3)
     cfg = train_cfg(index, tmp_path / "out", "voxnet", 5, "model.dropout=0.0",

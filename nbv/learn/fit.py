@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .. import NUM_CLASSES
-from ..io import NBVError, write_json
+from ..io import FileLock, NBVError, write_json
 from ..models import count_parameters
 from .averaging import weight_average
 from .checkpoints import fingerprint, load_checkpoint, publish, save_checkpoint
@@ -66,29 +66,25 @@ _HELD: list = []
 
 def hold_folder(out) -> None:
     """Take the training folder for this process (an exclusive lock on ``out/.train.lock``, held
-    until it exits): two trainers never write one folder's checkpoints at once."""
-    import fcntl
-
-    f = open(out / ".train.lock", "a+")
+    until :func:`release_folders`, which removes it): two trainers never write one folder's
+    checkpoints at once. A lock file left by a killed trainer holds nothing and is taken over."""
+    lock = FileLock(out / ".train.lock")
     try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        lock.acquire(block=False)
     except OSError:
-        f.seek(0)
-        who = f.read().strip() or "another process"
-        f.close()
+        who = lock.read_note() or "another process"
+        lock.release()
         raise NBVError(f"{out}: {who} is training into this folder; wait for it to finish or "
                        "stop it (two trainers must not share a folder)") from None
-    f.seek(0)
-    f.truncate()
-    f.write(f"pid {os.getpid()}")
-    f.flush()
-    _HELD.append(f)
+    lock.note(f"pid {os.getpid()}")
+    _HELD.append(lock)
 
 
 def release_folders() -> None:
-    """Let go of the folders :func:`hold_folder` took."""
+    """Let go of the folders :func:`hold_folder` took, removing their lock files (at the end of
+    every training, also one that failed)."""
     while _HELD:
-        _HELD.pop().close()
+        _HELD.pop().release()
 
 
 # ------------------------------------------------------------------------------ the run's parts

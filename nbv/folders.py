@@ -160,27 +160,35 @@ def folder_of(preset: str, config: dict) -> str:
 
 def say_folders(default: str, config: dict) -> None:
     """Tell (stderr) which results folders this ``--config`` writes, when its overrides move
-    them away from the presets' own (``results/quick/`` and ``results/paper/`` stay untouched)."""
+    them away from the presets' own, and the folder of its data stages where that is another
+    (:func:`data_folder`)."""
     given = folder_overrides(config)
     if not given or config.get("name"):
         return
-    where = [f"results/{folder_of(default, config)}/"]
+    def named(preset: str) -> str:
+        folder = folder_of(preset, config)
+        data = data_folder(folder, config)
+        return f"results/{folder}/" + (f" (its dataset: results/{data}/)" if data != folder else "")
+
+    where = [named(default)]
     if default != "paper":
-        where.append(f"results/{folder_of('paper', config)}/ (reproduce_paper)")
+        where.append(f"{named('paper')} (reproduce_paper)")
     print(f"nbv: with {', '.join(given)} the results go to {' and '.join(where)}",
           file=sys.stderr)
 
 
 def preset_of(folder: str, config: dict) -> str:
     """The preset that results folder ``folder`` is computed with under this config (the inverse
-    of :func:`folder_of`); a folder of another config is refused, naming this config's folder."""
+    of :func:`folder_of`: this config's folder or the folder of its data stages,
+    :func:`data_folder`); a folder of another config is refused, naming this config's folder."""
     presets = list(dict.fromkeys([default_preset(config), *PRESETS]))
-    for p in presets:
-        try:
-            if folder_of(p, config) == folder:
-                return p
-        except NBVError:
-            continue
+    for cfg in (config, data_config(config)):
+        for p in presets:
+            try:
+                if folder_of(p, cfg) == folder:
+                    return p
+            except NBVError:
+                continue
     if folder.startswith("custom-") and not config.get("meshes"):
         raise NBVError(f"preset {folder}: needs --config meshes=DIR")
     valid = []
@@ -212,6 +220,9 @@ def hydra_overrides(folder: str, config: dict, stage: str | None = None) -> list
     does not read (``STAGE_SKIPS``): ``hydra=["train.epochs=5"]`` reruns the training and what
     follows it, not the data stages; and less the ``train.dag_*`` overrides, which choose jobs
     (:func:`job_overrides`). The results folder names every override (:func:`folder_overrides`)."""
+    if stage in ("train", "eval"):
+        check_trains_here(folder, config)
+    config = folder_config(folder, config)
     preset = preset_of(folder, config)
     if preset in PRESETS:
         ov = [f"experiment={preset}"]
@@ -223,9 +234,65 @@ def hydra_overrides(folder: str, config: dict, stage: str | None = None) -> list
         ov.append(f"preset={folder}")      # results/<folder>/ and the MLflow experiment nbv-<folder>
     if not stage:
         return ov + extra_overrides(config)
+    return ov + stage_overrides(extra_overrides(config), stage)
+
+
+def stage_overrides(extra: list[str], stage: str) -> list[str]:
+    """The ``hydra=`` overrides ``extra`` that reach a ``stage`` job: less those of the config
+    groups the stage does not read (``STAGE_SKIPS``) and the ``train.dag_*`` ones."""
     skip = set(STAGE_SKIPS[stage])
-    return ov + [e for e in job_overrides(extra_overrides(config))
-                 if (m := re.match(r"^[+~]*([A-Za-z_][\w-]*)", e)) is None or m.group(1) not in skip]
+    return [e for e in job_overrides(extra)
+            if (m := re.match(r"^[+~]*([A-Za-z_][\w-]*)", e)) is None or m.group(1) not in skip]
+
+
+# --config keys that no data stage reads: the networks trained, the training's length
+TRAIN_ONLY_KEYS = ("models", "epochs")
+
+
+def data_config(config: dict) -> dict:
+    """This workflow config as the data stages (screen, prepare, render, label, index, summary)
+    see it: the ``hydra=`` overrides of the groups they read (:func:`stage_overrides`) and none
+    of ``models=``/``epochs=``. Its folder (:func:`data_folder`) holds this config's data."""
+    out = {k: v for k, v in config.items() if k not in TRAIN_ONLY_KEYS}
+    out["hydra"] = stage_overrides(extra_overrides(config), "data")
+    return out
+
+
+def data_folder(folder: str, config: dict) -> str:
+    """The results folder whose data stages the training and evaluation of ``folder`` read: the
+    folder that the data-stage part of this config writes (:func:`data_config`). A training-only
+    override (``hydra=["train.epochs=2"]``, ``epochs=``, ``models=``, ``train.dag_*``, ``model.*``,
+    ``eval.*``) thereby trains on the dataset of the folder it came from (``results/quick/``), and
+    one of data and training (``hydra=["oracle.gap=0.006","train.lr=0.002"]``) on that of
+    ``hydra=["oracle.gap=0.006"]``: the same jobs with the same command lines, done once. A folder
+    named by ``name=`` keeps its data stages itself."""
+    if config.get("name"):
+        return folder
+    return folder_of(preset_of(folder, config), data_config(config))
+
+
+def check_trains_here(folder: str, config: dict) -> None:
+    """Refuse a training or evaluation job in ``results/<folder>/`` when this config writes only
+    the data stages there (:func:`data_folder`), naming the folder its training goes to."""
+    preset = preset_of(folder, config)
+    if folder_of(preset, config) != folder:
+        raise NBVError(f"results/{folder}/ holds only the data stages of this --config "
+                       f"({', '.join(folder_overrides(config))}): its training and evaluation go "
+                       f"to results/{folder_of(preset, config)}/ (target that folder's files). "
+                       "A folder's training is only ever written by the overrides that name it "
+                       "(docs/layout.md, Results folders)")
+
+
+def folder_config(folder: str, config: dict) -> dict:
+    """The workflow config that writes ``results/<folder>/``: this one, or :func:`data_config`
+    for the folder of its data stages alone (:func:`data_folder`)."""
+    preset = preset_of(folder, config)
+    try:
+        if folder_of(preset, config) == folder:
+            return config
+    except NBVError:
+        pass
+    return data_config(config)
 
 
 def quote(args: list[str]) -> str:

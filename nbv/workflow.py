@@ -16,7 +16,8 @@ from hydra import compose, initialize_config_dir
 
 from .app import CONF_DIR, model_names
 from .configs import CHECKOUT
-from .folders import STAGE_SKIPS, check_folder_source, extra_overrides, hydra_overrides, is_custom
+from .folders import (STAGE_SKIPS, check_folder_source, check_trains_here, extra_overrides,
+                      folder_config, hydra_overrides, is_custom)
 from .io import NBVError
 from .geometry.mesh import NAME_RE, list_mesh_dir, resolve_object
 from .geometry.poses import base_name, instances
@@ -130,6 +131,7 @@ def check_added_keys(base: list[str], extra: list[str]) -> None:
 def compose_preset(preset: str, config: dict, model: str | None = None):
     """The Hydra config of the jobs writing results folder ``preset`` (composed once per set of
     overrides; treat it as read-only); ``model``: that network's training jobs' config."""
+    config = folder_config(preset, config)     # the data stages' folder: their own config
     overrides = hydra_overrides(preset, config) + ([f"model={model}"] if model else [])
     key = "\n".join(overrides)
     if key not in _COMPOSED:
@@ -267,7 +269,9 @@ def mesh_source(preset: str, name: str, config: dict) -> list[str]:
 def preset_models(preset: str, config: dict) -> list[str]:
     """The networks the DAG trains and evaluates in results folder ``preset``: ``--config
     models=[...]`` when given, else the preset's ``train.dag_models``. Each one's ``model.*``
-    options (with the folder's overrides) are checked now, before any job runs."""
+    options (with the folder's overrides) are checked now, before any job runs. A folder that
+    holds only this config's data stages trains nothing (refused, naming the one that does)."""
+    check_trains_here(preset, config)
     if config.get("models"):
         models = check_models(config["models"])
     else:

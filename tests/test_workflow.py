@@ -8,6 +8,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -269,7 +270,7 @@ def test_bare_snakemake_uses_the_default_profile(tmp_path):
     assert job_counts(p.stdout)["train_model"] == "1" and "results/quick/REPORT.md" in p.stdout
 
 
-@pytest.mark.slow      # ~20-30 s of dry runs; the default run keeps test_an_override_never_writes_a_presets_folder
+@pytest.mark.slow      # ~20-30 s of dry runs; the default run keeps test_an_override_never_writes_a_presets_training
 def test_hydra_overrides_write_to_their_own_folder(tmp_path):
     ov = ["sensor.noise.base=0.0012", "oracle.gap=0.006"]
     folder = f"quick-{digest(ov)}"
@@ -303,11 +304,13 @@ def test_a_stage_gets_only_the_overrides_of_what_it_reads(tmp_path):
             for m in ("prepare", "views", "label", "index", "summarize", "train", "evaluate",
                       "report")}
     assert all(cmds.values()), {k: len(v) for k, v in cmds.items()}
-    base = f"experiment=quick preset={folder} oracle.gap=0.006"
+    # the data stages: the folder of their own overrides (nbv.folders.data_folder)
+    data = f"experiment=quick preset=quick-{digest(ov[:1])} oracle.gap=0.006"
     for m in ("prepare", "views", "label", "index", "summarize"):
         for ln in cmds[m]:
-            assert base in ln and "train." not in ln.split(base)[1].split(" io.")[0]
+            assert data in ln and "train." not in ln.split(data)[1].split(" io.")[0]
             assert "model=voxnet" not in ln and "eval.n_episodes" not in ln
+    base = f"experiment=quick preset={folder} oracle.gap=0.006"
     for ln in cmds["train"]:
         assert f"{base} train.epochs=3 train.lr=0.002 model=voxnet" in ln and "eval.n_" not in ln
     for m in ("evaluate", "report"):
@@ -398,23 +401,36 @@ _SLOW = pytest.mark.slow     # the same route as the cases kept in the default r
     pytest.param(("epochs=2",), marks=_SLOW), ('hydra=["train.dag_seeds=[1,2]"]',),
     pytest.param(('hydra=["train.dag_models=[fc]"]',), marks=_SLOW),
     pytest.param(('hydra=["train.dag_splits=[example,object]"]',), marks=_SLOW)])
-def test_an_override_never_writes_a_presets_folder(tmp_path, config):
+def test_an_override_never_writes_a_presets_training(tmp_path, config):
     """Cases B16, B17: each --config override that changes what a folder holds plans every job in
-    results/quick-<8 hex>/ (none in results/quick/), and a target in results/quick/ with it is
-    refused before any job, naming the folder the command writes."""
+    results/quick-<8 hex>/ but the data stages of a training-only override (models=, epochs=,
+    train.dag_*), which are results/quick/'s own (nbv.folders.data_folder: the same command lines
+    as without it); a target in results/quick/ that the command does not write is refused before
+    any job, naming the folder the command writes."""
     import yaml
 
-    from nbv.folders import folder_of
+    from nbv.folders import data_folder, folder_of
 
     key, _, val = config[0].partition("=")          # as Snakemake reads --config KEY=VALUE
-    folder = folder_of("quick", {"preset": "quick", "meshes": None, key: yaml.safe_load(val)})
+    cfg = {"preset": "quick", "meshes": None, key: yaml.safe_load(val)}
+    folder = folder_of("quick", cfg)
     assert folder.startswith("quick-") and len(folder) == len("quick-") + 8
+    data = data_folder(folder, cfg)
+    assert data == (folder if key == "objects" else "quick")
     p = dry(tmp_path, "-p", "--config", *config)
-    outs = [ln for ln in p.stdout.splitlines() if ln.strip().startswith(("output:", "log:"))]
-    assert outs and all(f"results/{folder}/" in ln for ln in outs), outs[:3]
-    assert "results/quick/" not in p.stdout
-    p = dry(tmp_path, "results/quick/dataset/index.json", "--config", *config, ok=False)
-    assert f"results/{folder}/" in p.stdout + p.stderr and "name=NAME" in p.stdout + p.stderr
+    jobs = _planned(p.stdout)
+    assert jobs and all(o.startswith(f"results/{data if r in DATA_RULES else folder}/")
+                        for r, os_ in jobs.items() for o in os_), {r: o[:2] for r, o in jobs.items()}
+    assert ("results/quick/" in p.stdout) == (data == "quick")
+    if data == "quick":
+        assert not [ln for ln in p.stdout.splitlines() if "python -m nbv" in ln and "preset=" in ln
+                    and any(f" nbv.stages.{m} " in ln for m in ("prepare", "views", "label"))]
+        dry(tmp_path, "results/quick/dataset/index.json", "--config", *config)
+    target = "results/quick/dataset/index.json" if data != "quick" else \
+        "results/quick/train/example/nbvnet/metrics.json"
+    p = dry(tmp_path, target, "--config", *config, ok=False)
+    assert f"results/{folder}/" in p.stdout + p.stderr
+    assert ("name=NAME" if data != "quick" else "holds only the data stages") in p.stdout + p.stderr
     assert not (tmp_path / "results").exists()
 
 
@@ -522,3 +538,77 @@ def test_a_finished_run_names_its_report_and_how_to_browse_the_runs(tmp_path, mo
     assert "http://host:5000" in msg and "secret" not in msg
     monkeypatch.setenv("NBV_TRACKING", "off")
     assert finished_message("quick", cfg, results=tmp_path).count("\n") == 0
+
+
+def _planned(stdout: str) -> dict[str, list[str]]:
+    """{rule: the outputs of its planned jobs} of a ``snakemake -n`` listing."""
+    out: dict[str, list[str]] = {}
+    rule = None
+    for ln in stdout.splitlines():
+        m = re.match(r"^(?:local)?(?:rule|checkpoint) (\w+):", ln)
+        if m:
+            rule = m.group(1)
+        elif rule and ln.strip().startswith("output:"):
+            out.setdefault(rule, []).extend(x.strip() for x in ln.split(":", 1)[1].split(","))
+            rule = None
+    return out
+
+
+DATA_RULES = ("screen_meshes", "prepare_object", "render_views", "label_oracle", "dataset_index",
+              "dataset_summary")
+
+
+def test_a_training_only_override_reuses_the_data_of_the_folder_it_came_from(tmp_path):
+    """hydra=["train.epochs=2"] trains and evaluates in results/quick-<8 hex>/ on the dataset of
+    results/quick/ (nbv.folders.data_folder): with that folder's data complete, a dry run plans no
+    data job; the training reads results/quick/dataset/index.json. A data override next to it
+    (oracle.gap) reads the data of the folder of that override alone."""
+    from nbv.shards import PER_EXAMPLE, write_shard
+
+    from .conftest import class_fields
+
+    ov = 'hydra=["train.epochs=2"]'
+    folder = f"quick-{digest(['train.epochs=2'])}"
+    p = dry(tmp_path, "--config", ov)
+    jobs = _planned(p.stdout)
+    data = {r: jobs.pop(r, []) for r in DATA_RULES}
+    assert data["label_oracle"] and all(o.startswith("results/quick/") for os_ in data.values()
+                                        for o in os_), data
+    assert jobs and all(o.startswith(f"results/{folder}/") for os_ in jobs.values() for o in os_)
+    assert f"io.index=results/quick/dataset/index.json io.out=results/{folder}/train/" in p.stdout
+    assert "io.mesh=results/quick/objects/" in p.stdout          # the evaluation's objects
+    for m in ("prepare", "views", "label", "index", "summarize"):
+        assert not [ln for ln in p.stdout.splitlines()
+                    if f"python -m nbv.stages.{m} " in ln and "preset=" in ln]   # quick's own
+    # results/quick/'s data, complete (stand-ins, in the order the rules write them)
+    now = time.time() - 100
+    for k, rule in enumerate(DATA_RULES):
+        for o in data[rule]:
+            f = tmp_path / o
+            f.parent.mkdir(parents=True, exist_ok=True)
+            if rule == "label_oracle" and o.endswith(".npz"):
+                labels = np.arange(4) % 14
+                fields = {n: np.zeros(4, dt) for n, dt in PER_EXAMPLE.items()}
+                fields.update(labels=labels, **class_fields(labels))
+                write_shard(f, np.zeros((4, 32, 32, 32), np.uint8), fields, -np.ones((4, 3)),
+                            {"object": f.stem})
+            elif not f.exists():
+                f.write_text("stand-in\n")
+        for o in data[rule]:
+            os.utime(tmp_path / o, (now + k, now + k))
+    before = sorted(str(f) for f in tmp_path.rglob("*") if ".snakemake" not in f.parts)
+    p = dry(tmp_path, "--config", ov)
+    jobs = _planned(p.stdout)
+    assert not [r for r in DATA_RULES if r in jobs], {r: jobs[r][:2] for r in DATA_RULES if r in jobs}
+    assert job_counts(p.stdout)["train_model"] == "1" and "build_report" in jobs
+    assert sorted(str(f) for f in tmp_path.rglob("*") if ".snakemake" not in f.parts) == before
+    # with a data override too: the data of that override's own folder
+    q = dry(tmp_path, "--config", 'hydra=["oracle.gap=0.006","train.epochs=2"]')
+    d = f"quick-{digest(['oracle.gap=0.006'])}"
+    jobs = _planned(q.stdout)
+    assert all(o.startswith(f"results/{d}/") for r in DATA_RULES for o in jobs.get(r, []))
+    assert jobs["label_oracle"] and f"io.index=results/{d}/dataset/index.json" in q.stdout
+    # a target in the data folder is this command's; one of its training in results/quick/ is not
+    dry(tmp_path, "results/quick/dataset/index.json", "--config", ov)
+    r = dry(tmp_path, "results/quick/REPORT.md", "--config", ov, ok=False)
+    assert f"results/{folder}/" in r.stdout + r.stderr

@@ -88,10 +88,30 @@ def source_mesh(wildcards):
 
 def screened_objects(preset):
     """The training objects of ``preset``: for a user's folder of meshes, those the
-    screen_meshes checkpoint accepted (the refused ones are named in the dataset summary)."""
+    screen_meshes checkpoint (of its data folder) accepted (the refused ones are named in the
+    dataset summary)."""
     if folders.is_custom(preset, config):
-        return nw.accepted_objects(checkpoints.screen_meshes.get(preset=preset).output[0])
+        data = folders.data_folder(preset, config)
+        return nw.accepted_objects(checkpoints.screen_meshes.get(preset=data).output[0])
     return train_objects(preset)
+
+
+def data_of(preset):
+    """The results folder whose data stages (objects/, renders/, shards/, dataset/) the training
+    and evaluation of results/<preset>/ read: results/<preset>/ itself, or for a training-only
+    override the folder it came from (folders.data_folder)."""
+    return folders.data_folder(preset, config)
+
+
+def dataset_index(wildcards):
+    """The dataset index a training of results/<preset>/ reads (in its data folder, data_of)."""
+    return f"results/{data_of(wildcards.preset)}/dataset/index.json"
+
+
+def eval_object_inputs(wildcards):
+    """The held-out object's mesh and surface sample (in the data folder, data_of)."""
+    d = f"results/{data_of(wildcards.preset)}/objects/{wildcards.object}"
+    return {"mesh": f"{d}/mesh.ply", "surface": f"{d}/surface.npz"}
 
 
 def folder_meshes(wildcards):
@@ -173,7 +193,7 @@ def data_targets(preset):
 def targets(preset):
     """Every output of ``preset`` (quick, paper or custom-<dir>), in its folder of this config."""
     folder = folders.folder_of(preset, config)
-    out = data_targets(folder)
+    out = data_targets(data_of(folder))
     if not folders.is_custom(folder, config):
         out += [t.format(preset=folder) for t in train_targets() + eval_targets()]
     return out
@@ -211,11 +231,12 @@ def dagger_inputs(wildcards):
     if not nw.dagger_on(wildcards.preset, config):
         return []
     objs = screened_objects(wildcards.preset)
+    data = data_of(wildcards.preset)
     return expand(
-        "results/{preset}/renders/{object}.npz", preset=wildcards.preset, object=objs
+        "results/{preset}/renders/{object}.npz", preset=data, object=objs
     ) + expand(
         "results/{preset}/objects/{object}/surface.npz",
-        preset=wildcards.preset,
+        preset=data,
         object=objs,
     )
 
@@ -229,7 +250,7 @@ def selection_inputs(wildcards):
     objs = screened_objects(wildcards.preset)
     return expand(
         "results/{preset}/objects/{object}/{f}",
-        preset=wildcards.preset,
+        preset=data_of(wildcards.preset),
         object=objs,
         f=["mesh.ply", "surface.npz"],
     )

@@ -4,8 +4,8 @@
 
 rule evaluate_object:
     input:
-        mesh="results/{preset}/objects/{object}/mesh.ply",
-        surface="results/{preset}/objects/{object}/surface.npz",
+        # the held-out object's mesh and surface sample, in the data folder (data_of)
+        unpack(eval_object_inputs),
         models=_eval_models,
     output:
         steps="results/{preset}/eval/{object}/steps.csv",

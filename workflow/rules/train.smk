@@ -7,7 +7,9 @@
 
 rule train_model:
     input:
-        index="results/{preset}/dataset/index.json",
+        # the dataset of the folder's data stages (data_of: another folder's for a training-only
+        # override)
+        index=dataset_index,
         # train.dagger_at: the training objects' renders and surfaces (else nothing)
         dagger=dagger_inputs,
         # train.select_metric=coverage: the objects' meshes and surfaces (else nothing)

@@ -117,7 +117,7 @@ def _multirun_job():
 
 
 def _multirun_output_dir() -> Path | None:
-    """The job's own folder under Hydra multirun (``multirun/DATE/TIME/N``), else None."""
+    """The job's own folder under Hydra multirun (``results/<preset>/multirun/DATE/TIME/N``), else None."""
     hc = _multirun_job()
     return Path(hc.runtime.output_dir) if hc is not None else None
 

@@ -71,7 +71,7 @@ def hold_folder(out) -> None:
     lock = FileLock(out / ".train.lock")
     try:
         lock.acquire(block=False)
-    except OSError:
+    except BlockingIOError:
         who = lock.read_note() or "another process"
         lock.release()
         raise NBVError(f"{out}: {who} is training into this folder; wait for it to finish or "

@@ -98,10 +98,30 @@ def source_mesh(wildcards):
 
 def screened_objects(preset):
     """The training objects of ``preset``: for a user's folder of meshes, those the
-    screen_meshes checkpoint accepted (the refused ones are named in the dataset summary)."""
+    screen_meshes checkpoint (of its data folder) accepted (the refused ones are named in the
+    dataset summary)."""
     if folders.is_custom(preset, config):
-        return nw.accepted_objects(checkpoints.screen_meshes.get(preset=preset).output[0])
+        data = folders.data_folder(preset, config)
+        return nw.accepted_objects(checkpoints.screen_meshes.get(preset=data).output[0])
     return train_objects(preset)
+
+
+def data_of(preset):
+    """The results folder whose data stages (objects/, renders/, shards/, dataset/) the training
+    and evaluation of results/<preset>/ read: results/<preset>/ itself, or for a training-only
+    override the folder it came from (folders.data_folder)."""
+    return folders.data_folder(preset, config)
+
+
+def dataset_index(wildcards):
+    """The dataset index a training of results/<preset>/ reads (in its data folder, data_of)."""
+    return f"results/{data_of(wildcards.preset)}/dataset/index.json"
+
+
+def eval_object_inputs(wildcards):
+    """The held-out object's mesh and surface sample (in the data folder, data_of)."""
+    d = f"results/{data_of(wildcards.preset)}/objects/{wildcards.object}"
+    return {"mesh": f"{d}/mesh.ply", "surface": f"{d}/surface.npz"}
 
 
 def folder_meshes(wildcards):
@@ -189,11 +209,12 @@ def targets(preset):
         evaluate = folders.check_evaluate(config)
         if evaluate == "shipped":
             return [f"results/{folder}/shipped/REPORT.md"]
-        out = data_targets(folder)
+        out = data_targets(data_of(folder))
         if evaluate == "trained":
             out += [t.format(preset=folder) for t in train_targets() + eval_targets()]
         return out
-    return data_targets(folder) + [t.format(preset=folder) for t in train_targets() + eval_targets()]
+    return data_targets(data_of(folder)) + [t.format(preset=folder)
+                                            for t in train_targets() + eval_targets()]
 
 
 def paper_targets(wildcards):
@@ -228,11 +249,12 @@ def dagger_inputs(wildcards):
     if not nw.dagger_on(wildcards.preset, config):
         return []
     objs = screened_objects(wildcards.preset)
+    data = data_of(wildcards.preset)
     return expand(
-        "results/{preset}/renders/{object}.npz", preset=wildcards.preset, object=objs
+        "results/{preset}/renders/{object}.npz", preset=data, object=objs
     ) + expand(
         "results/{preset}/objects/{object}/surface.npz",
-        preset=wildcards.preset,
+        preset=data,
         object=objs,
     )
 
@@ -246,7 +268,7 @@ def selection_inputs(wildcards):
     objs = screened_objects(wildcards.preset)
     return expand(
         "results/{preset}/objects/{object}/{f}",
-        preset=wildcards.preset,
+        preset=data_of(wildcards.preset),
         object=objs,
         f=["mesh.ply", "surface.npz"],
     )

@@ -10,8 +10,8 @@ include: "user_common.smk"
 
 rule shipped_object:
     input:
-        mesh="results/{preset}/objects/{object}/mesh.ply",
-        surface="results/{preset}/objects/{object}/surface.npz",
+        # the mesh and surface sample, in the data folder (data_of)
+        unpack(eval_object_inputs),
         shipped=BENCH_SHIPPED,
     output:
         steps="results/{preset}/shipped/eval/{object}/steps.csv",

@@ -4,7 +4,8 @@
 
 def shipped_objects(wildcards):
     """The meshes of the user's folder that the screening accepted (checkpoint screen_meshes)."""
-    return nw.accepted_objects(checkpoints.screen_meshes.get(preset=wildcards.preset).output[0])
+    return nw.accepted_objects(
+        checkpoints.screen_meshes.get(preset=data_of(wildcards.preset)).output[0])
 
 
 def shipped_evals(wildcards):

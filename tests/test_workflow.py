@@ -246,8 +246,10 @@ def test_dry_run_of_reproduce_paper_lists_paper_scale_jobs(tmp_path):
     # evaluation uses the example split's checkpoints
     assert f"++eval.models.voxnet=results/{paper}/train/example/voxnet/best.pt" in p.stdout
     assert "train.epochs=10" in p.stdout
-    assert f"results/{paper}/shards/077_rubiks_cube.npz" in p.stdout
-    assert "results/paper/" not in p.stdout
+    # epochs= is a training-only override: the data stages are the paper folder's own
+    assert "results/paper/shards/077_rubiks_cube.npz" in p.stdout
+    assert f"results/{paper}/shards/" not in p.stdout
+    assert "results/paper/train/" not in p.stdout and "results/paper/eval/" not in p.stdout
     assert "python -m nbv.stages.train" in p.stdout          # the environment's python
 
 

@@ -164,9 +164,96 @@ def experiment_name(preset: str) -> str:
     return f"nbv-{preset}"
 
 
-# MLflow 3's UI opens an experiment without this tag on its GenAI overview ("Send your first
-# trace"); with it, on the runs table
+# MLflow 3.0-3.x UIs before the GenAI/"Model training" switch open an experiment without this
+# tag on their GenAI overview ("Send your first trace"); MLflow 3.18's UI ignores it and follows
+# the workflow type instead (:data:`UI_QUERY`). Kept for the older UIs the pin ``mlflow>=3.0``
+# allows.
 EXPERIMENT_TAGS = {"mlflow.experimentKind": "custom_model_development"}
+
+# The saved view of the runs page that nbv writes on each experiment (the experiment tag
+# ``mlflow.sharedViewState.<key>``, which MLflow 3.18's UI lists under *Views* and opens from the
+# URL's ``viewStateShareKey``): the training runs as flat rows, best first, with the per-epoch
+# curves in the first chart section.
+VIEW_KEY = "nbv-training-curves"
+VIEW_TAG = "mlflow.sharedViewState." + VIEW_KEY
+VIEW_NAME = "nbv: training curves"
+# per-epoch step metrics of a training run (nbv.learn.fit), in the order their charts appear
+CURVES = ("test_acc", "val_gain", "train_acc", "test_loss", "val_acc", "train_loss", "test_gain",
+          "test_top3", "val_top3", "train_top3", "val_loss", "lr", "epoch_seconds")
+# its single-value metrics: bar charts, after the curves
+SUMMARY = ("best_test_acc", "best_val_gain", "best_val_acc", "best_val_coverage",
+           "final_test_acc", "best_epoch", "seconds_per_epoch", "job_seconds")
+# What MLflow 3.18's UI reads to choose an experiment's view: the query parameter
+# ``workflowType`` of the page's (hash) URL, ``genai`` or ``machine_learning``, else the browser's
+# localStorage key ``mlflow.workflowType_v1`` (set by the sidebar's GenAI / Model training
+# switch), default ``genai``. ``compareRunsMode=CHART`` opens the runs' charts beside their rows.
+UI_QUERY = {"workflowType": "machine_learning", "compareRunsMode": "CHART",
+            "viewStateShareKey": VIEW_KEY}
+
+
+def training_view_state() -> dict[str, Any]:
+    """The runs page state of the saved view :data:`VIEW_TAG` (the fields MLflow 3.18's UI keeps
+    of a view: search facets and chart layout). The filter ``tags.nbv.rule = 'train'`` with a sort
+    other than the start time shows the training runs as rows of their own (the UI nests child
+    runs under their parent only when sorted by start time), so each one's curves are charted;
+    ``isAccordionReordered`` keeps the curves' section first."""
+    line = {"type": "LINE", "runsCountToCompare": 10, "deleted": False, "isGenerated": True,
+            "lineSmoothness": 0, "xAxisScaleType": "linear", "scaleType": "linear", "range": {},
+            "xAxisKey": "step", "selectedXAxisMetricKey": "", "yAxisKey": "metric",
+            "yAxisExpressions": [], "ignoreOutliers": False, "useGlobalXaxisKey": True,
+            "useGlobalLineSmoothing": True}
+    bar = {"type": "BAR", "runsCountToCompare": 10, "deleted": False, "isGenerated": True}
+    charts = ([{**line, "uuid": f"nbv-curve-{k}", "metricSectionId": "nbv-curves",
+                "displayName": k, "metricKey": k} for k in CURVES]
+              + [{**bar, "uuid": f"nbv-metric-{k}", "metricSectionId": "nbv-model-metrics",
+                  "displayName": k, "metricKey": k} for k in SUMMARY])
+    sections = [{"uuid": u, "name": n, "display": True, "isReordered": True, "deleted": False,
+                 "isGenerated": False}
+                for u, n in (("nbv-curves", "Training curves (per epoch)"),
+                             ("nbv-model-metrics", "Model metrics"),
+                             ("nbv-system-metrics", "System metrics"))]
+    return {"searchFilter": "tags.nbv.rule = 'train'", "orderByKey": "metrics.`best_test_acc`",
+            "orderByAsc": False, "startTime": "ALL", "lifecycleFilter": "Active",
+            "datasetsFilter": [], "modelVersionFilter": "All Runs", "runsHiddenMode": "FIRST_10_RUNS",
+            "compareRunCharts": charts, "compareRunSections": sections,
+            "isAccordionReordered": True, "hideEmptyCharts": True}
+
+
+def training_view_tag(created_ms: int) -> str:
+    """The value of :data:`VIEW_TAG`: MLflow 3.18's saved-view envelope (name, times in ms, the
+    state as a JSON string)."""
+    import json
+
+    return json.dumps({"name": VIEW_NAME, "createdAt": created_ms, "updatedAt": created_ms,
+                       "state": json.dumps(training_view_state(), separators=(",", ":"))},
+                      separators=(",", ":"))
+
+
+def _view_is_current(value: str | None) -> bool:
+    import json
+
+    try:
+        return json.loads(json.loads(value)["state"]) == training_view_state()
+    except (TypeError, ValueError, KeyError):
+        return False
+
+
+def ui_url(base: str, experiment_id: str | None) -> str:
+    """The address that opens experiment ``experiment_id`` in MLflow 3.18's UI at ``base`` (e.g.
+    ``http://127.0.0.1:5000``) on its training runs, in the model-training view with the saved
+    view :data:`VIEW_TAG`; without an id, the UI's experiment list in that view."""
+    q = urllib.parse.urlencode(UI_QUERY if experiment_id else {"workflowType": "machine_learning"})
+    path = f"/experiments/{experiment_id}/runs" if experiment_id else "/experiments"
+    return f"{base.rstrip('/')}/#{path}?{q}"
+
+
+def find_experiment(name: str) -> str | None:
+    """The id of experiment ``name`` in this store, or None (nothing is created)."""
+    open_store()
+    from mlflow.tracking import MlflowClient
+
+    exp = retry(lambda: MlflowClient().get_experiment_by_name(name))
+    return exp.experiment_id if exp is not None else None
 
 
 def experiment_note(name: str) -> str:
@@ -190,13 +277,17 @@ def ensure_experiment(name: str) -> str:
             for k, v in EXPERIMENT_TAGS.items():      # a store made before the tag existed
                 if exp.tags.get(k) != v:
                     client.set_experiment_tag(exp.experiment_id, k, v)
+            if not _view_is_current(exp.tags.get(VIEW_TAG)):   # ... or before this view
+                client.set_experiment_tag(exp.experiment_id, VIEW_TAG,
+                                          training_view_tag(int(time.time() * 1000)))
             return exp.experiment_id
         art = None
         if tracking_uri().startswith("sqlite:"):
             art = (results_root() / "mlartifacts" / name).as_uri()
         try:
             return client.create_experiment(name, artifact_location=art, tags={
-                **EXPERIMENT_TAGS, "mlflow.note.content": experiment_note(name)})
+                **EXPERIMENT_TAGS, "mlflow.note.content": experiment_note(name),
+                VIEW_TAG: training_view_tag(int(time.time() * 1000))})
         except Exception:
             exp = client.get_experiment_by_name(name)  # created concurrently
             if exp is None:

@@ -248,7 +248,16 @@ def ui_url(base: str, experiment_id: str | None) -> str:
 
 
 def find_experiment(name: str) -> str | None:
-    """The id of experiment ``name`` in this store, or None (nothing is created)."""
+    """The id of experiment ``name`` in this store, or None: no such experiment, no embedded
+    store yet, or a tracking server that does not answer within seconds (nothing is created)."""
+    uri = tracking_uri()
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
+        return None
+    if uri.startswith(("http://", "https://")):
+        try:
+            check_tracking(timeout=3.0)           # MLflow's own client retries for minutes
+        except NBVError:
+            return None
     open_store()
     from mlflow.tracking import MlflowClient
 

@@ -90,17 +90,22 @@ def end_parent(run_id: str, ok: bool) -> None:
     retry(lambda: MlflowClient().set_terminated(run_id, "FINISHED" if ok else "FAILED"))
 
 
-def workflow_start(targets: str | None = None) -> str | None:
+def workflow_start(targets: str | None = None, folders: list[str] | tuple[str, ...] = ()) -> str | None:
     """Snakemake ``onstart``: fail fast on an unreachable or unreadable store, create the store
-    and the experiments once (parallel jobs must not race on them), mark the runs of killed
-    processes KILLED; return the invocation id (None with tracking off: nothing is opened)."""
+    and the experiments of the results ``folders`` the invocation writes
+    (:func:`nbv.workflow.target_folders`) once, so that its parallel jobs do not race on them,
+    and no other (a quick run made an empty ``nbv-paper`` when both were made here), mark the runs
+    of killed processes KILLED; return the invocation id (None with tracking off: nothing is
+    opened). A job of another folder creates its experiment itself (:func:`ensure_experiment`
+    copes with a concurrent creation)."""
     if targets:
         os.environ["NBV_TARGETS"] = targets      # jobs started from here on inherit it
     if not tracking_enabled():
         return None
     check_tracking()
-    for p in ("quick", "paper"):
-        ensure_experiment(experiment_name(p))
+    open_store()
+    for f in folders:
+        ensure_experiment(experiment_name(f))
     mark_killed_runs()
     flush_journal()               # records a killed invocation left behind (KILLED when their job is)
     return os.environ["NBV_INVOCATION"]
@@ -163,6 +168,14 @@ def workflow_end(ok: bool) -> None:
     flt = f"tags.`nbv.invocation` = '{inv}' and tags.`nbv.rule` = 'workflow'"
     for r in retry(lambda: client.search_runs(exps, filter_string=flt)):
         retry(lambda: client.set_terminated(r.info.run_id, status))
+    if ok:
+        from .learn.registry import refresh_descriptions
+
+        try:              # the registered models' descriptions gain the benchmark's figures
+            refresh_descriptions()
+        except Exception as e:  # the runs are logged; a description is not worth failing for
+            print(f"warning: the registered models' descriptions were not updated ({e})",
+                  file=sys.stderr)
 
 
 @contextlib.contextmanager

@@ -48,6 +48,28 @@ def targets_label(dag_settings) -> str:
     return label if len(label) <= 80 else label[:77] + "..."
 
 
+def target_folders(dag_settings, preset: str, config: dict) -> list[str]:
+    """The results folders an invocation writes, as its targets name them: ``<folder>`` of each
+    ``results/<folder>/...`` target, and the default preset's folder (``folder_of``) for a rule
+    target or none (``all``, ``benchmark``). Their experiments are the ones the workflow's start
+    creates: never one of a preset the invocation does not run (an empty ``nbv-paper`` after a
+    quick run)."""
+    from .folders import folder_of
+
+    out: list[str] = []
+    targets = [str(x) for x in (getattr(dag_settings, "targets", None) or [])]
+    for t in targets:
+        parts = Path(t).parts
+        if len(parts) >= 2 and parts[0] == "results":
+            out.append(parts[1])
+    if not targets or any(Path(t).parts[:1] != ("results",) for t in targets):
+        try:
+            out.append(folder_of(preset, config))
+        except NBVError:           # a bad config: the DAG's own check names it
+            pass
+    return sorted(set(out))
+
+
 def check_models(models) -> list[str]:
     """``--config models=[...]``: networks the DAG trains and evaluates, each a conf/model/ name."""
     known = model_names()
@@ -298,26 +320,36 @@ def dag_models() -> list[str]:
 
 def finished_message(preset: str, config: dict, results: Path = Path("results")) -> str:
     """What a successful run tells at its end (Snakemake ``onsuccess``): the default folder's
-    REPORT.md when it exists, and how to browse the runs (the MLflow UI on the embedded store, or
-    the tracking server the run logged to)."""
+    REPORT.md when it exists, and how to browse the runs: the MLflow UI command on the embedded
+    store (or the tracking server the run logged to) and the address that opens the folder's
+    experiment on its training runs and their curves (:func:`nbv.mlflow_store.ui_url`; MLflow
+    3.18's UI opens an experiment on its GenAI page otherwise)."""
     import os
 
-    from .mlflow_store import redact_uri, tracking_uri
+    from .mlflow_store import experiment_name, find_experiment, redact_uri, tracking_uri, ui_url
     from .folders import folder_of
 
     lines = []
     try:
-        report = results / folder_of(preset, config) / "REPORT.md"
+        folder = folder_of(preset, config)
     except NBVError:
-        report = None
+        folder = None
+    report = results / folder / "REPORT.md" if folder else None
     if report is not None and report.is_file():
         lines.append(f"nbv: the report is {report} (figures in {report.parent / 'report'}/)")
     if os.environ.get("NBV_TRACKING", "on").lower() not in ("off", "0", "false"):
         uri = tracking_uri()
+        try:                                    # the id is the store's: look it up, create nothing
+            exp = find_experiment(experiment_name(folder)) if folder else None
+        except Exception:                       # an unreadable store: the experiment list then
+            exp = None
         if uri.startswith("sqlite:///"):
             lines.append(f"nbv: browse the runs: .venv/bin/mlflow ui --backend-store-uri {uri} "
-                         "--host 127.0.0.1 --port 5000 --workers 1 (docs/tracking.md)")
+                         "--host 127.0.0.1 --port 5000 --workers 1, then open "
+                         f"{ui_url('http://127.0.0.1:5000', exp)} (docs/tracking.md)")
         else:
-            lines.append(f"nbv: the runs are on the tracking server {redact_uri(uri)}")
+            server = redact_uri(uri)
+            lines.append(f"nbv: the runs are on the tracking server {server}: open "
+                         f"{ui_url(server, exp)}")
     return "\n".join(lines)
 

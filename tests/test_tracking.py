@@ -243,3 +243,67 @@ def test_the_training_logs_the_journal_in_a_child_process_beside_its_work(result
     ev = [r for r in found if r.data.tags["nbv.rule"] == "evaluate"]
     assert len(ev) == 1 and ev[0].data.metrics["coverage"] == 0.9
     assert tracking.flush_journal_in_background() is None      # nothing left to log
+
+
+def test_the_workflow_start_creates_only_its_folders_experiments_with_the_training_view(results):
+    """onstart (nbv.tracking.workflow_start) on a new store: the experiment of the folder the
+    invocation writes and MLflow's own ``Default``, no empty ``nbv-paper``; the experiment carries
+    the saved view MLflow 3.18's UI opens (nbv.mlflow_store.VIEW_TAG: the training runs' filter,
+    a sort that shows them flat, the per-epoch curves' section first)."""
+    from nbv import mlflow_store, tracking
+
+    assert tracking.workflow_start("all", ["quick"]) == "inv-test"
+    c, _ = runs(results)
+    exps = {e.name: e for e in c.search_experiments()}
+    assert set(exps) == {"Default", "nbv-quick"}
+    view = json.loads(exps["nbv-quick"].tags[mlflow_store.VIEW_TAG])
+    assert view["name"] == "nbv: training curves" and isinstance(view["createdAt"], int)
+    state = json.loads(view["state"])
+    assert state["searchFilter"] == "tags.nbv.rule = 'train'"
+    assert state["orderByKey"] == "metrics.`best_test_acc`"      # not start_time: flat rows
+    first = state["compareRunSections"][0]
+    assert first["name"] == "Training curves (per epoch)" and state["isAccordionReordered"]
+    in_first = [ch["metricKey"] for ch in state["compareRunCharts"]
+                if ch["metricSectionId"] == first["uuid"]]
+    assert in_first[:3] == ["test_acc", "val_gain", "train_acc"]
+    assert {ch["type"] for ch in state["compareRunCharts"] if ch["metricKey"] in in_first} == {"LINE"}
+    assert "best_test_acc" not in in_first
+    # an experiment whose view is stale (or missing) gets it back; a current one is left alone
+    eid = exps["nbv-quick"].experiment_id
+    c.set_experiment_tag(eid, mlflow_store.VIEW_TAG, "{}")
+    mlflow_store.ensure_experiment("nbv-quick")
+    again = c.get_experiment(eid).tags[mlflow_store.VIEW_TAG]
+    assert json.loads(json.loads(again)["state"]) == state
+    mlflow_store.ensure_experiment("nbv-quick")
+    assert c.get_experiment(eid).tags[mlflow_store.VIEW_TAG] == again
+
+
+def test_a_registered_models_description_names_network_data_and_figures(tmp_path):
+    """nbv.learn.registry.model_description: network, folder, split sizes, the chosen checkpoint's
+    test figures; the benchmark's coverage of that network once its summary.json exists."""
+    from nbv.learn.registry import model_description
+
+    m = {"model": "nbvnet", "preset": "quick", "n_params": 1581996, "epochs_run": 12,
+         "selected_by": "val_gain", "selected_on": "validation objects", "mlflow_run_id": "abc",
+         "split": {"kind": "example", "n_train": 3763, "n_test": 941, "n_val": 890,
+                   "val_objects": ["033_spatula"]},
+         "best": {"epoch": 11, "test_acc": 0.40701, "test_top3": 0.69394, "test_gain": 0.74385}}
+    text = model_description(m, tmp_path)
+    assert text.startswith("nbvnet (1,581,996 parameters, conf/model/nbvnet.yaml) trained in "
+                           "results folder `quick`.")
+    assert "example split, 3763 train / 941 test examples, 890 validation examples" in text
+    assert "epoch 11 of 12, chosen by val_gain on the validation objects; test top-1 0.407, " \
+           "top-3 0.694, gain share 0.744." in text
+    assert "Benchmark: not run yet" in text
+    row = lambda v, mean: {"views": v, "mean": mean, "diff": -1.5, "diff_low": -2.25,  # noqa: E731
+                           "diff_high": 0.5, "wins": 12, "ties": 3, "losses": 18}
+    bench = tmp_path / "quick" / "benchmark"
+    bench.mkdir(parents=True)
+    (bench / "summary.json").write_text(json.dumps({
+        "baseline": "unknown_voxels", "n_objects": 33, "n_episodes": 10,
+        "coverage": {"nbvnet": [row(v, 90.0 + v) for v in range(1, 11)]}}))
+    text = model_description(m, tmp_path)
+    assert ("Benchmark (33 test objects, 10 episodes each): after 3 views 93.00 % (Δ unknown_voxels "
+            "-1.50 [-2.25, +0.50], W/T/L 12/3/18); after 5 views 95.00 %") in text
+    other = model_description({**m, "model": "voxnet"}, tmp_path)     # not that network's run
+    assert "not run yet" in other and "93.00" not in other

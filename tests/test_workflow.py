@@ -510,6 +510,16 @@ def test_a_finished_run_names_its_report_and_how_to_browse_the_runs(tmp_path, mo
     msg = finished_message("quick", cfg, results=tmp_path)
     assert "REPORT.md" not in msg                                   # none written yet
     assert f"mlflow ui --backend-store-uri sqlite:///{tmp_path.resolve() / 'mlflow.db'}" in msg
+    # no store yet: the experiment list in the model-training view (and no store is made)
+    assert msg.endswith("then open http://127.0.0.1:5000/#/experiments?workflowType=machine_learning"
+                        " (docs/tracking.md)"), msg
+    assert not (tmp_path / "mlflow.db").exists()
+    from nbv import mlflow_store
+
+    exp = mlflow_store.ensure_experiment("nbv-quick")               # the store's id is named
+    msg = finished_message("quick", cfg, results=tmp_path)
+    assert (f"then open http://127.0.0.1:5000/#/experiments/{exp}/runs?workflowType="
+            "machine_learning&compareRunsMode=CHART&viewStateShareKey=nbv-training-curves") in msg
     (tmp_path / "quick").mkdir()
     (tmp_path / "quick" / "REPORT.md").write_text("# report\n")
     msg = finished_message("quick", cfg, results=tmp_path)
@@ -517,8 +527,26 @@ def test_a_finished_run_names_its_report_and_how_to_browse_the_runs(tmp_path, mo
                                    f"(figures in {tmp_path / 'quick' / 'report'}/)")
     other = {**cfg, "hydra": ["train.epochs=2"]}                    # another folder: its own
     assert "REPORT.md" not in finished_message("quick", other, results=tmp_path)
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://me:secret@host:5000")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://me:secret@127.0.0.1:9")  # nothing listens
     msg = finished_message("quick", cfg, results=tmp_path)
-    assert "http://host:5000" in msg and "secret" not in msg
+    assert "http://127.0.0.1:9" in msg and "secret" not in msg
+    assert "open http://127.0.0.1:9/#/experiments?workflowType=machine_learning" in msg
     monkeypatch.setenv("NBV_TRACKING", "off")
     assert finished_message("quick", cfg, results=tmp_path).count("\n") == 0
+
+
+def test_the_workflow_start_names_only_the_folders_its_targets_write():
+    """nbv.workflow.target_folders (onstart creates these folders' experiments, no other): the
+    default preset's folder for rule targets or none, ``<folder>`` of ``results/<folder>/...``."""
+    from types import SimpleNamespace
+
+    from nbv.workflow import target_folders
+
+    cfg = {"preset": "quick", "meshes": None, "hydra": []}
+    assert target_folders(SimpleNamespace(targets=[]), "quick", cfg) == ["quick"]
+    assert target_folders(SimpleNamespace(targets=["benchmark"]), "quick", cfg) == ["quick"]
+    assert target_folders(SimpleNamespace(targets=["results/ood500/train/example/nbvnet/best.pt"]),
+                          "quick", cfg) == ["ood500"]
+    paper, other = target_folders(SimpleNamespace(targets=["all", "results/paper/REPORT.md"]),
+                                  "quick", {**cfg, "hydra": ["train.epochs=2"]})
+    assert paper == "paper" and other.startswith("quick-") and len(other) == len("quick-") + 8

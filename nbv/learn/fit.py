@@ -32,7 +32,8 @@ from .dataset import NBVDataset
 from .job import TrainJob, TrainSpec
 from .loop import (Stepper, build_model, evaluate, make_optimizer, precision_ctx,
                    retain_freed_memory, select_device, train_epoch)
-from .runs import _log_model
+from .registry import describe_version
+from .runs import _log_model, registered_name
 from .splits import SplitSpec, make_split, selection_objects
 
 log = logging.getLogger("nbv.train")
@@ -509,15 +510,20 @@ class Training:
                         if self.choice.episodes is not None else {}),
                      "final_test_acc": metrics["final"]["test_acc"],
                      "seconds_per_epoch": metrics["seconds_per_epoch"]})
-        model_uri = None
+        model_uri = info = None
         if self.t.log_model:
             bestm = build_model(self.job.model)
             bestm.load_state_dict(load_checkpoint(self.files.best)["model"])
-            model_uri = _log_model(run, bestm, self.job.preset, name,
-                                   register=self.job.tracker.register,
-                                   split=self.examples.info["kind"])
+            info = _log_model(run, bestm, self.job.preset, name,
+                              register=self.job.tracker.register,
+                              split=self.examples.info["kind"])
+            model_uri = info.model_uri
         metrics["mlflow_model_uri"] = model_uri
         write_json(out / "metrics.json", metrics)
+        if info is not None and getattr(info, "registered_model_version", None):
+            # the registry's entry says what the model is and how well it did (nbv.learn.registry)
+            describe_version(registered_name(self.job.preset, name, self.examples.info["kind"]),
+                             info.registered_model_version, metrics, out / "metrics.json")
         for f in ("metrics.json", "confusion.csv", "confusion.png"):
             run.artifact(out / f)
         run.file_ref("checkpoint_best", self.files.best)

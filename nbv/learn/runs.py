@@ -50,7 +50,10 @@ def registered_name(preset: str, name: str, split: str) -> str:
 
 
 def _log_model(run, model: torch.nn.Module, preset: str, name: str, register: bool,
-               split: str = "example") -> str | None:
+               split: str = "example"):
+    """Log ``model`` in the active run as ``<network>-<preset>-<split>`` (and register it as
+    :func:`registered_name` with ``register``); MLflow's ``ModelInfo`` (``model_uri``,
+    ``registered_model_version``)."""
     import mlflow.pytorch
     from mlflow.models import infer_signature
 
@@ -64,4 +67,4 @@ def _log_model(run, model: torch.nn.Module, preset: str, name: str, register: bo
         model, name=f"{name}-{preset}-{split}", signature=sig, input_example=example, registered_model_name=reg,
         serialization_format="pickle",
         pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"]))
-    return info.model_uri
+    return info

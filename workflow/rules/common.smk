@@ -319,7 +319,9 @@ onstart:
     app.stop_jobs_on_interrupt()
     DAMAGE.start()   # damaged shards found while the DAG was built: moved aside, then relabelled
     # (the invocation's targets name its MLflow parent run: "workflow all <id>")
-    tracking.workflow_start(nw.targets_label(workflow.dag_settings))
+    # (and the experiments it creates are those of the folders it writes: nw.target_folders)
+    tracking.workflow_start(nw.targets_label(workflow.dag_settings),
+                            nw.target_folders(workflow.dag_settings, DEFAULT, config))
 
 
 onsuccess:

@@ -1,13 +1,17 @@
 """What the MLflow UI shows, read back through a real ``mlflow server``'s REST API: the experiment
-opens on its runs (``mlflow.experimentKind``), run names say stage, network, split and trial,
-logged and registered models carry network, preset and split, a stage logs only the config groups
-it reads, ``compare`` logs Fig. 5 and the tables, and the report run holds REPORT.md with every
-file it links."""
+carries the saved training view, run names say stage, network, split and trial, logged and
+registered models carry network, preset and split (and a description), a stage logs only the
+config groups it reads, ``compare`` logs Fig. 5 and the tables, and the report run holds REPORT.md
+with every file it links. And in headless Chromium (Playwright; ``bash scripts/setup.sh --ui``):
+the address nbv prints opens the runs table on the training runs and their curves, not MLflow
+3.18's GenAI page."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import subprocess
 import urllib.parse
 import urllib.request
@@ -104,12 +108,23 @@ def test_experiment_opens_on_its_runs_and_run_names_are_distinct(store):
     url, _ = store
     exp, named = runs_by_name(url)
     tags = {t["key"]: t["value"] for t in exp.get("tags", [])}
-    assert tags["mlflow.experimentKind"] == "custom_model_development"
+    assert tags["mlflow.experimentKind"] == "custom_model_development"   # MLflow 3 UIs before 3.18
+    from nbv.mlflow_store import VIEW_TAG, training_view_state
+
+    assert json.loads(json.loads(tags[VIEW_TAG])["state"]) == training_view_state()
     assert "nbv-<preset>-<network>" in tags["mlflow.note.content"]
     assert {"train/voxnet/example", "train/voxnet/object", "compare", "label/obj0",
             "report"} <= set(named)
     job_runs = {n: rs for n, rs in named.items() if not n.startswith("workflow")}
     assert all(len(rs) == 1 for rs in job_runs.values()), {n: len(r) for n, r in job_runs.items()}
+
+
+def test_only_the_runs_experiment_exists(store):
+    """The jobs of the quick preset create ``nbv-quick`` and nothing else (MLflow's own
+    ``Default`` aside): no empty ``nbv-paper``."""
+    url, _ = store
+    exps = rest(url, "experiments/search", {"max_results": 100})["experiments"]
+    assert {e["name"] for e in exps} == {"Default", "nbv-quick"}
 
 
 def test_models_are_named_after_network_preset_and_split(store):
@@ -161,3 +176,104 @@ def test_compare_and_report_runs_carry_their_figures(store):
     assert {"REPORT.md", *linked} <= arts
     assert "report/table1.csv" in arts
     assert np.isfinite(rep["data"]["metrics"][0]["value"])
+
+
+def test_a_registered_model_describes_itself_and_gains_the_benchmarks_figures(store, monkeypatch):
+    """The registry entry (and its version) says network, folder, split and the checkpoint's test
+    figures from metrics.json; once a benchmark summary exists, the workflow's end
+    (nbv.learn.registry.refresh_descriptions) adds that network's coverage figures."""
+    url, root = store
+    m = json.loads((root / "train" / "example" / "voxnet" / "metrics.json").read_text())
+    got = rest(url, "registered-models/get", name="nbv-quick-voxnet")["registered_model"]
+    desc = got["description"]
+    assert desc.startswith("voxnet (") and "results folder `quick`" in desc
+    assert f"test top-1 {m['best']['test_acc']:.3f}" in desc
+    assert f"example split, {m['split']['n_train']} train / {m['split']['n_test']} test" in desc
+    assert "Benchmark: not run yet" in desc
+    ver = rest(url, "model-versions/get", name="nbv-quick-voxnet", version="1")["model_version"]
+    assert ver["description"] == desc
+    obj = rest(url, "registered-models/get", name="nbv-quick-voxnet-object")["registered_model"]
+    assert "object split" in obj["description"]
+
+    bench = root / "results" / "quick" / "benchmark"
+    bench.mkdir(parents=True)
+    rows = [{"views": v, "mean": 80.0 + v, "diff": 0.25, "diff_low": -0.5, "diff_high": 1.0,
+             "wins": 5, "ties": 1, "losses": 2} for v in range(1, 11)]
+    (bench / "summary.json").write_text(json.dumps({"baseline": "unknown_voxels", "n_objects": 8,
+                                                    "n_episodes": 2, "coverage": {"voxnet": rows}}))
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", url)
+    monkeypatch.setenv("NBV_RESULTS", str(root / "results"))
+    from nbv.learn.registry import refresh_descriptions
+
+    assert refresh_descriptions() == ["nbv-quick-voxnet"]       # the object split: no benchmark
+    desc = rest(url, "registered-models/get", name="nbv-quick-voxnet")["registered_model"]["description"]
+    assert "after 3 views 83.00 % (Δ unknown_voxels +0.25 [-0.50, +1.00], W/T/L 5/1/2)" in desc
+    assert refresh_descriptions() == []                         # nothing new: nothing rewritten
+
+
+UI_SETUP = "bash scripts/setup.sh --ui"
+
+
+def chromium() -> tuple[object, str]:
+    """Playwright's sync API and the system Chromium it drives; fails (does not skip) naming the
+    set-up step when either is missing: the screenshot test is part of the slow suite."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.fail(f"the UI test needs Playwright (the `ui` extra): run `{UI_SETUP}`")
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if not exe:
+        pytest.fail(f"the UI test needs a Chromium binary (Debian package `chromium`): run `{UI_SETUP}`")
+    return sync_playwright, exe
+
+
+# the browser's first visit: MLflow's assistant panel would open over a third of the page
+QUIET_UI = ("localStorage.setItem('mlflow.assistant.fab.autoOpenedOnFirstLoad_v1', 'true');"
+            "localStorage.setItem('mlflow.assistant.panelOpen_v1', 'false');")
+
+
+def test_the_printed_address_opens_the_runs_table_with_the_training_curves(store, monkeypatch, tmp_path):
+    """The address nbv.workflow.finished_message prints, opened in headless Chromium on a fresh
+    profile: MLflow 3.18's model-training view (not the GenAI "Send your first trace" page), the
+    training runs as rows of the runs table (not folded under their invocation's run), the
+    per-epoch curves' section before the single-value charts; the page is saved as a PNG."""
+    sync_playwright, exe = chromium()
+    url, root = store
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", url)
+    monkeypatch.setenv("NBV_TRACKING", "on")
+    monkeypatch.setenv("NBV_RESULTS", str(root / "results"))
+    from nbv.workflow import finished_message
+
+    msg = finished_message("quick", {"preset": "quick", "meshes": None, "hydra": []},
+                           results=root / "results")
+    found = re.search(r"open (http://\S+)", msg)
+    assert found, msg
+    page_url = found.group(1)
+    exp = rest(url, "experiments/get-by-name", experiment_name="nbv-quick")["experiment"]
+    assert page_url.startswith(f"{url}/#/experiments/{exp['experiment_id']}/runs?")
+    png = tmp_path / "mlflow_ui.png"
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=exe, args=["--no-sandbox"])
+        try:
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.add_init_script(QUIET_UI)
+            page.goto(page_url)
+            rows = page.locator("a", has_text=re.compile(r"^train/voxnet/(example|object)$"))
+            rows.first.wait_for(timeout=90_000)
+            page.get_by_text("Training curves (per epoch)").wait_for(timeout=60_000)
+            page.get_by_text("test_acc", exact=True).first.wait_for(timeout=60_000)
+            page.screenshot(path=str(png))
+            body = page.inner_text("body")
+            final = page.url
+        finally:
+            browser.close()
+    assert "Send your first trace" not in body
+    assert "workflowType=machine_learning" in final
+    assert "Model registry" in body                  # the model-training sidebar
+    names = set(re.findall(r"^(train/voxnet/\w+)$", body, re.M))
+    assert names == {"train/voxnet/example", "train/voxnet/object"}, body[:3000]
+    assert not re.search(r"^workflow ", body, re.M)   # no invocation run folding them
+    assert "2 matching runs" in body
+    charts = body[body.index("Training curves (per epoch)"):]   # the first chart section ...
+    assert charts.index("\ntest_acc\n") < charts.index("Model metrics")  # ... holds the curves
+    assert png.stat().st_size > 20_000

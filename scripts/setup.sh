@@ -1,8 +1,17 @@
 #!/usr/bin/env bash
 # Idempotent set-up: system package for Open3D, the virtual environment, pinned Python packages.
 # Usage: bash scripts/setup.sh   (run by scripts/run.sh and scripts/test.sh)
+#        bash scripts/setup.sh --ui   also the MLflow UI's browser test and screenshot tool:
+#        Debian's chromium and the `ui` extra (Playwright, driving that Chromium: no download)
 set -euo pipefail
 cd "$(dirname "$0")/.."
+UI=0
+for a in "$@"; do
+  case "$a" in
+    --ui) UI=1 ;;
+    *) echo "usage: bash scripts/setup.sh [--ui]" >&2; exit 2 ;;
+  esac
+done
 
 # Open3D's wheel needs libusb-1.0.so.0 (Debian package libusb-1.0-0) to import.
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
@@ -45,4 +54,20 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
   .venv/bin/python -c "import open3d, torch, snakemake, hydra, mlflow" >/dev/null
   echo "$want" > "$stamp"
+fi
+
+if [ "$UI" = 1 ]; then
+  if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
+    SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+    command -v apt-get >/dev/null || {
+      echo "[setup] error: --ui needs Chromium; install it with your package manager" >&2; exit 1; }
+    echo "[setup] installing chromium (the MLflow UI test's browser)"
+    $SUDO apt-get install -y -q chromium >/dev/null 2>&1 || {
+      $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q chromium >/dev/null; }
+  fi
+  if ! .venv/bin/python -c "import playwright.sync_api" >/dev/null 2>&1; then
+    echo "[setup] installing the ui extra (Playwright; it drives the system Chromium)"
+    .venv/bin/python -m pip install -q "$(sed -n 's/^ui = \["\(playwright[^"]*\)"\].*/\1/p' pyproject.toml)"
+  fi
+  .venv/bin/python -c "import playwright.sync_api" >/dev/null
 fi

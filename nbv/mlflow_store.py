@@ -269,7 +269,8 @@ def experiment_note(name: str) -> str:
     return (f"nbv results folder `{name[4:] if name.startswith('nbv-') else name}`: one run per "
             "workflow job (prepare, render, label, dataset_summary, train, compare, evaluate, "
             "report), grouped under the run of the `snakemake` invocation that ran them. "
-            "Filter with `tags.nbv.rule = 'train'`; models are registered as "
+            "Views > 'nbv: training curves' shows the training runs with their per-epoch "
+            "curves; models are registered as "
             "`nbv-<preset>-<network>` (example split) and `nbv-<preset>-<network>-object`.")
 
 

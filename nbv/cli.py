@@ -36,6 +36,15 @@ OTHER_PLANNERS = ("random",) + CLASSIC_PLANNERS
 
 
 def compose_cfg(preset: str, overrides: list[str]):
+    """The settings of ``preset`` with the ``--set`` overrides: without any, the saved
+    composition when it is of these configs (:mod:`nbv.composed`: no Hydra import or compose),
+    else Hydra's."""
+    if not overrides:
+        from .composed import load
+
+        cfg = load(preset)
+        if cfg is not None:
+            return cfg
     from hydra import compose, initialize_config_dir
 
     from .app import CONF_DIR
@@ -162,7 +171,7 @@ class VersionAction(argparse.Action):
 def check_planner(name: str | None, model: str | None, extra: tuple[str, ...] = ()) -> None:
     """``--planner`` / ``--model`` before any work: a known planner, and a model only for a
     network (whether the checkpoint holds that network is checked when it loads)."""
-    from .app import model_names
+    from .networks import model_names      # (not nbv.app's: it imports Hydra)
 
     nets = model_names()
     if name is not None and name not in (*nets, *OTHER_PLANNERS, *extra):

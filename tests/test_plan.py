@@ -500,3 +500,59 @@ def test_the_readmes_example_clouds_mark_their_sensors_classes_visited(tmp_path,
     assert "every class 0..13 is already visited" in capsys.readouterr().err
     assert main(args + ["--at-class", "0"]) == 1
     assert "--at-class 0: expected a distance > 0" in capsys.readouterr().err
+
+
+def test_the_saved_compositions_are_hydras_and_go_stale_with_any_config_edit(tmp_path):
+    """nbv/data/composed.json (nbv.composed, what `nbv plan` reads without --set) holds exactly
+    Hydra's composition of each preset for the configs of this checkout (run `python -m
+    nbv.composed` after editing conf/ when this fails); a config folder with one byte changed
+    has another digest, so its presets are composed by Hydra instead."""
+    import shutil
+
+    from omegaconf import OmegaConf
+
+    from nbv import composed
+    from nbv.configs import conf_dir
+
+    for preset in composed.PRESETS:
+        got = composed.load(preset)
+        assert got is not None, "nbv/data/composed.json is out of date: python -m nbv.composed"
+        want = composed.compose_preset(preset)
+        assert OmegaConf.to_container(got, resolve=False) == \
+            OmegaConf.to_container(want, resolve=False)
+        assert OmegaConf.is_struct(got)
+        with pytest.raises(Exception):
+            got.no_such_key                       # struct mode, as Hydra's
+    assert composed.load("no_such_preset") is None
+    copy = tmp_path / "conf"
+    shutil.copytree(conf_dir(), copy)
+    assert composed.digest(copy) == composed.digest()
+    f = copy / "grid" / "default.yaml"
+    f.write_text(f.read_text() + "\n")
+    assert composed.digest(copy) != composed.digest()
+    assert composed.load("quick", path=tmp_path / "missing.json") is None
+
+
+def test_the_numpy_planner_runs_one_forward_per_grid():
+    """select then scores of one grid: one forward (the second call reuses it), and another
+    grid gets its own logits."""
+    from nbv.networks import SHIPPED_WEIGHTS
+    from nbv.planning.base import State
+    from nbv.planning.numpy_net import NumpyNBVNet, NumpyNetworkPlanner
+    from nbv.shards import dequantise, quantise
+
+    net = NumpyNBVNet.load(SHIPPED_WEIGHTS)
+    calls = []
+    forward = net.logits
+    net.logits = lambda g: calls.append(1) or forward(g)
+    pl = NumpyNetworkPlanner(net)
+    rng = np.random.default_rng(0)
+    grids = [rng.random((32, 32, 32)).astype(np.float32) for _ in range(2)]
+    st = State(grids[0], (), 0, None, True)
+    c = pl.select(st)
+    s = pl.scores(st)
+    assert len(calls) == 1 and c == int(np.argmax(s))
+    s2 = pl.scores(State(grids[1], (), 0, None, True))
+    assert len(calls) == 2
+    assert np.allclose(s2, forward(dequantise(quantise(grids[1]))), atol=1e-6)
+    assert not np.allclose(s, s2)

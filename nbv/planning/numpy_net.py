@@ -24,9 +24,17 @@ class NumpyNetworkPlanner(Planner):
         self.net, self.name, self.source = net, name, source
 
     def scores(self, state: State) -> np.ndarray:
+        """The logits of ``state``'s grid (the last grid's kept: ``select`` then ``scores`` of
+        one state, as ``nbv plan`` asks, run the forward once)."""
+        import hashlib
+
         from ..shards import dequantise, quantise
 
-        return self.net.logits(dequantise(quantise(state.prob))).astype(np.float64)
+        q = quantise(state.prob)
+        key = hashlib.sha256(q.tobytes()).digest()
+        if getattr(self, "_last", (None,))[0] != key:
+            self._last = (key, self.net.logits(dequantise(q)).astype(np.float64))
+        return self._last[1].copy()
 
     def select(self, state: State) -> int:
         s = self.scores(state)

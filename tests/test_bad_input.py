@@ -88,6 +88,7 @@ def test_unknown_object_cli(tmp_path):
     no_output(tmp_path / "out")
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_unknown_object_in_dag_and_empty_meshes_folder(tmp_path):
     # --config objects=[...] with a name that is no YCB object: its prepare job fails, named
     from nbv.folders import folder_of
@@ -178,6 +179,7 @@ def test_bad_shard_cli(tmp_path, kind):
 
 # ----------------------------------------------------------------------------- configs, models
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_unknown_model_unknown_key_bad_value(tmp_path):
     out = tmp_path / "t"
     refused(app("train", "model=resnet", f"io.out={out}"), "resnet")           # Hydra names the option

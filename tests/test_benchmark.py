@@ -176,6 +176,7 @@ def test_every_role_mesh_is_in_the_pinned_wheel_and_loads_at_a_ycb_like_size():
 
 # --- the DAG ---------------------------------------------------------------------------------
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_dry_run_plans_one_evaluation_per_test_object_and_the_summary(tmp_path):
     env = {**os.environ, "NBV_TRACKING": "off", "NBV_RESULTS": str(tmp_path / "results")}
     p = subprocess.run([SNAKEMAKE, "-s", str(REPO / "Snakefile"), "--directory", str(tmp_path),

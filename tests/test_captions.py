@@ -371,6 +371,7 @@ def test_table1_html_page_holds_the_csv_and_the_captions_columns(built):
     assert "`report/table1.csv|md|html`" in report_md
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_the_same_inputs_give_the_same_bytes(built, tmp_path):
     again = build(tmp_path / "again")
     for name in ("table1.html", "table1.csv", "fig6_coverage.png", "class_histogram.png",

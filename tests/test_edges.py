@@ -67,6 +67,7 @@ def test_an_object_that_encloses_the_cameras_is_refused(tmp_path):
     no_output(tmp_path / "out")
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_meshes_in_other_units_get_a_hint_and_objects_scale(tmp_path):
     """Case 2: a unit-box mesh and a millimetre mesh are refused with the unit their extent
     suggests; objects.scale=auto / a factor prepares them, recorded in info.json."""
@@ -159,6 +160,7 @@ def test_a_stage_refuses_n_classes_other_than_14(tmp_path):
     assert not (tmp_path / "r.npz").exists()
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_two_mesh_folders_of_one_name_do_not_share_results(tmp_path):
     """Case 7: a/hidden3 and b/hidden3 both map to results/custom-hidden3/: the second is refused
     (naming both folders and --config name=), the first's results stay."""
@@ -182,6 +184,7 @@ def test_two_mesh_folders_of_one_name_do_not_share_results(tmp_path):
 
 # ---------------------------------------------------------------- clear errors, odd folders
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_zero_examples_is_a_clear_error(tmp_path):
     """Case 10: min_keypoints=1000 leaves no candidate: the label job writes a shard of 0
     examples that says why (case A8: tests/test_no_examples.py), and with no other object the
@@ -380,6 +383,7 @@ def _orphan_checks(work, proc, tmp_path):
     assert not left, "the training job outlived its Snakemake process"
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_a_corrupt_mlflow_store_is_named_and_tracking_off_gets_past_it(tmp_path):
     """Case 11: a truncated mlflow.db: one line naming the file and what to do; with
     NBV_TRACKING=off the workflow runs without touching it."""

@@ -47,6 +47,7 @@ def copy_meshes(src: Path, dst: Path) -> Path:
 
 # ------------------------------------------------------------------ A14: names of any script
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_non_ascii_mesh_names_are_objects(tmp_path):
     import open3d as o3d
 
@@ -114,6 +115,7 @@ def test_odd_folder_name_composes_literally(tmp_path, odd):
     assert re.fullmatch(r"custom-[A-Za-z0-9_-]+", cfg.preset)
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_odd_folder_name_plans_and_runs(tmp_path):
     """G2: `;`, `$(…)`, `,`, `'`, `[`, `]`, `=`, space and `"` in the folder's name: the DAG is
     planned and the screening job reads the folder (nothing is run by the shell)."""
@@ -158,6 +160,7 @@ def test_hydra_str_reads_back_or_refuses():
 
 # -------------------------------------------------------------------- C6: a full disk
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_full_disk_names_the_path_and_leaves_no_partial_file(tmp_path):
     """Under `ulimit -f 24` (24 KiB) the prepare job's surface sample cannot be written: its log
     ends in one line naming the file, no traceback, and no partial file is left."""

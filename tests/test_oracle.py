@@ -39,10 +39,10 @@ def mug(tmp_path_factory):
 
 @pytest.mark.parametrize("overrides", [
     [],
-    ["oracle.reference=whole"],
+    pytest.param(["oracle.reference=whole"], marks=pytest.mark.slow),       # (for their time)
     ["oracle.min_keypoints=8", "oracle.thresh_overlap=0.6"],   # constraints that bind
-    ["oracle.s_cov=0.95", "oracle.max_iter=4"],
-    ["oracle.overlap=cells"],
+    pytest.param(["oracle.s_cov=0.95", "oracle.max_iter=4"], marks=pytest.mark.slow),
+    pytest.param(["oracle.overlap=cells"], marks=pytest.mark.slow),
     ["oracle.overlap=cells", "oracle.min_keypoints=8", "oracle.thresh_overlap=0.6"],
 ])
 def test_fast_oracle_equals_direct(mug, overrides):

@@ -67,6 +67,7 @@ def runs(res: Path):
     return c, c.search_runs([e.experiment_id for e in c.search_experiments()])
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_a_journalled_job_skips_mlflow_and_its_flush_logs_the_run(results, tmp_path):
     from nbv import journal
 
@@ -203,6 +204,7 @@ def test_a_killed_invocations_parent_is_ended_killed_by_the_next_invocations_flu
     assert parents["inv-live"].info.run_id in tracking.mark_killed_runs()
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_the_training_logs_the_journal_in_a_child_process_beside_its_work(results, tmp_path,
                                                                            monkeypatch):
     """``flush="background"`` (the training's run): the records other jobs left are logged by a

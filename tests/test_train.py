@@ -384,6 +384,7 @@ def test_a_lock_released_while_another_waits_is_taken_again(tmp_path):
     assert not p.exists()
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_learns_a_simple_function_quickly(results, tmp_path):
     index = make_dataset(tmp_path / "learn", n_obj=4, n=100, seed=3)
     cfg = train_cfg(index, tmp_path / "out", "voxnet", 5, "model.dropout=0.0",
@@ -422,6 +423,7 @@ def test_resume_equals_uninterrupted_and_seed_determinism(dataset, results, tmp_
     assert hd["history"]["train_loss"][0] != ha["history"]["train_loss"][0]
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_training_seed_apart_from_the_data_seed(dataset, results, tmp_path):
     # train.seed=1 under seed=0 trains exactly what seed=1 trains; null keeps the fingerprint
     from nbv.io import NBVError
@@ -747,6 +749,7 @@ def test_gain_share_by_hand():
     assert m["test_acc"] == pytest.approx(1 / 3) and int(conf.sum()) == 3
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_cosine_schedule_by_epoch_and_recorded(dataset, results, tmp_path, caplog):
     from nbv.learn.fit import epoch_lr
     from nbv.learn.job import TrainSpec

@@ -48,6 +48,7 @@ def test_each_form_of_a_users_folder_runs_its_own_dag(work):
     assert trained.get("evaluate_object") == 3 and trained.get("prepare_object") == 3, trained
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_a_trained_folders_test_objects_come_from_ycb_in_metres(work):
     p = smk(work, "-n", "--printshellcmds", "results/" + FOLDER + "/objects/035_power_drill/info.json",
             config=("evaluate=trained",))

@@ -253,6 +253,7 @@ def test_dry_run_of_reproduce_paper_lists_paper_scale_jobs(tmp_path):
     assert "python -m nbv.stages.train" in p.stdout          # the environment's python
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_bare_snakemake_uses_the_default_profile(tmp_path):
     # `snakemake` in the repository, no -s, no --cores: ./Snakefile and its profile (cores:
     # all, rerun-incomplete). A real (not dry) run gets past the cores check to the DAG.
@@ -400,7 +401,8 @@ _SLOW = pytest.mark.slow     # the same route as the cases kept in the default r
 
 @pytest.mark.parametrize("config", [
     ("objects=[025_mug]",), pytest.param(("models=[voxnet]",), marks=_SLOW),
-    pytest.param(("epochs=2",), marks=_SLOW), ('hydra=["train.dag_seeds=[1,2]"]',),
+    pytest.param(("epochs=2",), marks=_SLOW),
+    pytest.param(('hydra=["train.dag_seeds=[1,2]"]',), marks=_SLOW),
     pytest.param(('hydra=["train.dag_models=[fc]"]',), marks=_SLOW),
     pytest.param(('hydra=["train.dag_splits=[example,object]"]',), marks=_SLOW)])
 def test_an_override_never_writes_a_presets_training(tmp_path, config):
@@ -454,6 +456,7 @@ def test_configs_that_cannot_learn_or_see_are_refused_before_any_job(tmp_path, o
     assert not (tmp_path / "results").exists()
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_each_trained_networks_options_are_checked_and_existing_keys_pass(tmp_path):
     p = dry(tmp_path, "--config", "models=[voxnet]", 'hydra=["model.dropout=[0.2,1.0,0.4]"]',
             ok=False)
@@ -571,6 +574,7 @@ DATA_RULES = ("screen_meshes", "prepare_object", "render_views", "label_oracle",
               "dataset_summary")
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_a_training_only_override_reuses_the_data_of_the_folder_it_came_from(tmp_path):
     """hydra=["train.epochs=2"] trains and evaluates in results/quick-<8 hex>/ on the dataset of
     results/quick/ (nbv.folders.data_folder): with that folder's data complete, a dry run plans no

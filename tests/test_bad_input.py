@@ -190,6 +190,7 @@ def test_unknown_model_unknown_key_bad_value(tmp_path):
     no_output(out)
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_corrupt_and_foreign_checkpoints_are_refused(tmp_path):
     """last.pt (training resume) and best.pt (evaluation) are read with weights_only=True: a corrupt
     file or one holding arbitrary pickled objects is refused with a message naming it."""

@@ -131,6 +131,7 @@ def test_odd_folder_name_plans_and_runs(tmp_path):
     assert not list(tmp_path.rglob("PWNED")) and not (REPO / "PWNED").exists()
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_interpolation_in_folder_name_is_read_literally(tmp_path):
     """G4: a folder named `i${oc.env:HOME}` reaches the screening app as that text (no HOME)."""
     work = tmp_path / "w"

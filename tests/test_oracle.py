@@ -43,7 +43,8 @@ def mug(tmp_path_factory):
     ["oracle.min_keypoints=8", "oracle.thresh_overlap=0.6"],   # constraints that bind
     pytest.param(["oracle.s_cov=0.95", "oracle.max_iter=4"], marks=pytest.mark.slow),
     pytest.param(["oracle.overlap=cells"], marks=pytest.mark.slow),
-    ["oracle.overlap=cells", "oracle.min_keypoints=8", "oracle.thresh_overlap=0.6"],
+    pytest.param(["oracle.overlap=cells", "oracle.min_keypoints=8", "oracle.thresh_overlap=0.6"],
+                 marks=pytest.mark.slow),
 ])
 def test_fast_oracle_equals_direct(mug, overrides):
     mesh, r, W, _ = mug

@@ -100,6 +100,7 @@ def test_a_journalled_job_skips_mlflow_and_its_flush_logs_the_run(results, tmp_p
     assert journal.flush_journal() == 0                # nothing twice
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_a_killed_job_is_logged_killed_and_a_running_one_waits(results, tmp_path):
     from nbv import journal
 

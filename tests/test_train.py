@@ -687,6 +687,7 @@ def test_soft_target_training_runs_and_is_recorded(dataset, results, tmp_path):
     assert m["epochs_run"] == 2 and np.isfinite(m["history"]["train_loss"]).all()
 
 
+@pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)
 def test_checkpoint_chosen_on_validation_objects(dataset, results, tmp_path):
     """train.val_objects keeps whole objects out of training and testing; the checkpoint is chosen
     on them, and the best-on-test epoch is reported beside it."""

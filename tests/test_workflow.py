@@ -348,7 +348,9 @@ def test_models_come_from_conf_model(tmp_path):
     q = f"quick-{digest(['--config models=[nbvnet,nbvnet_stride2]'])}"   # models= names a folder
     assert job_counts(p.stdout)["train_model"] == "2"      # quick: train.dag_splits=[example]
     assert f"results/{q}/train/example/nbvnet_stride2/metrics.json" in p.stdout
-    assert "results/quick/" not in p.stdout and f"results/{q}/train/object/" not in p.stdout
+    # models= is a training-only override: the data stages are results/quick/'s own
+    assert "results/quick/train/" not in p.stdout and f"results/{q}/train/object/" not in p.stdout
+    assert f"results/{q}/shards/" not in p.stdout and "results/quick/shards/" in p.stdout
     assert f"++eval.models.nbvnet_stride2=results/{q}/train/example/nbvnet_stride2/best.pt" in p.stdout
     assert f"results/{q}/train/example/voxnet" not in p.stdout
     p = dry(tmp_path, "--config", "models=[nbvnet,nbvnet_stride2]",

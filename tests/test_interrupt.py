@@ -62,8 +62,11 @@ def interrupt(proc: subprocess.Popen, to: str) -> None:
 # a stand-in driver: passes SIGINT on (nbv.app.stop_jobs_on_interrupt) to a job that stops on it
 # (nbv.app.exit_on_interrupt, under bash as Snakemake runs a job) and to one that ignores it
 DRIVER = r"""
-import os, subprocess, sys, time
+import os, signal, subprocess, sys, time
 from nbv.app import driver_env, stop_jobs_on_interrupt
+# a terminal's driver has Python's own SIGINT handler (a test run started in the background by a
+# non-interactive shell inherits SIGINT ignored, which stop_jobs_on_interrupt leaves alone)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 os.environ.update(driver_env())
 assert stop_jobs_on_interrupt()
 good = subprocess.Popen(["bash", "-c", "set -euo pipefail; " + sys.executable + " -c '"

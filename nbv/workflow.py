@@ -263,8 +263,7 @@ def user_planners(preset: str, config: dict) -> str:
     ``nbvnet_shipped``) first, then the settings preset's planners that are no network."""
     from .benchmark import SHIPPED
 
-    planners = planners_override(preset, config, [])[len("eval.planners=["):-1].split(",")
-    return f"eval.planners=[{','.join([SHIPPED] + [p for p in planners if p])}]"
+    return f"eval.planners=[{','.join([SHIPPED] + preset_planners(preset, config, []))}]"
 
 
 def user_form_message(config: dict) -> str | None:
@@ -363,13 +362,17 @@ def preset_models(preset: str, config: dict) -> list[str]:
     return models
 
 
-def planners_override(preset: str, config: dict, models: list[str]) -> str:
-    """``eval.planners=[...]``: the preset's planners without the networks it does not train
-    (so that an evaluation job does not warn about a network it was never meant to have)."""
+def preset_planners(preset: str, config: dict, models: list[str]) -> list[str]:
+    """The preset's planners without the networks it does not train (so that an evaluation job
+    does not warn about a network it was never meant to have)."""
     known = set(model_names())
-    planners = [p for p in compose_preset(preset, config).eval.planners
-                if p not in known or p in models]
-    return f"eval.planners=[{','.join(planners)}]"
+    return [str(p) for p in compose_preset(preset, config).eval.planners
+            if p not in known or p in models]
+
+
+def planners_override(preset: str, config: dict, models: list[str]) -> str:
+    """``eval.planners=[...]`` of :func:`preset_planners`."""
+    return f"eval.planners=[{','.join(preset_planners(preset, config, models))}]"
 
 
 def dag_models() -> list[str]:

@@ -35,8 +35,7 @@ def bench_planners(preset):
     """The benchmark's planners in table order: the preset's `eval.planners` without the networks
     it does not train, and `nbvnet_shipped` after its networks."""
     models = models_of(preset)
-    planners = nw.planners_override(preset, config, models)
-    planners = planners[len("eval.planners=["):-1].split(",")
+    planners = nw.preset_planners(preset, config, models)
     at = max((i + 1 for i, p in enumerate(planners) if p in models), default=0)
     return planners[:at] + [nbench.SHIPPED] + planners[at:]
 

@@ -77,8 +77,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--objects", type=int, default=None, help="the first N objects of the role")
-    ap.add_argument("--role", choices=("dev", "test"), default="dev",
-                    help="the development objects (choose here) or the test objects (once)")
+    ap.add_argument("--role", choices=("dev", "dev_shapes", "dev_all", "test"), default="dev",
+                    help="the development objects (choose here): pybullet's random objects (dev), "
+                    "the procedural shapes' (dev_shapes) or both (dev_all); or the test objects "
+                    "(once)")
     ap.add_argument("--episodes", type=int, default=10, help="random initial views per object")
     ap.add_argument("--budget", type=int, default=5, help="next-best views per episode")
     ap.add_argument("--planners", default=",".join(DEFAULT_PLANNERS),
@@ -103,8 +105,13 @@ def main() -> None:
     settings = [f"eval.budget={a.budget}", f"eval.n_episodes={a.episodes}",
                 *(f"++eval.models.{n}={Path(s).resolve()}"
                                     for n, s in models.items())]
-    names = sources.roles()[a.role][:a.objects]
-    what = {"dev": "development", "test": "test"}[a.role]
+    from nbv.geometry import shapes
+
+    names = {"dev": sources.roles()["dev"], "test": sources.roles()["test"],
+             "dev_shapes": shapes.roles()["dev"],
+             "dev_all": sources.roles()["dev"] + shapes.roles()["dev"]}[a.role][:a.objects]
+    what = {"dev": "development", "test": "test", "dev_shapes": "development (shapes)",
+            "dev_all": "development (random objects and shapes)"}[a.role]
     work = a.work or Path(tempfile.mkdtemp(prefix="nbv-teachers-"))
     log = record.Log()
     log.say(f"teachers on {len(names)} {what} objects ({a.preset} preset), "
@@ -142,7 +149,7 @@ def main() -> None:
     figures = {"objects": names, "episodes": a.episodes, "budget": a.budget, "preset": a.preset,
                "models": models,
                "coverage": res["coverage"], "per_object": res["per_object"], "role": a.role}
-    log.write(a.name or ("teachers" if a.role == "dev" else "teachers_test"), figures, a.out)
+    log.write(a.name or ("teachers_test" if a.role == "test" else "teachers"), figures, a.out)
     k = min(3, a.budget)
     print(json.dumps({"objects": len(names), "planners": res["planners"], "views": k,
                       "coverage": {p: res["coverage"][p][k - 1]["mean"] for p in res["planners"]}}))

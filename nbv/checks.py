@@ -65,11 +65,14 @@ def check_objects(cfg: DictConfig) -> None:
 
         check_not_test(train, "objects.train")
         if o.get("source") == "mixed":
+            from .geometry.shapes import training_shapes
+
             n = o.get("random_train", 0)         # an int (the schema); its range: training_random
-            extra = sorted(set(map(str, train)) & set(training_random(n)))
+            drawn = set(training_random(n)) | set(training_shapes(o.get("shapes_train", 0) or 0))
+            extra = sorted(set(map(str, train)) & drawn)
             if extra:
                 raise NBVError(f"objects.train: {', '.join(extra)} is also drawn by "
-                               f"objects.random_train={n}; list it once")
+                               f"objects.random_train={n} or objects.shapes_train; list it once")
     _num(cfg, "objects.poses", 1, integer=True)
     s = o.get("scale")            # no type of a schema: null, a number or a word
     if s is not None and s != "auto":

@@ -225,6 +225,7 @@ class MixedObjectsSchema:
     scale: Any = MISSING                  # null | a factor | auto (the YCB meshes'; pybullet: auto)
     auto_extent: Optional[Number] = MISSING
     random_train: int = MISSING
+    shapes_train: int = MISSING           # procedural shapes (nbv.geometry.shapes) of the train role
     train: List[str] = MISSING
     test: List[str] = MISSING
 

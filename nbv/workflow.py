@@ -183,7 +183,7 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
     skip = set(_NOT_RESULTS) | set(STAGE_SKIPS[stage])
     keep = {k: OmegaConf.to_container(cfg[k], resolve=True) if OmegaConf.is_config(cfg[k])
             else cfg[k] for k in cfg if k not in skip}
-    for k in ("train", "test", "random_train"):   # each job's objects: its wildcards and inputs
+    for k in ("train", "test", "random_train", "shapes_train"):   # each job's objects: its wildcards and inputs
         keep.get("objects", {}).pop(k, None)
     for k in ("dag_models", "dag_splits", "dag_seeds"):   # which jobs exist, not what one computes
         keep.get("train", {}).pop(k, None)
@@ -221,7 +221,10 @@ def object_sets(preset: str, config: dict) -> tuple[list[str], list[str]]:
     if given is None and cfg.objects.get("source") == "mixed":    # objects.random_train
         from .geometry.sources import training_random
 
+        from .geometry.shapes import training_shapes
+
         train += training_random(int(cfg.objects.get("random_train") or 0))
+        train += training_shapes(int(cfg.objects.get("shapes_train") or 0))
     test = list(cfg.objects.test)
     dup = sorted({str(n) for n in train if train.count(n) > 1})
     if dup:

@@ -79,8 +79,10 @@ def is_source_object(name: str) -> bool:
     everyday mesh or ``rnd_000`` .. ``rnd_999``."""
     from .poses import base_name
 
+    from .shapes import is_shape
+
     n = base_name(str(name))
-    return n in EVERYDAY or _is_random(n)
+    return n in EVERYDAY or _is_random(n) or is_shape(n)
 
 
 def _is_random(name: str) -> bool:
@@ -127,11 +129,14 @@ def roles(seed: int = SEED, n_test_random: int = N_TEST_RANDOM,
 
 
 def role_of(name: str) -> str | None:
-    """``test`` | ``dev`` | ``train`` for an object of this source (pose instances by their base
-    name), else None."""
+    """``test`` | ``dev`` | ``train`` for an object of this source or a procedural shape
+    (:mod:`.shapes`: ``dev`` | ``train``; pose instances by their base name), else None."""
+    from . import shapes
     from .poses import base_name
 
     base = base_name(str(name))
+    if shapes.is_shape(base):
+        return next(r for r, names in shapes.roles().items() if base in names)
     for role, names in roles().items():
         if base in names:
             return role
@@ -173,7 +178,12 @@ def relative_path(name: str) -> str:
 
 
 def mesh_path(name: str) -> Path:
-    """The mesh file of object ``name`` in the installed pybullet_data."""
+    """The mesh file of object ``name`` in the installed pybullet_data (a procedural shape's:
+    nbv's own, :func:`nbv.geometry.shapes.mesh_path`)."""
+    from . import shapes
+
+    if shapes.is_shape(name):
+        return shapes.mesh_path(name)
     p = data_dir() / relative_path(name)
     if not p.is_file():
         raise NBVError(f"object={name!r}: {p} missing from the installed pybullet_data "

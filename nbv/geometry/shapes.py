@@ -112,9 +112,9 @@ def box(lo, hi, k: int = 2) -> Part:
     u = np.linspace(0.0, 1.0, k + 1)
     for axis in range(3):
         for side in (0, 1):
-            a, b = [d for d in range(3) if d != axis]
+            a, b = (axis + 1) % 3, (axis + 2) % 3     # e_a x e_b = +e_axis
             if side == 0:
-                a, b = b, a                       # keep the winding outward on both sides
+                a, b = b, a                       # the face at lo looks the other way
             g = np.zeros((k + 1, k + 1, 3))
             g[..., axis] = hi[axis] if side else lo[axis]
             g[..., a] = lo[a] + (hi[a] - lo[a]) * u[:, None]
@@ -405,15 +405,19 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description="write the procedural shapes' OBJ files")
     ap.add_argument("--out", default=str(shapes_dir()))
+    ap.add_argument("--only", nargs="*", default=None, help="these shapes only (names)")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    for i in range(N_SHAPES):
-        name = shape_name(i)
-        v, t = build(i)
+    names = all_shapes() if a.only is None else a.only
+    for name in names:
+        if not is_shape(name):
+            raise NBVError(f"--only {name}: not a procedural shape ({shape_name(0)} .. "
+                           f"{shape_name(N_SHAPES - 1)})")
+        v, t = build(int(name[len(PREFIX):]))
         with atomic_path(out / f"{name}.obj") as tmp:
             Path(tmp).write_text(obj_text(v, t, name))
-    print(f"{N_SHAPES} shapes in {out}")
+    print(f"{len(names)} shapes in {out}")
     return 0
 
 

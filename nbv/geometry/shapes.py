@@ -89,13 +89,10 @@ def roles(seed: int = SEED) -> dict[str, list[str]]:
 def training_shapes(n: int, seed: int = SEED) -> list[str]:
     """``n`` shapes of the ``train`` role (``objects.shapes_train``), drawn by ``seed`` and sorted
     by name; a larger ``n`` keeps the shapes of a smaller one."""
-    train = roles()["train"]
-    n = int(n)
-    if not 0 <= n <= len(train):
-        raise NBVError(f"objects.shapes_train={n}: expected 0 .. {len(train)} (the procedural "
-                       "shapes of the train role, nbv.geometry.shapes)")
-    key = lambda x: hashlib.sha256(f"{seed}:train:{x}".encode()).hexdigest()   # noqa: E731
-    return sorted(sorted(train, key=key)[:n])
+    from .sources import nested_draw
+
+    return nested_draw(roles()["train"], n, seed, "objects.shapes_train",
+                       "the procedural shapes of the train role, nbv.geometry.shapes")
 
 
 # ----------------------------------------------------------------------------- closed parts

@@ -94,13 +94,18 @@ def _is_random(name: str) -> bool:
 def training_random(n: int, seed: int = SEED) -> list[str]:
     """``n`` random objects of the ``train`` role (``objects.random_train``), drawn by ``seed``
     like the roles and sorted by name; a larger ``n`` keeps the objects of a smaller one."""
-    train = roles()["train"]
+    return nested_draw(roles()["train"], n, seed, "objects.random_train",
+                       "the random objects of the train role, nbv.geometry.sources")
+
+
+def nested_draw(pool: list[str], n: int, seed: int, option: str, what: str) -> list[str]:
+    """``n`` of ``pool``: those of the smallest SHA-256 of ``"<seed>:train:<name>"``, sorted by
+    name (a larger ``n`` keeps a smaller one's); ``option`` and ``what`` name them in the error."""
     n = int(n)
-    if not 0 <= n <= len(train):
-        raise NBVError(f"objects.random_train={n}: expected 0 .. {len(train)} (the random objects "
-                       "of the train role, nbv.geometry.sources)")
+    if not 0 <= n <= len(pool):
+        raise NBVError(f"{option}={n}: expected 0 .. {len(pool)} ({what})")
     key = lambda x: hashlib.sha256(f"{seed}:train:{x}".encode()).hexdigest()   # noqa: E731
-    return sorted(sorted(train, key=key)[:n])
+    return sorted(sorted(pool, key=key)[:n])
 
 
 def random_objects() -> list[str]:

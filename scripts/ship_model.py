@@ -143,7 +143,7 @@ that it needs no PyTorch; `tests/test_plan.py` checks both against {n_grids} rec
 - **Reproduce**: `{command}` (`--rerun-triggers mtime` reuses the data of a folder copied in),
   then `.venv/bin/python scripts/ship_model.py {a.folder} --weights {a.weights} --hydra '{a.hydra}'`
   with `--dev`/`--test` for the figures above; the same seed gives the same weights on the same
-  machine and build (kernels on).
+  machine and build (kernels on).{" " + a.note if a.note else ""}
 - **Where it falls short**: {short}; see the figures above and `docs/evaluation.md` ("Out-of-distribution benchmark").
 - **Limits**: trained in simulation at that sensor and view sphere, on YCB objects at their own
   size and the other objects scaled to 0.166 m; a grid of another scale, resolution or view sphere
@@ -163,6 +163,7 @@ def main() -> None:
     ap.add_argument("--hydra", default="[]", help="the folder's --config hydra= list (JSON): the "
                     "card's data settings and its command")
     ap.add_argument("--settings", default="quick", help="the preset the folder extends")
+    ap.add_argument("--note", default="", help="a sentence on how the rebuild may differ")
     a = ap.parse_args()
     folder = REPO / a.folder
     ck = torch.load(folder / "best.pt", map_location="cpu", weights_only=True)

@@ -38,7 +38,8 @@ def test_every_option_of_a_group_is_typed_by_its_schema(group):
         extra = ["objects.dir=/m"] if option == "dir" else []
         cfg = make_cfg(f"{group}={option}", *extra)
         cls = {"dir": schema.DirObjectsSchema, "ycb_pybullet": schema.MixedObjectsSchema,
-               "ycb_large_pybullet": schema.MixedObjectsSchema}.get(option, schema.SCHEMAS[group])
+               "ycb_large_pybullet": schema.MixedObjectsSchema,
+               "ycb_pybullet_shapes": schema.MixedObjectsSchema}.get(option, schema.SCHEMAS[group])
         assert OmegaConf.get_type(cfg, group) is cls, (group, option)
         assert list(cfg[group].keys()) == [f.name for f in dataclasses.fields(cls)], option
         assert not OmegaConf.missing_keys(cfg[group]), (group, option)

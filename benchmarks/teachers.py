@@ -8,7 +8,8 @@ the ground truth is the strongest teacher, as a fixed-budget planner, against `u
         --models nbvnet=results/quick/train/example/nbvnet/best.pt      # networks beside them
 
 The objects are the ``dev`` role of :mod:`nbv.geometry.sources` (pybullet_data meshes, never YCB,
-never the benchmark's test objects): a teacher is chosen here, and the test objects are looked
+never the benchmark's test objects; ``--role dev_shapes``: the development shapes of
+:mod:`nbv.geometry.shapes`, ``dev_all``: both): a teacher is chosen here, and the test objects are looked
 at once, by ``snakemake benchmark``. Each object goes through the real stages: ``nbv.stages.prepare``
 (``objects.source=pybullet objects.scale=auto``, as the benchmark's prepare jobs) and
 ``nbv.stages.evaluate`` (fixed budget, ``eval.n_episodes`` random initial views, the quick

@@ -168,14 +168,14 @@ def test_plan(work):
 
 
 def test_teachers(work):
-    """Two teachers and the baseline on one development object (never a test object)."""
-    from nbv.geometry import sources
+    """Two teachers and the baseline on one development shape (never a test object)."""
+    from nbv.geometry import shapes, sources
 
-    p = bench("teachers", "--objects", 1, "--episodes", 2, "--budget", 2,
+    p = bench("teachers", "--objects", 1, "--episodes", 2, "--budget", 2, "--role", "dev_shapes",
               "--planners", "oracle_free,lookahead_free_sum", work=work)
     res = last_json(p)
     text, fig = result(work, "teachers")
-    assert fig["role"] == "dev" and fig["objects"] == sources.roles()["dev"][:1]
+    assert fig["role"] == "dev_shapes" and fig["objects"] == shapes.roles()["dev"][:1]
     assert not set(fig["objects"]) & set(sources.roles()["test"])
     assert res["planners"] == ["oracle_free", "lookahead_free_sum", "unknown_voxels"]
     assert res["views"] == 2
@@ -184,7 +184,7 @@ def test_teachers(work):
         assert len(rows) == 2 and 0 < rows[0]["mean"] <= rows[1]["mean"] <= 100
         assert cov == rows[1]["mean"]
     assert "diff" in fig["coverage"]["oracle_free"][0] and "diff" not in fig["coverage"]["unknown_voxels"][0]
-    assert "teachers on 1 development objects" in text
+    assert "teachers on 1 development (shapes) objects" in text
 
 
 def test_jobs(work):

@@ -16,7 +16,8 @@ Names ``shp_000`` .. ``shp_299``; object ``i`` is of family ``FAMILIES[i % 12]``
 they load with ``objects.scale=auto`` as pybullet's meshes do) are written by
 ``python -m nbv.geometry.shapes`` (the same bytes again for the same NumPy) and committed; a test
 rebuilds them and compares. Roles (:func:`roles`): :data:`N_DEV_PER_FAMILY` objects of each family
-are *development* objects (for choices), the others *training* objects; none is a test object (the benchmark's test objects are pybullet_data's, :mod:`.sources`).
+are *development* objects (for choices), the others *training* objects; none is a test object
+(the benchmark's test objects are pybullet_data's, :mod:`.sources`).
 
 Frames: z up, the object resting on z = 0 before the loader centres its bounding box.
 """

@@ -9,7 +9,7 @@ the ground truth is the strongest teacher, as a fixed-budget planner, against `u
 
 The objects are the ``dev`` role of :mod:`nbv.geometry.sources` (pybullet_data meshes, never YCB,
 never the benchmark's test objects; ``--role dev_shapes``: the development shapes of
-:mod:`nbv.geometry.shapes`, ``dev_all``: both): a teacher is chosen here, and the test objects are looked
+:mod:`nbv.geometry.shapes`, ``dev_all``: both; ``--poses N``: each also in N-1 seeded poses on another face): a teacher is chosen here, and the test objects are looked
 at once, by ``snakemake benchmark``. Each object goes through the real stages: ``nbv.stages.prepare``
 (``objects.source=pybullet objects.scale=auto``, as the benchmark's prepare jobs) and
 ``nbv.stages.evaluate`` (fixed budget, ``eval.n_episodes`` random initial views, the quick
@@ -50,6 +50,8 @@ def compose(preset: str, overrides: list[str]):
 
 
 def prepare(name: str, preset: str, folder: Path) -> None:
+    """``nbv.stages.prepare`` of object ``name`` (a pose instance ``<object>.pose<k>`` turned onto
+    another face) into ``folder``, unless it holds it already."""
     from nbv.geometry import sources
     from nbv.stages import prepare as stage
 
@@ -57,6 +59,7 @@ def prepare(name: str, preset: str, folder: Path) -> None:
         return
     stage.prepare(compose(preset, [f"object={name}", f"objects.source={sources.SOURCE}",
                                "objects.scale=auto", f"objects.auto_extent={sources.AUTO_EXTENT}",
+                               "objects.pose_faces=true",
                                f"io.out={folder}"]))
 
 
@@ -82,6 +85,9 @@ def main() -> None:
                     help="the development objects (choose here): pybullet's random objects (dev), "
                     "the procedural shapes' (dev_shapes) or both (dev_all); or the test objects "
                     "(once)")
+    ap.add_argument("--poses", type=int, default=1,
+                    help="each object also in N-1 seeded poses turned onto another face "
+                    "(<object>.pose<k>, objects.pose_faces=true, as a training's objects.poses)")
     ap.add_argument("--episodes", type=int, default=10, help="random initial views per object")
     ap.add_argument("--budget", type=int, default=5, help="next-best views per episode")
     ap.add_argument("--planners", default=",".join(DEFAULT_PLANNERS),
@@ -113,9 +119,14 @@ def main() -> None:
              "dev_all": sources.roles()["dev"] + shapes.roles()["dev"]}[a.role][:a.objects]
     what = {"dev": "development", "test": "test", "dev_shapes": "development (shapes)",
             "dev_all": "development (random objects and shapes)"}[a.role]
+    if a.poses < 1:
+        ap.error(f"--poses {a.poses}: expected 1 or more")
+    names = [f"{n}.pose{k}" if k else n for n in names for k in range(a.poses)]
+    count = (f"{len(names)} {what} objects" if a.poses == 1 else
+             f"{len(names) // a.poses} {what} objects in {a.poses} poses each ({len(names)} instances)")
     work = a.work or Path(tempfile.mkdtemp(prefix="nbv-teachers-"))
     log = record.Log()
-    log.say(f"teachers on {len(names)} {what} objects ({a.preset} preset), "
+    log.say(f"teachers on {count} ({a.preset} preset), "
             f"{a.episodes} episodes each, fixed budget {a.budget}: {', '.join(planners)}")
     t0 = time.perf_counter()
     dirs = []
@@ -148,6 +159,7 @@ def main() -> None:
         log.say(f"{p:>22} " + " ".join(f"{c:>24}" for c in cells) + wtl)
     log.say(f"\n{time.perf_counter() - t0:.0f} s in all")
     figures = {"objects": names, "episodes": a.episodes, "budget": a.budget, "preset": a.preset,
+               "poses": a.poses,
                "models": models,
                "coverage": res["coverage"], "per_object": res["per_object"], "role": a.role}
     log.write(a.name or ("teachers_test" if a.role == "test" else "teachers"), figures, a.out)

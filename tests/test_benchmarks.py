@@ -172,10 +172,11 @@ def test_teachers(work):
     from nbv.geometry import shapes, sources
 
     p = bench("teachers", "--objects", 1, "--episodes", 2, "--budget", 2, "--role", "dev_shapes",
-              "--planners", "oracle_free,lookahead_free_sum", work=work)
+              "--poses", 2, "--planners", "oracle_free,lookahead_free_sum", work=work)
     res = last_json(p)
     text, fig = result(work, "teachers")
-    assert fig["role"] == "dev_shapes" and fig["objects"] == shapes.roles()["dev"][:1]
+    first = shapes.roles()["dev"][0]
+    assert fig["role"] == "dev_shapes" and fig["objects"] == [first, f"{first}.pose1"]
     assert not set(fig["objects"]) & set(sources.roles()["test"])
     assert res["planners"] == ["oracle_free", "lookahead_free_sum", "unknown_voxels"]
     assert res["views"] == 2
@@ -184,7 +185,7 @@ def test_teachers(work):
         assert len(rows) == 2 and 0 < rows[0]["mean"] <= rows[1]["mean"] <= 100
         assert cov == rows[1]["mean"]
     assert "diff" in fig["coverage"]["oracle_free"][0] and "diff" not in fig["coverage"]["unknown_voxels"][0]
-    assert "teachers on 1 development (shapes) objects" in text
+    assert "teachers on 1 development (shapes) objects in 2 poses each (2 instances)" in text
 
 
 def test_jobs(work):

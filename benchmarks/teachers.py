@@ -9,7 +9,8 @@ the ground truth is the strongest teacher, as a fixed-budget planner, against `u
 
 The objects are the ``dev`` role of :mod:`nbv.geometry.sources` (pybullet_data meshes, never YCB,
 never the benchmark's test objects; ``--role dev_shapes``: the development shapes of
-:mod:`nbv.geometry.shapes`, ``dev_all``: both; ``--poses N``: each also in N-1 seeded poses on another face): a teacher is chosen here, and the test objects are looked
+:mod:`nbv.geometry.shapes`, ``dev_all``: both; ``--poses N``: each also in N-1 seeded poses on
+another face): a teacher is chosen here, and the test objects are looked
 at once, by ``snakemake benchmark``. Each object goes through the real stages: ``nbv.stages.prepare``
 (``objects.source=pybullet objects.scale=auto``, as the benchmark's prepare jobs) and
 ``nbv.stages.evaluate`` (fixed budget, ``eval.n_episodes`` random initial views, the quick

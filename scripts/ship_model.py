@@ -97,7 +97,7 @@ def model_card(a, m: dict, ck: dict, index: dict, chosen: str, n_grids: int) -> 
     command = (f".venv/bin/snakemake --cores 2 --config name={m['preset']} "
                f"'hydra={json.dumps(hydra, separators=(',', ':'))}' -- {a.folder}/best.pt")
     dev = test = "not measured"
-    n_dev = "the"
+    n_dev = "—"
     short = "its figures on the benchmark's test objects are not measured"
     if a.dev:
         res = record.read(REPO / a.dev)
@@ -108,9 +108,11 @@ def model_card(a, m: dict, ck: dict, index: dict, chosen: str, n_grids: int) -> 
         test = _figures(res, a.test_name) + f" (`{a.test}`)"
         d3, d5 = (res["coverage"][a.test_name][v - 1]["diff"] for v in (3, 5))
         where = [f"after {v} views" for v, d in ((3, d3), (5, d5)) if d < 0]
+        r3 = res["coverage"][a.test_name][2]
         short = (f"on the benchmark's test objects it is below `unknown_voxels` {' and '.join(where)}"
                  if where else "on the benchmark's test objects it is not below `unknown_voxels` "
-                 "after 3 or 5 views; it does not beat it on every object")
+                 f"after 3 or 5 views; after 3 it loses on {r3['losses']} of "
+                 f"{len(res['per_object'][a.test_name])} objects")
     return f"""# Model card: the shipped NBV-Net (`nbv/data/nbvnet.pt`)
 
 The planner `nbv plan` and `nbv reconstruct` use when no `--model` is given, and the benchmark's

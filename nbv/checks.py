@@ -61,15 +61,12 @@ def check_objects(cfg: DictConfig) -> None:
                        "object (objects.test): the evaluation would measure objects the networks "
                        "saw; remove it from the training objects")
     if o.get("source") in ("pybullet", "mixed"):     # the benchmark's test objects never train
-        from .geometry.sources import check_not_test, training_random
+        from .geometry.sources import check_not_test, drawn_training
 
         check_not_test(train, "objects.train")
         if o.get("source") == "mixed":
-            from .geometry.shapes import training_shapes
-
             n = o.get("random_train", 0)         # an int (the schema); its range: training_random
-            drawn = set(training_random(n)) | set(training_shapes(o.get("shapes_train", 0) or 0))
-            extra = sorted(set(map(str, train)) & drawn)
+            extra = sorted(set(map(str, train)) & set(drawn_training(n, o.get("shapes_train"))))
             if extra:
                 raise NBVError(f"objects.train: {', '.join(extra)} is also drawn by "
                                f"objects.random_train={n} or objects.shapes_train; list it once")

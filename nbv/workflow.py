@@ -183,7 +183,8 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
     skip = set(_NOT_RESULTS) | set(STAGE_SKIPS[stage])
     keep = {k: OmegaConf.to_container(cfg[k], resolve=True) if OmegaConf.is_config(cfg[k])
             else cfg[k] for k in cfg if k not in skip}
-    for k in ("train", "test", "random_train", "shapes_train"):   # each job's objects: its wildcards and inputs
+    # each job's objects: its wildcards and inputs
+    for k in ("train", "test", "random_train", "shapes_train"):
         keep.get("objects", {}).pop(k, None)
     for k in ("dag_models", "dag_splits", "dag_seeds"):   # which jobs exist, not what one computes
         keep.get("train", {}).pop(k, None)
@@ -218,13 +219,10 @@ def object_sets(preset: str, config: dict) -> tuple[list[str], list[str]]:
         raise NBVError("objects=[]: empty; name at least one training object (or leave it out "
                        "for the preset's own)")
     train = list(given) if given is not None else list(cfg.objects.train)
-    if given is None and cfg.objects.get("source") == "mixed":    # objects.random_train
-        from .geometry.sources import training_random
+    if given is None and cfg.objects.get("source") == "mixed":    # objects.random_train, shapes_train
+        from .geometry.sources import drawn_training
 
-        from .geometry.shapes import training_shapes
-
-        train += training_random(int(cfg.objects.get("random_train") or 0))
-        train += training_shapes(int(cfg.objects.get("shapes_train") or 0))
+        train += drawn_training(cfg.objects.get("random_train"), cfg.objects.get("shapes_train"))
     test = list(cfg.objects.test)
     dup = sorted({str(n) for n in train if train.count(n) > 1})
     if dup:

@@ -98,6 +98,15 @@ def training_random(n: int, seed: int = SEED) -> list[str]:
                        "the random objects of the train role, nbv.geometry.sources")
 
 
+def drawn_training(random_train, shapes_train) -> list[str]:
+    """The training objects that ``objects.random_train`` and ``objects.shapes_train`` draw: the
+    random objects of :func:`training_random`, then the shapes of
+    :func:`nbv.geometry.shapes.training_shapes` (null counts as 0)."""
+    from .shapes import training_shapes
+
+    return training_random(int(random_train or 0)) + training_shapes(int(shapes_train or 0))
+
+
 def nested_draw(pool: list[str], n: int, seed: int, option: str, what: str) -> list[str]:
     """``n`` of ``pool``: those of the smallest SHA-256 of ``"<seed>:train:<name>"``, sorted by
     name (a larger ``n`` keeps a smaller one's); ``option`` and ``what`` name them in the error."""

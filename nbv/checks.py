@@ -71,6 +71,12 @@ def check_objects(cfg: DictConfig) -> None:
                 raise NBVError(f"objects.train: {', '.join(extra)} is also drawn by "
                                f"objects.random_train={n} or objects.shapes_train; list it once")
     _num(cfg, "objects.poses", 1, integer=True)
+    if o.get("shapes_poses") is not None:
+        _num(cfg, "objects.shapes_poses", 1, integer=True)
+        if int(o.shapes_poses) > 1 and int(o.get("poses", 1)) > 1:
+            raise NBVError(f"objects.shapes_poses={o.shapes_poses} with objects.poses={o.poses}: "
+                           "set one of them (shapes_poses poses the procedural shapes alone, "
+                           "objects.poses every training object)")
     s = o.get("scale")            # no type of a schema: null, a number or a word
     if s is not None and s != "auto":
         if isinstance(s, bool) or not isinstance(s, (int, float)) or not s > 0:

@@ -226,6 +226,7 @@ class MixedObjectsSchema:
     auto_extent: Optional[Number] = MISSING
     random_train: int = MISSING
     shapes_train: int = MISSING           # procedural shapes (nbv.geometry.shapes) of the train role
+    shapes_poses: int = MISSING           # instances per training shape, posed ones on another face
     train: List[str] = MISSING
     test: List[str] = MISSING
 

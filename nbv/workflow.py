@@ -20,7 +20,7 @@ from .folders import (STAGE_SKIPS, check_evaluate, check_folder_source, check_tr
                       extra_overrides, folder_config, hydra_overrides, is_custom)
 from .io import NBVError
 from .geometry.mesh import NAME_RE, list_mesh_dir, resolve_object
-from .geometry.poses import base_name, instances
+from .geometry.poses import base_name, pose_instances
 
 
 SPLITS = ("example", "object")
@@ -186,6 +186,8 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
     # each job's objects: its wildcards and inputs
     for k in ("train", "test", "random_train", "shapes_train"):
         keep.get("objects", {}).pop(k, None)
+    if keep.get("objects", {}).get("shapes_poses") == 1:    # the default: the shapes as before
+        keep["objects"].pop("shapes_poses")
     for k in ("dag_models", "dag_splits", "dag_seeds"):   # which jobs exist, not what one computes
         keep.get("train", {}).pop(k, None)
     keep.get("eval", {}).pop("progress", None)     # a progress bar changes no result
@@ -231,7 +233,7 @@ def object_sets(preset: str, config: dict) -> tuple[list[str], list[str]]:
     if leak:
         raise NBVError(f"objects: {', '.join(leak)} is a held-out test object of results/{preset}/ "
                        "(objects.test): training on it would leak into the evaluation")
-    train = instances(train, int(cfg.objects.get("poses", 1)))     # objects.poses: N instances
+    train = pose_instances(train, cfg.objects)
     for n in train + test:
         if not NAME_RE.match(str(n)):
             raise NBVError(f"objects: {n!r} is not a valid object name")

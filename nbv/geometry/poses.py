@@ -45,6 +45,33 @@ def instances(objects: list[str], n_poses: int) -> list[str]:
     return [f"{o}.pose{k}" if k else o for o in objects for k in range(int(n_poses))]
 
 
+def shape_poses(objects) -> int:
+    """``objects.shapes_poses`` of an objects config (1 where the set has no such option)."""
+    return int(objects.get("shapes_poses", 1) or 1)
+
+
+def pose_instances(objects: list[str], cfg_objects) -> list[str]:
+    """The instances of training objects ``objects`` under an objects config: each in
+    ``objects.poses`` instances, a procedural shape (:mod:`nbv.geometry.shapes`) in
+    ``objects.shapes_poses`` when that is above 1 (its posed instances rest on another face:
+    :func:`turns_face`)."""
+    from .shapes import is_shape
+
+    n, ns = int(cfg_objects.get("poses", 1)), shape_poses(cfg_objects)
+    if ns == 1:
+        return instances(objects, n)
+    return [i for o in objects for i in instances([o], ns if is_shape(o) else n)]
+
+
+def turns_face(name: str, cfg_objects) -> bool:
+    """Whether posed instance ``name`` turns a face down: ``objects.pose_faces``, or a procedural
+    shape's instance under ``objects.shapes_poses`` above 1."""
+    from .shapes import is_shape
+
+    return bool(cfg_objects.get("pose_faces", False)) or (
+        shape_poses(cfg_objects) > 1 and is_shape(base_name(name)))
+
+
 def pose_rotation(name: str, seed: int, faces: bool = False) -> np.ndarray:
     """World rotation (3, 3) of instance ``name`` (identity for k = 0)."""
     base, k = split_pose(name)

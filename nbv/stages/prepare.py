@@ -18,7 +18,7 @@ from ..io import NBVError, atomic_path, save_npz, sha256_file, short_write, writ
 from ..checks import check_data_config, check_objects
 from ..geometry.mesh import (check_fits_viewsphere, load_mesh, o3d, object_scale, resolve_object,
                              sample_surface)
-from ..geometry.poses import pose_rotation, posed, split_pose
+from ..geometry.poses import pose_rotation, posed, split_pose, turns_face
 
 
 def prepare(cfg: DictConfig) -> dict:
@@ -36,7 +36,7 @@ def prepare(cfg: DictConfig) -> dict:
             mesh = load_mesh(src, scale=scale,
                              auto_extent=float(cfg.objects.get("auto_extent") or 0.166))
             factor = mesh.scale
-            rot = pose_rotation(name, int(cfg.seed), bool(cfg.objects.get("pose_faces", False)))
+            rot = pose_rotation(name, int(cfg.seed), turns_face(name, cfg.objects))
             if pose:
                 mesh, shift = posed(mesh, rot)
             reach = check_fits_viewsphere(mesh, src, float(cfg.viewsphere.radius),

@@ -150,6 +150,7 @@ class TrainSchema:
     dagger_budget: int = MISSING
     dagger_starts: Optional[int] = MISSING
     dagger_data: Optional[str] = MISSING
+    init_from: Optional[str] = MISSING
     early_stopping: Optional[int] = MISSING
     precision: str = MISSING
     fused_adam: bool = MISSING

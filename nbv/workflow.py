@@ -191,6 +191,8 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
     for k in ("dag_models", "dag_splits", "dag_seeds"):   # which jobs exist, not what one computes
         keep.get("train", {}).pop(k, None)
     keep.get("eval", {}).pop("progress", None)     # a progress bar changes no result
+    if "init_from" in keep.get("train", {}) and keep["train"]["init_from"] is None:
+        keep["train"].pop("init_from")  # null: the model's own initialisation, as before
     if "seed" in keep.get("train", {}) and keep["train"]["seed"] is None:
         keep["train"].pop("seed")       # null: the top-level seed, already in the digest
     if "dagger_at" in keep.get("train", {}) and not keep["train"]["dagger_at"]:

@@ -49,6 +49,9 @@ dagger_budget: 5        # DAgger: next-best views per rollout (the states after 
 dagger_starts: null     # DAgger: initial views per training instance that roll out, spread along the
                         # spiral (null: all of them)
 dagger_data: null       # DAgger: folder with renders/ and objects/ (null: <io.index>/../..)
+init_from: null         # a training checkpoint (best.pt, last.pt, nbv/data/nbvnet.pt) of the same
+                        # network whose weights start the training (warm start, fine-tuning);
+                        # null: the model's own initialisation (the paper)
 early_stopping: 25      # patience: stop after this many epochs without a better selection metric
                         # (select_metric on the validation objects; null: off), epochs the cap
 precision: fp32         # fp32 | bf16 (autocast + oneDNN bf16 matmul/conv; check it stays equivalent)

@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-from ..io import NBVError, atomic_path
+from ..io import NBVError, atomic_path, sha256_file
 from .job import ModelSpec, TrainSpec
 
 CKPT_FORMAT = "nbv-train-ckpt/1"
@@ -74,5 +74,23 @@ def fingerprint(train: TrainSpec, model: ModelSpec, seed: Any) -> str:
         drop.append("dagger_data")  # where the render caches are, not what is trained
     for k in drop:
         t.pop(k, None)
+    if t.get("init_from") is None:
+        t.pop("init_from", None)    # fingerprints of trainings from the model's own init unchanged
+    else:                           # the starting weights themselves, wherever the file lies
+        t["init_from"] = sha256_file(Path(t["init_from"]))
     return json.dumps({"model": model.as_config(), "train": t, "seed": seed}, sort_keys=True,
                       default=str)
+
+
+def initial_weights(model: torch.nn.Module, path: str) -> None:
+    """Load ``train.init_from`` (a training checkpoint of the same network) into ``model``; an
+    error naming the file and the option when it is missing or another network's weights."""
+    p = Path(path)
+    if not p.is_file():
+        raise NBVError(f"train.init_from={path}: no such file (a best.pt, last.pt or "
+                       "nbv/data/nbvnet.pt of the network trained)")
+    try:
+        model.load_state_dict(load_checkpoint(p)["model"])
+    except (RuntimeError, KeyError) as e:
+        raise NBVError(f"train.init_from={path}: not the weights of this network "
+                       f"({type(e).__name__}: {str(e).splitlines()[0]})") from None

@@ -26,7 +26,7 @@ from .. import NUM_CLASSES
 from ..io import FileLock, NBVError, write_json
 from ..models import count_parameters
 from .averaging import weight_average
-from .checkpoints import fingerprint, load_checkpoint, publish, save_checkpoint
+from .checkpoints import fingerprint, initial_weights, load_checkpoint, publish, save_checkpoint
 from .dagger import DaggerRound, collect_round, inputs_of, round_dir, round_shards
 from .dataset import NBVDataset
 from .job import TrainJob, TrainSpec
@@ -278,7 +278,10 @@ class Training:
         device = select_device(str(t.device), t.threads)
         self.seed = training_seed(t, self.job.seed)
         torch.manual_seed(self.seed)
-        model = build_model(self.job.model).to(device)
+        model = build_model(self.job.model)
+        if t.init_from:       # before the average and the kernels copy it
+            initial_weights(model, str(t.init_from))
+        model = model.to(device)
         precision = str(t.precision)
         with precision_ctx(precision, device):
             pass

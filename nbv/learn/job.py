@@ -57,6 +57,7 @@ class TrainSpec:
     dagger_budget: int = 5
     dagger_starts: int | None = None
     dagger_data: str | None = None
+    init_from: str | None = None
     early_stopping: int | None = 25      # conf/train/paper.yaml (quick: null)
     precision: str = "fp32"
     fused_adam: bool = True

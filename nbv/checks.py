@@ -12,6 +12,8 @@ a factor or ``auto``).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from omegaconf import DictConfig, OmegaConf
 
 from . import NUM_CLASSES
@@ -240,6 +242,10 @@ def check_train_config(tcfg: DictConfig) -> None:
         v = tcfg.get(key)
         if key in tcfg and v not in choices:
             bad(key, v, " | ".join(choices))
+    init = tcfg.get("init_from")
+    if init is not None and not Path(str(init)).is_file():
+        bad("init_from", init, "null or an existing training checkpoint of the network "
+                               "(best.pt, last.pt, nbv/data/nbvnet.pt)")
 
 
 def check_config(cfg: DictConfig, stages: tuple[str, ...] = ("data", "train", "eval"),

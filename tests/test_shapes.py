@@ -157,3 +157,33 @@ def test_objects_ycb_pybullet_shapes_draws_training_shapes_and_labels_one_dev_sh
                                                           "objects.shapes_train=5",
                                                           "objects.random_train=0"]})
     assert [n for n in train if shapes.is_shape(n)] == shapes.training_shapes(5)
+
+
+def test_shapes_poses_pose_the_shapes_alone_on_other_faces(cfg_factory):
+    """objects.shapes_poses=N: every training shape in N instances whose posed ones rest on
+    another face (the rotation of objects.pose_faces=true), the other objects in objects.poses;
+    with objects.poses above 1 too: refused; at 1 the data stages' digest is the one without it."""
+    from nbv.checks import check_objects
+    from nbv.geometry.poses import pose_rotation, turns_face
+    from nbv.workflow import config_digest, object_sets
+
+    base = ["objects=ycb_pybullet", "objects.shapes_train=3", "objects.random_train=2"]
+    train, _ = object_sets("t", {"name": "t", "hydra": base + ["objects.shapes_poses=2"]})
+    plain, _ = object_sets("t", {"name": "t", "hydra": base})
+    shp = shapes.training_shapes(3)
+    assert [n for n in train if n.startswith("shp_")] == [i for s in shp for i in (s, f"{s}.pose1")]
+    assert [n for n in train if not n.startswith("shp_")] == [n for n in plain
+                                                               if not n.startswith("shp_")]
+    cfg = cfg_factory(*base, "objects.shapes_poses=2")
+    check_objects(cfg)
+    assert turns_face(f"{shp[0]}.pose1", cfg.objects) and not turns_face("rnd_001.pose1", cfg.objects)
+    assert not turns_face(f"{shp[0]}.pose1", cfg_factory(*base).objects)
+    rots = [pose_rotation(f"{s}.pose1", 0, turns_face(f"{s}.pose1", cfg.objects)) for s in shp]
+    assert all(np.allclose(r, pose_rotation(f"{s}.pose1", 0, True)) for r, s in zip(rots, shp))
+    with pytest.raises(NBVError, match="objects.shapes_poses=2 with objects.poses=3"):
+        check_objects(cfg_factory(*base, "objects.shapes_poses=2", "objects.poses=3"))
+    with pytest.raises(NBVError, match="objects.shapes_poses=0"):
+        check_objects(cfg_factory(*base, "objects.shapes_poses=0"))
+    d1 = config_digest("t", {"name": "t", "hydra": base + ["objects.shapes_poses=1"]}, "data")
+    assert d1 == config_digest("t", {"name": "t", "hydra": base}, "data") != config_digest(
+        "t", {"name": "t", "hydra": base + ["objects.shapes_poses=2"]}, "data")

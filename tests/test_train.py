@@ -157,6 +157,8 @@ def _old_fingerprint(cfg) -> str:
         drop += ["dagger_at", "dagger_budget", "dagger_starts", "dagger_data"]
     else:
         drop.append("dagger_data")
+    if t.get("init_from") is None:      # the option came later: null is as if it were not there
+        drop.append("init_from")
     for k in drop:
         t.pop(k, None)
     return json.dumps({"model": OmegaConf.to_container(cfg.model, resolve=True), "train": t,
@@ -421,6 +423,45 @@ def test_resume_equals_uninterrupted_and_seed_determinism(dataset, results, tmp_
     run(train_cfg(dataset, other_seed, "nbvnet", 1, "seed=1", "tracking=false", *common))
     hd = json.loads((other_seed / "metrics.json").read_text())
     assert hd["history"]["train_loss"][0] != ha["history"]["train_loss"][0]
+
+
+def test_init_from_starts_from_a_checkpoints_weights(dataset, results, tmp_path):
+    """train.init_from: the weights of another training start this one (at a learning rate too
+    small to move them, the result is the start, bit for bit within 1e-6); the fingerprint
+    follows the file's bytes, not its name; a missing file, another network's weights: errors
+    that name the option."""
+    import shutil
+
+    import torch
+
+    from nbv.checks import check_train_config
+    from nbv.io import NBVError
+
+    common = ["train.log_model=false", "tracking=false"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    run(train_cfg(dataset, a, "nbvnet", 1, *common))
+    start = torch.load(a / "best.pt", weights_only=True)["model"]
+    cfg = train_cfg(dataset, b, "nbvnet", 1, "train.lr=1e-12", f"train.init_from={a / 'best.pt'}",
+                    *common)
+    run(cfg)
+    got = torch.load(b / "best.pt", weights_only=True)["model"]
+    assert set(got) == set(start)
+    for k in start:
+        assert torch.allclose(got[k], start[k], atol=1e-6), k
+    fresh = tmp_path / "fresh"
+    run(train_cfg(dataset, fresh, "nbvnet", 1, "train.lr=1e-12", *common))
+    other = torch.load(fresh / "best.pt", weights_only=True)["model"]
+    assert any(not torch.allclose(other[k], start[k], atol=1e-3) for k in start)
+    shutil.copyfile(a / "best.pt", tmp_path / "copy.pt")
+    same = train_cfg(dataset, b, "nbvnet", 1, "train.lr=1e-12",
+                     f"train.init_from={tmp_path / 'copy.pt'}", *common)
+    assert fingerprint_of(same) == fingerprint_of(cfg) != fingerprint_of(
+        train_cfg(dataset, b, "nbvnet", 1, "train.lr=1e-12", *common))
+    with pytest.raises(NBVError, match="train.init_from=.*nope.pt"):
+        check_train_config(train_cfg(dataset, b, "nbvnet", 1, "train.init_from=/nope.pt").train)
+    with pytest.raises(NBVError, match="train.init_from=.*not the weights of this network"):
+        run(train_cfg(dataset, tmp_path / "c", "fc", 1, f"train.init_from={a / 'best.pt'}",
+                      *common))
 
 
 @pytest.mark.slow      # kept out of the default run for its time (docs/testing.md)

@@ -78,6 +78,21 @@ def evaluate(name: str, preset: str, mesh_dir: Path, out: Path, planners: list[s
                                "eval.save_grids=false", "eval.progress=false", *settings]))
 
 
+def request_key(planners: list[str], settings: list[str], models: dict[str, str],
+                preset: str) -> str:
+    """12 hex digits naming one evaluation request inside ``--work``: the planners, the budget
+    and episodes, the preset and each network's checkpoint by its bytes (SHA-256), so that a
+    rerun reuses only evaluations of the same request (another checkpoint at the same path, or
+    another planner list, evaluates again)."""
+    import hashlib
+
+    from nbv.io import sha256_file
+
+    req = {"planners": list(planners), "settings": list(settings), "preset": preset,
+           "models": {n: sha256_file(Path(s)) for n, s in sorted(models.items())}}
+    return hashlib.sha256(json.dumps(req, sort_keys=True).encode()).hexdigest()[:12]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -126,6 +141,7 @@ def main() -> None:
     count = (f"{len(names)} {what} objects" if a.poses == 1 else
              f"{len(names) // a.poses} {what} objects in {a.poses} poses each ({len(names)} instances)")
     work = a.work or Path(tempfile.mkdtemp(prefix="nbv-teachers-"))
+    evals = work / "eval" / request_key(planners, settings[:2], models, a.preset)
     log = record.Log()
     log.say(f"teachers on {count} ({a.preset} preset), "
             f"{a.episodes} episodes each, fixed budget {a.budget}: {', '.join(planners)}")
@@ -135,10 +151,15 @@ def main() -> None:
         for i, n in enumerate(names):
             t1 = time.perf_counter()
             prepare(n, a.preset, work / "objects" / n)
-            evaluate(n, a.preset, work / "objects" / n, work / "eval" / n, planners, settings)
-            dirs.append(work / "eval" / n)
+            evaluate(n, a.preset, work / "objects" / n, evals / n, planners, settings)
+            dirs.append(evals / n)
             log.say(f"  [{i + 1}/{len(names)}] {n}: {time.perf_counter() - t1:.1f} s")
         summaries = [json.loads((d / "summary.json").read_text()) for d in dirs]
+        for d, sm in zip(dirs, summaries):
+            missing = [p for p in planners if p not in sm.get("planners", {})]
+            if missing:
+                raise SystemExit(f"{d / 'summary.json'}: has no {', '.join(missing)}; delete the "
+                                 "folder to evaluate it again")
         res = nbench.compute(summaries, order=planners)
     finally:
         if a.work is None:

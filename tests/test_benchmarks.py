@@ -186,6 +186,16 @@ def test_teachers(work):
         assert cov == rows[1]["mean"]
     assert "diff" in fig["coverage"]["oracle_free"][0] and "diff" not in fig["coverage"]["unknown_voxels"][0]
     assert "teachers on 1 development (shapes) objects in 2 poses each (2 instances)" in text
+    # a kept --work folder is reused only for the same request: another planner list evaluates
+    # again (never the first run's table under the second's command)
+    keep = work / "teachers_work"
+    args = ("--objects", 1, "--episodes", 2, "--budget", 2, "--role", "dev", "--work", keep)
+    first = last_json(bench("teachers", *args, "--planners", "oracle_free", work=work))
+    again = last_json(bench("teachers", *args, "--planners", "random", work=work))
+    assert first["planners"] == ["oracle_free", "unknown_voxels"]
+    assert again["planners"] == ["random", "unknown_voxels"]
+    assert again["coverage"]["unknown_voxels"] == first["coverage"]["unknown_voxels"]
+    assert len(list((keep / "eval").iterdir())) == 2 and len(list((keep / "objects").iterdir())) == 1
 
 
 def test_jobs(work):

@@ -58,9 +58,7 @@ def pose_instances(objects: list[str], cfg_objects) -> list[str]:
     from .shapes import is_shape
 
     n, ns = int(cfg_objects.get("poses", 1)), shape_poses(cfg_objects)
-    if ns == 1:
-        return instances(objects, n)
-    return [i for o in objects for i in instances([o], ns if is_shape(o) else n)]
+    return [i for o in objects for i in instances([o], ns if ns > 1 and is_shape(o) else n)]
 
 
 def turns_face(name: str, cfg_objects) -> bool:

@@ -101,10 +101,10 @@ def model_card(a, m: dict, ck: dict, index: dict, chosen: str, n_grids: int) -> 
     from nbv.io import sha256_file
 
     init = tr.get("init_from")
-    start = f"; started from the weights of `{init}` (`train.init_from`" if init else ""
-    if init and (REPO / init).is_file():
-        start += f", SHA-256 {sha256_file(REPO / init)[:12]}…"
-    start += ")" if init else ""
+    start = ""
+    if init:
+        sha = f", SHA-256 {sha256_file(REPO / init)[:12]}…" if (REPO / init).is_file() else ""
+        start = f"; started from the weights of `{init}` (`train.init_from`{sha})"
     teacher = (f"the lookahead teacher `{orc['teacher']}` (its values of the unvisited candidates)"
                if orc.get("teacher") else "Algorithm 1 (the greedy oracle)")
     target = tr.get("target", "hard") + (f" over `{tr.get('soft_candidates')}` candidates, "

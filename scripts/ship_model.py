@@ -103,8 +103,16 @@ def model_card(a, m: dict, ck: dict, index: dict, chosen: str, n_grids: int) -> 
     init = tr.get("init_from")
     start = ""
     if init:
+        if Path(init).is_absolute() and Path(init).resolve().is_relative_to(REPO):
+            init = str(Path(init).resolve().relative_to(REPO))    # the card names no machine path
         sha = f", SHA-256 {sha256_file(REPO / init)[:12]}…" if (REPO / init).is_file() else ""
         start = f"; started from the weights of `{init}` (`train.init_from`{sha})"
+    rounds = [f"after epoch {r['after_epoch']}: {r['examples']:,} examples from its own "
+              f"fixed-budget rollouts on {r['instances']} training instances"
+              for r in m.get("dagger") or []]
+    if rounds:
+        start += (f"; DAgger round{'s' if len(rounds) > 1 else ''} (`train.dagger_at`, labelled "
+                  f"as the shards) {'; '.join(rounds)}")
     teacher = (f"the lookahead teacher `{orc['teacher']}` (its values of the unvisited candidates)"
                if orc.get("teacher") else "Algorithm 1 (the greedy oracle)")
     target = tr.get("target", "hard") + (f" over `{tr.get('soft_candidates')}` candidates, "

@@ -103,15 +103,16 @@ def model_card(a, m: dict, ck: dict, index: dict, chosen: str, n_grids: int) -> 
     init = tr.get("init_from")
     start = ""
     if init:
-        if Path(init).is_absolute() and Path(init).resolve().is_relative_to(REPO):
-            init = str(Path(init).resolve().relative_to(REPO))    # the card names no machine path
+        if Path(init).is_absolute() and Path(init).is_relative_to(REPO):
+            init = str(Path(init).relative_to(REPO))    # the card names no machine path
         sha = f", SHA-256 {sha256_file(REPO / init)[:12]}…" if (REPO / init).is_file() else ""
         start = f"; started from the weights of `{init}` (`train.init_from`{sha})"
     rounds = [f"after epoch {r['after_epoch']}: {r['examples']:,} examples from its own "
               f"fixed-budget rollouts on {r['instances']} training instances"
               for r in m.get("dagger") or []]
+    dagger = ""
     if rounds:
-        start += (f"; DAgger round{'s' if len(rounds) > 1 else ''} (`train.dagger_at`, labelled "
+        dagger = (f"; DAgger round{'s' if len(rounds) > 1 else ''} (`train.dagger_at`, labelled "
                   f"as the shards) {'; '.join(rounds)}")
     teacher = (f"the lookahead teacher `{orc['teacher']}` (its values of the unvisited candidates)"
                if orc.get("teacher") else "Algorithm 1 (the greedy oracle)")
@@ -160,7 +161,7 @@ that it needs no PyTorch; `tests/test_plan.py` checks both against {n_grids} rec
   validation objects: {", ".join(sp.get("val_objects") or []) or "none"}.
 - **Teacher**: {teacher}; target {target}.
 - **Training**: {tr.get("optimizer", "adam")}, lr {tr.get("lr")} ({tr.get("lr_schedule")}),
-  batch {tr.get("batch_size")}, {m.get("epochs_run")} epochs, EMA {tr.get("ema")}{start}; the weights:
+  batch {tr.get("batch_size")}, {m.get("epochs_run")} epochs, EMA {tr.get("ema")}{start}{dagger}; the weights:
   {chosen}.
 - **Development objects** ({n_dev}, `benchmarks/teachers.py`, 10 episodes, fixed budget): {dev}.
 - **Benchmark test objects** (33, `snakemake benchmark`, looked at once): {test}.

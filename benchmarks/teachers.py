@@ -83,13 +83,14 @@ def request_key(planners: list[str], settings: list[str], models: dict[str, str]
     """12 hex digits naming one evaluation request inside ``--work``: the planners, the budget
     and episodes, the preset and each network's checkpoint by its bytes (SHA-256), so that a
     rerun reuses only evaluations of the same request (another checkpoint at the same path, or
-    another planner list, evaluates again)."""
+    another planner list, evaluates again); an ensemble ``A.pt+B.pt`` by each member's bytes."""
     import hashlib
 
     from nbv.io import sha256_file
 
     req = {"planners": list(planners), "settings": list(settings), "preset": preset,
-           "models": {n: sha256_file(Path(s)) for n, s in sorted(models.items())}}
+           "models": {n: "+".join(sha256_file(Path(m)) for m in s.split("+"))
+                      for n, s in sorted(models.items())}}
     return hashlib.sha256(json.dumps(req, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -109,7 +110,8 @@ def main() -> None:
     ap.add_argument("--planners", default=",".join(DEFAULT_PLANNERS),
                     help="comma-separated planner names (unknown_voxels is the baseline)")
     ap.add_argument("--models", default="",
-                    help="networks beside the teachers: NAME=best.pt[,NAME=best.pt...]")
+                    help="networks beside the teachers: NAME=best.pt[,NAME=best.pt...]; an "
+                    "ensemble of checkpoints (mean log-softmax): NAME=a.pt+b.pt")
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--work", type=Path, default=None, help="keep the objects and evaluations here")
     ap.add_argument("--name", default=None, help="the result file's name (default: teachers, "
@@ -126,8 +128,8 @@ def main() -> None:
     if nbench.BASELINE not in planners:
         planners.append(nbench.BASELINE)
     settings = [f"eval.budget={a.budget}", f"eval.n_episodes={a.episodes}",
-                *(f"++eval.models.{n}={Path(s).resolve()}"
-                                    for n, s in models.items())]
+                *(f"++eval.models.{n}=" + "+".join(str(Path(m).resolve()) for m in s.split("+"))
+                  for n, s in models.items())]
     from nbv.geometry import shapes
 
     names = {"dev": sources.roles()["dev"], "test": sources.roles()["test"],

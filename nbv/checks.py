@@ -193,6 +193,7 @@ _TRAIN_CHOICES = {"precision": ("fp32", "bf16", "bf16_onednn"),
                   "split": ("example", "object"), "target": ("hard", "soft"),
                   "lr_schedule": ("constant", "cosine"), "optimizer": ("adam",),
                   "soft_candidates": ("valid", "all", "teacher"),
+                  "example_weight": ("uniform", "stake"),
                   "select_metric": ("gain", "acc", "coverage")}
 
 

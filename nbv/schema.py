@@ -132,6 +132,7 @@ class TrainSchema:
     ema: Optional[Number] = MISSING
     soft_temperature: Number = MISSING
     soft_candidates: str = MISSING
+    example_weight: str = MISSING
     dag_models: List[str] = MISSING
     dag_splits: List[str] = MISSING
     dag_seeds: Optional[List[int]] = MISSING

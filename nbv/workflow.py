@@ -193,6 +193,8 @@ def config_digest(preset: str, config: dict, stage: str) -> str:
     keep.get("eval", {}).pop("progress", None)     # a progress bar changes no result
     if "init_from" in keep.get("train", {}) and keep["train"]["init_from"] is None:
         keep["train"].pop("init_from")  # null: the model's own initialisation, as before
+    if keep.get("train", {}).get("example_weight") == "uniform":
+        keep["train"].pop("example_weight")     # the default: every example weighs 1, as before
     if "seed" in keep.get("train", {}) and keep["train"]["seed"] is None:
         keep["train"].pop("seed")       # null: the top-level seed, already in the digest
     if "dagger_at" in keep.get("train", {}) and not keep["train"]["dagger_at"]:

@@ -159,6 +159,8 @@ def _old_fingerprint(cfg) -> str:
         drop.append("dagger_data")
     if t.get("init_from") is None:      # the option came later: null is as if it were not there
         drop.append("init_from")
+    if t.get("example_weight") == "uniform":    # as init_from: the default is as if not there
+        drop.append("example_weight")
     for k in drop:
         t.pop(k, None)
     return json.dumps({"model": OmegaConf.to_container(cfg.model, resolve=True), "train": t,
@@ -720,6 +722,94 @@ def test_soft_targets_over_all_candidates(dataset):
 
     with pytest.raises(NBVError, match=r"train.soft_candidates='some': expected valid \| all"):
         check_train_config(make_cfg(["train.soft_candidates=some"]).train)
+
+
+def test_stake_weights_by_hand():
+    """train.example_weight=stake: an example's stake is its best candidate's value less its
+    candidates' mean; its weight that stake over the mean stake of its iteration (the first
+    examples' means kept for appended ones; an iteration of stakes all 0 weighs 1)."""
+    from nbv.learn.dataset import stake_scales, stake_weights, stakes
+
+    v = np.zeros((4, 14))
+    ok = np.zeros((4, 14), bool)
+    v[0, [1, 2]], ok[0, [1, 2]] = [0.3, 0.1], True       # stake 0.3 - 0.2 = 0.1
+    v[1, [3, 4, 5]], ok[1, [3, 4, 5]] = [0.05, 0.05, 0.05], True    # all alike: 0
+    v[2, [0, 7]], ok[2, [0, 7]] = [0.9, 0.5], True       # 0.9 - 0.7 = 0.2
+    v[2, 8] = 5.0                                         # not a candidate: ignored
+    v[3, :] = np.arange(14) / 100                         # no candidate: over all, 0.13 - 0.065
+    s = stakes(v, ok)
+    np.testing.assert_allclose(s, [0.1, 0.0, 0.2, 0.065], atol=1e-12)
+    it = np.array([0, 0, 1, 1])
+    sc = stake_scales(s, it)
+    assert sc == pytest.approx({0: 0.05, 1: 0.1325})
+    w = stake_weights(s, it, sc)
+    np.testing.assert_allclose(w, [2.0, 0.0, 0.2 / 0.1325, 0.065 / 0.1325], rtol=1e-6, atol=1e-7)
+    for k in (0, 1):                                      # each iteration keeps its weight
+        assert w[it == k].mean() == pytest.approx(1.0)
+    # appended examples: the first scales; a new iteration its own mean; all-0 stakes weigh 1
+    np.testing.assert_allclose(stake_weights(np.array([0.1, 0.3, 0.1, 0.0]),
+                                             np.array([0, 2, 2, 3]), sc),
+                               [2.0, 1.5, 0.5, 1.0], rtol=1e-6)
+
+
+def test_stake_weighted_dataset_and_loss(dataset, tmp_path):
+    """The dataset's weights are stake_weights of its shards' gains (over the valid candidates
+    for hard labels and train.soft_candidates=valid, over all with all), its targets unchanged;
+    the weighted loss of an epoch is mean(w * cross-entropy); uniform (the default) has none and
+    leaves a training's fingerprint as it was."""
+    import torch.nn.functional as F
+
+    from nbv.learn.dataset import NBVDataset, stake_scales, stake_weights, stakes
+    from nbv.learn.job import TrainSpec
+
+    idx = dataset if dataset.name == "index.json" else dataset / "index.json"
+    plain = NBVDataset(idx, target="soft")
+    assert plain.weights is None and plain.example_weights(torch.arange(3), "cpu") is None
+    gain = np.concatenate([s.fields["class_gain"] for s in plain.shards])
+    ok = np.concatenate([s.fields["class_valid"] for s in plain.shards])
+    it = np.concatenate([s.fields["iteration"] for s in plain.shards])
+    for cand, mask in (("valid", ok), ("all", np.ones_like(ok))):
+        d = NBVDataset(idx, target="soft", candidates=cand, weighting="stake")
+        s = stakes(gain, mask)
+        np.testing.assert_array_equal(d.weights.numpy(), stake_weights(s, it, stake_scales(s, it)))
+        np.testing.assert_array_equal(d.soft.numpy(),
+                                      NBVDataset(idx, target="soft", candidates=cand).soft.numpy())
+    hard = NBVDataset(idx, weighting="stake")
+    s = stakes(gain, ok)
+    np.testing.assert_array_equal(hard.weights.numpy(), stake_weights(s, it, stake_scales(s, it)))
+    assert hard.weights.mean().item() == pytest.approx(1.0, rel=1e-5)
+    # appended shards are weighed by the first shards' scales
+    n0 = len(hard)
+    new = hard.add_shards([hard.shards[0].path])
+    s0 = stakes(hard.shards[0].fields["class_gain"], hard.shards[0].fields["class_valid"])
+    np.testing.assert_array_equal(hard.weights[new].numpy(),
+                                  stake_weights(s0, hard.shards[0].fields["iteration"],
+                                                hard.stake_scales))
+    assert len(hard.weights) == len(hard) == n0 + len(new)
+    with pytest.raises(NBVError, match="train.example_weight='some'"):
+        NBVDataset(idx, weighting="some")
+    # the loss of one weighted batch, against its definition
+    from nbv.learn.loop import Stepper, train_epoch
+    from nbv.models import NBVNet
+
+    torch.manual_seed(0)
+    model = NBVNet(dropout=0.0)
+    b = torch.arange(8)
+    x, y = hard.batch(b)
+    with torch.no_grad():
+        want = float((F.cross_entropy(model(x), y, reduction="none") * hard.weights[b]).mean())
+    opt = torch.optim.SGD(model.parameters(), lr=0.0)
+    steps = Stepper(model, opt, batch_size=8, seed=0, device=torch.device("cpu"))
+    got = train_epoch(steps, hard, b, 1)["train_loss"]
+    assert got == pytest.approx(want, rel=1e-5)
+    # the default leaves a fingerprint as before (test_specs_read_as_the_config_did); stake not
+    assert TrainSpec().as_config()["example_weight"] == "uniform"
+    f0, f1 = fingerprint_of(make_cfg([])), fingerprint_of(make_cfg(["train.example_weight=stake"]))
+    assert "example_weight" not in f0 and '"example_weight": "stake"' in f1
+    from nbv.checks import check_train_config
+
+    with pytest.raises(NBVError, match=r"train.example_weight='some': expected uniform \| stake"):
+        check_train_config(make_cfg(["train.example_weight=some"]).train)
 
 
 def test_soft_target_training_runs_and_is_recorded(dataset, results, tmp_path):

@@ -16,6 +16,9 @@ soft_temperature: 0.25  # soft: temperature relative to the best gain (q ~ exp(g
 soft_candidates: valid  # soft: over the oracle's valid candidates (overlap and keypoint constraints
                         # met) | all: over every candidate by its gain alone (as oracle_free chooses)
                         # | teacher: over the unvisited ones by the values of oracle.teacher
+example_weight: uniform # uniform: every example weighs 1 in the loss (the paper) | stake: its best
+                        # candidate's value less its candidates' mean, over the mean of the
+                        # examples at its iteration (nbv/learn/dataset.py: stake_weights)
 dag_models: [nbvnet, voxnet, fc]  # the networks the Snakemake DAG trains and evaluates
 dag_splits: [example, object]  # the splits the Snakemake DAG trains every network on
 dag_seeds: null         # null: the DAG trains each network once (the top-level seed) | a list of

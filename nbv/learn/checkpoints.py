@@ -68,6 +68,8 @@ def fingerprint(train: TrainSpec, model: ModelSpec, seed: Any) -> str:
         drop.append("select_objects")
     if t.get("seed") is None:
         drop.append("seed")         # the top-level seed below is the training's then
+    if t.get("example_weight") == "uniform":
+        drop.append("example_weight")   # the default: fingerprints of earlier trainings unchanged
     if not t.get("dagger_at"):      # no DAgger round: its options do nothing
         drop += ["dagger_at", "dagger_budget", "dagger_starts", "dagger_data"]
     else:

@@ -221,7 +221,8 @@ class Training:
         t, index = self.t, self.job.index
         data = NBVDataset(index if str(index).endswith(".json") else [index], resolution=32,
                           target=str(t.target), temperature=float(t.soft_temperature),
-                          candidates=str(t.soft_candidates))
+                          candidates=str(t.soft_candidates),
+                          weighting=str(t.example_weight))
         bad = (data.labels < 0) | (data.labels >= NUM_CLASSES)
         if bool(bad.any()):
             raise NBVError(f"dataset {index}: labels outside 0..{NUM_CLASSES - 1}")

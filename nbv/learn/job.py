@@ -39,6 +39,7 @@ class TrainSpec:
     ema: float | None = None
     soft_temperature: float = 0.25
     soft_candidates: str = "valid"
+    example_weight: str = "uniform"
     dag_models: tuple[str, ...] = ("nbvnet", "voxnet", "fc")
     dag_splits: tuple[str, ...] = ("example", "object")
     dag_seeds: tuple[int, ...] | None = None

@@ -157,7 +157,12 @@ def train_epoch(steps: Stepper, data: NBVDataset, idx: torch.Tensor, epoch: int,
         opt.zero_grad(set_to_none=True)
         with precision_ctx(precision, device):
             logits = forward(x)
-        loss = F.cross_entropy(logits.float(), data.targets(bi, y))
+        w = data.example_weights(bi, device)     # train.example_weight=stake, else None
+        if w is None:
+            loss = F.cross_entropy(logits.float(), data.targets(bi, y))
+        else:
+            loss = (F.cross_entropy(logits.float(), data.targets(bi, y), reduction="none")
+                    * w).mean()
         loss.backward()
         opt.step()
         if after_step is not None:

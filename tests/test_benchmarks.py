@@ -196,6 +196,13 @@ def test_teachers(work):
     assert again["planners"] == ["random", "unknown_voxels"]
     assert again["coverage"]["unknown_voxels"] == first["coverage"]["unknown_voxels"]
     assert len(list((keep / "eval").iterdir())) == 2 and len(list((keep / "objects").iterdir())) == 1
+    # an ensemble NAME=a.pt+b.pt (mean log-softmax): of one checkpoint twice, that network's plans
+    net = Path(__file__).resolve().parent.parent / "nbv" / "data" / "nbvnet.pt"
+    ens = last_json(bench("teachers", *args, "--planners", "random",
+                          "--models", f"one={net},two={net}+{net}", work=work))
+    assert ens["planners"] == ["one", "two", "random", "unknown_voxels"]
+    assert ens["coverage"]["two"] == ens["coverage"]["one"]
+    assert ens["coverage"]["random"] == again["coverage"]["random"]
 
 
 def test_jobs(work):

@@ -119,6 +119,9 @@ def model_card(a, m: dict, ck: dict, index: dict, chosen: str, n_grids: int) -> 
     target = tr.get("target", "hard") + (f" over `{tr.get('soft_candidates')}` candidates, "
                                          f"temperature {tr.get('soft_temperature')}"
                                          if tr.get("target") == "soft" else "")
+    if tr.get("example_weight", "uniform") != "uniform":
+        target += (f"; each example's loss weighed by its stake (`train.example_weight="
+                   f"{tr['example_weight']}`)")
     command = (f".venv/bin/snakemake --cores 2 --config name={m['preset']} "
                f"'hydra={json.dumps(hydra, separators=(',', ':'))}' -- {a.folder}/best.pt")
     dev = test = "not measured"

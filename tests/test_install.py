@@ -84,7 +84,7 @@ def test_the_wheel_installed_outside_the_checkout_plans_a_grid(tmp_path):
     confs = {str(q.relative_to(REPO / "conf")) for q in (REPO / "conf").rglob("*.yaml")}
     assert {f"nbv/conf/{c}" for c in confs} <= names
     assert {"nbv/__main__.py", "nbv/data/nbvnet.npz", "nbv/data/nbvnet.pt"} <= names
-    assert sum(n.startswith("nbv/data/shapes/shp_") for n in names) == 300   # the procedural shapes
+    assert sum(n.startswith("nbv/data/shapes/shp_") for n in names) == 600   # the procedural shapes
     meta = zipfile.ZipFile(whl).read(f"nbv-{pyproject()['project']['version']}.dist-info/METADATA")
     meta = meta.decode()
     assert "License-Expression: MIT" in meta

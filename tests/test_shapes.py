@@ -59,11 +59,11 @@ def _same_obj(built: str, committed: str, name: str) -> None:
 def test_committed_files_are_the_rebuild(tmp_path):
     for i, name in enumerate(shapes.all_shapes()):
         _same_obj(shapes.obj_text(*shapes.build(i), name), shapes.mesh_path(name).read_text(), name)
-    assert shapes.main(["--out", str(tmp_path), "--only", "shp_007", "shp_299"]) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["shp_007.obj", "shp_299.obj"]
-    _same_obj((tmp_path / "shp_299.obj").read_text(), shapes.mesh_path("shp_299").read_text(), "")
-    with pytest.raises(NBVError, match="--only shp_300"):
-        shapes.main(["--out", str(tmp_path), "--only", "shp_300"])
+    assert shapes.main(["--out", str(tmp_path), "--only", "shp_007", "shp_599"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shp_007.obj", "shp_599.obj"]
+    _same_obj((tmp_path / "shp_599.obj").read_text(), shapes.mesh_path("shp_599").read_text(), "")
+    with pytest.raises(NBVError, match="--only shp_600"):
+        shapes.main(["--out", str(tmp_path), "--only", "shp_600"])
 
 
 def _loads_whole(names):
@@ -86,7 +86,7 @@ def test_every_shape_loads_whole_at_the_auto_extent():
     fams = {}
     for name in shapes.all_shapes():
         fams.setdefault(shapes.family(name), []).append(name)
-    assert sorted(fams) == sorted(shapes.FAMILIES) and {len(v) for v in fams.values()} == {25}
+    assert sorted(fams) == sorted(shapes.FAMILIES) and {len(v) for v in fams.values()} == {50}
 
 
 def test_shapes_differ_within_a_family():
@@ -103,10 +103,18 @@ def test_roles_are_disjoint_and_cover_every_family():
     assert len(r["dev"]) == shapes.N_DEV_PER_FAMILY * len(shapes.FAMILIES) == 24
     assert sorted({shapes.family(n) for n in r["dev"]}) == sorted(shapes.FAMILIES)
     assert r["dev"][:4] == ["shp_051", "shp_053", "shp_055", "shp_060"]    # the seeded draw
+    assert max(r["dev"]) < shapes.shape_name(shapes.N_FIRST)     # of the first set: the later train
     small, large = shapes.training_shapes(50), shapes.training_shapes(200)
     assert len(small) == 50 and set(small) <= set(large) <= set(r["train"])
-    with pytest.raises(NBVError, match="objects.shapes_train=277"):
-        shapes.training_shapes(277)
+    # the first set's 276 come first, as drawn before the later 300 were added
+    first = shapes.training_shapes(276)
+    assert first == [n for n in shapes.all_shapes()[:shapes.N_FIRST] if n not in r["dev"]]
+    assert set(large) <= set(first)
+    more = shapes.training_shapes(300)
+    assert set(first) < set(more) and len([n for n in more if n >= "shp_300"]) == 24
+    assert shapes.training_shapes(576) == r["train"]
+    with pytest.raises(NBVError, match="objects.shapes_train=577"):
+        shapes.training_shapes(577)
 
 
 def test_shapes_are_a_source_with_roles_and_never_test():
@@ -118,9 +126,9 @@ def test_shapes_are_a_source_with_roles_and_never_test():
     sources.check_not_test([train, dev], "objects.train")               # not test objects
     with pytest.raises(NBVError, match=dev):
         sources.check_not_test([train, dev], "a selection", also_dev=True)
-    assert not shapes.is_shape("shp_300") and not shapes.is_shape("shp_01")
+    assert not shapes.is_shape("shp_600") and not shapes.is_shape("shp_01")
     with pytest.raises(NBVError, match="not a procedural shape"):
-        shapes.mesh_path("shp_300")
+        shapes.mesh_path("shp_600")
 
 
 def test_a_development_shape_never_trains():

@@ -14,7 +14,7 @@ pose_faces: false  # poses also turn the object onto another face, not only a ya
 scale: null        # the YCB meshes are in metres; the pybullet_data meshes are always scaled auto
 auto_extent: 0.166 # metres: the median largest extent of the paper's 14 training objects
 random_train: 200  # random objects of the train role added to `train` (0 .. 959)
-shapes_train: 0    # procedural shapes of the train role added to `train` (0 .. 276, nbv.geometry.shapes)
+shapes_train: 0    # procedural shapes of the train role added to `train` (0 .. 576, nbv.geometry.shapes)
 shapes_poses: 1    # N: each training shape also in N-1 seeded poses resting on another face
                    # (<shape>.pose<k>, whatever pose_faces says; the others keep objects.poses=1)
 train:

@@ -6,7 +6,7 @@
 defaults:
   - ycb_pybullet
   - _self_
-shapes_train: 276  # every shape of the train role
+shapes_train: 276  # every training shape of the first 300 (576: the later 300 too)
 train:
   - 003_cracker_box
   - 004_sugar_box

@@ -11,13 +11,14 @@ the surfaces inside another part are never seen, and the benchmark's coverage co
 observable surface). Every part has at least 20 triangles, so the mesh loader keeps them all
 (:class:`nbv.geometry.mesh.MeshLimits`).
 
-Names ``shp_000`` .. ``shp_299``; object ``i`` is of family ``FAMILIES[i % 12]``. Files
+Names ``shp_000`` .. ``shp_599``; object ``i`` is of family ``FAMILIES[i % 12]``. Files
 (``nbv/data/shapes/shp_NNN.obj``, text OBJ with five decimals, in file units of about one across:
 they load with ``objects.scale=auto`` as pybullet's meshes do) are written by
 ``python -m nbv.geometry.shapes`` (the same bytes again for the same NumPy) and committed; a test
 rebuilds them and compares. Roles (:func:`roles`): :data:`N_DEV_PER_FAMILY` objects of each family
-are *development* objects (for choices), the others *training* objects; none is a test object
-(the benchmark's test objects are pybullet_data's, :mod:`.sources`).
+of the first :data:`N_FIRST` are *development* objects (for choices), the others *training*
+objects (the later 300 all train, added without moving a role or a smaller draw); none is a test
+object (the benchmark's test objects are pybullet_data's, :mod:`.sources`).
 
 Frames: z up, the object resting on z = 0 before the loader centres its bounding box.
 """
@@ -32,7 +33,8 @@ import numpy as np
 from ..io import NBVError
 
 PREFIX = "shp_"
-N_SHAPES = 300
+N_SHAPES = 600
+N_FIRST = 300                # shp_000 .. shp_299: the first set, which the development shapes are of
 SEED = 3232                  # the shapes' seed (issue 32)
 N_DEV_PER_FAMILY = 2         # development objects of each family (24 in all)
 FAMILIES = ("box", "brick", "bin", "lidded_box", "frame", "cylinder", "cup", "cone", "prism",
@@ -76,10 +78,11 @@ def all_shapes() -> list[str]:
 
 def roles(seed: int = SEED) -> dict[str, list[str]]:
     """``{"dev": [...], "train": [...]}``: per family, the :data:`N_DEV_PER_FAMILY` objects of the
-    smallest SHA-256 of ``"<seed>:dev:<name>"`` develop, the rest train (sorted by name)."""
+    first :data:`N_FIRST` of the smallest SHA-256 of ``"<seed>:dev:<name>"`` develop, the rest
+    train (sorted by name)."""
     dev: list[str] = []
     for f in FAMILIES:
-        names = [n for n in all_shapes() if family(n) == f]
+        names = [n for n in all_shapes()[:N_FIRST] if family(n) == f]
         key = lambda n: hashlib.sha256(f"{seed}:dev:{n}".encode()).hexdigest()   # noqa: E731
         dev += sorted(names, key=key)[:N_DEV_PER_FAMILY]
     dev = sorted(dev)
@@ -88,11 +91,19 @@ def roles(seed: int = SEED) -> dict[str, list[str]]:
 
 def training_shapes(n: int, seed: int = SEED) -> list[str]:
     """``n`` shapes of the ``train`` role (``objects.shapes_train``), drawn by ``seed`` and sorted
-    by name; a larger ``n`` keeps the shapes of a smaller one."""
+    by name; a larger ``n`` keeps the shapes of a smaller one. The first set's 276 come first (so
+    ``n`` <= 276 draws what it drew before the later shapes were added), then the later ones."""
     from .sources import nested_draw
 
-    return nested_draw(roles()["train"], n, seed, "objects.shapes_train",
-                       "the procedural shapes of the train role, nbv.geometry.shapes")
+    what = "the procedural shapes of the train role, nbv.geometry.shapes"
+    train = roles()["train"]
+    first = [x for x in train if int(x[len(PREFIX):]) < N_FIRST]
+    later = train[len(first):]
+    n = int(n)
+    if not 0 <= n <= len(train):
+        raise NBVError(f"objects.shapes_train={n}: expected 0 .. {len(train)} ({what})")
+    return sorted(nested_draw(first, min(n, len(first)), seed, "objects.shapes_train", what)
+                  + nested_draw(later, max(0, n - len(first)), seed, "objects.shapes_train", what))
 
 
 # ----------------------------------------------------------------------------- closed parts

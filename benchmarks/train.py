@@ -64,6 +64,7 @@ def synthetic(n: int, seed: int = 0) -> NBVDataset:
     ds.objects = np.array(["synthetic"] * n)
     ds.shards = []
     ds.soft = None                  # hard targets (the paper's loss)
+    ds.weights = None               # every example weighs 1 (train.example_weight=uniform)
     ds.gains = torch.zeros(n, 14)
     return ds
 

@@ -47,7 +47,7 @@ def shape_name(i: int) -> str:
 
 
 def is_shape(name: str) -> bool:
-    """Whether ``name`` is ``shp_000`` .. ``shp_299``."""
+    """Whether ``name`` is ``shp_000`` .. ``shp_599``."""
     name = str(name)
     tail = name[len(PREFIX):]
     return name.startswith(PREFIX) and len(tail) == 3 and tail.isdigit() and int(tail) < N_SHAPES

@@ -98,7 +98,7 @@ def training_shapes(n: int, seed: int = SEED) -> list[str]:
     what = "the procedural shapes of the train role, nbv.geometry.shapes"
     train = roles()["train"]
     first = [x for x in train if int(x[len(PREFIX):]) < N_FIRST]
-    later = train[len(first):]
+    later = [x for x in train if int(x[len(PREFIX):]) >= N_FIRST]
     n = int(n)
     if not 0 <= n <= len(train):
         raise NBVError(f"objects.shapes_train={n}: expected 0 .. {len(train)} ({what})")

@@ -62,7 +62,7 @@ def synthetic(n: int, seed: int = 0) -> NBVDataset:
     ds.grids = torch.from_numpy(g)
     ds.labels = torch.from_numpy(rng.integers(0, 14, n).astype(np.int64))
     ds.objects = np.array(["synthetic"] * n)
-    ds.shards = []
+    ds.paths = []
     ds.soft = None                  # hard targets (the paper's loss)
     ds.weights = None               # every example weighs 1 (train.example_weight=uniform)
     ds.gains = torch.zeros(n, 14)

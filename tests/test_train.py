@@ -16,7 +16,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from nbv.io import NBVError, save_npz
-from nbv.shards import PER_EXAMPLE, read_json, sidecar_path, write_index, write_shard
+from nbv.shards import PER_EXAMPLE, read_json, read_shard, sidecar_path, write_index, write_shard
 from nbv.learn.splits import example_split, object_split
 
 from .conftest import class_fields
@@ -698,8 +698,9 @@ def test_soft_targets_over_all_candidates(dataset):
     idx = dataset if dataset.name == "index.json" else dataset / "index.json"
     valid = NBVDataset(idx, target="soft")
     free = NBVDataset(idx, target="soft", candidates="all")
-    gain = np.concatenate([s.fields["class_gain"] for s in free.shards])
-    ok = np.concatenate([s.fields["class_valid"] for s in free.shards])
+    shards = [read_shard(p) for p in free.paths]
+    gain = np.concatenate([s.fields["class_gain"] for s in shards])
+    ok = np.concatenate([s.fields["class_valid"] for s in shards])
     np.testing.assert_array_equal(free.soft.numpy(), soft_targets(gain, np.ones_like(ok), 0.25))
     np.testing.assert_array_equal(valid.soft.numpy(), soft_targets(gain, ok, 0.25))
     assert (free.soft.numpy() > 0).all()             # every candidate weighs something
@@ -765,9 +766,10 @@ def test_stake_weighted_dataset_and_loss(dataset, tmp_path):
     idx = dataset if dataset.name == "index.json" else dataset / "index.json"
     plain = NBVDataset(idx, target="soft")
     assert plain.weights is None and plain.example_weights(torch.arange(3), "cpu") is None
-    gain = np.concatenate([s.fields["class_gain"] for s in plain.shards])
-    ok = np.concatenate([s.fields["class_valid"] for s in plain.shards])
-    it = np.concatenate([s.fields["iteration"] for s in plain.shards])
+    shards = [read_shard(p) for p in plain.paths]
+    gain = np.concatenate([s.fields["class_gain"] for s in shards])
+    ok = np.concatenate([s.fields["class_valid"] for s in shards])
+    it = np.concatenate([s.fields["iteration"] for s in shards])
     for cand, mask in (("valid", ok), ("all", np.ones_like(ok))):
         d = NBVDataset(idx, target="soft", candidates=cand, weighting="stake")
         s = stakes(gain, mask)
@@ -780,12 +782,14 @@ def test_stake_weighted_dataset_and_loss(dataset, tmp_path):
     assert hard.weights.mean().item() == pytest.approx(1.0, rel=1e-5)
     # appended shards are weighed by the first shards' scales
     n0 = len(hard)
-    new = hard.add_shards([hard.shards[0].path])
-    s0 = stakes(hard.shards[0].fields["class_gain"], hard.shards[0].fields["class_valid"])
+    first = read_shard(hard.paths[0])
+    new = hard.add_shards([first.path])
+    s0 = stakes(first.fields["class_gain"], first.fields["class_valid"])
     np.testing.assert_array_equal(hard.weights[new].numpy(),
-                                  stake_weights(s0, hard.shards[0].fields["iteration"],
-                                                hard.stake_scales))
+                                  stake_weights(s0, first.fields["iteration"], hard.stake_scales))
     assert len(hard.weights) == len(hard) == n0 + len(new)
+    assert hard.paths == plain.paths + [first.path]
+    assert len(hard.labels) == len(hard.gains) == len(hard.objects) == len(hard)
     with pytest.raises(NBVError, match="train.example_weight='some'"):
         NBVDataset(idx, weighting="some")
     # the loss of one weighted batch, against its definition

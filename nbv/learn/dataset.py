@@ -119,8 +119,10 @@ class NBVDataset(Dataset):
         shards = [s for s in (read_shard(p, resolution=resolution) for p in paths) if s.n]
         if not shards:
             raise NBVError(f"dataset {source}: the shards hold no examples")
-        self.shards = shards
+        # only the shards' paths are kept: their arrays live once, concatenated, in the tensors
+        self.paths = [s.path for s in shards]
         grids, labels, objects, gains, soft, stake, iteration = self._arrays(shards)
+        del shards
         self.grids, self.labels, self.objects = grids, labels, objects
         # (N, C) float32 coverage gain of every candidate (schema /2): what choosing it would add
         self.gains = gains
@@ -171,8 +173,10 @@ class NBVDataset(Dataset):
         if not shards or sum(s.n for s in shards) == 0:
             return torch.arange(n0, n0)
         grids, labels, objects, gains, soft, stake, iteration = self._arrays(shards)
-        self.shards = self.shards + shards
+        self.paths = self.paths + [s.path for s in shards]
+        del shards      # before the concatenation: the new examples are held once while it copies
         self.grids = torch.cat([self.grids, grids])
+        del grids
         self.labels = torch.cat([self.labels, labels])
         self.objects = np.concatenate([self.objects, objects])
         self.gains = torch.cat([self.gains, gains])

@@ -770,6 +770,8 @@ def test_stake_weighted_dataset_and_loss(dataset, tmp_path):
     gain = np.concatenate([s.fields["class_gain"] for s in shards])
     ok = np.concatenate([s.fields["class_valid"] for s in shards])
     it = np.concatenate([s.fields["iteration"] for s in shards])
+    # the grids are read shard by shard into one tensor: the shards' grids, in order
+    np.testing.assert_array_equal(plain.grids.numpy(), np.concatenate([s.grids for s in shards]))
     for cand, mask in (("valid", ok), ("all", np.ones_like(ok))):
         d = NBVDataset(idx, target="soft", candidates=cand, weighting="stake")
         s = stakes(gain, mask)
@@ -789,6 +791,8 @@ def test_stake_weighted_dataset_and_loss(dataset, tmp_path):
                                   stake_weights(s0, first.fields["iteration"], hard.stake_scales))
     assert len(hard.weights) == len(hard) == n0 + len(new)
     assert hard.paths == plain.paths + [first.path]
+    np.testing.assert_array_equal(hard.grids[new].numpy(), first.grids)
+    np.testing.assert_array_equal(hard.grids[:n0].numpy(), plain.grids.numpy())
     assert len(hard.labels) == len(hard.gains) == len(hard.objects) == len(hard)
     with pytest.raises(NBVError, match="train.example_weight='some'"):
         NBVDataset(idx, weighting="some")

@@ -10,8 +10,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..io import NBVError
-from ..shards import GRID_SCALE, index_shard_paths, read_shard
+from ..io import NBVError, read_json
+from ..shards import GRID_SCALE, index_shard_paths, read_shard, sidecar_path
 
 
 TARGETS = ("hard", "soft")
@@ -115,15 +115,16 @@ class NBVDataset(Dataset):
                            f"{' or '.join(WEIGHTINGS)}")
         self.resolution, self.target = resolution, target
         self.temperature, self.candidates, self.weighting = temperature, candidates, weighting
+        self._buffer: torch.Tensor | None = None      # the grids, with room for add_shards
+        self.grids = torch.empty((0,), dtype=torch.uint8)
         # a shard of 0 examples (an object the oracle labelled none of) is checked, then left out
-        shards = [s for s in (read_shard(p, resolution=resolution) for p in paths) if s.n]
+        shards = self._read(paths)
         if not shards:
             raise NBVError(f"dataset {source}: the shards hold no examples")
-        # only the shards' paths are kept: their arrays live once, concatenated, in the tensors
         self.paths = [s.path for s in shards]
-        grids, labels, objects, gains, soft, stake, iteration = self._arrays(shards)
+        labels, objects, gains, soft, stake, iteration = self._arrays(shards)
         del shards
-        self.grids, self.labels, self.objects = grids, labels, objects
+        self.labels, self.objects = labels, objects
         # (N, C) float32 coverage gain of every candidate (schema /2): what choosing it would add
         self.gains = gains
         self.soft = soft          # (N, C) float32 training distributions for train.target=soft
@@ -132,8 +133,41 @@ class NBVDataset(Dataset):
             self.stake_scales = stake_scales(stake, iteration)
             self.weights = torch.from_numpy(stake_weights(stake, iteration, self.stake_scales))
 
+    def _read(self, paths: Sequence[Path]) -> list:
+        """Read ``paths`` one at a time (checked by :func:`~nbv.shards.read_shard`), copying each
+        one's grids into the grid buffer after the examples held so far and dropping them from
+        the shard, so that the grids are held once (never beside a concatenated copy, which a
+        576-shape training with a DAgger round could not afford in 24 GiB). The buffer grows
+        once per call, to the sidecars' example count, when it has no room. Returns the shards
+        that hold examples, without their grids (their labels and fields)."""
+        paths = [Path(p) for p in paths]
+        sides = [read_json(sidecar_path(p), what="shard sidecar") for p in paths]
+        n0 = int(self.grids.shape[0])
+        total = n0 + sum(int(d.get("n_examples") or 0) for d in sides)
+        if total == n0:
+            return [s for s in (read_shard(p, resolution=self.resolution) for p in paths) if s.n]
+        if self._buffer is None or self._buffer.shape[0] < total:
+            r = int(self.resolution or next(d["resolution"] for d in sides if d.get("n_examples")))
+            grown = torch.empty((total, r, r, r), dtype=torch.uint8)
+            if n0:
+                grown[:n0].copy_(self.grids)
+            self._buffer = grown
+        buf, at, shards = self._buffer, n0, []
+        for p in paths:
+            s = read_shard(p, resolution=self.resolution)
+            if not s.n:
+                continue
+            if tuple(s.grids.shape[1:]) != tuple(buf.shape[1:]) or at + s.n > buf.shape[0]:
+                raise NBVError(f"shard {p}: grids {tuple(s.grids.shape)} do not fit the "
+                               f"dataset's {tuple(buf.shape[1:])} after {at - n0} examples")
+            buf[at:at + s.n].copy_(torch.from_numpy(s.grids))
+            at += s.n
+            s.grids = None
+            shards.append(s)
+        self.grids = buf[:at]
+        return shards
+
     def _arrays(self, shards):
-        grids = torch.from_numpy(np.concatenate([s.grids for s in shards]))
         labels = torch.from_numpy(np.concatenate([s.labels for s in shards]).astype(np.int64))
         objects = np.concatenate([[s.meta["object"]] * s.n for s in shards]).astype(str) \
             if shards else np.array([], dtype=str)
@@ -146,8 +180,7 @@ class NBVDataset(Dataset):
             if self.weighting == "stake":
                 stake = stakes(value, ok)
                 iteration = np.concatenate([s.fields["iteration"] for s in shards])
-        return (grids, labels, objects, torch.from_numpy(gain.astype(np.float32)), soft, stake,
-                iteration)
+        return labels, objects, torch.from_numpy(gain.astype(np.float32)), soft, stake, iteration
 
     def _ranked(self, shards, gain: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The values the target ranks and the candidates it ranks them over: the teacher's
@@ -168,15 +201,13 @@ class NBVDataset(Dataset):
     def add_shards(self, paths: Sequence[str | os.PathLike]) -> torch.Tensor:
         """Append the examples of more shards (read, checked and targeted as the first ones);
         returns their indices."""
-        shards = [s for s in (read_shard(p, resolution=self.resolution) for p in paths) if s.n]
         n0 = len(self)
-        if not shards or sum(s.n for s in shards) == 0:
+        shards = self._read(paths)
+        if not shards:
             return torch.arange(n0, n0)
-        grids, labels, objects, gains, soft, stake, iteration = self._arrays(shards)
+        labels, objects, gains, soft, stake, iteration = self._arrays(shards)
         self.paths = self.paths + [s.path for s in shards]
-        del shards      # before the concatenation: the new examples are held once while it copies
-        self.grids = torch.cat([self.grids, grids])
-        del grids
+        del shards
         self.labels = torch.cat([self.labels, labels])
         self.objects = np.concatenate([self.objects, objects])
         self.gains = torch.cat([self.gains, gains])

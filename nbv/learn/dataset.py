@@ -115,7 +115,6 @@ class NBVDataset(Dataset):
                            f"{' or '.join(WEIGHTINGS)}")
         self.resolution, self.target = resolution, target
         self.temperature, self.candidates, self.weighting = temperature, candidates, weighting
-        self._buffer: torch.Tensor | None = None      # the grids, with room for add_shards
         self.grids = torch.empty((0,), dtype=torch.uint8)
         # a shard of 0 examples (an object the oracle labelled none of) is checked, then left out
         shards = self._read(paths)
@@ -123,7 +122,6 @@ class NBVDataset(Dataset):
             raise NBVError(f"dataset {source}: the shards hold no examples")
         self.paths = [s.path for s in shards]
         labels, objects, gains, soft, stake, iteration = self._arrays(shards)
-        del shards
         self.labels, self.objects = labels, objects
         # (N, C) float32 coverage gain of every candidate (schema /2): what choosing it would add
         self.gains = gains
@@ -135,24 +133,22 @@ class NBVDataset(Dataset):
 
     def _read(self, paths: Sequence[Path]) -> list:
         """Read ``paths`` one at a time (checked by :func:`~nbv.shards.read_shard`), copying each
-        one's grids into the grid buffer after the examples held so far and dropping them from
-        the shard, so that the grids are held once (never beside a concatenated copy, which a
-        576-shape training with a DAgger round could not afford in 24 GiB). The buffer grows
-        once per call, to the sidecars' example count, when it has no room. Returns the shards
-        that hold examples, without their grids (their labels and fields)."""
+        one's grids into ``self.grids``, grown once to the sidecars' example count, after the
+        examples held so far, and dropping them from the shard: the grids are held once, never
+        beside a concatenated copy (which a 576-shape training with a DAgger round could not
+        afford in 24 GiB). Returns the shards that hold examples, without their grids (their
+        labels and fields)."""
         paths = [Path(p) for p in paths]
         sides = [read_json(sidecar_path(p), what="shard sidecar") for p in paths]
         n0 = int(self.grids.shape[0])
         total = n0 + sum(int(d.get("n_examples") or 0) for d in sides)
         if total == n0:
             return [s for s in (read_shard(p, resolution=self.resolution) for p in paths) if s.n]
-        if self._buffer is None or self._buffer.shape[0] < total:
-            r = int(self.resolution or next(d["resolution"] for d in sides if d.get("n_examples")))
-            grown = torch.empty((total, r, r, r), dtype=torch.uint8)
-            if n0:
-                grown[:n0].copy_(self.grids)
-            self._buffer = grown
-        buf, at, shards = self._buffer, n0, []
+        r = int(self.resolution or next(d["resolution"] for d in sides if d.get("n_examples")))
+        buf = torch.empty((total, r, r, r), dtype=torch.uint8)
+        if n0:
+            buf[:n0].copy_(self.grids)
+        at, shards = n0, []
         for p in paths:
             s = read_shard(p, resolution=self.resolution)
             if not s.n:
@@ -207,7 +203,6 @@ class NBVDataset(Dataset):
             return torch.arange(n0, n0)
         labels, objects, gains, soft, stake, iteration = self._arrays(shards)
         self.paths = self.paths + [s.path for s in shards]
-        del shards
         self.labels = torch.cat([self.labels, labels])
         self.objects = np.concatenate([self.objects, objects])
         self.gains = torch.cat([self.gains, gains])
